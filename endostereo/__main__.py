@@ -1,0 +1,3 @@
+from endostereo.cli import main
+
+raise SystemExit(main())

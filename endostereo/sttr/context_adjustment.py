@@ -1,0 +1,59 @@
+"""Context adjustment layer (paper Sec. 3.4): refines the up-sampled raw disparity and
+occlusion with the left image."""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from endostereo.sttr.norm import WeightNormConv2d
+
+
+class ResBlock(nn.Module):
+    """Residual block that sees the disparity at every step: ``x + conv(relu(conv([d, x])))``."""
+
+    def __init__(self, feat_dim: int, expansion: int) -> None:
+        super().__init__()
+        self.module = nn.Sequential(
+            WeightNormConv2d(feat_dim + 1, feat_dim * expansion),
+            nn.ReLU(inplace=True),
+            WeightNormConv2d(feat_dim * expansion, feat_dim),
+        )
+
+    def forward(self, x: Tensor, disp: Tensor) -> Tensor:
+        return x + self.module(torch.cat([disp, x], dim=1))
+
+
+class ContextAdjustmentLayer(nn.Module):
+    """Disparity head: residual blocks on [disparity, image]; occlusion head: a small CNN on
+    [occlusion, image] ending in a sigmoid.
+
+    All convolutions are 3x3 without normalisation, so the layer can run on any image tile.
+    """
+
+    def __init__(self, num_blocks: int = 8, feat_dim: int = 16, expansion: int = 4) -> None:
+        super().__init__()
+        self.in_conv = nn.Conv2d(4, feat_dim, kernel_size=3, padding=1)
+        self.layers = nn.ModuleList(ResBlock(feat_dim, expansion) for _ in range(num_blocks))
+        self.out_conv = nn.Conv2d(feat_dim, 1, kernel_size=3, padding=1)
+        # No ReLU between the first two (and the last two) weight-normalised convolutions, as published.
+        self.occ_head = nn.Sequential(
+            WeightNormConv2d(4, feat_dim),
+            WeightNormConv2d(feat_dim, feat_dim),
+            nn.ReLU(inplace=True),
+            WeightNormConv2d(feat_dim, feat_dim),
+            WeightNormConv2d(feat_dim, feat_dim),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(feat_dim, 1, kernel_size=3, padding=1),
+            nn.Sigmoid(),
+        )
+
+    def forward(self, disp: Tensor, occ: Tensor, image: Tensor) -> tuple[Tensor, Tensor]:
+        """disp, occ: N x 1 x H x W normalised raw disparity and occlusion (in [-1, 1]);
+        image: N x 3 x H x W normalised left image. Returns (disparity, occlusion probability),
+        each N x 1 x H x W, the disparity still normalised."""
+        feat = self.in_conv(torch.cat([disp, image], dim=1))
+        for layer in self.layers:
+            feat = layer(feat, disp)
+        disp_final = disp + self.out_conv(feat)
+        occ_final = self.occ_head(torch.cat([occ, image], dim=1))
+        return disp_final, occ_final

@@ -1,0 +1,217 @@
+"""Hourglass feature extractor (paper Sec. 3.1, Fig. A1).
+
+Contracting path (:class:`SppBackbone`): three convolutions to 1/2, residual blocks to 1/4 and 1/8,
+spatial pyramid pooling to 1/16. Expanding path (:class:`Tokenizer`): transposed convolutions and
+dense blocks back to 1/4, then (STTR) a 4x transposed-convolution step and a double convolution
+with the image to full resolution. STTR-light stops at 1/4.
+
+Module and parameter names follow the published checkpoints key for key.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from endostereo.sttr.norm import BatchStatNorm2d
+
+#: Channels of the backbone outputs at 1/4, 1/8 and 1/16 resolution.
+BACKBONE_CHANNELS = (64, 128, 128)
+
+
+def _conv3x3(c_in: int, c_out: int, stride: int = 1) -> nn.Conv2d:
+    return nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride, padding=1, bias=False)
+
+
+class ResidualBlock(nn.Module):
+    """ResNet basic block: two 3x3 conv-BN, identity (or 1x1 conv-BN projection) shortcut."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = _conv3x3(c_in, c_out, stride)
+        self.bn1 = BatchStatNorm2d(c_out)
+        self.conv2 = _conv3x3(c_out, c_out)
+        self.bn2 = BatchStatNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, kernel_size=1, stride=stride, bias=False), BatchStatNorm2d(c_out)
+            )
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + identity, inplace=True)
+
+
+def _residual_stage(c_in: int, c_out: int, blocks: int, stride: int) -> nn.Sequential:
+    layers = [ResidualBlock(c_in, c_out, stride)]
+    layers += [ResidualBlock(c_out, c_out) for _ in range(blocks - 1)]
+    return nn.Sequential(*layers)
+
+
+def _spp_branch(pool: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.AvgPool2d((pool, pool), stride=(pool, pool)),
+        nn.Conv2d(128, 32, kernel_size=1, bias=False),
+        BatchStatNorm2d(32),
+        nn.ReLU(inplace=True),
+    )
+
+
+class SppBackbone(nn.Module):
+    """Contracting path. Input 2N x 3 x H x W (left and right stacked), H, W >= 128.
+
+    Returns ``[f4, f8, f16]``: 2N x 64 x H/4 x W/4, 2N x 128 x H/8 x W/8 and the pyramid
+    pooling features 2N x 128 x H/16 x W/16 (sizes rounded up).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.in_conv = nn.Sequential(
+            nn.Conv2d(3, 16, kernel_size=3, padding=1, stride=2, bias=False), BatchStatNorm2d(16), nn.ReLU(inplace=True),
+            _conv3x3(16, 16), BatchStatNorm2d(16), nn.ReLU(inplace=True),
+            _conv3x3(16, 32), BatchStatNorm2d(32), nn.ReLU(inplace=True),
+        )
+        self.resblock_1 = _residual_stage(32, 64, 3, 2)
+        self.resblock_2 = _residual_stage(64, 128, 3, 2)
+        self.branch1 = _spp_branch(16)
+        self.branch2 = _spp_branch(8)
+        self.branch3 = _spp_branch(4)
+        self.branch4 = _spp_branch(2)
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        h, w = images.shape[-2:]
+        f4 = self.resblock_1(self.in_conv(images))
+        f8 = self.resblock_2(f4)
+        size16 = (math.ceil(h / 16), math.ceil(w / 16))
+        pyramid = [
+            F.interpolate(branch(f8), size=size16, mode="bilinear", align_corners=False)
+            for branch in (self.branch1, self.branch2, self.branch3, self.branch4)
+        ]
+        return [f4, f8, torch.cat(pyramid, dim=1)]
+
+
+class DenseLayer(nn.Module):
+    """DenseNet layer: BN-ReLU-1x1 conv to ``bn_size * growth`` channels, BN-ReLU-3x3 conv to ``growth``."""
+
+    def __init__(self, c_in: int, growth_rate: int, bn_size: int = 4) -> None:
+        super().__init__()
+        self.norm1 = BatchStatNorm2d(c_in)
+        self.conv1 = nn.Conv2d(c_in, bn_size * growth_rate, kernel_size=1, bias=False)
+        self.norm2 = BatchStatNorm2d(bn_size * growth_rate)
+        self.conv2 = nn.Conv2d(bn_size * growth_rate, growth_rate, kernel_size=3, padding=1, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.conv1(F.relu(self.norm1(x)))
+        return self.conv2(F.relu(self.norm2(x), inplace=True))
+
+
+class DenseBlock(nn.Module):
+    """``num_layers`` dense layers; each sees the input and every earlier layer's output.
+
+    Returns the concatenation ``[input, new_1, ..., new_L]`` along channels.
+    """
+
+    def __init__(self, num_layers: int, c_in: int, growth_rate: int) -> None:
+        super().__init__()
+        for i in range(num_layers):
+            self.add_module(f"denselayer{i + 1}", DenseLayer(c_in + i * growth_rate, growth_rate))
+
+    def forward(self, x: Tensor) -> Tensor:
+        features = [x]
+        for layer in self.children():
+            features.append(layer(torch.cat(features, dim=1)))
+        return torch.cat(features, dim=1)
+
+
+def _center_crop(x: Tensor, height: int, width: int) -> Tensor:
+    top = (x.shape[-2] - height) // 2
+    left = (x.shape[-1] - width) // 2
+    return x[..., top:top + height, left:left + width]
+
+
+class TransitionUp(nn.Module):
+    """2x (or 4x) up-sampling by transposed convolution, centre-cropped to the skip features and
+    concatenated with them: output channels = ``c_out + skip channels``."""
+
+    def __init__(self, c_in: int, c_out: int, scale: int = 2) -> None:
+        super().__init__()
+        if scale == 2:
+            self.convTrans = nn.ConvTranspose2d(c_in, c_out, kernel_size=3, stride=2, padding=0, bias=True)
+        elif scale == 4:
+            # No ReLU between the two transposed convolutions, as published.
+            self.convTrans = nn.Sequential(
+                nn.ConvTranspose2d(c_in, c_out, kernel_size=3, stride=2, padding=0, bias=False),
+                BatchStatNorm2d(c_out),
+                nn.ConvTranspose2d(c_out, c_out, kernel_size=3, stride=2, padding=0, bias=True),
+            )
+        else:
+            raise ValueError(f"scale must be 2 or 4, got {scale}")
+
+    def forward(self, x: Tensor, skip: Tensor) -> Tensor:
+        up = _center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
+        return torch.cat([up, skip], dim=1)
+
+
+class DoubleConv(nn.Module):
+    """Two 3x3 conv-BN-ReLU (the full-resolution step of the expanding path)."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__()
+        self.double_conv = nn.Sequential(
+            _conv3x3(c_in, c_out), BatchStatNorm2d(c_out), nn.ReLU(inplace=True),
+            _conv3x3(c_out, c_out), BatchStatNorm2d(c_out), nn.ReLU(inplace=True),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.double_conv(x)
+
+
+class Tokenizer(nn.Module):
+    """Expanding path from 1/16 back to full resolution (STTR) or 1/4 (STTR-light).
+
+    Args:
+        channel_dim: output feature channels C.
+        full_resolution: STTR (True) ends with a 4x step and a double convolution with the image;
+            STTR-light (False) ends at 1/4 resolution.
+        growth_rate: dense-block growth (published: 4 for STTR, 16 for STTR-light).
+        block_layers: layers per dense block (published: 4).
+    """
+
+    def __init__(self, channel_dim: int, full_resolution: bool, growth_rate: int, block_layers: int = 4) -> None:
+        super().__init__()
+        c4, c8, c16 = BACKBONE_CHANNELS
+        new = growth_rate * block_layers
+        self.new_channels = new
+        self.channel_dim = channel_dim
+        self.full_resolution = full_resolution
+        self.bottle_neck = DenseBlock(block_layers, c16, growth_rate)
+        up = [TransitionUp(new, new), TransitionUp(new, new)]
+        dense = [DenseBlock(block_layers, new + c8, growth_rate), DenseBlock(block_layers, new + c4, growth_rate)]
+        if full_resolution:
+            up.append(TransitionUp(new, channel_dim, scale=4))
+            dense.append(DoubleConv(channel_dim + 3, channel_dim))
+        self.up = nn.ModuleList(up)
+        self.dense_block = nn.ModuleList(dense)
+
+    def forward(self, features: list[Tensor], images: Tensor | None = None) -> Tensor:
+        """features: ``[f4, f8, f16]`` from :class:`SppBackbone`; images: 2N x 3 x H x W (STTR only).
+
+        Returns 2N x C x H x W (STTR) or 2N x C x H/4 x W/4 (STTR-light).
+        """
+        f4, f8, f16 = features
+        out = self.bottle_neck(f16)[:, -self.new_channels:]
+        out = self.dense_block[0](self.up[0](out, f8))[:, -self.new_channels:]
+        out = self.dense_block[1](self.up[1](out, f4))
+        if not self.full_resolution:
+            # STTR-light keeps the last channel_dim channels of the dense block's output, which
+            # include some of its input channels when channel_dim exceeds the new channels.
+            return out[:, -self.channel_dim:]
+        out = out[:, -self.new_channels:]
+        if images is None:
+            raise ValueError("the full-resolution tokenizer needs the input images")
+        return self.dense_block[2](self.up[2](out, images))
