@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from endostereo.sttr.checkpoint import load, save
 from endostereo.sttr.config import SttrConfig
 from endostereo.sttr.model import STTR
+from endostereo.sttr.predict import Prediction, predict
 
 
 def build(config: dict[str, Any] | SttrConfig | None = None) -> STTR:
@@ -19,4 +21,4 @@ def build(config: dict[str, Any] | SttrConfig | None = None) -> STTR:
     return STTR(cfg)
 
 
-__all__ = ["STTR", "SttrConfig", "build"]
+__all__ = ["STTR", "Prediction", "SttrConfig", "build", "load", "predict", "save"]

@@ -6,18 +6,22 @@ Attention logits between query position i and key position j of one epipolar lin
 
 where ``k_r``, ``q_r`` are the key and query projections of the relative encoding of the
 distance ``i - j`` (the published network projects the encoding with the query and key
-weights, biases included). The published code builds a W x W x C tensor of encodings per
-layer; here each relative term is one matrix product against the (2W - 1)-row table followed
-by a zero-copy diagonal gather, so nothing grows with W x W x C.
+weights, biases included). The published code builds a W x W x C tensor of encodings in every
+layer; here the encodings are projected once per forward pass ((2W - 1) x C), each relative
+term is one matrix product against that table followed by a zero-copy diagonal gather, and the
+softmax and value product run fused in ``scaled_dot_product_attention`` with the relative
+terms as its additive bias. Nothing grows with W x W x C.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 
-def _gather_relative(scores: Tensor) -> Tensor:
+def gather_relative(scores: Tensor) -> Tensor:
     """Pick ``scores[..., a, W - 1 - a + b]`` for every (a, b): ... x W x (2W-1) -> ... x W x W.
 
     A strided view (row a starts W - 1 - a elements into the row), so no copy is made.
@@ -29,6 +33,23 @@ def _gather_relative(scores: Tensor) -> Tensor:
     size = (*batch, w, w)
     stride = (*scores.stride()[:-2], m - 1, 1)
     return scores.as_strided(size, stride, scores.storage_offset() + w - 1)
+
+
+@dataclass(frozen=True)
+class RelativeProjections:
+    """The relative encodings projected by one attention module's query and key weights.
+
+    Attributes:
+        k_r: heads x (2W-1) x head_dim, key projection of the table rows (distance W-1-m).
+        q_r: heads x (2W-1) x head_dim, query projection, already scaled by head_dim ** -0.5.
+    """
+
+    k_r: Tensor
+    q_r: Tensor
+
+    def reversed(self) -> "RelativeProjections":
+        """The projections of the reversed table: distances measured the other way round."""
+        return RelativeProjections(self.k_r.flip(1), self.q_r.flip(1))
 
 
 class RelativeMultiheadAttention(nn.Module):
@@ -45,6 +66,7 @@ class RelativeMultiheadAttention(nn.Module):
         self.embed_dim = embed_dim
         self.num_heads = num_heads
         self.head_dim = embed_dim // num_heads
+        self.scaling = float(self.head_dim) ** -0.5
         self.in_proj_weight = nn.Parameter(torch.empty(3 * embed_dim, embed_dim))
         self.in_proj_bias = nn.Parameter(torch.zeros(3 * embed_dim))
         self.out_proj = nn.Linear(embed_dim, embed_dim)
@@ -56,53 +78,73 @@ class RelativeMultiheadAttention(nn.Module):
         b, length, _ = x.shape
         return x.view(b, length, self.num_heads, self.head_dim).transpose(1, 2)
 
+    def project_positions(self, pos_table: Tensor) -> RelativeProjections:
+        """(2W-1) x E encodings -> their key and query projections (computed once per forward)."""
+        e = self.embed_dim
+        w_q, w_k, _ = self.in_proj_weight.split(e)
+        b_q, b_k, _ = self.in_proj_bias.split(e)
+        heads = lambda t: t.view(-1, self.num_heads, self.head_dim).transpose(0, 1)  # noqa: E731
+        return RelativeProjections(heads(F.linear(pos_table, w_k, b_k)),
+                                   heads(F.linear(pos_table, w_q, b_q) * self.scaling))
+
+    def _relative_bias(self, q: Tensor, k: Tensor, rel: RelativeProjections) -> Tensor:
+        """The two relative terms, B x heads x W x W.
+
+        ``q_i . k_r(i - j)`` sits in table row W-1-i+j; ``q_r(i - j) . k_j``, with the table
+        reversed, in row W-1+i-j: both are diagonal gathers of a line-times-table product. The
+        products run per head over all lines at once (heads x BW x (2W-1)), which keeps the
+        table un-broadcast and the matrix products large.
+        """
+        b, h, w, d = q.shape
+        q_rows = q.transpose(0, 1).reshape(h, b * w, d)
+        k_rows = k.transpose(0, 1).reshape(h, b * w, d)
+        s_q = torch.bmm(q_rows, rel.k_r.transpose(1, 2)).view(h, b, w, 2 * w - 1)
+        s_k = torch.bmm(k_rows, rel.q_r.flip(1).transpose(1, 2)).view(h, b, w, 2 * w - 1)
+        bias = gather_relative(s_q) + gather_relative(s_k).transpose(-1, -2)
+        return bias.transpose(0, 1)
+
     def forward(
         self,
         query: Tensor,
         key: Tensor | None = None,
-        pos_table: Tensor | None = None,
+        rel: RelativeProjections | None = None,
         causal: bool = False,
-        need_output: bool = True,
-        need_logits: bool = False,
-    ) -> tuple[Tensor | None, Tensor | None]:
+        logits_only: bool = False,
+    ) -> Tensor:
         """Attend from ``query`` lines to ``key`` lines (self-attention when ``key`` is None).
 
         Args:
             query: B x W x E features, one epipolar line per batch entry.
             key: B x W x E features the query attends to (keys and values), or None.
-            pos_table: (2W - 1) x E relative encodings from
-                :func:`~endostereo.sttr.position_encoding.relative_sine_table`, or None.
+            rel: projected relative encodings (:meth:`project_positions`), or None.
             causal: forbid key positions j > i (the last cross-attention: x_R <= x_L).
-            need_output: compute the attended values (False: logits only).
-            need_logits: also return the logits summed over heads (the raw attention).
+            logits_only: return the B x W x W logits summed over heads (the raw attention)
+                instead of the attended values.
 
         Returns:
-            (output B x W x E or None, logits B x W x W or None).
+            B x W x E attended values, or B x W x W raw attention when ``logits_only``.
         """
         e = self.embed_dim
         w_q, w_k, w_v = self.in_proj_weight.split(e)
         b_q, b_k, b_v = self.in_proj_bias.split(e)
-        scaling = float(self.head_dim) ** -0.5
         source = query if key is None else key
-        q = self._heads(F.linear(query, w_q, b_q) * scaling)
+        q = self._heads(F.linear(query, w_q, b_q) * self.scaling)
         k = self._heads(F.linear(source, w_k, b_k))
-        logits = q @ k.transpose(-1, -2)  # B x heads x W x W
-        if pos_table is not None:
-            heads = lambda t: t.view(-1, self.num_heads, self.head_dim).transpose(0, 1)  # noqa: E731
-            k_r = heads(F.linear(pos_table, w_k, b_k))
-            # Query-side term needs q_r at distance i - j indexed by key j: with the table
-            # reversed, row (W - 1 + i - j) holds it, which is again a diagonal gather.
-            q_r_reversed = heads(F.linear(pos_table.flip(0), w_q, b_q) * scaling)
-            logits = logits + _gather_relative(q @ k_r.transpose(-1, -2))
-            logits = logits + _gather_relative(k @ q_r_reversed.transpose(-1, -2)).transpose(-1, -2)
+        bias = None
+        if rel is not None:
+            bias = self._relative_bias(q, k, rel)
         if causal:
-            w = logits.shape[-1]
-            forbidden = torch.ones(w, w, dtype=torch.bool, device=logits.device).triu(1)
-            logits = logits.masked_fill(forbidden, float("-inf"))
-        raw = logits.sum(dim=1) if need_logits else None
-        if not need_output:
-            return None, raw
+            w = query.shape[1]
+            forbidden = torch.ones(w, w, dtype=torch.bool, device=query.device).triu(1)
+            mask = torch.zeros(w, w, dtype=q.dtype, device=query.device).masked_fill(forbidden, float("-inf"))
+            bias = mask if bias is None else bias + mask
+        if logits_only:
+            logits = q @ k.transpose(-1, -2)
+            if bias is not None:
+                logits = logits + bias
+            return logits.sum(dim=1)
         v = self._heads(F.linear(source, w_v, b_v))
-        out = logits.softmax(dim=-1) @ v  # B x heads x W x head_dim
-        out = out.transpose(1, 2).reshape(query.shape[0], query.shape[1], e)
-        return self.out_proj(out), raw
+        if bias is not None:
+            bias = bias.to(q.dtype)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=1.0)
+        return self.out_proj(out.transpose(1, 2).reshape(query.shape[0], query.shape[1], e))

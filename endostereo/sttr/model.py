@@ -172,12 +172,16 @@ class STTR(nn.Module):
             x = torch.arange(w, dtype=disp.dtype, device=disp.device)
             target_lines = sampled(x - disp) / scale
 
+        rel = self.transformer.project_positions(pos_table)
         chunk = len(left_lines) if self.training else self.rows_per_chunk(ws, row_budget_mb)
         disp_low, occ_low, mass, gt, dust_l, dust_r = [], [], [], [], [], []
         for start in range(0, len(left_lines), chunk):
             sl = slice(start, start + chunk)
-            raw = self.transformer(left_lines[sl], right_lines[sl], pos_table)
-            probs = self.regression_head.match(raw)
+            raw = self.transformer(left_lines[sl], right_lines[sl], rel)
+            # Optimal transport and the window regression always run in float32: in bfloat16
+            # the Sinkhorn potentials and the argmax lose too much.
+            with torch.autocast(device_type=raw.device.type, enabled=False):
+                probs = self.regression_head.match(raw.float())
             del raw
             match = probs[:, :-1, :-1]
             d, o, m = windowed_disparity(match, None if occ_lines is None else occ_lines[sl])
@@ -194,6 +198,7 @@ class STTR(nn.Module):
         disp_low_res = torch.cat(disp_low).view(n, hs, ws) * scale
         occ_raw = torch.cat(occ_low).view(n, hs, ws)
         disparity, occlusion = self.regression_head.refine(disp_low_res, occ_raw, left)
+        disparity, occlusion = disparity.float(), occlusion.float()
         confidence = F.interpolate(torch.cat(mass).view(n, 1, hs, ws), size=(h, w), mode="nearest")[:, 0]
         out: dict[str, Any] = {
             "disparity": disparity,

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from endostereo.sttr.attention import RelativeMultiheadAttention
+from endostereo.sttr.attention import RelativeMultiheadAttention, RelativeProjections
 
 
 class SelfAttentionLayer(nn.Module):
@@ -21,10 +21,9 @@ class SelfAttentionLayer(nn.Module):
         self.self_attn = RelativeMultiheadAttention(dim, heads)
         self.norm1 = nn.LayerNorm(dim)
 
-    def forward(self, feat: Tensor, pos_table: Tensor | None) -> Tensor:
+    def forward(self, feat: Tensor, rel: RelativeProjections | None) -> Tensor:
         """feat: B x W x C (left and right lines stacked along B)."""
-        out, _ = self.self_attn(self.norm1(feat), pos_table=pos_table)
-        return feat + out
+        return feat + self.self_attn(self.norm1(feat), rel=rel)
 
 
 class CrossAttentionLayer(nn.Module):
@@ -38,23 +37,16 @@ class CrossAttentionLayer(nn.Module):
         self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
 
-    def forward(self, left: Tensor, right: Tensor, pos_table: Tensor | None, last: bool
-                ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """left, right: B x W x C. Returns updated (left, right) and, when ``last``, the
-        B x W_left x W_right raw attention summed over heads."""
+    def forward(self, left: Tensor, right: Tensor, rel: RelativeProjections | None, last: bool
+                ) -> tuple[Tensor, Tensor]:
+        """left, right: B x W x C. Returns the updated (left, right), or, when ``last``,
+        (B x W_left x W_right raw attention summed over heads, updated right)."""
         left_n = self.norm1(left)
-        right_n = self.norm1(right)
-        # For a right query the relative distance is reversed (x_L - x_R).
-        pos_right = None if pos_table is None else pos_table.flip(0)
-        right_update, _ = self.cross_attn(right_n, left_n, pos_table=pos_right)
-        right = right + right_update
+        right = right + self.cross_attn(self.norm1(right), left_n, rel=None if rel is None else rel.reversed())
         right_n = self.norm2(right)
         if last:
-            _, raw = self.cross_attn(left_n, right_n, pos_table=pos_table, causal=True,
-                                     need_output=False, need_logits=True)
-            return left, right, raw
-        left_update, _ = self.cross_attn(left_n, right_n, pos_table=pos_table)
-        return left + left_update, right, None
+            return self.cross_attn(left_n, right_n, rel=rel, causal=True, logits_only=True), right
+        return left + self.cross_attn(left_n, right_n, rel=rel), right
 
 
 class Transformer(nn.Module):
@@ -71,22 +63,30 @@ class Transformer(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.gradient_checkpointing = False
 
-    def forward(self, left: Tensor, right: Tensor, pos_table: Tensor | None) -> Tensor:
-        """left, right: B x W x C features of the same B lines. Returns B x W x W raw attention
-        (dim 1 left position, dim 2 right position)."""
+    def project_positions(self, pos_table: Tensor | None) -> list[tuple[RelativeProjections | None, ...]]:
+        """Per layer, the (self, cross) projections of the encoding table; once per forward."""
+        if pos_table is None:
+            return [(None, None)] * len(self.self_attn_layers)
+        return [(s.self_attn.project_positions(pos_table), c.cross_attn.project_positions(pos_table))
+                for s, c in zip(self.self_attn_layers, self.cross_attn_layers)]
+
+    def forward(self, left: Tensor, right: Tensor, rel: list[tuple[RelativeProjections | None, ...]]) -> Tensor:
+        """left, right: B x W x C features of the same B lines; rel from
+        :meth:`project_positions`. Returns B x W x W raw attention (dim 1 left, dim 2 right)."""
         rows = left.shape[0]
         feat = torch.cat([left, right], dim=0)
-        raw = None
         last_index = len(self.self_attn_layers) - 1
+        use_checkpoint = self.gradient_checkpointing and self.training
         for idx, (self_layer, cross_layer) in enumerate(zip(self.self_attn_layers, self.cross_attn_layers)):
+            rel_self, rel_cross = rel[idx]
             last = idx == last_index
-            if self.gradient_checkpointing and self.training:
-                feat = checkpoint(self_layer, feat, pos_table, use_reentrant=False)
-                left, right, raw = checkpoint(cross_layer, feat[:rows], feat[rows:], pos_table, last,
-                                              use_reentrant=False)
+            if use_checkpoint:
+                feat = checkpoint(self_layer, feat, rel_self, use_reentrant=False)
+                a, b = checkpoint(cross_layer, feat[:rows], feat[rows:], rel_cross, last, use_reentrant=False)
             else:
-                feat = self_layer(feat, pos_table)
-                left, right, raw = cross_layer(feat[:rows], feat[rows:], pos_table, last)
-            if not last:
-                feat = torch.cat([left, right], dim=0)
-        return raw
+                feat = self_layer(feat, rel_self)
+                a, b = cross_layer(feat[:rows], feat[rows:], rel_cross, last)
+            if last:
+                return a
+            feat = torch.cat([a, b], dim=0)
+        raise ValueError("the transformer needs at least one layer")

@@ -1,0 +1,185 @@
+"""STTR's parts on their own: attention mask, relative terms, optimal transport, the 3 px
+window, stride sampling, checkpoints and input errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import endostereo.sttr as sttr
+from endostereo.errors import InputError
+from endostereo.sttr.attention import RelativeMultiheadAttention, gather_relative
+from endostereo.sttr.position_encoding import relative_sine_table
+from endostereo.sttr.regression import optimal_transport, windowed_disparity
+
+SMALL = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 4,
+         "cal_expansion_ratio": 2}
+
+
+def test_gather_relative_picks_the_diagonals():
+    w = 5
+    scores = torch.arange(3 * w * (2 * w - 1), dtype=torch.float32).view(3, w, 2 * w - 1)
+    out = gather_relative(scores)
+    for a in range(w):
+        for b in range(w):
+            assert out[1, a, b] == scores[1, a, w - 1 - a + b]
+
+
+def test_relative_attention_equals_explicit_w_by_w_encoding():
+    """The table-and-gather formulation equals encoding every (i, j) pair explicitly."""
+    torch.manual_seed(0)
+    w, e, heads = 7, 8, 2
+    attn = RelativeMultiheadAttention(e, heads)
+    q_in, k_in = torch.randn(3, w, e), torch.randn(3, w, e)
+    table = relative_sine_table(w, e, scale=2.0)
+    logits = attn(q_in, k_in, rel=attn.project_positions(table), logits_only=True)
+    w_q, w_k, _ = attn.in_proj_weight.split(e)
+    b_q, b_k, _ = attn.in_proj_bias.split(e)
+    d = e // heads
+    q = (q_in @ w_q.T + b_q) * d ** -0.5
+    k = k_in @ w_k.T + b_k
+    expected = torch.zeros(3, w, w)
+    for i in range(w):
+        for j in range(w):
+            pos = table[w - 1 - i + j]  # encodes i - j
+            q_r, k_r = (pos @ w_q.T + b_q) * d ** -0.5, pos @ w_k.T + b_k
+            for h in range(heads):
+                s = slice(h * d, (h + 1) * d)
+                expected[:, i, j] += (q[:, i, s] * k[:, j, s]).sum(-1) + (q[:, i, s] * k_r[s]).sum(-1) \
+                    + (q_r[s] * k[:, j, s]).sum(-1)
+    assert torch.allclose(logits, expected, atol=1e-4)
+
+
+def test_position_table_encodes_query_minus_key_distance():
+    table = relative_sine_table(4, 6, scale=3.0)
+    assert table.shape == (7, 6)
+    # Row m encodes distance (W - 1 - m) * scale: row 3 is distance 0 -> sin 0, cos 0.
+    assert torch.allclose(table[3], torch.tensor([0.0, 1.0, 0.0, 1.0, 0.0, 1.0]))
+    assert torch.isclose(table[0, 0], torch.sin(torch.tensor(9.0)))
+
+
+def test_last_cross_attention_mask_forbids_right_beyond_left():
+    attn = RelativeMultiheadAttention(8, 2)
+    x = torch.randn(2, 6, 8)
+    logits = attn(x, torch.randn(2, 6, 8), causal=True, logits_only=True)
+    i, j = torch.meshgrid(torch.arange(6), torch.arange(6), indexing="ij")
+    assert torch.isneginf(logits[:, j > i]).all()
+    assert torch.isfinite(logits[:, j <= i]).all()
+
+
+def test_sinkhorn_marginals():
+    torch.manual_seed(1)
+    w = 9
+    plan = optimal_transport(torch.randn(2, w, w) * 3, torch.tensor(0.3), iterations=10)
+    # Scaled by 2W: the last update normalises rows, so each real row sums to exactly 1 and the
+    # dustbin row to W; columns are close to their marginals after 10 iterations.
+    assert torch.allclose(plan[:, :w].sum(-1), torch.ones(2, w), atol=1e-5)
+    assert torch.allclose(plan[:, w].sum(-1), torch.full((2,), float(w)), atol=1e-4)
+    assert torch.allclose(plan[:, :, :w].sum(-2), torch.ones(2, w), atol=0.05)
+    assert (plan >= 0).all()
+
+
+def test_window_at_the_image_border():
+    w = 5
+    match = torch.zeros(1, w, w)
+    match[0, 0, 0] = 0.6   # best match at the left border: window (-1, 0, 1)
+    match[0, 0, 1] = 0.2
+    match[0, 4, 4] = 0.5   # best match at the right border: window (3, 4, 5)
+    match[0, 4, 3] = 0.5
+    match[0, 2, 0] = 0.05  # window mass below 0.1: not renormalised, occlusion 0
+    disp, occ, mass = windowed_disparity(match)
+    # Row 0: shifts (0 - j) clipped at 0 are all 0.
+    assert disp[0, 0] == 0.0 and occ[0, 0] == pytest.approx(1 - 0.8)
+    # Row 4: j = 3 (shift 1) and 4 (shift 0) equally weighted; the outside neighbour weighs 0.
+    assert disp[0, 4] == pytest.approx(0.5) and occ[0, 4] == pytest.approx(0.0)
+    assert disp[0, 2] == pytest.approx(0.05 * 2) and occ[0, 2] == 0.0 and mass[0, 2] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("stride,h,w", [(3, 128, 160), (2, 131, 173), (1, 128, 136), (4, 130, 170)])
+def test_stride_sampling(stride, h, w):
+    model = sttr.build(SMALL)
+    rows, cols = model.sampled_indices(h, w, stride)
+    assert rows[0] == stride // 2 and cols[0] == stride // 2
+    assert torch.all(torch.diff(cols) == stride) and cols[-1] < w and cols[-1] + stride >= w
+    model.eval()
+    with torch.no_grad():
+        out = model(torch.randn(1, 3, h, w), torch.randn(1, 3, h, w), stride=stride)
+    assert out["disparity_low_res"].shape == (1, len(rows), len(cols))
+    assert out["disparity"].shape == (1, h, w) and out["occlusion"].shape == (1, h, w)
+
+
+def test_light_variant_fixed_stride_and_quarter_resolution():
+    model = sttr.build({**SMALL, "variant": "light"}).eval()
+    with torch.no_grad():
+        out = model(torch.randn(1, 3, 130, 170), torch.randn(1, 3, 130, 170), stride=None)
+    assert out["disparity_low_res"].shape == (1, 33, 43)
+    with pytest.raises(ValueError, match="fixed stride"):
+        model(torch.randn(1, 3, 130, 170), torch.randn(1, 3, 130, 170), stride=3)
+
+
+def test_row_chunks_do_not_change_the_result():
+    torch.manual_seed(2)
+    model = sttr.build(SMALL).eval()
+    left, right = torch.randn(1, 3, 128, 144), torch.randn(1, 3, 128, 144)
+    with torch.no_grad():
+        whole = model(left, right, stride=2, row_budget_mb=1e6)
+        chunked = model(left, right, stride=2, row_budget_mb=0.001)
+    assert model.rows_per_chunk(72, 0.001) == 1
+    assert torch.allclose(whole["disparity"], chunked["disparity"], atol=1e-5)
+
+
+def test_endostereo_checkpoint_round_trip(tmp_path):
+    model = sttr.build({**SMALL, "regression_head": "softmax"})
+    with torch.no_grad():
+        model.regression_head.phi.fill_(0.7)
+    path = sttr.save(model, tmp_path / "m.pt", meta={"steps": 5})
+    loaded = sttr.load(path)
+    assert loaded.config == model.config and not loaded.training
+    assert loaded.regression_head.phi.item() == pytest.approx(0.7)
+
+
+def test_checkpoint_errors_name_the_keys(tmp_path):
+    state = sttr.build(SMALL).state_dict()
+    state.pop("regression_head.phi")
+    state["extra.weight"] = torch.zeros(1)
+    path = tmp_path / "bad.pth"
+    torch.save({"state_dict": state}, path)
+    with pytest.raises(InputError, match=r"missing keys: regression_head\.phi.*unexpected keys: extra\.weight"):
+        sttr.load(path, config={"nheads": 2})
+    with pytest.raises(InputError, match="does not exist"):
+        sttr.load(tmp_path / "nope.pth")
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="cannot read"):
+        sttr.load(tmp_path / "junk.pth")
+
+
+def test_predict_checks_its_input():
+    model = sttr.build(SMALL).eval()
+    img = np.zeros((128, 160, 3), np.uint8)
+    with pytest.raises(InputError, match="differ in size"):
+        sttr.predict(model, img, np.zeros((128, 161, 3), np.uint8))
+    with pytest.raises(InputError, match="H x W x 3"):
+        sttr.predict(model, img, np.zeros((128, 160), np.uint8))
+    with pytest.raises(InputError, match="at least 128 px"):
+        sttr.predict(model, np.zeros((127, 160, 3), np.uint8), np.zeros((127, 160, 3), np.uint8))
+    bad = np.zeros((128, 160, 3), np.float32)
+    bad[3, 4, 1] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        sttr.predict(model, bad, bad)
+    with pytest.raises(InputError, match="mode"):
+        sttr.predict(model, img, img, mode="turbo")
+
+
+def test_predict_returns_disparity_occlusion_confidence_in_both_modes():
+    torch.manual_seed(3)
+    model = sttr.build(SMALL).eval()
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (128, 160, 3), dtype=np.uint8)
+    right = np.roll(left, -4, axis=1)
+    exact = sttr.predict(model, left, right, stride=2, mode="exact")
+    fast = sttr.predict(model, left, right, stride=2, mode="fast")
+    for p in (exact, fast):
+        assert p.disparity_px.shape == (128, 160) and p.disparity_px.dtype == np.float32
+        assert np.isfinite(p.disparity_px).all()
+        assert ((p.occlusion_prob >= 0) & (p.occlusion_prob <= 1)).all()
+        assert ((p.confidence >= 0) & (p.confidence <= 1)).all()

@@ -1,0 +1,116 @@
+"""STTR computes the published function: every recorded reference vector, the key layouts, the
+losses and the published checkpoint format."""
+from __future__ import annotations
+
+import torch
+import pytest
+
+import endostereo.sttr as sttr
+from endostereo.sttr.losses import sttr_losses, sttr_metrics
+from tests.conftest import shared_path
+
+VECTORS = ["small_s3", "small_s2_odd", "small_s1", "softmax_s3", "nocal_s3", "nopos_s3",
+           "default_s3", "light_s4", "small_light_s4"]
+
+
+def _vector(name: str) -> dict:
+    return torch.load(shared_path("sttr_reference", "vectors", f"{name}.pt"), weights_only=True)
+
+
+def _model(v: dict) -> sttr.STTR:
+    model = sttr.build(v["config"])
+    model.load_state_dict(v["state_dict"], strict=True)
+    return model
+
+
+def _stride(v: dict):
+    return None if v["config"]["variant"] == "light" else v["stride"]
+
+
+@pytest.mark.parametrize("name", VECTORS)
+def test_inference_matches_published_outputs(name):
+    v = _vector(name)
+    model = _model(v).eval()
+    with torch.no_grad():
+        out = model(v["left"], v["right"], stride=_stride(v))
+    ref = v["outputs"]
+    assert out["disparity"].shape == ref["disp_pred"].shape
+    assert (out["disparity"] - ref["disp_pred"]).abs().max() <= 5e-3
+    assert (out["disparity_low_res"] - ref["disp_pred_low_res"]).abs().max() <= 1e-3
+    assert (out["occlusion"] - ref["occ_pred"]).abs().max() <= 1e-4
+
+
+@pytest.mark.parametrize("name", ["small_s3", "small_light_s4", "small_s1"])
+def test_raw_attention_matches_published(name):
+    v = _vector(name)
+    model = _model(v).eval()
+    captured = {}
+    forward = model.transformer.forward
+
+    def spy(*args):
+        captured["raw"] = forward(*args)
+        return captured["raw"]
+
+    model.transformer.forward = spy
+    with torch.no_grad():
+        model(v["left"], v["right"], stride=_stride(v))
+    ref = v["intermediate"]["transformer_raw_attention"][0]
+    raw = captured["raw"].view(ref.shape)
+    finite = torch.isfinite(ref)
+    assert torch.equal(finite, torch.isfinite(raw)), "the x_R <= x_L mask differs"
+    assert (raw[finite] - ref[finite]).abs().max() <= 1e-3
+
+
+@pytest.mark.parametrize("name", [n for n in VECTORS if n not in ("default_s3", "light_s4")])
+def test_training_losses_and_metrics_match_published(name):
+    v = _vector(name)
+    model = _model(v).train()
+    t = v["train"]
+    out = model(v["left"], v["right"], stride=_stride(v), disp=t["disp"], occ_mask=t["occ_mask"],
+                occ_mask_right=t["occ_mask_right"])
+    losses = sttr_losses(out, t["disp"], t["occ_mask"])
+    for key in ("rr", "l1_raw", "l1", "occ_be", "aggregated"):
+        ref = t["losses"][key]
+        assert abs(float(losses[key]) - ref) <= 1e-4 * abs(ref), key
+    metrics = sttr_metrics(out["disparity"], out["occlusion"], t["disp"], t["occ_mask"])
+    assert metrics["error_px"] == t["losses"]["error_px"]
+    assert metrics["total_px"] == t["losses"]["total_px"]
+    assert metrics["epe"] == pytest.approx(t["losses"]["epe"], rel=1e-4)
+    assert metrics["iou"] == pytest.approx(t["losses"]["iou"], rel=1e-4)
+    losses["aggregated"].backward()
+    assert model.regression_head.phi.grad is not None
+
+
+def _published_keys(name: str) -> dict[str, str]:
+    rows = shared_path("sttr_reference", name).read_text().splitlines()
+    return dict(line.split("\t")[:2] for line in rows if line and not line.startswith("#"))
+
+
+@pytest.mark.parametrize("keys_file,variant", [("keys_sttr.tsv", "sttr"), ("keys_sttr_light.tsv", "light")])
+def test_published_key_layout_loads_strictly(keys_file, variant):
+    published = _published_keys(keys_file)
+    model = sttr.build({"variant": variant})
+    ours = {k: "x".join(map(str, t.shape)) or "scalar" for k, t in model.state_dict().items()}
+    assert set(ours) == set(published)
+    for key, shape in published.items():
+        assert ours[key] == shape, key
+    state = {k: torch.randn(t.shape) if t.is_floating_point() else t for k, t in model.state_dict().items()}
+    fresh = sttr.build({"variant": variant})
+    fresh.load_state_dict(state, strict=True)
+    assert torch.equal(fresh.regression_head.phi, state["regression_head.phi"])
+
+
+def test_published_checkpoint_file_loads(tmp_path):
+    v = _vector("small_s3")
+    state = dict(v["state_dict"])
+    # Older torch versions also wrote BatchNorm running statistics; they must be ignored.
+    state["backbone.in_conv.1.running_mean"] = torch.zeros(16)
+    state["backbone.in_conv.1.running_var"] = torch.ones(16)
+    path = tmp_path / "published.pth.tar"
+    torch.save({"epoch": 3, "state_dict": state, "best_pred": 0.5}, path)
+    model = sttr.load(path, config={"nheads": 4})
+    assert model.config.channel_dim == 32 and model.config.num_attn_layers == 2
+    assert model.config.cal_num_blocks == 2 and model.config.cal_feat_dim == 8
+    with torch.no_grad():
+        out = model(v["left"], v["right"], stride=3)
+    assert (out["disparity"] - v["outputs"]["disp_pred"]).abs().max() <= 5e-3
