@@ -8,7 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
+
+from endostereo.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -34,3 +37,171 @@ class Matcher(Protocol):
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         ...
+
+
+# -- SGBM ---------------------------------------------------------------------------------
+def _sgbm_disparity(matcher: "cv2.StereoSGBM", left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """H x W float32 disparity of ``left`` against ``right`` (px), NaN where SGBM has none."""
+    raw = matcher.compute(left, right)
+    disparity = raw.astype(np.float32) / 16.0  # SGBM returns fixed point with 4 fractional bits
+    disparity[raw < matcher.getMinDisparity() * 16] = np.nan
+    return disparity
+
+
+def _local_zncc(a: np.ndarray, b: np.ndarray, window: int, eps: float) -> np.ndarray:
+    """Zero-mean normalised cross-correlation of two H x W float32 images over a square window.
+
+    ``eps`` (grey levels squared) is added to each variance so flat, textureless patches score
+    low instead of dividing noise by noise.
+    """
+    box = (window, window)
+    mean_a, mean_b = cv2.blur(a, box), cv2.blur(b, box)
+    var_a = cv2.blur(a * a, box) - mean_a * mean_a
+    var_b = cv2.blur(b * b, box) - mean_b * mean_b
+    cov = cv2.blur(a * b, box) - mean_a * mean_b
+    return cov / np.sqrt((np.maximum(var_a, 0) + eps) * (np.maximum(var_b, 0) + eps))
+
+
+class SgbmMatcher:
+    """OpenCV semi-global block matching with a left-right consistency check.
+
+    * disparity: SGBM (3-way, colour) of the left view, NaN where SGBM finds no unique match.
+    * occlusion_prob: 1 where the left-right check fails, i.e. the disparity SGBM finds for the
+      right view at ``x - d`` differs from ``d`` by more than ``lr_tolerance_px``, where
+      ``x - d`` falls outside the right image, or where either view has no match; else 0. This is
+      the classical occlusion test: a left pixel hidden in the right view has no consistent match.
+    * confidence: the zero-mean normalised cross-correlation, over a ``confidence_window`` square,
+      of the left image and the right image warped by the disparity, clipped to [0, 1]
+      (0 where there is no disparity): how well the chosen match explains the image.
+
+    SGBM has no fast/exact modes and no attention stride; the pipeline ignores both for it.
+
+    Args:
+        min_disparity_px: smallest disparity searched, px.
+        num_disparities: size of the search range, px (rounded up to a multiple of 16).
+        block_size: SGBM matching window (odd), px.
+        lr_tolerance_px: left-right check tolerance, px.
+        confidence_window: ZNCC window (odd), px.
+    """
+
+    name = "sgbm"
+
+    def __init__(self, min_disparity_px: int = 0, num_disparities: int = 128, block_size: int = 5,
+                 lr_tolerance_px: float = 1.0, confidence_window: int = 7) -> None:
+        if block_size < 1 or block_size % 2 == 0:
+            raise ValueError(f"block_size must be odd and positive, got {block_size}")
+        num_disparities = max(16, int(np.ceil(num_disparities / 16.0)) * 16)
+        self.min_disparity_px = int(min_disparity_px)
+        self.num_disparities = num_disparities
+        self.lr_tolerance_px = float(lr_tolerance_px)
+        self.confidence_window = int(confidence_window)
+        channels = 3
+        self._params = dict(
+            minDisparity=self.min_disparity_px, numDisparities=num_disparities, blockSize=block_size,
+            # The smoothness penalties OpenCV's documentation recommends.
+            P1=8 * channels * block_size ** 2, P2=32 * channels * block_size ** 2,
+            disp12MaxDiff=-1,  # our own left-right check below also yields the occlusion map
+            uniquenessRatio=10, speckleWindowSize=100, speckleRange=2, preFilterCap=63,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        )
+
+    @classmethod
+    def for_depth_range(cls, focal_px: float, baseline_mm: float, depth_range_mm: tuple[float, float],
+                        doffs_px: float = 0.0, image_width: int | None = None, **kwargs) -> "SgbmMatcher":
+        """A matcher whose search range covers exactly the disparities of ``depth_range_mm``."""
+        near, far = depth_range_mm
+        d_min = int(np.floor(focal_px * baseline_mm / far + doffs_px))
+        d_max = int(np.ceil(focal_px * baseline_mm / near + doffs_px))
+        count = d_max - d_min + 1
+        if image_width is not None:
+            count = min(count, max(16, (image_width // 2) // 16 * 16))
+        return cls(min_disparity_px=max(d_min, 0), num_disparities=count, **kwargs)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "min_disparity_px": self.min_disparity_px,
+                "num_disparities": self.num_disparities, "block_size": self._params["blockSize"],
+                "lr_tolerance_px": self.lr_tolerance_px, "confidence_window": self.confidence_window}
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        h, w = left_rect.shape[:2]
+        # Matchers are not thread-safe; build per call (cheap next to the matching itself).
+        sgbm = cv2.StereoSGBM_create(**self._params)
+        left_bgr = cv2.cvtColor(left_rect, cv2.COLOR_RGB2BGR)
+        right_bgr = cv2.cvtColor(right_rect, cv2.COLOR_RGB2BGR)
+        disp_left = _sgbm_disparity(sgbm, left_bgr, right_bgr)
+        # The right view's disparity: SGBM on the mirrored pair (the right image becomes a left one).
+        disp_right = _sgbm_disparity(sgbm, right_bgr[:, ::-1].copy(), left_bgr[:, ::-1].copy())[:, ::-1]
+
+        xs = np.arange(w, dtype=np.float32)[None, :] - disp_left  # NaN propagates
+        with np.errstate(invalid="ignore"):
+            inside = (xs >= 0) & (xs <= w - 1)
+        cols = np.clip(np.nan_to_num(np.rint(xs), nan=0.0), 0, w - 1).astype(np.intp)
+        rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+        disp_back = disp_right[rows, cols]
+        with np.errstate(invalid="ignore"):
+            consistent = inside & (np.abs(disp_left - disp_back) <= self.lr_tolerance_px)
+        occlusion = (~consistent).astype(np.float32)
+
+        grey_left = cv2.cvtColor(left_rect, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        grey_right = cv2.cvtColor(right_rect, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        warped = cv2.remap(grey_right, np.nan_to_num(xs, nan=-1.0).astype(np.float32),
+                           np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1),
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        zncc = _local_zncc(grey_left, warped, self.confidence_window, eps=4.0)
+        confidence = np.where(np.isfinite(disp_left) & inside, np.clip(zncc, 0.0, 1.0), 0.0).astype(np.float32)
+        return MatchResult(disparity_px=disp_left, occlusion_prob=occlusion, confidence=confidence)
+
+
+# -- STTR ---------------------------------------------------------------------------------
+def torch_device(name: str = "auto") -> str:
+    """Torch device for the network: "auto" (CUDA when available), "cpu" or "cuda[:N]"."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda: torch sees no CUDA GPU; use --device cpu")
+    return name
+
+
+class SttrMatcher:
+    """STTR (Li et al., ICCV 2021): disparity with an occlusion probability and a confidence
+    (the optimal-transport matching mass around the chosen disparity).
+
+    Args:
+        model: an STTR module (see :func:`endostereo.sttr.load` / :func:`endostereo.sttr.build`).
+        stride: attention stride (larger: faster, coarser); STTR-light ignores it.
+        mode: "exact" (float32) or "fast" (bfloat16 matrix products).
+    """
+
+    name = "sttr"
+
+    def __init__(self, model, stride: int = 3, mode: str = "exact") -> None:
+        if mode not in ("exact", "fast"):
+            raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
+        self.model = model.eval()
+        self.stride = int(stride)
+        self.mode = mode
+
+    @classmethod
+    def load(cls, source: str = "default", stride: int = 3, mode: str = "exact", device: str = "auto") -> "SttrMatcher":
+        """Load weights (``"default"``: the ones shipped with endostereo, or a checkpoint file).
+
+        Raises:
+            InputError: no shipped weights, or the file is missing or not an STTR checkpoint.
+        """
+        from endostereo import sttr
+
+        return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode)
+
+    def describe(self) -> dict:
+        config = getattr(self.model, "config", None)
+        return {"name": self.name, "stride": self.stride, "mode": self.mode,
+                "config": config.to_dict() if config is not None else None,
+                "device": str(next(self.model.parameters()).device)}
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        from endostereo import sttr
+
+        pred = sttr.predict(self.model, left_rect, right_rect, stride=self.stride, mode=self.mode)
+        return MatchResult(disparity_px=pred.disparity_px, occlusion_prob=pred.occlusion_prob, confidence=pred.confidence)

@@ -8,6 +8,7 @@ left camera frame, so :attr:`Rectification.raw_from_rect` is the transform fusio
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -118,6 +119,19 @@ class Rectification:
         out_l = cv2.remap(left, self.map1_left, self.map2_left, interpolation, borderMode=cv2.BORDER_CONSTANT)
         out_r = cv2.remap(right, self.map1_right, self.map2_right, interpolation, borderMode=cv2.BORDER_CONSTANT)
         return out_l, out_r
+
+    def rectify_left(self, left: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+        """Rectify the raw left image alone (what fusion needs for colour)."""
+        return cv2.remap(left, self.map1_left, self.map2_left, interpolation, borderMode=cv2.BORDER_CONSTANT)
+
+    @cached_property
+    def valid_left(self) -> np.ndarray:
+        """H x W bool: rectified left pixels that see the raw image (False in the black borders
+        that alpha > 0 leaves, where no matcher should be believed)."""
+        w, h = self.image_size
+        inside = cv2.remap(np.full((h, w), 255, np.uint8), self.map1_left, self.map2_left,
+                           cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        return inside > 0
 
     # -- persistence ----------------------------------------------------------------------
     def to_dict(self) -> dict:

@@ -26,6 +26,9 @@ class FrameResult:
         world_from_rect: 4 x 4 pose of the rectified left camera in the world frame (mm); the
             world frame is the first frame's raw left camera (calibration camera 1).
         timings_s: seconds spent per stage for this frame ("decode", "rectify", "match", ...).
+        replayed: True when the frame was computed by an earlier, interrupted run and is only
+            re-sent (from its saved files) by ``--resume``; disparity is then known only where
+            depth was kept, and file sinks must not write it again.
     """
 
     index: int
@@ -40,6 +43,7 @@ class FrameResult:
     K_rect: np.ndarray
     world_from_rect: np.ndarray
     timings_s: dict[str, float] = field(default_factory=dict)
+    replayed: bool = False
 
     @property
     def kept_fraction(self) -> float:
@@ -65,7 +69,11 @@ class Mesh:
 
 @dataclass
 class RunSummary:
-    """End of a run: where the outputs went, the fused mesh and the camera path."""
+    """End of a run: where the outputs went, the fused mesh and the camera path.
+
+    Attributes:
+        times_s: frame index -> timestamp in seconds, for the frames in ``world_from_rect``.
+    """
 
     out_dir: Path
     frames_done: list[int]
@@ -73,3 +81,4 @@ class RunSummary:
     mesh: Mesh | None
     world_from_rect: dict[int, np.ndarray]
     report: dict
+    times_s: dict[int, float] = field(default_factory=dict)

@@ -10,7 +10,7 @@ import pytest
 
 from endostereo.calibration import StereoCalibration, find_in_dir, formats, load, save
 from endostereo.errors import CalibrationError
-from tests.conftest import shared_path
+from tests.conftest import REPO, shared_path
 
 SCARED_SIZE = (1280, 1024)
 
@@ -156,3 +156,31 @@ def test_four_coefficients_read_as_opencv_or_fisheye_on_request(tmp_path):
     np.testing.assert_array_equal(pin.D1, [0.1, 0.01, 0.001, 0.002, 0.0])
     fish = load(path, distortion_model="fisheye")
     assert fish.distortion_model == "fisheye" and fish.D1.size == 4
+
+
+def test_example_rig_files_agree():
+    folder = REPO / "calib" / "examples" / "synthetic_rig"
+    ours = load(folder / "calibration.yaml")
+    assert ours.image_size == (640, 480) and ours.baseline == pytest.approx(5.0015, abs=1e-3)
+    for name in ("endoscope_calibration.yaml", "calibration.json", "intrinsics.yml", "extrinsics.yml"):
+        assert _bitwise_equal(load(folder / name), ours), name
+
+
+def test_board_specs_in_calib_load_and_have_their_targets():
+    from endostereo.calibration.boards import BoardSpec
+
+    specs = sorted((REPO / "calib" / "boards").glob("*.yaml"))
+    assert len(specs) >= 3
+    for path in specs:
+        spec = BoardSpec.load(path)
+        if spec.units == "mm":  # printable
+            assert path.with_suffix(".pdf").read_bytes().startswith(b"%PDF"), path.name
+
+
+@pytest.mark.parametrize("fmt, name", [("endostereo", "calibration.yaml"), ("scared", "endoscope_calibration.yaml"),
+                                       ("json", "calibration.json"), ("opencv", "intrinsics.yml")])
+def test_save_into_a_folder_uses_the_usual_name(tmp_path, fmt, name):
+    written = save(_rig(), tmp_path / "rig", format=fmt)
+    assert written == tmp_path / "rig" / name
+    assert find_in_dir(tmp_path / "rig") == written
+    assert _bitwise_equal(load(tmp_path / "rig"), _rig())

@@ -14,9 +14,12 @@ import numpy as np
 
 from endostereo.calibration.boards import BoardSpec
 
-#: Half-size (px) of OpenCV's classic cornerSubPix window (11 -> 23 x 23 px); shrunk on boards
-#: whose corners are closer than twice that, where the window would reach the next corner.
+#: Half-size (px) of OpenCV's classic cornerSubPix window (11 -> 23 x 23 px), the largest we use.
 SUBPIX_HALF_WINDOW_PX = 11
+#: The half-size is at most this fraction of the smallest corner spacing: a wider window reaches
+#: the next corner or, at the board's outer corners, the edge of the paper, and pulls the corner
+#: off (OpenCV's 9 x 6 sample set: stereo RMS 0.30 px with 0.5, 0.19 px with 0.4).
+SUBPIX_SPACING_FRACTION = 0.4
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
 #: A ChArUco view needs at least this many corners (and not all on one line) to constrain a pose.
@@ -68,12 +71,14 @@ def _subpix_half_window(corners: np.ndarray, grid: tuple[int, int]) -> int:
         np.linalg.norm(np.diff(pts, axis=1), axis=2).min() if nx > 1 else np.inf,
         np.linalg.norm(np.diff(pts, axis=0), axis=2).min() if ny > 1 else np.inf,
     )
-    return int(max(2, min(SUBPIX_HALF_WINDOW_PX, np.floor(spacing / 2.0) - 1)))
+    return int(max(2, min(SUBPIX_HALF_WINDOW_PX, np.floor(SUBPIX_SPACING_FRACTION * spacing) - 1)))
 
 
-def detect_chessboard(gray: np.ndarray, board: BoardSpec) -> Detection | None:
+def detect_chessboard(gray: np.ndarray, board: BoardSpec, fast: bool = False) -> Detection | None:
+    """Whole-board chessboard corners, subpixel-refined; ``fast`` first checks cheaply that a
+    board is there at all (worth it on video frames, most of which may show none)."""
     grid = board.corner_grid
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_FAST_CHECK if fast else 0)
     found, corners = cv2.findChessboardCorners(gray, grid, flags=flags)
     if not found:
         return None
@@ -107,17 +112,18 @@ class CharucoFinder:
 
 
 class BoardDetector:
-    """Callable ``gray image -> Detection | None`` for a board spec."""
+    """Callable ``image (gray or RGB) -> Detection | None`` for a board spec."""
 
-    def __init__(self, board: BoardSpec) -> None:
+    def __init__(self, board: BoardSpec, fast: bool = False) -> None:
         self.board = board
+        self.fast = fast
         self._charuco = CharucoFinder(board) if board.kind == "charuco" else None
 
     def __call__(self, image: np.ndarray) -> Detection | None:
         gray = to_gray(image)
         if self._charuco is not None:
             return self._charuco(gray)
-        return detect_chessboard(gray, self.board)
+        return detect_chessboard(gray, self.board, self.fast)
 
 
 def sharpness(image: np.ndarray, detection: Detection) -> float:

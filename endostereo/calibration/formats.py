@@ -428,6 +428,8 @@ def _opencv_paths(path: Path) -> tuple[Path, Path]:
 def save(calib: StereoCalibration, path: str | Path, format: Format = "endostereo") -> Path:
     """Write ``calib`` to ``path`` in ``format``; returns the path :func:`load` should be given.
 
+    ``path`` may be a folder (an existing one, or a name without suffix): the format's usual name
+    is used inside it (``calibration.yaml``, ``endoscope_calibration.yaml``, ``calibration.json``).
     ``format="opencv"`` writes ``intrinsics.yml`` and ``extrinsics.yml``: ``path`` is their folder
     or one of the two files (the other is named by swapping intrinsics/extrinsics). Parent folders
     are created. The texts are composed completely before anything is written.
@@ -435,6 +437,8 @@ def save(calib: StereoCalibration, path: str | Path, format: Format = "endostere
     if format not in FORMATS:
         raise CalibrationError(f"unknown calibration format {format!r}; choose one of {', '.join(FORMATS)}")
     path = Path(path)
+    if format != "opencv" and (path.is_dir() or not path.suffix):
+        path = path / {"endostereo": OWN_NAME, "scared": SCARED_NAME, "json": JSON_NAME}[format]
     if format == "endostereo":
         files = {path: _own_text(calib)}
     elif format == "scared":

@@ -1,8 +1,9 @@
-"""Where calibration views come from: a folder of stereo pairs or a stereo video.
+"""Where calibration views come from: a folder of stereo pairs or a stereo recording.
 
 Folder of pairs: files whose names contain ``left`` / ``right`` (``left01.jpg`` + ``right01.jpg``,
 ``cam_left_3.png`` + ``cam_right_3.png``), or subfolders ``left/`` and ``right/`` with equal file
-names. Anything else with video frames is read as a recording (:func:`iter_video_pairs`).
+names. Anything else is a recording in any layout ``endostereo reconstruct`` reads
+(``endostereo.io.video_dir``: two videos, one stacked video, ...).
 """
 from __future__ import annotations
 
@@ -11,13 +12,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from endostereo.errors import InputError
+from endostereo.io.images import IMAGE_EXTENSIONS, read_rgb
+from endostereo.io.video_dir import FrameRange, Manifest, SkippedFrame, StereoSource, natural_key, open_video_dir
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".webm")
 _SIDE = re.compile(r"(left|right)", re.IGNORECASE)
 
 
@@ -31,11 +31,7 @@ class PairFiles:
 
 
 def _images(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def _natural_key(text: str) -> list:
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
 
 
 def _match(lefts: dict[str, Path], rights: dict[str, Path], where: Path) -> list[PairFiles]:
@@ -50,7 +46,7 @@ def _match(lefts: dict[str, Path], rights: dict[str, Path], where: Path) -> list
         raise InputError(
             f"{where}: {len(lefts)} left and {len(rights)} right images do not pair up ({'; '.join(details)})"
         )
-    keys = sorted(lefts, key=_natural_key)
+    keys = sorted(lefts, key=natural_key)
     return [PairFiles(lefts[k].name, lefts[k], rights[k]) for k in keys]
 
 
@@ -87,24 +83,12 @@ def is_pair_folder(path: Path) -> bool:
     return any(_SIDE.search(p.name) for p in _images(path))
 
 
-def read_image(path: Path) -> np.ndarray:
-    """H x W [x C] image as stored (8/16 bit, gray/RGB/RGBA; colour as RGB), InputError if unreadable."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"cannot read image {path} (missing, corrupt or not an image)")
-    if img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    elif img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-    return img
-
-
 def iter_pair_images(pairs: list[PairFiles]) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     """(name, left, right) for every pair, checking that all images have one size."""
     size: tuple[int, int] | None = None
     first: Path | None = None
     for pair in pairs:
-        left, right = read_image(pair.left), read_image(pair.right)
+        left, right = read_rgb(pair.left), read_rgb(pair.right)
         for path, img in ((pair.left, left), (pair.right, right)):
             this = (img.shape[1], img.shape[0])
             if size is None:
@@ -117,13 +101,24 @@ def iter_pair_images(pairs: list[PairFiles]) -> Iterator[tuple[str, np.ndarray, 
         yield pair.name, left, right
 
 
-def iter_video_pairs(source: Path, every: int = 1) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, left RGB, right RGB) of every ``every``-th frame of a stereo recording.
+def open_recording(source: Path, layout: str | None = None) -> StereoSource:
+    """The recording at ``source`` (a VIDEO_DIR, or a single video file inside one)."""
+    source = Path(source)
+    if source.is_file():
+        # A video named directly: its folder is the VIDEO_DIR, the file its stacked video.
+        return open_video_dir(source.parent, layout=layout, manifest=Manifest(video=source.name))
+    return open_video_dir(source, layout=layout)
 
-    Uses the recording reader of ``endostereo reconstruct`` (``endostereo.io.video_dir``), so any
-    layout it reads works here too.
+
+def iter_recording(recording: StereoSource, every: int = 1, skipped: list[str] | None = None,
+                   ) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+    """(name ``frameNNNNNN``, left RGB, right RGB) of every ``every``-th frame.
+
+    Frames that cannot be decoded are left out; their reasons are appended to ``skipped``.
     """
-    from endostereo.io import video_dir
-
-    for frame in video_dir.iter_frames(source, every=every):
+    for frame in recording.frames(FrameRange(every=max(1, int(every)))):
+        if isinstance(frame, SkippedFrame):
+            if skipped is not None:
+                skipped.append(frame.reason)
+            continue
         yield f"frame{frame.index:06d}", frame.left, frame.right

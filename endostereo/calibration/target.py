@@ -1,9 +1,10 @@
 """Board images: the texture the synthetic renderer samples and the printable target.
 
 A board image has a white quiet zone of ``margin`` (board units) around the squares. Printed
-targets are at true scale: PDF pages are exactly board + margins in size, PNG files carry their
-resolution (dpi) so that printing at 100 % gives the stated square size; both show the spec and a
-scale bar to measure after printing.
+targets are at true scale on an A4 page (portrait, landscape, or a larger page when the board does
+not fit A4): the PDF page has exactly that size, the PNG carries its resolution (dpi) so that
+printing at 100 % gives the stated square size. Squares are whole pixels, so the resolution is
+the requested dpi rounded to that. Both show the spec and a scale bar to measure after printing.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ from endostereo.errors import InputError
 
 MM_PER_INCH = 25.4
 _UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": MM_PER_INCH}
+A4_MM = (210.0, 297.0)
+PAGE_MARGIN_MM = 15.0
 
 
 @dataclass(frozen=True)
@@ -87,45 +90,58 @@ def write_target(board: BoardSpec, out: str | Path, dpi: float = 300.0) -> list[
     sq_px = max(8, int(round(board.square_size * mm * px_per_mm)))
     image = board_image(board, sq_px / board.square_size)
     true_px_per_mm = image.px_per_unit / mm
-    page = _with_caption(image.pixels, board, true_px_per_mm)
+    page, page_mm = _page(image.pixels, board, true_px_per_mm)
     out.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".png":
-        import matplotlib.image as mpimg
+        from PIL import Image
 
-        mpimg.imsave(out, page, cmap="gray", vmin=0, vmax=255, dpi=true_px_per_mm * MM_PER_INCH)
+        dpi_true = true_px_per_mm * MM_PER_INCH
+        Image.fromarray(page, mode="L").save(out, dpi=(dpi_true, dpi_true))
     else:
-        _save_pdf(page, true_px_per_mm, out)
+        _save_pdf(page, true_px_per_mm, page_mm, out)
     spec = board.save(out.with_suffix(".yaml"))
     return [out, spec]
 
 
-def _with_caption(pixels: np.ndarray, board: BoardSpec, px_per_mm: float) -> np.ndarray:
-    """Add a strip below the board with the spec text and a 50 mm scale bar."""
-    h, w = pixels.shape
-    strip_h = int(round(14 * px_per_mm))
-    strip = np.full((strip_h, w), 255, np.uint8)
-    bar_mm = 50.0 if w / px_per_mm > 60 else 10.0
-    x0, y0 = int(round(3 * px_per_mm)), int(round(2 * px_per_mm))
-    bar_px = int(round(bar_mm * px_per_mm))
-    cv2.rectangle(strip, (x0, y0), (x0 + bar_px - 1, y0 + int(round(1.5 * px_per_mm))), 0, thickness=-1)
+def _page(pixels: np.ndarray, board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, tuple[float, float]]:
+    """The board centred on an A4 page (portrait, else landscape, else a page just large enough)
+    with the spec text and a scale bar below it -> (page raster, (width, height) of the page, mm)."""
+    lines = [f"{{bar:g}} mm scale bar: print at 100 % (no fit to page), then measure it", board.describe(),
+             "endostereo calibrate board"]
     scale = 0.09 * px_per_mm
     thick = max(1, int(round(0.1 * px_per_mm)))
-    lines = [f"{bar_mm:g} mm scale bar: print at 100 % (no fit-to-page)", board.describe()]
+    text_w = max(cv2.getTextSize(t.format(bar=50), cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] for t in lines)
+    caption_mm = 6.0 + 5.0 * len(lines)
+    h, w = pixels.shape
+    need_w_mm = max(w, text_w) / px_per_mm + 2 * PAGE_MARGIN_MM
+    need_h_mm = h / px_per_mm + caption_mm + 2 * PAGE_MARGIN_MM
+    for page_w_mm, page_h_mm in (A4_MM, A4_MM[::-1], (need_w_mm, need_h_mm)):
+        if need_w_mm <= page_w_mm and need_h_mm <= page_h_mm:
+            break
+    page = np.full((int(round(page_h_mm * px_per_mm)), int(round(page_w_mm * px_per_mm))), 255, np.uint8)
+    x0 = (page.shape[1] - w) // 2
+    y0 = int(round(PAGE_MARGIN_MM * px_per_mm))
+    page[y0:y0 + h, x0:x0 + w] = pixels
+    bar_mm = 50.0 if page_w_mm - 2 * PAGE_MARGIN_MM >= 60 else 10.0
+    tx, ty = int(round(PAGE_MARGIN_MM * px_per_mm)), y0 + h + int(round(3 * px_per_mm))
+    bar = (int(round(bar_mm * px_per_mm)), int(round(1.5 * px_per_mm)))
+    cv2.rectangle(page, (tx, ty), (tx + bar[0] - 1, ty + bar[1] - 1), 0, thickness=-1)
     for i, text in enumerate(lines):
-        y = int(round((7.5 + 4.5 * i) * px_per_mm))
-        cv2.putText(strip, text, (x0, y), cv2.FONT_HERSHEY_SIMPLEX, scale, 0, thick, cv2.LINE_AA)
-    return np.vstack([pixels, strip])
+        y = ty + int(round((7.0 + 5.0 * i) * px_per_mm))
+        cv2.putText(page, text.format(bar=bar_mm), (tx, y), cv2.FONT_HERSHEY_SIMPLEX, scale, 0, thick, cv2.LINE_AA)
+    return page, (page_w_mm, page_h_mm)
 
 
-def _save_pdf(page: np.ndarray, px_per_mm: float, out: Path) -> None:
+def _save_pdf(page: np.ndarray, px_per_mm: float, page_mm: tuple[float, float], out: Path) -> None:
+    """A PDF page of exactly ``page_mm``, the raster placed from its top-left corner at true scale."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    h, w = page.shape
-    fig = plt.figure(figsize=(w / px_per_mm / MM_PER_INCH, h / px_per_mm / MM_PER_INCH))
-    ax = fig.add_axes((0, 0, 1, 1))
+    h_mm, w_mm = page.shape[0] / px_per_mm, page.shape[1] / px_per_mm
+    fig = plt.figure(figsize=(page_mm[0] / MM_PER_INCH, page_mm[1] / MM_PER_INCH))
+    ax = fig.add_axes((0, 1 - h_mm / page_mm[1], w_mm / page_mm[0], h_mm / page_mm[1]))
     ax.imshow(page, cmap="gray", vmin=0, vmax=255, interpolation="nearest", aspect="auto")
     ax.set_axis_off()
     fig.savefig(out, format="pdf", dpi=px_per_mm * MM_PER_INCH)

@@ -1,0 +1,72 @@
+"""How fast the synthetic generator makes training pairs and recordings on this machine.
+
+    python3 benchmarks/synth_speed.py [--pairs 24] [--sizes 320x256,640x512] [--workers 2]
+
+Prints one table: pairs per second of SyntheticStereoDataset in this process and through a
+DataLoader with worker processes, CPU time per pair, and frames per second of
+``write_recording`` (the ``endostereo synth`` command). Wall time depends on what else the
+machine runs; the CPU column does less.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import torch
+
+from endostereo.synth.dataset import SyntheticStereoDataset
+from endostereo.synth.recording import SynthConfig, write_recording
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.split("x"))
+    return w, h
+
+
+def _dataset_in_process(size: tuple[int, int], pairs: int) -> tuple[float, float]:
+    ds = SyntheticStereoDataset(size=size, seed=0, length=pairs)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for i in range(pairs):
+        ds[i]
+    return pairs / (time.perf_counter() - wall), (time.process_time() - cpu) / pairs
+
+
+def _dataset_loader(size: tuple[int, int], pairs: int, workers: int) -> float:
+    # Each worker gets whole scenes (8 consecutive items), as shuffle=False hands them out.
+    ds = SyntheticStereoDataset(size=size, seed=1, length=pairs)
+    loader = torch.utils.data.DataLoader(ds, batch_size=8, num_workers=workers, shuffle=False)
+    wall = time.perf_counter()
+    n = sum(len(batch["left"]) for batch in loader)
+    return n / (time.perf_counter() - wall)
+
+
+def _recording(size: tuple[int, int], frames: int) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        wall = time.perf_counter()
+        write_recording(os.path.join(tmp, "rec"), SynthConfig(size=size, frames=frames, seed=0), progress=False)
+        return frames / (time.perf_counter() - wall)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=int, default=24, help="pairs per measurement (multiple of 8)")
+    parser.add_argument("--sizes", default="320x256,640x512", help="comma-separated WxH")
+    parser.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    parser.add_argument("--frames", type=int, default=8, help="frames of the recording measurement")
+    args = parser.parse_args()
+    print(f"CPU cores: {os.cpu_count()}, load average: {', '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    header = f"| {'size':>9} | {'pairs/s (1 process)':>19} | {'CPU ms/pair':>11} | {f'pairs/s ({args.workers} workers)':>19} | {'synth frames/s':>14} |"
+    print(header)
+    print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
+    for text in args.sizes.split(","):
+        size = _size(text)
+        rate, cpu = _dataset_in_process(size, args.pairs)
+        loader_rate = _dataset_loader(size, args.pairs, args.workers)
+        synth_rate = _recording(size, args.frames)
+        print(f"| {text:>9} | {rate:19.2f} | {cpu * 1000:11.0f} | {loader_rate:19.2f} | {synth_rate:14.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

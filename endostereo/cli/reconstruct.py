@@ -1,0 +1,160 @@
+"""``endostereo reconstruct VIDEO_DIR``: depth per frame and a fused mesh (a thin layer over
+:func:`endostereo.pipeline.reconstruct`)."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
+from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.io.video_dir import LAYOUTS
+from endostereo.pipeline import DEFAULT_MIN_CONFIDENCE, MATCHERS, ReconstructSettings, reconstruct
+from endostereo.rectify import DEFAULT_ALPHA
+
+EPILOG = """\
+VIDEO_DIR holds one recording and its calibration:
+  left.mp4 + right.mp4 | rgb.mp4 (top-bottom, SCARED) | stereo.mp4 (side-by-side)
+  | left/ + right/ (PNG, 8/16-bit) | left.png + right.png (one pair),
+  plus endoscope_calibration.yaml | calibration.json | calibration.yaml, and optionally
+  endostereo.yaml (layout, files, calibration, fps, start/end/every, poses, reconstruct: {...}).
+
+examples:
+  endostereo reconstruct case/                          # STTR, static camera, outputs in case/endostereo/
+  endostereo reconstruct case/ --matcher sgbm           # classical matcher, no weights needed
+  endostereo reconstruct case/ --poses estimate         # moving scope: frame-to-model tracking
+  endostereo reconstruct case/ --poses poses.txt        # known poses (4x4 per frame or TUM)
+  endostereo reconstruct case/ --start 100 --end 400 --every 2 --depth-frame raw
+  endostereo reconstruct case/ --resume                 # continue an interrupted run
+  endostereo reconstruct case/ --rerun spawn            # watch it live in the Rerun viewer
+
+outputs (OUT = --out, default VIDEO_DIR/endostereo):
+  depth/NNNNNN.exr       float32 depth in mm of the rectified left view, NaN where dropped
+  depth_raw/NNNNNN.exr   (--depth-frame raw) depth resampled to the raw left image
+  confidence/NNNNNN.exr  float32 confidence in [0, 1]
+  occlusion/NNNNNN.png   occlusion probability x 255
+  mesh.ply               fused mesh, mm, in the first frame's raw left camera (calibration camera 1)
+  trajectory.txt         TUM poses (time_s tx ty tz qx qy qz qw) of the raw left camera, mm
+  rectification.yaml     R1 R2 P1 P2 Q, image size, alpha
+  recording.rrd          Rerun recording (endostereo review OUT)
+  report.json            settings, versions, frames done/skipped, seconds per stage; "status"
+  frames.jsonl           journal of finished frames (what --resume continues from)
+
+See docs/reconstruct.md for every option and decision.
+"""
+
+
+def _depth_range(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of mm, got {text!r}") from None
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reconstruct",
+        help="depth maps and a fused mesh from a stereo recording",
+        description=(
+            "Rectify every frame, run the stereo matcher (STTR by default, or SGBM), drop pixels that "
+            "are occluded, unconfident or outside the depth range, convert disparity to metric depth "
+            "(mm), and fuse a TSDF mesh (Open3D VoxelBlockGrid). Decoding and fusion run on threads "
+            "beside the matcher; every finished frame is journaled so --resume loses nothing."
+        ),
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    S = argparse.SUPPRESS  # unset flags fall back to endostereo.yaml, then the defaults
+    p.add_argument("video_dir", metavar="VIDEO_DIR", help="folder with the recording and its calibration")
+    p.add_argument("--out", default=None, metavar="OUT", help="output folder (default VIDEO_DIR/endostereo)")
+
+    g = p.add_argument_group("input")
+    g.add_argument("--layout", choices=LAYOUTS, default=S, help="VIDEO_DIR layout (default: detected)")
+    g.add_argument("--calibration", default=S, metavar="FILE", help="calibration file (default: found in VIDEO_DIR)")
+    g.add_argument("--fps", type=float, default=S, help="frame rate (default: manifest, then the video, then 30)")
+    g.add_argument("--start", type=int, default=S, metavar="N", help="first frame (default 0)")
+    g.add_argument("--end", type=int, default=S, metavar="N", help="stop before frame N (exclusive; default: the last)")
+    g.add_argument("--every", type=int, default=S, metavar="K", help="process every K-th frame (default 1)")
+    g.add_argument("--alpha", type=float, default=S,
+                   help=f"rectification free scaling: 0 only valid pixels, 1 all pixels, -1 OpenCV's default (default {DEFAULT_ALPHA:g})")
+
+    g = p.add_argument_group("matching")
+    g.add_argument("--matcher", choices=MATCHERS, default=S, help="stereo matcher (default sttr)")
+    g.add_argument("--model", default=S, metavar="default|FILE", help="STTR weights (default: the shipped ones)")
+    g.add_argument("--stride", type=int, default=S, help="STTR attention stride; larger is faster and coarser (default 3)")
+    g.add_argument("--mode", choices=("exact", "fast"), default=S,
+                   help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
+    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,
+                   help="where STTR and the TSDF run (default auto: CUDA when present)")
+
+    g = p.add_argument_group("filtering and depth")
+    g.add_argument("--occlusion-threshold", type=float, default=S, metavar="P",
+                   help="drop pixels whose occlusion probability exceeds P (default 0.5)")
+    g.add_argument("--min-confidence", type=float, default=S, metavar="C",
+                   help="drop pixels whose confidence is below C (default: "
+                        + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_MIN_CONFIDENCE.items()) + ")")
+    g.add_argument("--depth-range", type=_depth_range, nargs=2, default=S, metavar=("NEAR", "FAR"),
+                   help="keep depths within NEAR..FAR mm (default %g %g)" % DEFAULT_DEPTH_RANGE_MM)
+
+    g = p.add_argument_group("fusion")
+    g.add_argument("--voxel-size", type=float, default=S, metavar="MM", help=f"TSDF voxel size in mm (default {DEFAULT_VOXEL_SIZE_MM:g})")
+    g.add_argument("--truncation", type=float, default=S, metavar="MM", help=f"TSDF truncation distance in mm (default {DEFAULT_TRUNCATION_MM:g})")
+    g.add_argument("--mesh-min-weight", type=float, default=S, metavar="W",
+                   help="keep surface seen by at least W frames (default min(3, frames fused))")
+    g.add_argument("--poses", default=S, metavar="static|estimate|FILE",
+                   help="camera poses: static (default), estimate (frame-to-model tracking) or a file "
+                        "(4x4 per frame, 'frame [time] 4x4' lines, or TUM)")
+    g.add_argument("--pose-unit", choices=("mm", "cm", "m"), default=S, help="translation unit of a poses file (default mm)")
+
+    g = p.add_argument_group("outputs")
+    g.add_argument("--depth-frame", choices=("rectified", "raw"), default=S,
+                   help="raw: also write depth_raw/ in the raw left image (SCARED's ground-truth view)")
+    g.add_argument("--rerun", default=S, metavar="MODE",
+                   help="save (OUT/recording.rrd, default), spawn (a viewer), connect[=URL], or off")
+    g.add_argument("--mesh-every", dest="partial_mesh_every", type=int, default=S, metavar="N",
+                   help="send the mesh so far to Rerun every N frames, 0 never (default 30)")
+
+    g = p.add_argument_group("run control")
+    g.add_argument("--resume", action="store_true", default=S, help="continue a previous run in OUT")
+    g.add_argument("--overwrite", action="store_true", default=S, help="discard a previous run in OUT")
+    g.add_argument("--strict", action="store_true", default=S, help="a corrupt frame is fatal (default: reported and skipped)")
+    g.add_argument("--prefetch", type=int, default=S, metavar="N", help="frames decoded and rectified ahead (default 4)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _configure_logging() -> None:
+    logger = logging.getLogger("endostereo")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("endostereo: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
+def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
+    """Settings of VIDEO_DIR's manifest overridden by the flags the user gave."""
+    given = {k: v for k, v in vars(args).items() if k not in ("video_dir", "out", "quiet", "func", "command")}
+    if "depth_range" in given:
+        given["depth_range_mm"] = tuple(given.pop("depth_range"))
+    for flag, field_name in (("voxel_size", "voxel_size_mm"), ("truncation", "truncation_mm")):
+        if flag in given:
+            given[field_name] = given.pop(flag)
+    if args.quiet:
+        given["progress"] = False
+    return ReconstructSettings.load(args.video_dir, **given)
+
+
+def run(args: argparse.Namespace) -> int:
+    _configure_logging()
+    summary = reconstruct(args.video_dir, args.out, settings_from_args(args))
+    report = summary.report
+    timing = report.get("timing", {})
+    frames = report["frames"]
+    mesh = report.get("mesh", {})
+    print(f"{frames['done']}/{frames['selected']} frames done, {len(frames['skipped'])} skipped -> {summary.out_dir}")
+    if timing.get("frames_per_s"):
+        print(f"  {timing['frames_per_s']:.2f} frames/s (matcher alone {timing['matcher_frames_per_s']:.2f}); "
+              f"bottleneck: {timing['bottleneck']}")
+    print(f"  mesh: {mesh.get('vertices', 0)} vertices, {mesh.get('triangles', 0)} triangles in {summary.out_dir / 'mesh.ply'}")
+    return 0

@@ -1,0 +1,126 @@
+"""From a matcher's output to metric depth: filtering, disparity -> depth, back-projection and
+resampling to the raw (unrectified) left image.
+
+Depth is the distance along the optical axis (z), in mm, of the rectified left camera unless a
+name says ``raw``. Dropped pixels are NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from endostereo.calibration.model import StereoCalibration
+from endostereo.matching import MatchResult
+from endostereo.rectify import Rectification
+
+#: Default working range of a laparoscope, mm: tissue is rarely nearer than 2 cm (out of focus)
+#: and 25 cm is beyond the far wall of an insufflated abdomen.
+DEFAULT_DEPTH_RANGE_MM: tuple[float, float] = (20.0, 250.0)
+
+
+@dataclass(frozen=True)
+class DepthFilter:
+    """Which matched pixels to keep.
+
+    Attributes:
+        occlusion_threshold: drop pixels whose occlusion probability exceeds this.
+        min_confidence: drop pixels whose confidence is below this.
+        depth_range_mm: (near, far); drop depths outside, mm.
+    """
+
+    occlusion_threshold: float = 0.5
+    min_confidence: float = 0.0
+    depth_range_mm: tuple[float, float] = DEFAULT_DEPTH_RANGE_MM
+
+    def __post_init__(self) -> None:
+        near, far = self.depth_range_mm
+        if not 0 < near < far:
+            raise ValueError(f"depth range must satisfy 0 < near < far, got {near}..{far} mm")
+        if not 0.0 <= self.occlusion_threshold <= 1.0:
+            raise ValueError(f"occlusion threshold must lie in [0, 1], got {self.occlusion_threshold}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"min confidence must lie in [0, 1], got {self.min_confidence}")
+
+    def apply(self, match: MatchResult, rect: Rectification,
+              valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Filter ``match`` and convert it to depth.
+
+        Args:
+            match: the matcher's output for the rectified left view (H x W maps).
+            rect: the rectification (focal length, baseline, principal points).
+            valid: optional H x W bool, rectified pixels that see the raw image (see
+                :meth:`Rectification.valid_left`); pixels outside are dropped.
+        Returns:
+            (keep, depth_mm): H x W bool and H x W float32 depth in mm, NaN where not kept.
+        """
+        depth = rect.depth_from_disparity(match.disparity_px)
+        near, far = self.depth_range_mm
+        with np.errstate(invalid="ignore"):
+            keep = (
+                np.isfinite(depth)
+                & (depth >= near) & (depth <= far)
+                & ~(match.occlusion_prob > self.occlusion_threshold)
+                & (match.confidence >= self.min_confidence)
+            )
+        if valid is not None:
+            keep &= valid
+        return keep, np.where(keep, depth, np.float32(np.nan)).astype(np.float32)
+
+
+def disparity_range_px(rect: Rectification, depth_range_mm: tuple[float, float]) -> tuple[float, float]:
+    """(smallest, largest) disparity in px of points within ``depth_range_mm`` for ``rect``."""
+    near, far = depth_range_mm
+    fb = rect.focal_px * rect.baseline_mm
+    return fb / far + rect.doffs_px, fb / near + rect.doffs_px
+
+
+def backproject(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """3-D points of the finite pixels of a depth map, in the camera frame, mm.
+
+    Args:
+        depth_mm: H x W float depth along the optical axis, NaN where absent.
+        K: 3 x 3 intrinsics, px.
+    Returns:
+        N x 3 float32 points (row-major pixel order).
+    """
+    v, u = np.nonzero(np.isfinite(depth_mm))
+    z = depth_mm[v, u].astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1).astype(np.float32)
+
+
+class RawDepthResampler:
+    """Depth of the rectified left view resampled to the raw left image (SCARED's ground-truth view).
+
+    For every raw pixel the rectified pixel it maps to is computed once (undistortion plus the
+    rectifying rotation ``R1``); depth is taken from the nearest rectified pixel, so no value is
+    blended across an edge or a dropped pixel, and converted from the rectified optical axis to
+    the raw one (the two cameras differ by ``R1``).
+    """
+
+    def __init__(self, calib: StereoCalibration, rect: Rectification) -> None:
+        w, h = calib.image_size
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+        if calib.distortion_model == "fisheye":
+            rect_pts = cv2.fisheye.undistortPoints(pts, calib.K1, calib.D1[:4], R=rect.R1, P=rect.P1)
+        else:
+            rect_pts = cv2.undistortPoints(pts, calib.K1, calib.D1, R=rect.R1, P=rect.P1)
+        rect_pts = rect_pts.reshape(h, w, 2)
+        self.map_x = np.ascontiguousarray(rect_pts[..., 0], dtype=np.float32)
+        self.map_y = np.ascontiguousarray(rect_pts[..., 1], dtype=np.float32)
+        K = rect.K
+        xn = (rect_pts[..., 0] - K[0, 2]) / K[0, 0]
+        yn = (rect_pts[..., 1] - K[1, 2]) / K[1, 1]
+        # z_raw = (R1^T X_rect)_z = R1[:, 2] . X_rect with X_rect = z_rect * (xn, yn, 1).
+        R1 = rect.R1
+        self.z_factor = (R1[0, 2] * xn + R1[1, 2] * yn + R1[2, 2]).astype(np.float32)
+
+    def __call__(self, depth_rect_mm: np.ndarray) -> np.ndarray:
+        """H x W float32 depth along the raw left optical axis, mm, NaN where unknown."""
+        sampled = cv2.remap(depth_rect_mm.astype(np.float32), self.map_x, self.map_y, cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        return sampled * self.z_factor

@@ -1,0 +1,125 @@
+"""Ray casting against the scene with Open3D's ``RaycastingScene``.
+
+The static tissue is put in one ray-casting scene, built once; the instruments, which move, in a
+small second one rebuilt per instant. A ray's hit is the nearer of the two.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from endostereo.synth.meshes import Mesh
+
+
+@dataclass(frozen=True)
+class Hits:
+    """First hits of N rays (world frame, mm).
+
+    Attributes:
+        t: (N,) float32 ray parameter of the hit (inf: no hit). With the view's scaled
+            directions (see :class:`endostereo.synth.rig.View`) this is the view's depth in mm.
+        points: (N, 3) float32 hit points (meaningless where ``hit`` is False).
+        normals: (N, 3) float32 unit shading normals (interpolated or face), facing the ray origin.
+        material: (N,) int16 material id, -1 where nothing was hit.
+    """
+
+    t: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    material: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.material >= 0
+
+
+class _MeshScene:
+    """One mesh in a RaycastingScene, with what shading needs to interpolate its normals."""
+
+    def __init__(self, mesh: Mesh, threads: int) -> None:
+        self.mesh = mesh
+        self.threads = threads
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3c.Tensor(mesh.vertices), o3c.Tensor(mesh.triangles.astype(np.uint32)))
+
+    def cast(self, rays: o3c.Tensor) -> dict[str, np.ndarray]:
+        return {k: v.numpy() for k, v in self.scene.cast_rays(rays, nthreads=self.threads).items()}
+
+    def occluded(self, rays: o3c.Tensor, tnear: float, tfar: float) -> np.ndarray:
+        return self.scene.test_occlusions(rays, tnear=tnear, tfar=tfar, nthreads=self.threads).numpy()
+
+    def shading_normals(self, result: dict[str, np.ndarray], rays: np.ndarray) -> np.ndarray:
+        """Normals at the hits ``rays`` (indices) of a cast ``result``: interpolated or face."""
+        prim = result["primitive_ids"][rays].astype(np.int64)
+        uv = result["primitive_uvs"][rays]
+        tri = np.take(self.mesh.triangles, prim, axis=0)
+        n = self.mesh.normals
+        w1, w2 = uv[:, :1], uv[:, 1:]
+        interp = (1.0 - w1 - w2) * np.take(n, tri[:, 0], axis=0) + w1 * np.take(n, tri[:, 1], axis=0) \
+            + w2 * np.take(n, tri[:, 2], axis=0)
+        return np.where(np.take(self.mesh.smooth, prim)[:, None], interp, result["primitive_normals"][rays])
+
+
+class Caster:
+    """Casts rays against the tissue and, after :meth:`set_instruments`, the instruments.
+
+    Args:
+        tissue: the static mesh.
+        threads: Open3D threads per cast (0 = all cores); 1 suits data-loader workers and a
+            shared machine.
+    """
+
+    def __init__(self, tissue: Mesh, threads: int = 1) -> None:
+        self.threads = threads
+        self._parts = [_MeshScene(tissue, threads)]
+
+    def set_instruments(self, mesh: Mesh | None) -> None:
+        """Replace the moving geometry (None: no instruments)."""
+        self._parts = self._parts[:1] + ([_MeshScene(mesh, self.threads)] if mesh is not None else [])
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> Hits:
+        """First hits of rays ``origin + t * dirs`` (origin (3,), dirs N x 3, world frame)."""
+        dirs = np.ascontiguousarray(dirs, np.float32)
+        rays = np.empty((len(dirs), 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        rays_t = o3c.Tensor(rays)
+        results = [part.cast(rays_t) for part in self._parts]
+        t = results[0]["t_hit"].copy()
+        owner = np.zeros(len(dirs), np.int8)
+        for k, r in enumerate(results[1:], start=1):
+            closer = r["t_hit"] < t
+            t[closer] = r["t_hit"][closer]
+            owner[closer] = k
+        normals = np.zeros((len(dirs), 3), np.float32)
+        material = np.full(len(dirs), -1, np.int16)
+        hit = np.isfinite(t)
+        for k, (part, r) in enumerate(zip(self._parts, results)):
+            rays_k = np.flatnonzero(hit & (owner == k))
+            normals[rays_k] = part.shading_normals(r, rays_k)
+            material[rays_k] = np.take(part.mesh.material, r["primitive_ids"][rays_k].astype(np.int64))
+        points = (origin + dirs * np.where(np.isfinite(t), t, 0.0)[:, None]).astype(np.float32)
+        # Two-sided shading: turn every normal towards the viewer.
+        length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
+        facing = np.where(np.einsum("ij,ij->i", normals, dirs) > 0, -1.0, 1.0).astype(np.float32)
+        normals *= (facing / np.maximum(length, 1e-12))[:, None]
+        return Hits(t, points, normals, material)
+
+    def blocked(self, points: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """(N,) bool: the segment from each point to ``target`` (3,) crosses a surface.
+
+        Cast from ``target`` (a camera centre, in free space, where rays traverse the BVH fastest)
+        towards the points, stopping 1e-4 of the way short of them (8 um at 80 mm): past the float
+        error of the surface the point lies on, far below any feature of the scene.
+        """
+        rays = np.empty((len(points), 6), np.float32)
+        rays[:, :3] = target
+        rays[:, 3:] = points - np.asarray(target, np.float32)
+        rays_t = o3c.Tensor(rays)
+        out = np.zeros(len(points), bool)
+        for part in self._parts:
+            out |= part.occluded(rays_t, 0.0, 1.0 - 1e-4)
+        return out

@@ -1,0 +1,76 @@
+"""A synthetic world: rig, scene and renderer drawn from one seed.
+
+Each part draws from its own random stream (``SeedSequence(seed).spawn``), so, for example, the
+number of frames written never changes the scene, and the sensor noise of frame i depends only
+on the seed and i.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from endostereo.synth.motion import camera_poses
+from endostereo.synth.render import StereoRenderer, ViewHits
+from endostereo.synth.rig import StereoRig, sample_rig
+from endostereo.synth.scene import Scene, sample_scene
+from endostereo.synth.sensor import Effects
+from endostereo.synth.truth import StereoTruth, stereo_truth
+
+#: Streams of SeedSequence(seed).spawn(...), by purpose.
+_RIG, _SCENE, _MOTION, _SENSOR = range(4)
+
+
+def half_fov(rig: StereoRig) -> np.ndarray:
+    """(2,) largest |x/z|, |y/z| over the rays of all four views, in the raw left camera frame."""
+    tangents = [np.abs(v.dirs[..., :2] / v.dirs[..., 2:]).reshape(-1, 2).max(0) for v in rig.views.values()]
+    return np.max(tangents, axis=0)
+
+
+@dataclass(frozen=True)
+class World:
+    """Everything drawn from one seed: the rig, the scene, a renderer and a camera trajectory."""
+
+    seed: tuple[int, ...]
+    rig: StereoRig
+    scene: Scene
+    renderer: StereoRenderer
+    motion: str
+
+    def poses(self, times_s: np.ndarray) -> np.ndarray:
+        """N x 4 x 4 ``world_from_cam`` of the raw left camera at ``times_s`` (identity at t = 0)."""
+        rng = np.random.default_rng(np.random.SeedSequence(list(self.seed)).spawn(4)[_MOTION])
+        return camera_poses(self.motion, times_s, rng, self.scene.typical_depth_mm)
+
+    def rectified_truth(self, world_from_cam: np.ndarray) -> tuple[ViewHits, ViewHits, StereoTruth]:
+        """Hits of the rectified left and right views at the renderer's current time and the
+        given pose, and their ground truth."""
+        left = self.renderer.cast("rect_left", world_from_cam)
+        right = self.renderer.cast("rect_right", world_from_cam)
+        return left, right, stereo_truth(self.rig.rect, left, right, self.renderer.caster)
+
+    def sensor_rng(self, frame: int) -> np.random.Generator:
+        """Random stream of the sensor noise of ``frame``."""
+        return np.random.default_rng([*self.seed, _SENSOR, frame])
+
+
+def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld", effects: Effects = Effects(),
+                instruments: int | None = None, organs: int | None = None, threads: int = 1) -> World:
+    """Draw a rig and a scene for ``seed`` and set up their renderer.
+
+    Args:
+        seed: the seed (an int, or a tuple such as (seed, scene index)); the same seed gives the
+            same world.
+        image_size: (width, height) px.
+        motion: camera motion (see :mod:`endostereo.synth.motion`).
+        effects: photometric effects.
+        instruments, organs: counts; None draws them (see :func:`sample_scene`).
+        threads: CPU threads for rendering.
+    """
+    seed = (int(seed),) if np.isscalar(seed) else tuple(int(s) for s in seed)
+    streams = np.random.SeedSequence(list(seed)).spawn(4)
+    rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size)
+    cells = int(np.clip(image_size[0] * 0.5, 120, 320))
+    scene = sample_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig), instruments=instruments,
+                         organs=organs, cells=cells)
+    return World(seed, rig, scene, StereoRenderer(scene, rig, effects, threads), motion)

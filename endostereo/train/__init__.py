@@ -1,0 +1,1 @@
+"""Training and evaluation of STTR: datasets, augmentation, the training loop, metrics."""

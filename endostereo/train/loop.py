@@ -1,0 +1,266 @@
+"""The training loop: the paper's recipe on synthetic or folder datasets, resumable.
+
+Loss = relative response + smooth L1 (raw and final disparity) + binary entropy (occlusion), all
+weights 1; AdamW (weight decay 1e-4) with learning rate 1e-4 for the feature extractor and the
+transformer and 2e-4 for the regression head (context adjustment layer and dustbin); gradient
+checkpointing per attention layer; bfloat16 autocast (CPU) or float16/bfloat16 (CUDA); gradient
+clipping; asymmetric augmentation; random crops; attention stride 3.
+
+A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state), ``log.csv``
+(one line per step) and ``loss.png``; rerunning with the same directory resumes.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+from tqdm import tqdm
+
+import endostereo.sttr as sttr
+from endostereo.sttr.losses import sttr_losses, sttr_metrics
+from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
+from endostereo.train.augment import AugmentConfig, augment_pair, random_crop
+
+#: The default model's configuration: smaller than the published one, which trains better per
+#: hour on a CPU (see docs/model-card.md).
+DEFAULT_MODEL = {"channel_dim": 64, "nheads": 4, "num_attn_layers": 4, "cal_num_blocks": 4,
+                 "cal_feat_dim": 16, "cal_expansion_ratio": 2}
+
+
+@dataclass
+class TrainConfig:
+    out_dir: str = "runs/default"
+    model: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_MODEL))
+    init: str = "none"                    # "none", "default" or a checkpoint path
+    data: str = "synthetic"               # "synthetic" or "KIND:PATH" (endostereo.train.datasets)
+    render_size: tuple[int, int] = (320, 256)
+    steps: int = 1000
+    batch_size: int = 2
+    stride: int = 3
+    lr: float = 1e-4
+    lr_regression: float = 2e-4
+    weight_decay: float = 1e-4
+    clip_norm: float = 0.1
+    precision: str = "bf16"               # "bf16", "fp16" (CUDA) or "fp32"
+    seed: int = 0
+    workers: int = 1
+    save_every: int = 50
+    device: str = "auto"
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+class _FromStep(Sampler):
+    """Indices start, start + 1, ... so a resumed run sees the data it has not seen."""
+
+    def __init__(self, start: int, length: int) -> None:
+        self.start, self.length = start, length
+
+    def __iter__(self):
+        return iter(range(self.start, self.length))
+
+    def __len__(self) -> int:
+        return self.length - self.start
+
+
+class _Cropped(Dataset):
+    """Random crops of another dataset's items (dicts or StereoSample), deterministic per index."""
+
+    def __init__(self, base, crop: tuple[int, int], seed: int, length: int | None = None) -> None:
+        self.base, self.crop, self.seed = base, crop, seed
+        self.length = length or len(base)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.base[index % len(self.base)]
+        if not isinstance(item, dict):
+            item = {"left": item.left, "right": item.right, "disp": item.disp, "occ_mask": item.occ_mask,
+                    "occ_mask_right": item.occ_mask_right if item.occ_mask_right is not None
+                    else np.zeros_like(item.occ_mask)}
+        item = {k: item[k] for k in ("left", "right", "disp", "occ_mask", "occ_mask_right")}
+        item = random_crop(item, self.crop, np.random.default_rng([self.seed, index, 7]))
+        disp = item["disp"].astype(np.float32).copy()
+        # Occluded pixels carry no disparity supervision (they supervise the dustbin instead).
+        disp[item["occ_mask"]] = 0.0
+        item["disp"] = disp
+        return item
+
+
+def make_dataset(cfg: TrainConfig, length: int) -> Dataset:
+    if cfg.data == "synthetic":
+        from endostereo.synth.dataset import SyntheticStereoDataset
+
+        base = SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=length)
+    else:
+        from endostereo.train.datasets import FolderStereoDataset
+
+        kind, _, path = cfg.data.partition(":")
+        base = FolderStereoDataset(path, kind)
+    return _Cropped(base, cfg.augment.crop, cfg.seed, length)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _normalise(img: torch.Tensor) -> torch.Tensor:
+    mean = torch.tensor(IMAGENET_MEAN, device=img.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=img.device).view(1, 3, 1, 1)
+    return (img - mean) / std
+
+
+def build_model(cfg: TrainConfig) -> sttr.STTR:
+    if cfg.init == "none":
+        return sttr.build(cfg.model)
+    return sttr.load(cfg.init)
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = _device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    ckpt_path = out / "checkpoint_last.pt"
+    state = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
+    model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"])) if state else build_model(cfg)
+    if state:
+        model.load_state_dict(state["model"]["state_dict"])
+    model.to(device).train()
+    model.transformer.gradient_checkpointing = True
+    head = list(model.regression_head.parameters())
+    head_ids = {id(p) for p in head}
+    rest = [p for p in model.parameters() if id(p) not in head_ids]
+    optim = torch.optim.AdamW([{"params": rest, "lr": cfg.lr}, {"params": head, "lr": cfg.lr_regression}],
+                              weight_decay=cfg.weight_decay)
+    start = 0
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if state:
+        optim.load_state_dict(state["optimizer"])
+        start = int(state["step"])
+        gen.set_state(state["augment_rng"])
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=list))
+    if start >= cfg.steps:
+        return state.get("last", {})
+
+    data = make_dataset(cfg, length=cfg.steps * cfg.batch_size)
+    loader = DataLoader(data, batch_size=cfg.batch_size, sampler=_FromStep(start * cfg.batch_size, len(data)),
+                        num_workers=cfg.workers, persistent_workers=False)
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.precision)
+    scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" and device.type == "cuda" else None
+    log_path = out / "log.csv"
+    new_log = not log_path.exists()
+    fields = ["step", "aggregated", "rr", "l1_raw", "l1", "occ_be", "epe", "px3_error", "iou", "seconds"]
+    last: dict[str, Any] = {}
+    with log_path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        if new_log:
+            writer.writeheader()
+        bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=not progress)
+        step = start
+        for batch in loader:
+            t0 = time.perf_counter()
+            left = batch["left"].permute(0, 3, 1, 2).float().div(255).to(device)
+            right = batch["right"].permute(0, 3, 1, 2).float().div(255).to(device)
+            left, right = augment_pair(left, right, cfg.augment, gen)
+            disp = batch["disp"].to(device)
+            occ, occ_r = batch["occ_mask"].to(device), batch["occ_mask_right"].to(device)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                outputs = model(_normalise(left), _normalise(right), stride=None if model.fixed_stride else cfg.stride,
+                                disp=disp, occ_mask=occ, occ_mask_right=occ_r)
+            losses = sttr_losses({k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v)
+                                  for k, v in outputs.items()}, disp, occ)
+            step += 1
+            if losses is None:
+                bar.update(1)
+                continue
+            optim.zero_grad(set_to_none=True)
+            if scaler:
+                scaler.scale(losses["aggregated"]).backward()
+                scaler.unscale_(optim)
+            else:
+                losses["aggregated"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+            if scaler:
+                scaler.step(optim)
+                scaler.update()
+            else:
+                optim.step()
+            m = sttr_metrics(outputs["disparity"].detach().float(), outputs["occlusion"].detach().float(), disp, occ)
+            last = {k: float(v.detach()) for k, v in losses.items()}
+            last.update(epe=m["epe"], px3_error=100.0 * m["error_px"] / max(m["total_px"], 1), iou=m["iou"],
+                        seconds=time.perf_counter() - t0, step=step)
+            writer.writerow({k: last.get(k) for k in fields})
+            fh.flush()
+            bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
+            bar.update(1)
+            if step % cfg.save_every == 0 or step >= cfg.steps:
+                _save(ckpt_path, model, optim, step, gen, last)
+                plot_losses(log_path, out / "loss.png")
+            if step >= cfg.steps:
+                break
+        bar.close()
+    return last
+
+
+def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, last: dict) -> None:
+    blob = {
+        "model": {"config": model.config.to_dict(), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}},
+        "optimizer": optim.state_dict(),
+        "step": step,
+        "augment_rng": gen.get_state(),
+        "last": last,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+
+
+def export(run_dir: str | Path, dest: str | Path, meta: dict | None = None) -> Path:
+    """Write the run's current weights as an endostereo checkpoint (e.g. the shipped default)."""
+    state = torch.load(Path(run_dir) / "checkpoint_last.pt", map_location="cpu", weights_only=False)
+    model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"]))
+    model.load_state_dict(state["model"]["state_dict"])
+    return sttr.save(model, dest, meta={"steps": state["step"], "last": state.get("last", {}), **(meta or {})})
+
+
+def plot_losses(log_csv: Path, png: Path) -> Path | None:
+    """Loss curves (aggregated and each term, smoothed) and EPE over steps, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(log_csv.open()))
+    if not rows:
+        return None
+    steps = np.array([int(r["step"]) for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    k = max(1, len(rows) // 50)
+    smooth = lambda v: np.convolve(v, np.ones(k) / k, mode="valid")  # noqa: E731
+    for key in ("aggregated", "rr", "l1_raw", "l1", "occ_be"):
+        vals = np.array([float(r[key]) for r in rows])
+        axes[0].plot(steps[k - 1:], smooth(vals), label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training losses")
+    axes[0].legend()
+    axes[1].plot(steps[k - 1:], smooth(np.array([float(r["epe"]) for r in rows])), label="EPE (px)")
+    axes[1].plot(steps[k - 1:], smooth(np.array([float(r["px3_error"]) for r in rows])) / 100, label="3 px error (fraction)")
+    axes[1].set_xlabel("step")
+    axes[1].set_title("training metrics (crops)")
+    axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    return png
