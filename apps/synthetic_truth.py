@@ -119,6 +119,8 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
         raise InputError(f"no frame has both {run_dir}/depth/NNNNNN.exr and {truth_dir}/depth/NNNNNN.exr")
     hints = review_hints(recording)
     factor = int(hints.get("review_factor", 1))
+    # The run's depth colours, so true and estimated depth compare by eye.
+    depth_range = (hints["depth_near_mm"], hints["depth_far_mm"]) if "depth_far_mm" in hints else None
     times = frame_times(recording)
     per_frame: dict[int, dict[str, float]] = {}
     first_true_depth = None
@@ -139,7 +141,7 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
             per_frame[i] = judged.stats()
             first_true_depth = true_depth if first_true_depth is None else first_true_depth
             writer.set_frame(i, times.get(i))
-            writer.log_depth(f"{LEFT}/{TRUTH}/depth", downsample(judged.true_depth_mm, factor))
+            writer.log_depth(f"{LEFT}/{TRUTH}/depth", downsample(judged.true_depth_mm, factor), depth_range)
             writer.log_colormap(f"{LEFT}/{TRUTH}/error", downsample(judged.error_mm, factor), error_max_mm)
             writer.log_classes(f"{LEFT}/{TRUTH}/outcome", downsample(judged.outcome, factor), OUTCOME_CLASSES)
             stats = per_frame[i]

@@ -42,7 +42,11 @@ class Matcher(Protocol):
 # -- SGBM ---------------------------------------------------------------------------------
 def _sgbm_disparity(matcher: "cv2.StereoSGBM", left: np.ndarray, right: np.ndarray) -> np.ndarray:
     """H x W float32 disparity of ``left`` against ``right`` (px), NaN where SGBM has none."""
-    raw = matcher.compute(left, right)
+    # SGBM leaves the first minDisparity + numDisparities columns without a value; padding
+    # both images by that much on the left gives every real column its full search range.
+    pad = matcher.getMinDisparity() + matcher.getNumDisparities()
+    padded = [cv2.copyMakeBorder(img, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for img in (left, right)]
+    raw = matcher.compute(*padded)[:, pad:]
     disparity = raw.astype(np.float32) / 16.0  # SGBM returns fixed point with 4 fractional bits
     disparity[raw < matcher.getMinDisparity() * 16] = np.nan
     return disparity
@@ -62,6 +66,25 @@ def _local_zncc(a: np.ndarray, b: np.ndarray, window: int, eps: float) -> np.nda
     return cov / np.sqrt((np.maximum(var_a, 0) + eps) * (np.maximum(var_b, 0) + eps))
 
 
+def _occlusion_band(disparity_px: np.ndarray, width_px: int, jump_px: float) -> np.ndarray:
+    """H x W bool: the ``width_px`` pixels right of each rise of disparity by more than
+    ``jump_px`` (left to right).
+
+    Left of a foreground object's left edge the background is hidden from the right camera.
+    Block matching fattens the foreground into that band by about half its window, and the
+    fattened pixels pass the left-right check (they match the foreground in both views), so
+    the band next to the apparent edge is marked occluded.
+    """
+    d = np.nan_to_num(disparity_px, nan=-np.inf)
+    with np.errstate(invalid="ignore"):
+        rise = (d[:, 1:] - d[:, :-1]) > jump_px  # between column x and x + 1
+    band = np.zeros(disparity_px.shape, dtype=bool)
+    w = disparity_px.shape[1]
+    for k in range(1, width_px + 1):
+        band[:, k:] |= rise[:, : w - k]
+    return band
+
+
 class SgbmMatcher:
     """OpenCV semi-global block matching with a left-right consistency check.
 
@@ -70,6 +93,9 @@ class SgbmMatcher:
       right view at ``x - d`` differs from ``d`` by more than ``lr_tolerance_px``, where
       ``x - d`` falls outside the right image, or where either view has no match; else 0. This is
       the classical occlusion test: a left pixel hidden in the right view has no consistent match.
+      Also 1 in a band of ``edge_band_px`` (default: half the block) right of each disparity
+      rise of more than ``edge_jump_px``, where block matching fattens the foreground
+      into the background that the foreground hides from the right camera.
     * confidence: the zero-mean normalised cross-correlation, over a ``confidence_window`` square,
       of the left image and the right image warped by the disparity, clipped to [0, 1]
       (0 where there is no disparity): how well the chosen match explains the image.
@@ -82,12 +108,15 @@ class SgbmMatcher:
         block_size: SGBM matching window (odd), px.
         lr_tolerance_px: left-right check tolerance, px.
         confidence_window: ZNCC window (odd), px.
+        edge_band_px: width of the occlusion band at depth edges, px (None: block_size // 2).
+        edge_jump_px: disparity rise between neighbouring pixels that counts as a depth edge, px.
     """
 
     name = "sgbm"
 
     def __init__(self, min_disparity_px: int = 0, num_disparities: int = 128, block_size: int = 5,
-                 lr_tolerance_px: float = 1.0, confidence_window: int = 7) -> None:
+                 lr_tolerance_px: float = 1.0, confidence_window: int = 7, edge_band_px: int | None = None,
+                 edge_jump_px: float = 2.0) -> None:
         if block_size < 1 or block_size % 2 == 0:
             raise ValueError(f"block_size must be odd and positive, got {block_size}")
         num_disparities = max(16, int(np.ceil(num_disparities / 16.0)) * 16)
@@ -95,6 +124,8 @@ class SgbmMatcher:
         self.num_disparities = num_disparities
         self.lr_tolerance_px = float(lr_tolerance_px)
         self.confidence_window = int(confidence_window)
+        self.edge_band_px = block_size // 2 if edge_band_px is None else int(edge_band_px)
+        self.edge_jump_px = float(edge_jump_px)
         channels = 3
         self._params = dict(
             minDisparity=self.min_disparity_px, numDisparities=num_disparities, blockSize=block_size,
@@ -120,7 +151,8 @@ class SgbmMatcher:
     def describe(self) -> dict:
         return {"name": self.name, "min_disparity_px": self.min_disparity_px,
                 "num_disparities": self.num_disparities, "block_size": self._params["blockSize"],
-                "lr_tolerance_px": self.lr_tolerance_px, "confidence_window": self.confidence_window}
+                "lr_tolerance_px": self.lr_tolerance_px, "confidence_window": self.confidence_window,
+                "edge_band_px": self.edge_band_px, "edge_jump_px": self.edge_jump_px}
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]
@@ -140,7 +172,10 @@ class SgbmMatcher:
         disp_back = disp_right[rows, cols]
         with np.errstate(invalid="ignore"):
             consistent = inside & (np.abs(disp_left - disp_back) <= self.lr_tolerance_px)
-        occlusion = (~consistent).astype(np.float32)
+        occlusion = ~consistent
+        if self.edge_band_px:
+            occlusion |= _occlusion_band(disp_left, self.edge_band_px, self.edge_jump_px)
+        occlusion = occlusion.astype(np.float32)
 
         grey_left = cv2.cvtColor(left_rect, cv2.COLOR_RGB2GRAY).astype(np.float32)
         grey_right = cv2.cvtColor(right_rect, cv2.COLOR_RGB2GRAY).astype(np.float32)

@@ -58,7 +58,7 @@ RECTIFICATION_NAME = "rectification.yaml"
 RECORDING_NAME = "recording.rrd"
 #: Default --min-confidence per matcher. STTR's confidence is a matching probability and its
 #: occlusion head already drops what cannot match; SGBM's is a patch correlation (see SgbmMatcher).
-DEFAULT_MIN_CONFIDENCE = {"sttr": 0.0, "sgbm": 0.5}
+DEFAULT_MIN_CONFIDENCE = {"sttr": 0.0, "sgbm": 0.0}
 MATCHERS = ("sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
 #: Settings that do not change results: a run may be resumed with other values.

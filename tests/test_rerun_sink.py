@@ -16,7 +16,8 @@ from endostereo.results import FrameResult, Mesh, RunSummary
 from endostereo.review import free_port, rerun_executable, wait_for_port
 from endostereo.sinks.base import Sink
 from endostereo.sinks.rerun import (
-    MAX_POINTS, RerunSink, decimate_kept, depth_units, even_subsample, kept_points_world, review_factor,
+    MAX_POINTS, RerunSink, decimate_kept, depth_scale_mm, depth_units, disparity_scale_px, even_subsample,
+    kept_points_world, review_factor, review_hints,
 )
 
 BASELINE_MM = 5.0
@@ -214,6 +215,32 @@ def test_presentation_helpers():
     track = np.arange(10_000, dtype=np.float32).reshape(-1, 1)
     sub = even_subsample(track, 100)
     assert len(sub) == 100 and sub[0, 0] == 0 and sub[-1, 0] == 9_999
+
+
+def test_colour_scales_follow_the_first_frame_within_the_run_bounds():
+    depth = np.linspace(50.0, 90.0, 1000).reshape(20, 50).astype(np.float32)
+    near, far = depth_scale_mm(depth)
+    assert 35 <= near <= 50 and 90 <= far <= 115
+    assert depth_scale_mm(depth, (45.0, 100.0)) == (45, 100)
+    assert depth_scale_mm(np.full((4, 4), np.nan), (10.0, 200.0)) == (10.0, 200.0)
+    assert disparity_scale_px(np.full((4, 4), 30.0)) == 40.0  # 30 x 1.25 up to a multiple of 8
+    assert disparity_scale_px(np.full((4, 4), np.nan)) == 64.0
+
+
+def test_skipped_frames_are_marked_on_the_timeline(tmp_path):
+    path = tmp_path / "skips.rrd"
+    sink = RerunSink("save", path=path)
+    sink.on_start({"image_size": (160, 128), "K_rect": _rig((160, 128)), "fps": 25.0, "settings": {}})
+    sink.on_frame(synthetic_frame(0, (160, 128)))
+    sink.on_skipped(1, "corrupt frame in left.mp4")
+    sink.on_frame(synthetic_frame(2, (160, 128)))
+    sink.on_finish(RunSummary(tmp_path, [0, 2], {1: "corrupt"}, None, {}, {}))
+    store = rr.chunk.RrdReader(path).store()
+    assert frame_values(store, "/run/skipped") == [1]
+    assert frame_values(store, "/world/points") == [0, 2]
+    hints = review_hints(path)
+    assert hints["review_factor"] == 1 and hints["disparity_max_px"] > 0
+    assert hints["depth_near_mm"] < hints["scene_depth_mm"] < hints["depth_far_mm"]
 
 
 def test_bad_modes_are_refused():

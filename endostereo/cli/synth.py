@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from endostereo.cli._args import size_wxh
 from endostereo.synth.motion import MOTIONS
 from endostereo.synth.recording import LAYOUTS, SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
@@ -28,14 +29,6 @@ See docs/synthetic.md for the scene and rig models and every file's units and fr
 """
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 320x256, got {text!r}") from None
-    return w, h
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "synth",
@@ -53,7 +46,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="folder to create (must be new or empty unless --overwrite)")
     p.add_argument("--frames", type=int, default=8, help="number of stereo frames (default 8)")
-    p.add_argument("--size", type=_size, default=(320, 256), metavar="WxH", help="size of each view in px, even (default 320x256)")
+    p.add_argument("--size", type=size_wxh, default=(320, 256), metavar="WxH", help="size of each view in px, even (default 320x256)")
     p.add_argument("--seed", type=int, default=0, help="random seed: the scene, rig and motion (default 0)")
     p.add_argument("--layout", choices=LAYOUTS, default="separate",
                    help="separate: left.mp4 + right.mp4; top-bottom: rgb.mp4, left on top (SCARED); "

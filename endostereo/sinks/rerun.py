@@ -24,6 +24,7 @@ Scene tree (all lengths in mm; the world frame is the first frame's raw left cam
     stats/seconds/<stage>          Scalars, seconds per pipeline stage
     stats/kept_fraction            Scalars, share of pixels kept
     run/settings, run/report       TextDocument (static)
+    run/skipped                    TextLog, one warning per frame the pipeline skipped
     (property) review              the sink's presentation choices (:func:`review_hints`)
 
 Timelines: ``frame`` (the frame index) and, when the frame rate is known, ``time`` (the
@@ -157,6 +158,7 @@ def run_layout(prefix: str = "", scene_depth_mm: float | None = None, disparity_
         rrb.Tabs(
             rrb.TextDocumentView(name="settings", origin=f"{p}/{RUN}/settings"),
             rrb.TextDocumentView(name="report", origin=f"{p}/{RUN}/report"),
+            rrb.TextLogView(name="skipped frames", origin=f"{p}/{RUN}/skipped"),
         ),
     )
     return rrb.Vertical(
@@ -246,6 +248,20 @@ def disparity_scale_px(disparity_px: np.ndarray) -> float:
     finite = disparity_px[np.isfinite(disparity_px)]
     top = float(np.percentile(finite, 99.5)) * 1.25 if finite.size else 64.0
     return float(8 * max(1, math.ceil(top / 8)))
+
+
+def depth_scale_mm(depth_mm: np.ndarray, bounds_mm: tuple[float, float] | None = None
+                   ) -> tuple[float, float] | None:
+    """A run's depth colour range: the 1st..99th percentile of the first frame widened by 20 %,
+    within ``bounds_mm``; None (the viewer's own guess) when the frame has no depth."""
+    finite = depth_mm[np.isfinite(depth_mm) & (depth_mm > 0)]
+    if not finite.size:
+        return bounds_mm
+    near, far = (float(v) for v in np.percentile(finite, [1, 99]))
+    near, far = 0.8 * near, 1.2 * far
+    if bounds_mm is not None:
+        near, far = max(near, bounds_mm[0]), min(far, bounds_mm[1])
+    return (math.floor(near), math.ceil(far)) if far > near else bounds_mm
 
 
 def colorize(values: np.ndarray, max_value: float, colormap: int = cv2.COLORMAP_MAGMA) -> np.ndarray:
@@ -353,8 +369,11 @@ class RerunSink:
         fps: frame rate, or None; the ``time`` timeline is only logged when it is known.
         settings: dict of the run's settings, shown in the review.
         baseline_mm (optional): rectified baseline; places the right camera in the 3-D scene.
-        depth_range_mm (optional): (near, far), the colour range of the depth image.
-        max_disparity_px (optional): top of the disparity colour scale (default: from the first frame).
+        depth_range_mm (optional): (near, far) the run accepts; bounds the depth colours.
+        max_disparity_px (optional): the largest disparity searched; bounds the disparity colours.
+
+    Colour scales are fixed for the whole run (colours compare across frames) and taken from the
+    first frame's values (see :func:`disparity_scale_px`, :func:`depth_scale_mm`), within those bounds.
         name (optional): the recording's name (default: the parent folder of ``path``).
     """
 
@@ -375,8 +394,10 @@ class RerunSink:
         self._factor = 1
         self._fps: float | None = None
         self._baseline_mm: float | None = None
+        self._depth_bounds_mm: tuple[float, float] | None = None
+        self._disparity_bound_px: float | None = None
         self._depth_range_mm: tuple[float, float] | None = None
-        self._disparity_max_px: float | None = None
+        self._disparity_max_px = 64.0
         self._logged_K: np.ndarray | None = None
         self._centres: list[np.ndarray] = []
         self._last_index: int | None = None
@@ -393,8 +414,8 @@ class RerunSink:
         self._fps = None if meta.get("fps") is None else float(meta["fps"])
         self._baseline_mm = None if meta.get("baseline_mm") is None else float(meta["baseline_mm"])
         rng = meta.get("depth_range_mm")
-        self._depth_range_mm = None if rng is None else (float(rng[0]), float(rng[1]))
-        self._disparity_max_px = None if meta.get("max_disparity_px") is None else float(meta["max_disparity_px"])
+        self._depth_bounds_mm = None if rng is None else (float(rng[0]), float(rng[1]))
+        self._disparity_bound_px = None if meta.get("max_disparity_px") is None else float(meta["max_disparity_px"])
         self._rec = self._open_stream()
         name = meta.get("name") or (self.path.parent.name if self.path is not None else None)
         if name:
@@ -425,6 +446,13 @@ class RerunSink:
             return
         self._rec.set_time("frame", sequence=int(index))
         self._rec.log(PARTIAL_MESH, _mesh3d(mesh, _PARTIAL_MESH_COLOR))
+
+    def on_skipped(self, index: int, reason: str) -> None:
+        """A frame the pipeline could not process: a warning on the timeline at that frame."""
+        if self._rec is None:
+            return
+        self._rec.set_time("frame", sequence=int(index))
+        self._rec.log(f"{RUN}/skipped", rr.TextLog(f"frame {index} skipped: {reason}", level=rr.TextLogLevel.WARN))
 
     def on_finish(self, summary: RunSummary) -> None:
         if self._rec is None:
@@ -469,9 +497,13 @@ class RerunSink:
     def _send_layout(self, first: FrameResult) -> None:
         """The layout is sent with the first frame: its scene depth places the 3-D eye."""
         depth = first.depth_mm[np.isfinite(first.depth_mm)]
-        if self._disparity_max_px is None:
-            self._disparity_max_px = disparity_scale_px(first.disparity_px)
+        self._disparity_max_px = disparity_scale_px(first.disparity_px)
+        if self._disparity_bound_px is not None:
+            self._disparity_max_px = min(self._disparity_max_px, float(math.ceil(self._disparity_bound_px)))
+        self._depth_range_mm = depth_scale_mm(first.depth_mm, self._depth_bounds_mm)
         hints = {"review_factor": self._factor, "disparity_max_px": self._disparity_max_px}
+        if self._depth_range_mm is not None:
+            hints["depth_near_mm"], hints["depth_far_mm"] = self._depth_range_mm
         if depth.size:
             hints["scene_depth_mm"] = float(np.median(depth))
         # Stored with the recording so review apps can lay out the same views and scales.
@@ -540,7 +572,8 @@ def frame_times(rrd: str | Path) -> dict[int, float]:
 
 def review_hints(rrd: str | Path) -> dict[str, float]:
     """What the sink chose for a run: ``review_factor`` (2-D layers are every n-th pixel),
-    ``disparity_max_px`` (top of the disparity colours), ``scene_depth_mm`` (median first depth)."""
+    ``disparity_max_px`` (top of the disparity colours), ``depth_near_mm`` / ``depth_far_mm``
+    (the depth colour range), ``scene_depth_mm`` (median depth of the first frame)."""
     hints: dict[str, float] = {}
     for chunk in rr.chunk.RrdReader(rrd).stream().filter(content=f"/__properties/{HINTS}").to_chunks():
         for row in chunk.to_record_batch().to_pylist():

@@ -45,11 +45,11 @@ class _MeshScene:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3c.Tensor(mesh.vertices), o3c.Tensor(mesh.triangles.astype(np.uint32)))
 
-    def cast(self, rays: o3c.Tensor) -> dict[str, np.ndarray]:
-        return {k: v.numpy() for k, v in self.scene.cast_rays(rays, nthreads=self.threads).items()}
+    def cast(self, rays: np.ndarray) -> dict[str, np.ndarray]:
+        return {k: v.numpy() for k, v in self.scene.cast_rays(o3c.Tensor(rays), nthreads=self.threads).items()}
 
-    def occluded(self, rays: o3c.Tensor, tnear: float, tfar: float) -> np.ndarray:
-        return self.scene.test_occlusions(rays, tnear=tnear, tfar=tfar, nthreads=self.threads).numpy()
+    def occluded(self, rays: np.ndarray, tnear: float, tfar: float) -> np.ndarray:
+        return self.scene.test_occlusions(o3c.Tensor(rays), tnear=tnear, tfar=tfar, nthreads=self.threads).numpy()
 
     def shading_normals(self, result: dict[str, np.ndarray], rays: np.ndarray) -> np.ndarray:
         """Normals at the hits ``rays`` (indices) of a cast ``result``: interpolated or face."""
@@ -61,6 +61,13 @@ class _MeshScene:
         interp = (1.0 - w1 - w2) * np.take(n, tri[:, 0], axis=0) + w1 * np.take(n, tri[:, 1], axis=0) \
             + w2 * np.take(n, tri[:, 2], axis=0)
         return np.where(np.take(self.mesh.smooth, prim)[:, None], interp, result["primitive_normals"][rays])
+
+
+def _rays(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    rays = np.empty((len(dirs), 6), np.float32)
+    rays[:, :3] = origin
+    rays[:, 3:] = dirs
+    return rays
 
 
 class Caster:
@@ -83,25 +90,23 @@ class Caster:
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> Hits:
         """First hits of rays ``origin + t * dirs`` (origin (3,), dirs N x 3, world frame)."""
         dirs = np.ascontiguousarray(dirs, np.float32)
-        rays = np.empty((len(dirs), 6), np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
-        rays_t = o3c.Tensor(rays)
-        results = [part.cast(rays_t) for part in self._parts]
+        rays = _rays(origin, dirs)
+        n = len(dirs)
+        results = [part.cast(rays) for part in self._parts]
         t = results[0]["t_hit"].copy()
-        owner = np.zeros(len(dirs), np.int8)
-        for k, r in enumerate(results[1:], start=1):
-            closer = r["t_hit"] < t
-            t[closer] = r["t_hit"][closer]
+        owner = np.zeros(n, np.int8)
+        for k, result in enumerate(results[1:], start=1):
+            closer = result["t_hit"] < t
+            t[closer] = result["t_hit"][closer]
             owner[closer] = k
-        normals = np.zeros((len(dirs), 3), np.float32)
-        material = np.full(len(dirs), -1, np.int16)
+        normals = np.zeros((n, 3), np.float32)
+        material = np.full(n, -1, np.int16)
         hit = np.isfinite(t)
-        for k, (part, r) in enumerate(zip(self._parts, results)):
-            rays_k = np.flatnonzero(hit & (owner == k))
-            normals[rays_k] = part.shading_normals(r, rays_k)
-            material[rays_k] = np.take(part.mesh.material, r["primitive_ids"][rays_k].astype(np.int64))
-        points = (origin + dirs * np.where(np.isfinite(t), t, 0.0)[:, None]).astype(np.float32)
+        for k, (part, result) in enumerate(zip(self._parts, results)):
+            won = np.flatnonzero(hit & (owner == k))
+            normals[won] = part.shading_normals(result, won)
+            material[won] = np.take(part.mesh.material, result["primitive_ids"][won].astype(np.int64))
+        points = (origin + dirs * np.where(hit, t, 0.0)[:, None]).astype(np.float32)
         # Two-sided shading: turn every normal towards the viewer.
         length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
         facing = np.where(np.einsum("ij,ij->i", normals, dirs) > 0, -1.0, 1.0).astype(np.float32)
@@ -115,11 +120,10 @@ class Caster:
         towards the points, stopping 1e-4 of the way short of them (8 um at 80 mm): past the float
         error of the surface the point lies on, far below any feature of the scene.
         """
-        rays = np.empty((len(points), 6), np.float32)
-        rays[:, :3] = target
-        rays[:, 3:] = points - np.asarray(target, np.float32)
-        rays_t = o3c.Tensor(rays)
+        target = np.asarray(target, np.float32)
+        dirs = np.ascontiguousarray(points - target, np.float32)
+        rays = _rays(target, dirs)
         out = np.zeros(len(points), bool)
         for part in self._parts:
-            out |= part.occluded(rays_t, 0.0, 1.0 - 1e-4)
+            out |= part.occluded(rays, 0.0, 1.0 - 1e-4)
         return out

@@ -1,0 +1,70 @@
+"""``endostereo train``: train or fine-tune STTR with the paper's recipe."""
+from __future__ import annotations
+
+import argparse
+import json
+
+from endostereo.cli._args import size_wxh
+
+EPILOG = """\
+examples:
+  endostereo train --out runs/synth --steps 20000                 # default model, synthetic data
+  endostereo train --out runs/synth                                # rerun: resumes where it stopped
+  endostereo train --out runs/ft --init default --data scared:/data/scared_keyframes --steps 2000
+  endostereo train --out runs/pub --init sceneflow_pretrained_model.pth.tar --data generic:/data/mine
+  endostereo train --export runs/synth endostereo/weights/sttr_default.pt   # ship the weights
+
+DATA is 'synthetic' (rendered on the fly, endless) or KIND:PATH with KIND one of sceneflow,
+middlebury, kitti, scared, generic (see docs/model-card.md for the layouts). The run folder holds
+checkpoint_last.pt, log.csv (one line per step) and loss.png.
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train or fine-tune STTR (resumable)",
+        description=(
+            "Train STTR: relative response + smooth L1 (raw and final disparity) + occlusion binary "
+            "entropy, AdamW (lr 1e-4, 2e-4 for the regression head, weight decay 1e-4), gradient "
+            "checkpointing, bfloat16 autocast, gradient clipping, asymmetric augmentation, random crops."
+        ),
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", default="runs/default", help="run folder: checkpoints, log.csv, loss.png (default runs/default)")
+    p.add_argument("--data", default="synthetic", help="'synthetic' or KIND:PATH (default synthetic)")
+    p.add_argument("--init", default="none", help="none (random), default (shipped weights) or a checkpoint file, published ones included")
+    p.add_argument("--model-config", type=json.loads, default=None, metavar="JSON",
+                   help='STTR configuration for --init none, published argument names, e.g. \'{"channel_dim": 128}\'')
+    p.add_argument("--steps", type=int, default=1000, help="total optimisation steps of the run (default 1000)")
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--crop", type=size_wxh, default=(256, 192), metavar="WxH", help="training crop (default 256x192)")
+    p.add_argument("--render-size", type=size_wxh, default=(512, 384), metavar="WxH",
+                   help="synthetic render size before cropping (default 512x384)")
+    p.add_argument("--stride", type=int, default=3, help="attention stride during training (default 3)")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--precision", choices=("bf16", "fp16", "fp32"), default="bf16")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="data loader processes (default 1)")
+    p.add_argument("--save-every", type=int, default=50, metavar="STEPS")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"), help="write RUN_DIR's weights as an endostereo checkpoint and exit")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from dataclasses import replace
+
+    from endostereo.train.augment import AugmentConfig
+    from endostereo.train.loop import DEFAULT_MODEL, TrainConfig, export, train
+
+    if args.export:
+        print(export(*args.export))
+        return 0
+    cfg = TrainConfig(out_dir=args.out, model=args.model_config or dict(DEFAULT_MODEL), init=args.init, data=args.data,
+                      render_size=args.render_size, steps=args.steps, batch_size=args.batch_size, stride=args.stride,
+                      lr=args.lr, lr_regression=2 * args.lr, precision=args.precision, seed=args.seed,
+                      workers=args.workers, save_every=args.save_every, device=args.device)
+    cfg = replace(cfg, augment=AugmentConfig(crop=args.crop))
+    last = train(cfg)
+    print(json.dumps(last, indent=2))
+    return 0

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The main job on the built-in sample: installs what is missing, renders the synthetic sample
+# recording (8 frames, 320x256, exact ground truth) and reconstructs it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+[ -f sample/endoscope_calibration.yaml ] || python3 -m endostereo synth sample --frames 8 --size 320x256 --seed 0
+python3 -m endostereo reconstruct sample "$@"
+echo "Outputs in sample/endostereo/ (mesh.ply, depth/, recording.rrd, report.json)."
+echo "Review them with: endostereo review sample/endostereo"
