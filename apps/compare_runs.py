@@ -14,7 +14,7 @@ from pathlib import Path
 
 from endostereo.errors import EndostereoError, InputError
 from endostereo.review import find_recording
-from endostereo.sinks.rerun import RecordingWriter, compare_blueprint
+from endostereo.sinks.rerun import RecordingWriter, compare_blueprint, review_hints
 
 EPILOG = """\
 examples:
@@ -56,7 +56,7 @@ def compare(targets: list[Path], out: Path, labels: list[str] | None = None) -> 
     with RecordingWriter(out, name="compare " + " vs ".join(names)) as writer:
         for name, rrd in zip(names, recordings):
             writer.copy_run(rrd, prefix=name)
-        writer.send_layout(compare_blueprint(names, names))
+        writer.send_layout(compare_blueprint(names, names, [review_hints(rrd) for rrd in recordings]))
     return names
 
 

@@ -108,7 +108,7 @@ def frames_of(run_dir: Path, truth_dir: Path) -> list[int]:
     return sorted(i for i in done if (truth_dir / "depth" / f"{i:06d}.exr").is_file())
 
 
-def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float = 2.0) -> dict[int, dict[str, float]]:
+def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float = 5.0) -> dict[int, dict[str, float]]:
     """Write ``out`` (the run plus its ground truth); returns the per-frame numbers."""
     truth_dir = case_dir / "ground_truth"
     if not truth_dir.is_dir():
@@ -174,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("case", type=Path, metavar="CASE_DIR", help="a case written by 'endostereo synth'")
     parser.add_argument("--run", type=Path, help="the run folder (default CASE_DIR/endostereo)")
     parser.add_argument("--out", type=Path, help="recording to write (default RUN/truth.rrd)")
-    parser.add_argument("--error-max", type=float, default=2.0, metavar="MM",
-                        help="top of the error colour scale, mm (default 2)")
+    parser.add_argument("--error-max", type=float, default=5.0, metavar="MM",
+                        help="top of the error colour scale, mm (default 5)")
     args = parser.parse_args(argv)
     run_dir = args.run or args.case / "endostereo"
     out = args.out or run_dir / "truth.rrd"

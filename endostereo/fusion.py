@@ -93,6 +93,7 @@ class TsdfFusion:
         )
         self.frames_integrated = 0
         self._last_blocks: o3d.core.Tensor | None = None
+        self._last_valid_fraction = 0.0
 
     @property
     def _trunc_multiplier(self) -> float:
@@ -121,6 +122,7 @@ class TsdfFusion:
         self.grid.integrate(blocks, depth_img, color_img, intr, intr, extr, depth_scale=1.0, depth_max=depth_max,
                             trunc_voxel_multiplier=self._trunc_multiplier)
         self._last_blocks = blocks
+        self._last_valid_fraction = float(np.mean(depth > 0))
         self.frames_integrated += 1
 
     def render(self, K: np.ndarray, world_from_cam: np.ndarray, size: tuple[int, int],
@@ -128,7 +130,10 @@ class TsdfFusion:
         """Ray-cast the model as seen from a camera (for frame-to-model tracking).
 
         Only the blocks of the last integrated frame are cast (they cover a nearby view);
-        casting all blocks of a large volume is slow and, in Open3D 0.20, can hang.
+        casting all blocks of a large volume is slow and, in Open3D 0.20, can hang. Open3D's
+        cast places the surface up to ~0.8 voxel off (measured on planes), which would make
+        tracking drift by as much per frame, so each hit is refined on the trilinearly
+        interpolated TSDF (:meth:`sdf_mm`) by a secant step along its ray.
 
         Returns:
             (depth_mm H x W float32 with NaN where the model is not hit, colour H x W x 3 float32
@@ -137,15 +142,79 @@ class TsdfFusion:
         if self._last_blocks is None:
             return None
         w, h = size
-        out = self.grid.ray_cast(
-            self._last_blocks, _intrinsic(K), _extrinsic(world_from_cam), int(w), int(h),
-            render_attributes=["depth", "color"], depth_scale=1.0, depth_min=float(depth_range_mm[0]),
-            depth_max=float(depth_range_mm[1]), weight_threshold=1.0, trunc_voxel_multiplier=self._trunc_multiplier,
-            range_map_down_factor=8,
-        )
-        depth = out["depth"].cpu().numpy()[..., 0].astype(np.float32)
-        depth[~(depth > 0)] = np.nan
+
+        def cast():
+            return self.grid.ray_cast(
+                self._last_blocks, _intrinsic(K), _extrinsic(world_from_cam), int(w), int(h),
+                render_attributes=["depth", "color"], depth_scale=1.0, depth_min=float(depth_range_mm[0]),
+                depth_max=float(depth_range_mm[1]), weight_threshold=0.5,
+                trunc_voxel_multiplier=self._trunc_multiplier, range_map_down_factor=8,
+            )
+
+        out = cast()
+        depth = out["depth"].cpu().numpy()[..., 0]
+        if np.mean(depth > 0) < 0.9 * self._last_valid_fraction:
+            # Open3D sizes its range-map buffer on a cast that needs more than it has and renders
+            # that cast only partly ("Could not generate full range map"); the next cast is whole.
+            out = cast()
+            depth = out["depth"].cpu().numpy()[..., 0]
+        depth = self._refine_depth(depth.astype(np.float32), K, world_from_cam)
         return depth, out["color"].cpu().numpy().astype(np.float32)
+
+    def _refine_depth(self, depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+        """Move each ray-cast depth onto the TSDF's zero crossing along its ray; NaN where the
+        TSDF around the point is not fully observed."""
+        v, u = np.nonzero(depth > 0)
+        out = np.full(depth.shape, np.nan, np.float32)
+        if u.size == 0:
+            return out
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
+        R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+        origin_dirs = rays @ R.T  # world direction per unit of depth
+
+        def sdf_at(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return self.sdf_mm(origin_dirs * z[:, None] + t)
+
+        z = depth[v, u].astype(np.float64)
+        step = self.settings.voxel_size_mm
+        # Within the truncation band the TSDF is close to linear along a ray, so one secant step
+        # lands on the zero crossing (measured: < 0.01 mm from it on planes).
+        s0, ok0 = sdf_at(z)
+        s1, ok1 = sdf_at(z + step)
+        slope = (s1 - s0) / step  # about -1: the TSDF falls by 1 mm per mm behind the surface
+        ok = ok0 & ok1 & (slope < -0.2)
+        out[v[ok], u[ok]] = (z[ok] - s0[ok] / slope[ok]).astype(np.float32)
+        return out
+
+    def sdf_mm(self, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Trilinearly interpolated signed distance (mm, positive in front of the surface) at
+        N x 3 world points, and whether all 8 surrounding voxels were observed."""
+        import torch
+        import torch.utils.dlpack
+
+        to_torch = lambda t: torch.utils.dlpack.from_dlpack(t.to_dlpack())  # noqa: E731 - zero copy
+        res = BLOCK_RESOLUTION
+        tsdf = to_torch(self.grid.attribute("tsdf")).reshape(-1, res, res, res)  # [block, z, y, x]
+        weight = to_torch(self.grid.attribute("weight")).reshape(-1, res, res, res)
+        dev = tsdf.device
+        g = torch.as_tensor(np.asarray(points_mm), dtype=torch.float64, device=dev) / self.settings.voxel_size_mm
+        base = torch.floor(g)
+        frac = (g - base).float()
+        offsets = torch.tensor([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)],
+                               dtype=torch.int32, device=dev)
+        corners = base.int()[:, None, :] + offsets[None]  # N x 8 x (x, y, z) voxel coordinates
+        blocks = torch.div(corners, res, rounding_mode="floor")
+        local = (corners - blocks * res).reshape(-1, 3).long()
+        keys = o3c.Tensor.from_dlpack(torch.utils.dlpack.to_dlpack(blocks.reshape(-1, 3).contiguous()))
+        buf, found = self.grid.hashmap().find(keys)
+        idx = to_torch(buf).reshape(-1).long().clamp_(min=0)
+        values = tsdf[idx, local[:, 2], local[:, 1], local[:, 0]].reshape(-1, 8)
+        observed = (weight[idx, local[:, 2], local[:, 1], local[:, 0]] > 0).reshape(-1, 8)
+        observed &= to_torch(found).reshape(-1, 8).bool()
+        off = offsets.float()[None]  # 1 x 8 x 3
+        w = torch.where(off == 1, frac[:, None, :], 1 - frac[:, None, :]).prod(dim=2)
+        sdf = (values * w).sum(dim=1) * float(self.settings.truncation_mm)
+        return sdf.double().cpu().numpy(), observed.all(dim=1).cpu().numpy()
 
     def min_weight(self) -> float:
         if self.settings.min_weight is not None:
@@ -156,8 +225,8 @@ class TsdfFusion:
         """The fused surface (world frame, mm), or None when nothing was integrated."""
         if self._last_blocks is None:
             return None
-        # Open3D keeps voxels with weight >= threshold; a hair below the integer count of
-        # observations keeps voxels seen exactly that many times.
+        # Open3D keeps voxels whose weight exceeds the threshold; a hair below the integer
+        # count of observations keeps voxels seen exactly that many times.
         mesh = self.grid.extract_triangle_mesh(weight_threshold=self.min_weight() - 1e-3)
         positions = mesh.vertex.positions.cpu().numpy().astype(np.float32)
         if positions.shape[0] == 0:
@@ -273,18 +342,21 @@ class ModelTracker:
         raw_from_rect: 4 x 4 rectified-left -> raw-left transform.
         min_fitness: below this share of matched pixels the alignment is not trusted and the
             predicted pose is kept (the frame is still integrated).
+        max_width_px: frames wider than this are tracked on every f-th pixel.
     """
 
     kind = "estimate"
 
     def __init__(self, fusion: TsdfFusion, K: np.ndarray, size: tuple[int, int],
-                 depth_range_mm: tuple[float, float], raw_from_rect: np.ndarray, min_fitness: float = 0.1) -> None:
+                 depth_range_mm: tuple[float, float], raw_from_rect: np.ndarray, min_fitness: float = 0.1,
+                 max_width_px: int = 640) -> None:
         self.fusion = fusion
         self.K = np.asarray(K, dtype=np.float64)
         self.size = (int(size[0]), int(size[1]))
         self.depth_range_mm = (float(depth_range_mm[0]), float(depth_range_mm[1]))
         self.raw_from_rect = np.asarray(raw_from_rect, dtype=np.float64)
         self.min_fitness = float(min_fitness)
+        self.max_width_px = int(max_width_px)
         self._history: list[np.ndarray] = []
         self.fitness: dict[int, float] = {}
         odo = o3d.t.pipelines.odometry
@@ -312,23 +384,32 @@ class ModelTracker:
             self.fitness[index] = 1.0
         else:
             predicted = self._predicted()
-            rendered = self.fusion.render(self.K, predicted, self.size, self.depth_range_mm)
-            pose = predicted
-            fitness = 0.0
-            if rendered is not None and np.count_nonzero(np.isfinite(rendered[0])) > 100 \
-                    and np.count_nonzero(np.isfinite(depth_mm)) > 100:
-                result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                    self._rgbd(depth_mm, color_rgb.astype(np.float32) / 255.0), self._rgbd(*rendered),
-                    o3c.Tensor(self.K), o3c.Tensor(np.eye(4)), 1.0, self.depth_range_mm[1],
-                    self._criteria, o3d.t.pipelines.odometry.Method.Hybrid, self._params,
-                )
-                fitness = float(result.fitness)
-                if fitness >= self.min_fitness:
-                    # The odometry maps points of this frame into the predicted camera's frame.
-                    pose = predicted @ result.transformation.cpu().numpy()
-            self.fitness[index] = fitness
+            pose, self.fitness[index] = self._align(depth_mm, color_rgb, predicted)
         self._history = (self._history + [pose])[-2:]
         return pose
+
+    def _align(self, depth_mm: np.ndarray, color_rgb: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, float]:
+        """(pose, fitness): the frame aligned to the model seen from ``predicted``."""
+        # Track on every f-th pixel of large frames: alignment needs far fewer pixels than fusion.
+        f = max(1, int(np.ceil(self.size[0] / self.max_width_px)))
+        w, h = self.size[0] // f, self.size[1] // f
+        K = self.K.copy()
+        K[:2] /= f
+        depth = np.ascontiguousarray(depth_mm[::f, ::f][:h, :w])
+        color = np.ascontiguousarray(color_rgb[::f, ::f][:h, :w]).astype(np.float32) / 255.0
+        rendered = self.fusion.render(K, predicted, (w, h), self.depth_range_mm)
+        if rendered is None or np.count_nonzero(np.isfinite(rendered[0])) < 100 \
+                or np.count_nonzero(np.isfinite(depth)) < 100:
+            return predicted, 0.0
+        result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+            self._rgbd(depth, color), self._rgbd(*rendered), o3c.Tensor(K), o3c.Tensor(np.eye(4)), 1.0,
+            self.depth_range_mm[1], self._criteria, o3d.t.pipelines.odometry.Method.Hybrid, self._params,
+        )
+        fitness = float(result.fitness)
+        if fitness < self.min_fitness:
+            return predicted, fitness
+        # The odometry maps points of this frame into the predicted camera's frame.
+        return predicted @ result.transformation.cpu().numpy(), fitness
 
     def observe(self, index: int, time_s: float, world_from_rect: np.ndarray) -> None:
         self._history = (self._history + [np.asarray(world_from_rect, dtype=np.float64)])[-2:]

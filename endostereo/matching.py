@@ -44,8 +44,8 @@ def _sgbm_disparity(matcher: "cv2.StereoSGBM", left: np.ndarray, right: np.ndarr
     """H x W float32 disparity of ``left`` against ``right`` (px), NaN where SGBM has none."""
     # SGBM leaves the first minDisparity + numDisparities columns without a value; padding
     # both images by that much on the left gives every real column its full search range.
-    pad = matcher.getMinDisparity() + matcher.getNumDisparities()
-    padded = [cv2.copyMakeBorder(img, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for img in (left, right)]
+    pad = matcher.getMinDisparity() + matcher.getNumDisparities() + matcher.getBlockSize()
+    padded = [cv2.copyMakeBorder(img, 0, 0, pad, 0, cv2.BORDER_REPLICATE) for img in (left, right)]
     raw = matcher.compute(*padded)[:, pad:]
     disparity = raw.astype(np.float32) / 16.0  # SGBM returns fixed point with 4 fractional bits
     disparity[raw < matcher.getMinDisparity() * 16] = np.nan

@@ -62,8 +62,10 @@ DEFAULT_MIN_CONFIDENCE = {"sttr": 0.0, "sgbm": 0.0}
 MATCHERS = ("sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
 #: Settings that do not change results: a run may be resumed with other values.
+#: (The input's identity is checked through the rectification, so the layout and the
+#: calibration's path may differ too.)
 _RUN_CONTROL = ("resume", "overwrite", "strict", "end", "prefetch", "progress", "rerun",
-                "partial_mesh_every", "device")
+                "partial_mesh_every", "device", "layout", "calibration")
 
 
 # -- settings -----------------------------------------------------------------------------

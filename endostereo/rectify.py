@@ -99,8 +99,11 @@ class Rectification:
         return T
 
     def depth_from_disparity(self, disparity_px: np.ndarray) -> np.ndarray:
-        """Depth along the rectified left optical axis, in mm: ``f * B / (d + cx_l - cx_r)``."""
-        d = np.asarray(disparity_px, dtype=np.float64) - self.doffs_px
+        """Depth along the rectified left optical axis, in mm: ``f * B / (d + cx_r - cx_l)``.
+
+        With x_l = f X / Z + cx_l and x_r = f (X - B) / Z + cx_r, d = x_l - x_r = f B / Z - doffs.
+        """
+        d = np.asarray(disparity_px, dtype=np.float64) + self.doffs_px
         with np.errstate(divide="ignore", invalid="ignore"):
             z = self.focal_px * self.baseline_mm / d
         z[~(d > 0)] = np.nan

@@ -99,6 +99,16 @@ def cell(chunk, column: str, row: int = 0) -> np.ndarray:
     return values.to_numpy(zero_copy_only=False)
 
 
+def at_frame(store, entity: str, column: str, frame: int) -> np.ndarray:
+    """The values of one component of an entity logged at one frame."""
+    for chunk in store.stream().to_chunks():
+        if chunk.entity_path == entity and "frame" in chunk.timeline_names:
+            frames = chunk.to_record_batch().column("frame").to_pylist()
+            if frame in frames:
+                return cell(chunk, column, frames.index(frame))
+    raise AssertionError(f"{entity} has no {column} at frame {frame}")
+
+
 def frame_values(store, entity: str) -> list[int]:
     """The ``frame`` timeline values logged for one entity."""
     values: list[int] = []
@@ -144,17 +154,16 @@ def test_recording_holds_every_layer(recording):
 def test_recorded_values_are_what_the_sink_received(recording):
     store = rr.chunk.RrdReader(recording).store()
     chunks = {c.entity_path: c for c in store.stream().to_chunks()}
-    truth = synthetic_frame(0)
-    depth = chunks["/world/camera/left/depth"]
-    meter = float(cell(depth, "DepthImage:meter")[0])
+    truth = synthetic_frame(2)
+    meter = float(at_frame(store, "/world/camera/left/depth", "DepthImage:meter", 2)[0])
     assert meter == pytest.approx(10_000.0)
-    buffer = cell(depth, "DepthImage:buffer").astype(np.uint8).view(np.uint16)
+    buffer = at_frame(store, "/world/camera/left/depth", "DepthImage:buffer", 2).astype(np.uint8).view(np.uint16)
     recorded_mm = buffer.reshape(256, 320).astype(np.float64) / meter * 1000.0
     kept = np.isfinite(truth.depth_mm)
     assert np.abs(recorded_mm[kept] - truth.depth_mm[kept]).max() <= 0.05 + 1e-6
     assert np.all(recorded_mm[~kept] == 0.0)
     # Rerun stores the 3 x 3 matrix column-major.
-    K = cell(chunks["/world/camera/left"], "Pinhole:image_from_camera").reshape(3, 3).T
+    K = at_frame(store, "/world/camera/left", "Pinhole:image_from_camera", 0).reshape(3, 3).T
     np.testing.assert_allclose(K, truth.K_rect, rtol=1e-6)
     mesh = chunks["/world/mesh"]
     assert mesh.is_static
@@ -181,8 +190,8 @@ def test_large_frames_are_downsampled_for_review(tmp_path):
     record_run(large, 2, size=(640, 512), max_image_pixels=320 * 256)
     # Four times the pixels, but the review layers are capped: far less than four times the bytes.
     assert large.stat().st_size < 1.6 * small.stat().st_size
-    chunks = {c.entity_path: c for c in rr.chunk.RrdReader(large).store().stream().to_chunks()}
-    np.testing.assert_array_equal(cell(chunks["/world/camera/left"], "Pinhole:resolution"), [320, 256])
+    store = rr.chunk.RrdReader(large).store()
+    np.testing.assert_array_equal(at_frame(store, "/world/camera/left", "Pinhole:resolution", 0), [320, 256])
 
 
 def test_points_are_decimated_and_land_on_the_surface():
@@ -310,6 +319,5 @@ def test_a_frame_with_nothing_kept_is_still_recorded(tmp_path):
 def test_spawn_without_a_display_says_what_to_do(tmp_path, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    sink = RerunSink("spawn", path=tmp_path / "r.rrd")
     with pytest.raises(InputError, match="needs a display.*endostereo review"):
-        sink.on_start({"image_size": (160, 128), "K_rect": _rig((160, 128)), "fps": None, "settings": {}})
+        RerunSink("spawn", path=tmp_path / "r.rrd")

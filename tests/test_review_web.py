@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -13,9 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
+from endostereo.cli import main
 from endostereo.errors import InputError
 from endostereo.review import (
-    chromium_command, find_chromium, find_recording, free_port, viewer_url, wait_for_port,
+    WebViewer, chromium_command, find_chromium, find_recording, free_port, viewer_url, wait_for_port,
 )
 from tests.test_rerun_sink import record_run
 
@@ -57,18 +59,25 @@ def test_find_recording_accepts_files_runs_and_video_dirs(run_dir, tmp_path):
         find_recording(fake)
 
 
-def test_without_display_it_says_how_to_view(run_dir):
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = review(run_dir, env=env)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1
+def test_without_display_it_says_how_to_view(run_dir, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["review", str(run_dir)]) == 1
+    err = capsys.readouterr().err
     assert "No display found" in err and "--web" in err and "--screenshot" in err
 
 
-def test_missing_recording_is_a_clear_error(tmp_path):
-    proc = review(tmp_path)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2 and "no Rerun recording found" in err
+def test_missing_recording_is_a_clear_error(tmp_path, capsys):
+    assert main(["review", str(tmp_path)]) == 2
+    assert "no Rerun recording found" in capsys.readouterr().err
+
+
+def test_a_busy_port_is_named(run_dir):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        with pytest.raises(InputError, match=f"port {port} .* in use.*--port"):
+            WebViewer([run_dir / "recording.rrd"], web_port=port).start()
 
 
 def test_web_serves_the_viewer_with_the_recording(run_dir):
@@ -102,7 +111,7 @@ def test_web_serves_the_viewer_with_the_recording(run_dir):
 def test_screenshot_shows_the_recording(run_dir, tmp_path):
     chromium_or_skip()
     png = tmp_path / "review.png"
-    proc = review(run_dir, "--screenshot", png, "--wait", "15", "--window-size", "1000x700")
+    proc = review(run_dir, "--screenshot", png, "--wait", "20", "--window-size", "1000x700")
     out, err = proc.communicate(timeout=240)
     assert proc.returncode == 0, err[-3000:]
     image = cv2.imread(str(png))

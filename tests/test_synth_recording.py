@@ -16,6 +16,7 @@ from endostereo.io.poses import read_poses
 from endostereo.io.video_dir import Manifest, load_calibration, open_video_dir
 from endostereo.rectify import Rectification
 from endostereo.synth.recording import SynthConfig, write_recording
+from endostereo.synth.sensor import Effects
 from endostereo.synth.world import build_world
 
 SIZE = (160, 128)
@@ -117,6 +118,33 @@ def test_depth_maps_poses_and_mesh_describe_the_same_surface(recording):
 def _distance_to(scene, points_cam, world_from_cam):
     world_points = points_cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
     return scene.compute_distance(o3c.Tensor(world_points.astype(np.float32))).numpy()
+
+def test_ground_truth_is_for_what_endostereo_rectify_writes(tmp_path):
+    out = tmp_path / "ideal"
+    write_recording(out, SynthConfig(size=(192, 160), frames=1, seed=4, layout="images",
+                                     effects=Effects.ideal()), progress=False)
+    assert main(["rectify", str(out), "--out", str(tmp_path / "rect"), "--quiet"]) == 0
+    ours = yaml.safe_load((out / "ground_truth" / "rectification.yaml").read_text())
+    theirs = yaml.safe_load((tmp_path / "rect" / "rectification.yaml").read_text())
+    for key in ("R1", "R2", "P1", "P2"):
+        assert np.allclose(ours[key], theirs[key], atol=1e-9), key
+    left = read_rgb(tmp_path / "rect" / "left" / "000000.png").astype(np.float32)
+    right = read_rgb(tmp_path / "rect" / "right" / "000000.png").astype(np.float32)
+    disp = read_exr(out / "ground_truth" / "disparity" / "000000.exr")
+    visible = read_rgb(out / "ground_truth" / "occlusion" / "000000.png")[..., 0] == 0
+    h, w = disp.shape
+    rows = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, 1)
+
+    def error(shift_px: float) -> float:
+        map_x = (np.arange(w, dtype=np.float32)[None, :] - disp - shift_px).astype(np.float32)
+        warped = cv2.remap(right, map_x, rows, cv2.INTER_LINEAR)
+        return float(np.abs(warped - left).mean(-1)[visible].mean())
+
+    # Rectified by a different path (raw render -> remap), the ground truth fits within a grey
+    # level and clearly better than half a pixel off either way.
+    assert error(0.0) < 1.0
+    assert error(0.0) < 0.85 * min(error(0.5), error(-0.5))
+
 
 @pytest.mark.parametrize("layout", ["top-bottom", "side-by-side", "images"])
 def test_other_layouts_are_detected(tmp_path, layout):

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from endostereo.cli import _batch
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.io.video_dir import LAYOUTS
@@ -65,7 +66,8 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     S = argparse.SUPPRESS  # unset flags fall back to endostereo.yaml, then the defaults
-    p.add_argument("video_dir", metavar="VIDEO_DIR", help="folder with the recording and its calibration")
+    p.add_argument("video_dir", metavar="VIDEO_DIR", nargs="+",
+                   help="folder with the recording and its calibration; several, a glob or a list file run as a batch")
     p.add_argument("--out", default=None, metavar="OUT", help="output folder (default VIDEO_DIR/endostereo)")
 
     g = p.add_argument_group("input")
@@ -120,6 +122,7 @@ def register(subparsers) -> None:
     g.add_argument("--strict", action="store_true", default=S, help="a corrupt frame is fatal (default: reported and skipped)")
     g.add_argument("--prefetch", type=int, default=S, metavar="N", help="frames decoded and rectified ahead (default 4)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    _batch.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -132,9 +135,10 @@ def _configure_logging() -> None:
         logger.setLevel(logging.INFO)
 
 
-def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
-    """Settings of VIDEO_DIR's manifest overridden by the flags the user gave."""
-    given = {k: v for k, v in vars(args).items() if k not in ("video_dir", "out", "quiet", "func", "command")}
+def overrides_from_args(args: argparse.Namespace) -> dict:
+    """The settings the user gave as flags (the rest come from each VIDEO_DIR's manifest)."""
+    given = {k: v for k, v in vars(args).items()
+             if k not in ("video_dir", "out", "quiet", "func", "command", *_batch.DESTS)}
     if "depth_range" in given:
         given["depth_range_mm"] = tuple(given.pop("depth_range"))
     for flag, field_name in (("voxel_size", "voxel_size_mm"), ("truncation", "truncation_mm")):
@@ -142,11 +146,19 @@ def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
             given[field_name] = given.pop(flag)
     if args.quiet:
         given["progress"] = False
-    return ReconstructSettings.load(args.video_dir, **given)
+    return given
+
+
+def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
+    """Settings of VIDEO_DIR's manifest overridden by the flags the user gave."""
+    return ReconstructSettings.load(args.video_dir, **overrides_from_args(args))
 
 
 def run(args: argparse.Namespace) -> int:
     _configure_logging()
+    if _batch.wanted(args):
+        return _batch.run(args, overrides_from_args(args))
+    args.video_dir = args.video_dir[0]
     summary = reconstruct(args.video_dir, args.out, settings_from_args(args))
     report = summary.report
     timing = report.get("timing", {})

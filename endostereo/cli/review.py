@@ -84,7 +84,10 @@ def run(args: argparse.Namespace) -> int:
         if not has_display():
             print(no_display_help(recordings), file=sys.stderr)
             return 1
-        return open_native(recordings)
+        try:
+            return open_native(recordings)
+        except KeyboardInterrupt:  # the viewer shares the terminal: Ctrl-C closes it too
+            return 130
     _stop_on_sigterm()
     try:
         with WebViewer(recordings, web_port=args.port, grpc_port=args.grpc_port) as viewer:

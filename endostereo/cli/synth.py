@@ -18,8 +18,8 @@ examples:
   endostereo synth clean/ --ideal                                    # no highlights, noise, vignetting
 
 OUT_DIR then works like a real recording:
-  endostereo rectify OUT_DIR        # rectified views match ground_truth/ pixel for pixel
-  endostereo reconstruct OUT_DIR    # compare with ground_truth/depth, ground_truth/mesh.ply
+  endostereo rectify OUT_DIR --out rect/   # its rectified views are the ones ground_truth/ describes
+  endostereo reconstruct OUT_DIR           # compare with ground_truth/depth, ground_truth/mesh.ply
 
 OUT_DIR gets the videos (or left/ and right/ PNG folders), endoscope_calibration.yaml (SCARED
 layout), endostereo.yaml (layout, fps) and ground_truth/: disparity/ and depth/ (EXR, px and mm)
@@ -46,7 +46,8 @@ def register(subparsers) -> None:
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="folder to create (must be new or empty unless --overwrite)")
     p.add_argument("--frames", type=int, default=8, help="number of stereo frames (default 8)")
-    p.add_argument("--size", type=size_wxh, default=(320, 256), metavar="WxH", help="size of each view in px, even (default 320x256)")
+    p.add_argument("--size", type=size_wxh, default=(320, 256), metavar="WxH",
+                   help="size of each view in px, even (default 320x256)")
     p.add_argument("--seed", type=int, default=0, help="random seed: the scene, rig and motion (default 0)")
     p.add_argument("--layout", choices=LAYOUTS, default="separate",
                    help="separate: left.mp4 + right.mp4; top-bottom: rgb.mp4, left on top (SCARED); "
@@ -54,11 +55,14 @@ def register(subparsers) -> None:
     p.add_argument("--motion", choices=MOTIONS, default="handheld",
                    help="camera motion: static, orbit (swing around the tissue) or handheld (default handheld)")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
-    p.add_argument("--instruments", type=int, default=None, metavar="N", help="number of instruments (default: 1-2 from the seed)")
-    p.add_argument("--organs", type=int, default=None, metavar="N", help="organs in front of the tissue wall (default: 1-2 from the seed)")
+    p.add_argument("--instruments", type=int, default=None, metavar="N",
+                   help="number of instruments (default: 1-2 from the seed)")
+    p.add_argument("--organs", type=int, default=None, metavar="N",
+                   help="organs in front of the tissue wall (default: 1-2 from the seed)")
     p.add_argument("--smoke", type=float, default=0.0, metavar="D", help="surgical smoke density 0..1 (default 0)")
     p.add_argument("--blur", type=float, default=0.0, metavar="PX", help="defocus blur sigma in px (default 0)")
-    p.add_argument("--noise", type=float, default=None, metavar="S", help="sensor noise scale, 0 = none (default 1; 0 with --ideal)")
+    p.add_argument("--noise", type=float, default=None, metavar="S",
+                   help="sensor noise scale, 0 = none (default 1; 0 with --ideal)")
     p.add_argument("--ideal", action="store_true",
                    help="no effect that differs between the views: matte tissue, no vignetting, equal gains, no noise")
     p.add_argument("--codec", default="mp4v", help="FourCC of the videos for OpenCV's VideoWriter (default mp4v)")

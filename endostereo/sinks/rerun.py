@@ -178,17 +178,21 @@ def blueprint(prefix: str = "", scene_depth_mm: float | None = None,
     return _with_panels(run_layout(prefix, scene_depth_mm, disparity_max_px))
 
 
-def compare_blueprint(prefixes: list[str], labels: list[str]) -> rrb.Blueprint:
-    """Runs side by side on one timeline: a column per run, and time series that overlay them."""
+def compare_blueprint(prefixes: list[str], labels: list[str],
+                      hints: list[dict[str, float]] | None = None) -> rrb.Blueprint:
+    """Runs side by side on one timeline: a column per run, and time series that overlay them.
+
+    ``hints`` are the runs' :func:`review_hints` (eye placement, disparity scale), when known.
+    """
     columns = []
-    for prefix, label in zip(prefixes, labels):
+    for prefix, label, hint in zip(prefixes, labels, hints or [{}] * len(prefixes)):
         left = f"{_root(prefix)}/{LEFT}"
         columns.append(rrb.Vertical(
-            scene_view(prefix, name=f"{label}: 3-D scene (mm)"),
+            scene_view(prefix, name=f"{label}: 3-D scene (mm)", scene_depth_mm=hint.get("scene_depth_mm")),
             rrb.Grid(
                 _image_view(f"{label}: left (red: dropped)", left, "image", "dropped"),
                 _image_view(f"{label}: depth (mm)", left, "depth"),
-                _image_view(f"{label}: disparity", left, "disparity"),
+                _image_view(f"{label}: {_disparity_title(hint.get('disparity_max_px'))}", left, "disparity"),
                 _image_view(f"{label}: confidence", left, "confidence"),
                 grid_columns=2,
             ),
@@ -209,8 +213,7 @@ def truth_blueprint(scene_depth_mm: float | None, disparity_max_px: float | None
     images = (
         _image_view("true depth (mm)", f"/{LEFT}", f"{TRUTH}/depth"),
         _image_view(f"|depth error| (mm, 0-{error_max_mm:g})", f"/{LEFT}", f"{TRUTH}/error"),
-        _image_view("drops: red kept-but-occluded, yellow dropped-but-visible, cyan dropped-occluded",
-                    f"/{LEFT}", "image", f"{TRUTH}/outcome"),
+        _image_view("drop outcome (hover: class)", f"/{LEFT}", "image", f"{TRUTH}/outcome"),
     )
     series = (
         rrb.TimeSeriesView(name="depth error of kept pixels (mm)", origin=f"/{STATS}/{TRUTH}/error_mm"),
@@ -371,10 +374,13 @@ class RerunSink:
         baseline_mm (optional): rectified baseline; places the right camera in the 3-D scene.
         depth_range_mm (optional): (near, far) the run accepts; bounds the depth colours.
         max_disparity_px (optional): the largest disparity searched; bounds the disparity colours.
+        name (optional): the recording's name (default: the parent folder of ``path``).
 
     Colour scales are fixed for the whole run (colours compare across frames) and taken from the
     first frame's values (see :func:`disparity_scale_px`, :func:`depth_scale_mm`), within those bounds.
-        name (optional): the recording's name (default: the parent folder of ``path``).
+
+    Raises:
+        InputError: an unknown mode, "save" without a path, or "spawn" without a display.
     """
 
     def __init__(self, mode: RerunMode, path: str | Path | None = None, url: str | None = None, *,
@@ -384,6 +390,12 @@ class RerunSink:
             raise InputError(f"unknown Rerun mode {mode!r}; choose one of {', '.join(MODES)}")
         if mode == "save" and path is None:
             raise InputError("Rerun mode 'save' needs the path of the .rrd file to write")
+        if mode == "spawn" and not has_display():
+            raise InputError(
+                "--rerun spawn needs a display to open the viewer; none was found (DISPLAY and "
+                "WAYLAND_DISPLAY are unset). Use --rerun save (the default) and view the recording "
+                "with 'endostereo review OUT --web'."
+            )
         self.mode = mode
         self.path = None if path is None else Path(path)
         self.url = url
@@ -478,12 +490,6 @@ class RerunSink:
         rec.set_log_time_enabled(False)
         sinks: list = []
         if self.mode == "spawn":
-            if not has_display():
-                raise InputError(
-                    "--rerun spawn needs a display to open the viewer; none was found (DISPLAY and "
-                    "WAYLAND_DISPLAY are unset). Use --rerun save (the default) and view the recording "
-                    "with 'endostereo review OUT --web'."
-                )
             rec.spawn(port=DEFAULT_SPAWN_PORT, connect=False)
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{DEFAULT_SPAWN_PORT}/proxy"))
         elif self.mode == "connect":

@@ -8,10 +8,9 @@ OUT_DIR/
 """
 from __future__ import annotations
 
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-
-import shutil
 
 import cv2
 import numpy as np
@@ -26,8 +25,8 @@ from endostereo.io.images import write_rgb
 from endostereo.synth.meshes import Mesh
 from endostereo.synth.motion import MOTIONS
 from endostereo.synth.sensor import Effects
-from endostereo.synth.shading import surface
 from endostereo.synth.raycast import Hits
+from endostereo.synth.shading import surface
 from endostereo.synth.world import World, build_world
 
 LAYOUTS: tuple[str, ...] = ("separate", "top-bottom", "side-by-side", "images")
@@ -151,7 +150,7 @@ def _write_mesh(path: Path, world: World) -> None:
         material[mesh.triangles[:, k]] = mesh.material
     verts = Hits(np.zeros(len(mesh.vertices), np.float32), mesh.vertices, mesh.normals, material)
     spacing = np.full(len(mesh.vertices), 1.0, np.float32)  # ~ vertex spacing: no sub-mm texture
-    albedo = surface(verts, np.arange(len(mesh.vertices)), world.scene.materials, world.scene.noise, spacing).albedo
+    albedo = surface(verts, slice(None), world.scene.materials, world.scene.noise, spacing).albedo
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices.astype(np.float64)),
                                        o3d.utility.Vector3iVector(mesh.triangles))
     legacy.vertex_normals = o3d.utility.Vector3dVector(mesh.normals.astype(np.float64))
@@ -228,18 +227,18 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
     poses = world.poses(times)
     renderer = world.renderer
     frames = _Frames(out_dir, config)
-    disparity_range, depth_range = [np.inf, -np.inf], [np.inf, -np.inf]
+    ranges = []  # per frame: (min, max) disparity px, (min, max) depth mm
     try:
         for i in tqdm(range(config.frames), desc="synth", unit="frame", disable=not progress):
             pose = poses[i]
             renderer.at(times[i])
             rng = world.sensor_rng(i)
             raw_left = renderer.cast("raw_left", pose)
-            images = [renderer.image(raw_left, pose, rng)[0], renderer.image(renderer.cast("raw_right", pose), pose, rng)[0]]
-            frames.add(i, *images)
+            raw_right = renderer.cast("raw_right", pose)
+            frames.add(i, renderer.image(raw_left, pose, rng)[0], renderer.image(raw_right, pose, rng)[0])
             truth = world.rectified_truth(pose)[2]
-            for rng_, values in ((disparity_range, truth.disparity_px), (depth_range, truth.depth_mm)):
-                rng_[0], rng_[1] = min(rng_[0], float(np.nanmin(values))), max(rng_[1], float(np.nanmax(values)))
+            ranges.append([np.nanmin(truth.disparity_px), np.nanmax(truth.disparity_px),
+                           np.nanmin(truth.depth_mm), np.nanmax(truth.depth_mm)])
             name = f"{i:06d}"
             write_exr(gt / "disparity" / f"{name}.exr", truth.disparity_px)
             write_exr(gt / "depth" / f"{name}.exr", truth.depth_mm)
@@ -252,5 +251,6 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
         frames.close()
     _write_poses(gt / "poses.txt", poses, times)
     _write_mesh(gt / "mesh.ply", world)
+    lo, hi = np.min(ranges, axis=0), np.max(ranges, axis=0)
     return RecordingSummary(out_dir, world.rig.rect.baseline_mm, world.rig.rect.focal_px,
-                            (disparity_range[0], disparity_range[1]), (depth_range[0], depth_range[1]))
+                            (float(lo[0]), float(hi[1])), (float(lo[2]), float(hi[3])))

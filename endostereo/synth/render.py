@@ -84,6 +84,7 @@ class StereoRenderer:
         return ViewHits(view, self.caster.cast(origin, dirs), origin)
 
     def light(self, world_from_cam: np.ndarray) -> Light:
+        """The scope's light (world frame) with the raw left camera at ``world_from_cam``."""
         rot, shift = world_from_cam[:3, :3], world_from_cam[:3, 3]
         return Light(rot @ self.rig.light_mm + shift, rot @ np.array([0.0, 0.0, 1.0]), self.power,
                      self.rig.spot_exponent)

@@ -42,12 +42,15 @@ class Surface:
     normals: np.ndarray
 
 
-def surface(hits: Hits, idx: np.ndarray, materials: MaterialTable, noise: NoiseField,
+def _select(hits: Hits, idx: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points, normals, material ids as int64) of the hits ``idx``."""
+    return hits.points[idx], hits.normals[idx], hits.material[idx].astype(np.int64)
+
+
+def surface(hits: Hits, idx: np.ndarray | slice, materials: MaterialTable, noise: NoiseField,
             footprint_mm: np.ndarray) -> Surface:
-    """Texture at hits ``idx`` (indices of hit rays) seen with ``footprint_mm`` per pixel."""
-    p = hits.points[idx]
-    m = hits.material[idx].astype(np.int64)
-    n = hits.normals[idx]
+    """Texture at hits ``idx`` (indices of hit rays, or a slice) seen with ``footprint_mm`` per pixel."""
+    p, n, m = _select(hits, idx)
     large = noise.sample(p, _LARGE_MM, 0)
     mid = noise.sample(p, _MID_MM, 1)
     fine = noise.sample(p, _FINE_MM, 2)
@@ -75,7 +78,7 @@ def surface(hits: Hits, idx: np.ndarray, materials: MaterialTable, noise: NoiseF
     bump = (0.15 * w_mid * mid[:, [2, 3, 1]] + 0.08 * w_fine * fine[:, [2, 3, 1]]) * textured
     bump -= np.einsum("ij,ij->i", bump, n)[:, None] * n
     normals = n + bump
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals /= np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     wet = np.where(materials.textured[m], _smoothstep(-1.2, 0.8, large[:, 3]), 1.0)
     return Surface(albedo.astype(np.float32), (materials.specular[m] * wet).astype(np.float32), normals.astype(np.float32))
 
@@ -107,15 +110,17 @@ def shade(hits: Hits, eye_mm: np.ndarray, light: Light, materials: MaterialTable
     n_rays = len(hits.t)
     radiance = np.zeros((n_rays, 3), np.float32)
     specular = np.zeros(n_rays, np.float32)
-    idx = np.flatnonzero(hits.hit)
-    if idx.size == 0:
+    hit = hits.hit
+    if not hit.any():
         return Shaded(radiance, specular)
-    p = hits.points[idx]
+    # Views are filled by tissue: a slice then spares copying every per-hit array.
+    idx = slice(None) if hit.all() else np.flatnonzero(hit)
+    p, normals, m = _select(hits, idx)
     to_eye = eye_mm.astype(np.float32) - p
-    dist_eye = np.linalg.norm(to_eye, axis=1)
+    dist_eye = np.sqrt(np.einsum("ij,ij->i", to_eye, to_eye))
     view = to_eye / dist_eye[:, None]
     # Pixel footprint on the surface: distance / focal length, stretched on oblique surfaces.
-    cos_view = np.abs(np.einsum("ij,ij->i", hits.normals[idx], view))
+    cos_view = np.abs(np.einsum("ij,ij->i", normals, view))
     footprint = dist_eye / focal_px / np.maximum(cos_view, 0.25)
     surf = surface(hits, idx, materials, noise, footprint)
 
@@ -129,8 +134,7 @@ def shade(hits: Hits, eye_mm: np.ndarray, light: Light, materials: MaterialTable
     # A little wrap-around: tissue scatters light below its surface.
     diffuse = np.clip((n_dot_l + 0.15) / 1.15, 0.0, 1.0)
     half = l + view
-    half /= np.linalg.norm(half, axis=1, keepdims=True)
-    m = hits.material[idx].astype(np.int64)
+    half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
     n_dot_h = np.clip(np.einsum("ij,ij->i", n, half), 0.0, 1.0)
     spec = surf.specular * n_dot_h ** materials.shininess[m] * (n_dot_l > 0)
     radiance[idx] = surf.albedo * (irradiance * diffuse + ambient)[:, None] + (irradiance * spec)[:, None]

@@ -54,8 +54,9 @@ class World:
         return np.random.default_rng([*self.seed, _SENSOR, frame])
 
 
-def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld", effects: Effects = Effects(),
-                instruments: int | None = None, organs: int | None = None, threads: int = 1) -> World:
+def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld",
+                effects: Effects = Effects(), instruments: int | None = None, organs: int | None = None,
+                threads: int = 1) -> World:
     """Draw a rig and a scene for ``seed`` and set up their renderer.
 
     Args:

@@ -50,6 +50,7 @@ class TrainConfig:
     clip_norm: float = 0.1
     precision: str = "bf16"               # "bf16", "fp16" (CUDA) or "fp32"
     seed: int = 0
+    distinct_samples: int | None = None   # cycle over this many samples (None: fresh data every step)
     workers: int = 1
     save_every: int = 50
     device: str = "auto"
@@ -72,8 +73,9 @@ class _FromStep(Sampler):
 class _Cropped(Dataset):
     """Random crops of another dataset's items (dicts or StereoSample), deterministic per index."""
 
-    def __init__(self, base, crop: tuple[int, int], seed: int, length: int | None = None) -> None:
-        self.base, self.crop, self.seed = base, crop, seed
+    def __init__(self, base, crop: tuple[int, int], seed: int, length: int | None = None,
+                 period: int | None = None) -> None:
+        self.base, self.crop, self.seed, self.period = base, crop, seed, period
         self.length = length or len(base)
 
     def __len__(self) -> int:
@@ -86,7 +88,8 @@ class _Cropped(Dataset):
                     "occ_mask_right": item.occ_mask_right if item.occ_mask_right is not None
                     else np.zeros_like(item.occ_mask)}
         item = {k: item[k] for k in ("left", "right", "disp", "occ_mask", "occ_mask_right")}
-        item = random_crop(item, self.crop, np.random.default_rng([self.seed, index, 7]))
+        crop_index = index % self.period if self.period else index
+        item = random_crop(item, self.crop, np.random.default_rng([self.seed, crop_index, 7]))
         disp = item["disp"].astype(np.float32).copy()
         # Occluded pixels carry no disparity supervision (they supervise the dustbin instead).
         disp[item["occ_mask"]] = 0.0
@@ -98,13 +101,15 @@ def make_dataset(cfg: TrainConfig, length: int) -> Dataset:
     if cfg.data == "synthetic":
         from endostereo.synth.dataset import SyntheticStereoDataset
 
-        base = SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=length)
+        base = SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=cfg.distinct_samples or length)
     else:
         from endostereo.train.datasets import FolderStereoDataset
 
         kind, _, path = cfg.data.partition(":")
         base = FolderStereoDataset(path, kind)
-    return _Cropped(base, cfg.augment.crop, cfg.seed, length)
+    # With a fixed set of samples the crops repeat too (index modulo the set).
+    crop_seed_period = cfg.distinct_samples
+    return _Cropped(base, cfg.augment.crop, cfg.seed, length, crop_seed_period)
 
 
 def _device(name: str) -> torch.device:

@@ -1,0 +1,175 @@
+"""Batch reconstruction on a real local Ray cluster (2 CPUs, started once for the module).
+
+Cases are tiny synthetic recordings (160x128, SGBM, no Rerun recording) so the tests spend their
+time on Ray's scheduling, retries and resume rather than on matching.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from endostereo.batch import BATCH_NAME, BatchOptions, BatchProgress, collect_cases, run_batch
+from endostereo.batch.cluster import connect
+from endostereo.cli import main
+from endostereo.errors import InputError
+from endostereo.synth.recording import SynthConfig, write_recording
+
+SIZE = (160, 128)
+FAST = {"matcher": "sgbm", "rerun": "off"}
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One local Ray for the whole module; afterwards, none of its processes may be left."""
+    with connect("local", num_cpus=2) as cluster:
+        ray_processes = psutil.Process().children(recursive=True)
+        assert cluster.cpus == 2 and cluster.started_here
+        yield cluster
+    gone, alive = psutil.wait_procs(ray_processes, timeout=30)
+    assert not alive, f"Ray left processes behind: {[(p.pid, p.name()) for p in alive]}"
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory) -> Path:
+    """archive/case_a, case_b (3 frames each), case_bad (left.mp4 truncated), long (10 frames)."""
+    root = tmp_path_factory.mktemp("archive")
+    for name, seed, frames in (("case_a", 1, 3), ("case_b", 2, 3), ("case_bad", 3, 3), ("long", 4, 10)):
+        write_recording(root / name, SynthConfig(size=SIZE, frames=frames, seed=seed, motion="static"), progress=False)
+    video = root / "case_bad" / "left.mp4"
+    (root / "case_bad.left.mp4").write_bytes(video.read_bytes())  # the intact video, to repair it later
+    video.write_bytes(video.read_bytes()[:2000])  # cut inside the header: no frame can be decoded
+    return root
+
+
+def _batch_json(out: Path) -> dict:
+    data = json.loads((out / BATCH_NAME).read_text())
+    data["by_name"] = {c["name"]: c for c in data["cases"]}
+    return data
+
+
+def _written(case_out: Path) -> dict[str, int]:
+    """mtime (ns) of every file a case wrote."""
+    return {str(p.relative_to(case_out)): p.stat().st_mtime_ns for p in sorted(case_out.rglob("*")) if p.is_file()}
+
+
+def test_corrupt_case_is_reported_and_rerun_redoes_nothing(ray_cluster, archive, tmp_path, capsys):
+    out = tmp_path / "results"
+    cases = tmp_path / "cases.txt"
+    cases.write_text(f"# the archive\n{archive}/case_a\n{archive}/case_b   # second\n\n{archive}/case_bad\n")
+    argv = ["reconstruct", str(cases), "--out", str(out), "--ray", "--retries", "1", "--quiet", *sum(
+        ([f"--{k}", v] for k, v in FAST.items()), [])]
+
+    assert main(argv) == 1  # one case failed
+    printed = capsys.readouterr().out
+    assert "2/3 cases complete" in printed and "case_bad" in printed
+    first = _batch_json(out)
+    assert first["status"] == "complete"
+    assert first["totals"]["complete"] == 2 and first["totals"]["failed"] == 1
+    for name in ("case_a", "case_b"):
+        case = first["by_name"][name]
+        assert case["status"] == "complete" and case["error"] is None and not case["already_complete"]
+        assert case["frames"] == {"selected": 3, "done": 3, "skipped": 0}
+        assert case["frames_this_run"] == 3 and case["seconds"] > 0
+        assert [a["outcome"] for a in case["attempts"]] == ["complete"]
+        assert json.loads((out / name / "report.json").read_text())["status"] == "complete"
+    bad = first["by_name"]["case_bad"]
+    assert bad["status"] == "failed"
+    assert "case_bad/left.mp4" in bad["error"] and "InputError" in bad["error"]
+    assert len(bad["attempts"]) == 2 and all(a["outcome"] == bad["error"] for a in bad["attempts"])  # --retries 1
+    assert "Traceback" in bad["traceback"]
+    before = {name: _written(out / name) for name in ("case_a", "case_b")}
+    assert all(any(f.startswith("depth/") for f in files) for files in before.values())
+
+    time.sleep(0.05)  # a rewritten file would get a later mtime
+    assert main(argv) == 1
+    second = _batch_json(out)
+    for name in ("case_a", "case_b"):
+        case = second["by_name"][name]
+        assert case["status"] == "complete" and case["already_complete"]
+        assert case["frames_this_run"] == 0 and case["attempts"] == []
+        assert _written(out / name) == before[name], f"{name} was written again"
+    assert second["by_name"]["case_bad"]["error"] == bad["error"]
+    assert second["totals"]["frames_this_run"] == 0
+
+    # Once the bad case is repaired, the same command runs only it.
+    truncated = (archive / "case_bad" / "left.mp4").read_bytes()
+    shutil.copy(archive / "case_bad.left.mp4", archive / "case_bad" / "left.mp4")
+    try:
+        assert main(argv) == 0
+        third = _batch_json(out)
+        assert third["by_name"]["case_bad"]["status"] == "complete"
+        assert third["by_name"]["case_bad"]["frames_this_run"] == 3
+        assert third["totals"]["already_complete"] == 2 and third["totals"]["frames_this_run"] == 3
+        assert all(_written(out / name) == before[name] for name in ("case_a", "case_b"))
+    finally:
+        (archive / "case_bad" / "left.mp4").write_bytes(truncated)
+
+
+def test_killed_worker_is_retried_and_the_case_resumes(ray_cluster, archive, tmp_path):
+    out = tmp_path / "results"
+    killed: list[int] = []
+
+    def kill_once(progress: BatchProgress) -> None:
+        attempt = progress.attempts.get("long")
+        if not killed and attempt is not None and attempt["frames"] >= 1:
+            assert attempt["pid"] != os.getpid()
+            os.kill(attempt["pid"], signal.SIGKILL)
+            killed.append(attempt["pid"])
+
+    summary = run_batch([archive / "long"], out, FAST, BatchOptions(retries=2, progress=False), on_progress=kill_once)
+
+    assert killed, "the case finished before the test could kill its worker"
+    (case,) = summary.cases
+    assert case.status == "complete" and case.error is None
+    first, *later = case.attempts
+    assert first["pid"] == killed[0] and first["outcome"] == "worker lost" and first["frames"] >= 1
+    assert later[-1]["outcome"] == "complete" and later[-1]["pid"] != killed[0]
+    report = json.loads((out / "long" / "report.json").read_text())
+    assert report["status"] == "complete" and report["frames"]["done"] == 10
+    # The retry resumed: frames the killed attempt journaled were not computed again.
+    assert report["frames"]["done_before"] >= first["frames"]
+    assert report["frames"]["done_this_run"] == 10 - report["frames"]["done_before"]
+    assert case.frames_this_run == 10
+    assert _batch_json(out)["by_name"]["long"]["attempts"][0]["outcome"] == "worker lost"
+
+
+def test_collect_cases_globs_lists_and_names(tmp_path):
+    for folder in ("d1/keyframe_1", "d2/keyframe_1", "d2/keyframe_2", "other/solo", "res/ignored"):
+        (tmp_path / folder).mkdir(parents=True)
+    listing = tmp_path / "lists" / "cases.txt"
+    listing.parent.mkdir()
+    listing.write_text("../other/solo  # relative to the list\n# a comment\n\n")
+    cases = collect_cases([str(tmp_path / "d*" / "keyframe_*"), str(listing), str(tmp_path / "d1" / "keyframe_1"),
+                           str(tmp_path / "*")], tmp_path / "res")
+    names = [c.name for c in cases]
+    # Clashing folder names get their parent; duplicates are dropped; OUT's own folders are not cases.
+    assert names[:4] == ["d1/keyframe_1", "d2/keyframe_1", "keyframe_2", "solo"]
+    assert set(names[4:]) == {"d1", "d2", "lists", "other"}
+    assert cases[0].out_dir == (tmp_path / "res" / "d1" / "keyframe_1").resolve()
+    assert all(c.video_dir.is_absolute() for c in cases)
+
+    with pytest.raises(InputError, match="matches no folder"):
+        collect_cases([str(tmp_path / "nothing*")], tmp_path / "res")
+    with pytest.raises(InputError, match="does not exist"):
+        collect_cases([str(tmp_path / "missing")], tmp_path / "res")
+    listing.write_text("# nothing\n")
+    with pytest.raises(InputError, match="names no case"):
+        collect_cases([str(listing)], tmp_path / "res")
+
+
+def test_cli_refuses_batches_it_cannot_run(archive, tmp_path, capsys):
+    # Both are refused before Ray starts.
+    assert main(["reconstruct", str(archive / "case_a"), str(archive / "case_b")]) == 2
+    assert "needs --out" in capsys.readouterr().err
+    assert main(["reconstruct", str(archive / "case_a"), "--out", str(tmp_path), "--ray", "--rerun", "spawn"]) == 2
+    assert "--rerun spawn" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["reconstruct", "--help"])
+    assert "--ray [ADDRESS]" in capsys.readouterr().out

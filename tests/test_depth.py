@@ -1,0 +1,82 @@
+"""Filtering, disparity -> depth, back-projection and resampling to the raw left image."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endostereo.calibration.model import StereoCalibration
+from endostereo.depth import DepthFilter, RawDepthResampler, backproject, disparity_range_px
+from endostereo.matching import MatchResult
+from endostereo.rectify import Rectification
+
+
+def rig(width: int = 160, height: int = 128) -> StereoCalibration:
+    """A rig with distortion and a small rotation, so rectification is not the identity."""
+    f = 150.0
+    K1 = np.array([[f, 0, width / 2 + 3], [0, f, height / 2 - 2], [0, 0, 1]])
+    K2 = np.array([[f * 1.01, 0, width / 2 - 4], [0, f * 1.01, height / 2 + 1], [0, 0, 1]])
+    a = np.deg2rad(2.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return StereoCalibration((width, height), K1, [-0.1, 0.02, 0, 0, 0], K2, [-0.08, 0.01, 0, 0, 0], R, [-5.0, 0.2, 0.1])
+
+
+def test_filter_drops_occluded_unconfident_out_of_range_and_invalid():
+    rect = Rectification.from_calibration(rig())
+    fb = rect.focal_px * rect.baseline_mm
+    # Columns: fine, occluded, unconfident, too near, too far, NaN disparity, outside the valid area
+    disparity = np.array([[fb / 50, fb / 50, fb / 50, fb / 10, fb / 400, np.nan, fb / 50]], np.float32)
+    occlusion = np.array([[0.1, 0.9, 0.1, 0.1, 0.1, 0.1, 0.1]], np.float32)
+    confidence = np.array([[0.9, 0.9, 0.1, 0.9, 0.9, 0.9, 0.9]], np.float32)
+    valid = np.array([[True] * 6 + [False]])
+    keep, depth = DepthFilter(0.5, 0.3, (20.0, 250.0)).apply(MatchResult(disparity, occlusion, confidence), rect, valid)
+    assert keep.tolist() == [[True, False, False, False, False, False, False]]
+    assert depth[0, 0] == pytest.approx(50.0, rel=1e-5)
+    assert np.isnan(depth[0, 1:]).all()
+    # The threshold is "exceeds": a probability equal to it is kept.
+    keep, _ = DepthFilter(0.1, 0.0).apply(MatchResult(disparity[:, :1], occlusion[:, :1], confidence[:, :1]), rect)
+    assert keep.all()
+
+
+def test_filter_rejects_bad_settings():
+    with pytest.raises(ValueError):
+        DepthFilter(depth_range_mm=(100.0, 50.0))
+    with pytest.raises(ValueError):
+        DepthFilter(occlusion_threshold=1.5)
+
+
+def test_disparity_range_matches_depth_range():
+    rect = Rectification.from_calibration(rig())
+    d_small, d_large = disparity_range_px(rect, (25.0, 200.0))
+    assert rect.depth_from_disparity(np.array([d_large]))[0] == pytest.approx(25.0, rel=1e-5)
+    assert rect.depth_from_disparity(np.array([d_small]))[0] == pytest.approx(200.0, rel=1e-5)
+
+
+def test_backproject_inverts_projection():
+    K = np.array([[200.0, 0, 80], [0, 210.0, 60], [0, 0, 1]])
+    depth = np.full((120, 160), np.nan, np.float32)
+    depth[30, 100] = 70.0
+    depth[90, 10] = 40.0
+    pts = backproject(depth, K)
+    assert pts.shape == (2, 3)
+    uvw = (K @ pts.T).T
+    assert np.allclose(uvw[:, :2] / uvw[:, 2:], [[100, 30], [10, 90]], atol=1e-4)
+    assert np.allclose(pts[:, 2], [70.0, 40.0])
+
+
+def test_raw_resampling_of_a_plane_in_the_raw_camera():
+    """A plane z_raw = 80 mm seen through the rectified camera comes back as 80 mm per raw pixel."""
+    calib = rig()
+    rect = Rectification.from_calibration(calib, alpha=0.0)
+    w, h = rect.image_size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([(u - rect.K[0, 2]) / rect.K[0, 0], (v - rect.K[1, 2]) / rect.K[1, 1], np.ones_like(u)], -1)
+    z_raw_of_ray = rays @ rect.R1[:, 2]  # z of R1^T ray
+    depth_rect = (80.0 / z_raw_of_ray).astype(np.float32)  # z_rect where the ray meets the plane
+    assert np.ptp(depth_rect) > 0.5  # the rectified camera is tilted against the plane
+    depth_raw = RawDepthResampler(calib, rect)(depth_rect)
+    inside = np.isfinite(depth_raw)
+    assert inside.mean() > 0.8  # alpha = 0 crops: raw corners fall outside the rectified view
+    assert np.allclose(depth_raw[inside], 80.0, rtol=2e-3)
+    # Dropped pixels stay dropped: nearest-neighbour sampling never blends a NaN away.
+    depth_rect[:, : w // 2] = np.nan
+    assert np.isnan(RawDepthResampler(calib, rect)(depth_rect)[:, :10]).all()

@@ -1,0 +1,129 @@
+"""The matchers: SGBM's disparity, left-right occlusion check and confidence; STTR's plumbing."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from endostereo.errors import InputError
+from endostereo.io.images import read_rgb
+from endostereo.io.pfm import read_pfm, write_pfm
+from endostereo.matching import Matcher, MatchResult, SgbmMatcher, SttrMatcher
+
+H, W = 96, 160
+D_BACK, D_FRONT = 6, 16
+X0, X1 = 70, 120  # the foreground square's columns in the left image
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    noise = rng.integers(0, 255, (h // 2, w // 2, 3)).astype(np.uint8)
+    return cv2.resize(noise, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def square_scene():
+    """A textured wall at disparity 6 px and a square in front at 16 px, with exact truth."""
+    rng = np.random.default_rng(0)
+    back, front = _texture(rng, H, W + 40), _texture(rng, H, W + 40)
+    xs = np.arange(W)
+    rows = slice(20, 76)
+    left = back[:, xs + 20].copy()
+    left[rows, X0:X1] = front[rows, X0 + 20:X1 + 20]
+    right = back[:, xs + 20 + D_BACK].copy()
+    xr = xs[(xs >= X0 - D_FRONT) & (xs < X1 - D_FRONT)]
+    right[rows, xr] = front[rows, xr + 20 + D_FRONT]
+    truth = np.full((H, W), float(D_BACK))
+    truth[rows, X0:X1] = D_FRONT
+    occluded = np.zeros((H, W), bool)
+    occluded[rows, X0 - (D_FRONT - D_BACK):X0] = True  # wall hidden from the right camera
+    occluded[:, :D_BACK] = True  # outside the right image
+    return left, right, truth, occluded
+
+
+def test_sgbm_finds_disparities_and_occlusions_of_a_square_scene():
+    left, right, truth, occluded = square_scene()
+    matcher = SgbmMatcher(min_disparity_px=0, num_disparities=32, block_size=5)
+    assert isinstance(matcher, Matcher)
+    result = matcher.match(left, right)
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        arr = getattr(result, name)
+        assert arr.shape == (H, W) and arr.dtype == np.float32
+    assert set(np.unique(result.occlusion_prob)) <= {0.0, 1.0}
+    assert 0.0 <= result.confidence.min() and result.confidence.max() <= 1.0
+    dropped = (result.occlusion_prob > 0.5) | ~np.isfinite(result.disparity_px)
+    assert dropped[occluded].mean() >= 0.9
+    visible = ~occluded
+    assert dropped[visible].mean() <= 0.05
+    err = np.abs(result.disparity_px - truth)[visible & ~dropped]
+    assert np.median(err) < 0.25 and np.mean(err > 1.0) < 0.02
+    # Confidence: a good match correlates; against an unrelated image it does not.
+    other = _texture(np.random.default_rng(5), H, W)
+    worse = matcher.match(left, other)
+    assert np.mean(result.confidence[visible & ~dropped]) > 0.8
+    assert np.mean(worse.confidence) < 0.5 * np.mean(result.confidence)
+
+
+def test_sgbm_search_range_follows_the_depth_range():
+    m = SgbmMatcher.for_depth_range(focal_px=1000.0, baseline_mm=4.0, depth_range_mm=(20.0, 250.0))
+    assert m.min_disparity_px == 16  # 4000 / 250
+    assert m.min_disparity_px + m.num_disparities >= 200  # 4000 / 20
+    assert m.num_disparities % 16 == 0
+    narrow = SgbmMatcher.for_depth_range(1000.0, 4.0, (20.0, 250.0), image_width=160)
+    assert narrow.num_disparities <= 80
+
+
+def test_sgbm_on_middlebury_motorcycle(shared):
+    folder = shared("data", "middlebury2014_motorcycle_quarter")
+    left, right = read_rgb(folder / "im0.png"), read_rgb(folder / "im1.png")
+    truth = read_pfm(folder / "disp0GT.pfm")
+    mask = cv2.imread(str(folder / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE)
+    result = SgbmMatcher(min_disparity_px=0, num_disparities=80, block_size=5).match(left, right)
+    kept = (result.occlusion_prob <= 0.5) & np.isfinite(result.disparity_px)
+    visible, occluded = mask == 255, mask == 128
+    err = np.abs(result.disparity_px - truth)[kept & visible]
+    assert kept[visible].mean() > 0.9
+    assert (~kept[occluded]).mean() > 0.6
+    assert err.mean() < 1.0 and np.mean(err > 2.0) < 0.06
+
+
+def test_pfm_round_trip(tmp_path):
+    a = np.random.default_rng(0).normal(size=(5, 7)).astype(np.float32)
+    assert np.array_equal(read_pfm(write_pfm(tmp_path / "a.pfm", a)), a)
+    (tmp_path / "b.pfm").write_bytes(b"P6\n1 1\n255\n")
+    with pytest.raises(InputError, match="not a PFM"):
+        read_pfm(tmp_path / "b.pfm")
+
+
+TINY_STTR = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 8,
+             "cal_expansion_ratio": 2}
+
+
+def test_sttr_matcher_plumbing_with_a_random_model(tmp_path):
+    from endostereo import sttr
+
+    torch.manual_seed(0)
+    model = sttr.build(TINY_STTR)
+    left, right, _, _ = square_scene()
+    left, right = cv2.resize(left, (160, 128)), cv2.resize(right, (160, 128))
+    result = SttrMatcher(model, stride=3, mode="exact").match(left, right)
+    assert isinstance(result, MatchResult)
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        arr = getattr(result, name)
+        assert arr.shape == (128, 160) and arr.dtype == np.float32
+    assert np.nanmin(result.occlusion_prob) >= 0 and np.nanmax(result.occlusion_prob) <= 1
+    # A saved checkpoint loads back through the matcher and predicts the same.
+    path = sttr.save(model, tmp_path / "tiny.pt")
+    again = SttrMatcher.load(str(path), stride=3, device="cpu").match(left, right)
+    assert np.allclose(np.nan_to_num(again.disparity_px), np.nan_to_num(result.disparity_px), atol=1e-4)
+
+
+def test_sttr_default_weights_load_or_fail_clearly():
+    from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
+
+    if DEFAULT_WEIGHTS.exists():
+        assert SttrMatcher.load("default", device="cpu").model is not None
+    else:
+        with pytest.raises(InputError, match="no default STTR weights"):
+            SttrMatcher.load("default", device="cpu")
+    with pytest.raises(InputError, match="does not exist"):
+        SttrMatcher.load("/nonexistent/weights.pt", device="cpu")

@@ -1,0 +1,113 @@
+"""Training (smoke test, resume, export), dataset readers and the evaluation metrics."""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import endostereo.sttr as sttr
+from endostereo.matching import MatchResult
+from endostereo.train.augment import AugmentConfig
+from endostereo.train.datasets import FolderStereoDataset, StereoSample, occlusion_from_disparities
+from endostereo.train.evaluate import score
+from endostereo.train.loop import TrainConfig, export, train
+from tests.conftest import shared_path
+
+TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
+        "cal_expansion_ratio": 2}
+
+
+def _cfg(out, steps):
+    cfg = TrainConfig(out_dir=str(out), model=dict(TINY), steps=steps, batch_size=1, render_size=(192, 160),
+                      distinct_samples=1, workers=0, save_every=10, precision="fp32", lr=1e-3)
+    return replace(cfg, augment=AugmentConfig(crop=(160, 128), probability=0.0))
+
+
+def _losses(out):
+    return [float(r["aggregated"]) for r in csv.DictReader((out / "log.csv").open())]
+
+
+def test_thirty_steps_on_synthetic_data_reduce_the_loss(tmp_path):
+    train(_cfg(tmp_path, 30), progress=False)
+    losses = _losses(tmp_path)
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    assert (tmp_path / "checkpoint_last.pt").exists()
+
+
+def test_training_resumes_where_it_stopped_and_exports(tmp_path):
+    train(_cfg(tmp_path, 4), progress=False)
+    train(_cfg(tmp_path, 6), progress=False)
+    steps = [int(r["step"]) for r in csv.DictReader((tmp_path / "log.csv").open())]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    path = export(tmp_path, tmp_path / "weights.pt")
+    model = sttr.load(path)
+    assert model.config.channel_dim == 16
+    assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()
+
+
+def test_train_cli_help_teaches():
+    out = subprocess.run([sys.executable, "-m", "endostereo", "train", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--init" in out.stdout and "resumes" in out.stdout
+
+
+def test_occlusion_from_disparities_agrees_with_scene_flow_masks():
+    data = FolderStereoDataset(shared_path("data", "sceneflow_flyingthings3d_A0032_0006"), "sceneflow")
+    sample = data[0]
+    occ_l, occ_r = occlusion_from_disparities(sample.disp_right if False else _raw_left(sample), sample.disp_right)
+    agreement = (occ_l == sample.occ_mask).mean()
+    assert agreement > 0.97, agreement
+    assert occ_l.sum() > 0.5 * sample.occ_mask.sum()
+
+
+def _raw_left(sample: StereoSample) -> np.ndarray:
+    from endostereo.io.pfm import read_pfm
+
+    return read_pfm(shared_path("data", "sceneflow_flyingthings3d_A0032_0006", "disparity_left.pfm"))
+
+
+def test_dataset_readers_on_shared_samples():
+    mb = FolderStereoDataset(shared_path("data", "middlebury2014_motorcycle_quarter"), "middlebury")[0]
+    assert mb.left.shape == (497, 741, 3) and mb.occ_mask.any()
+    assert not (mb.valid & ~mb.occ_mask & (mb.disp <= 0)).any(), "scored pixels must have a disparity"
+    sc = FolderStereoDataset(shared_path("data", "scared_d1_keyframe1_rectified"), "scared")[0]
+    assert sc.left.shape == (1024, 1080, 3) and sc.occ_mask.mean() > 0 and sc.valid.mean() > 0.3
+    assert not (sc.disp > 0).any()  # occlusion labels only
+
+
+def _sample(disp, occ):
+    h, w = disp.shape
+    img = np.zeros((h, w, 3), np.uint8)
+    return StereoSample("s", img, img, disp.astype(np.float32), (disp > 0) | occ, occ)
+
+
+def test_score_follows_the_paper_rules():
+    disp = np.full((4, 4), 10.0)
+    occ = np.zeros((4, 4), bool)
+    occ[0, 0] = True
+    disp[0, 0] = 0.0
+    perfect = MatchResult(disp.astype(np.float32), occ.astype(np.float32), np.ones((4, 4), np.float32))
+    m = score(perfect, _sample(disp, occ)).metrics()
+    assert m["px3_error"] == 0.0 and m["epe"] == 0.0 and m["occ_iou"] == 1.0 and m["density"] == 100.0
+    # A pixel flagged occluded counts as disparity 0: an error of 10 px on 1 of 15 scored pixels.
+    flagged = perfect.occlusion_prob.copy()
+    flagged[2, 2] = 0.9
+    m = score(MatchResult(perfect.disparity_px, flagged, perfect.confidence), _sample(disp, occ)).metrics()
+    assert m["px3_error"] == pytest.approx(100 / 15) and m["epe"] == pytest.approx(10 / 15)
+    assert m["density"] == pytest.approx(100 * 14 / 15) and m["occ_iou"] < 1.0
+
+
+def test_evaluate_cli_writes_json(tmp_path):
+    out = tmp_path / "mb.json"
+    res = subprocess.run([sys.executable, "-m", "endostereo", "evaluate",
+                          str(shared_path("data", "middlebury2014_motorcycle_quarter")), "--dataset", "middlebury",
+                          "--matcher", "sgbm", "--json", str(out)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert 0 < report["total"]["px3_error"] < 100 and report["total"]["scored_px"] > 100000
