@@ -72,8 +72,8 @@ class DepthFilter:
 def disparity_range_px(rect: Rectification, depth_range_mm: tuple[float, float]) -> tuple[float, float]:
     """(smallest, largest) disparity in px of points within ``depth_range_mm`` for ``rect``."""
     near, far = depth_range_mm
-    fb = rect.focal_px * rect.baseline_mm
-    return fb / far + rect.doffs_px, fb / near + rect.doffs_px
+    small, large = rect.disparity_from_depth(np.array([far, near]))
+    return float(small), float(large)
 
 
 def backproject(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ frame's raw left camera (the calibration's camera 1). Fusion works on the rectif
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from endostereo.errors import InputError
 from endostereo.results import Mesh
 
 o3c = o3d.core
+log = logging.getLogger(__name__)
 
 #: Voxel edge, mm: a third of the stereo depth noise at 100 mm of a 4 mm-baseline scope
 #: (~1.5 mm for 0.5 px disparity noise at f = 1100 px) would be finer than the data supports;
@@ -29,13 +31,16 @@ BLOCK_RESOLUTION = 16
 
 
 def select_device(name: str = "auto") -> o3d.core.Device:
-    """Open3D device: "auto" (CUDA:0 when Open3D was built with CUDA and sees a GPU), "cpu", "cuda"."""
+    """Open3D device: "auto" (CUDA:0 when Open3D was built with CUDA and sees a GPU), "cpu" or
+    "cuda"; "cuda" without a CUDA-enabled Open3D falls back to the CPU with a warning (the
+    network may still run on the GPU)."""
     if name == "auto":
         name = "cuda" if o3c.cuda.is_available() else "cpu"
     if name.startswith("cuda"):
-        if not o3c.cuda.is_available():
-            raise InputError("--device cuda: this Open3D build has no CUDA or sees no GPU; use --device cpu")
-        return o3c.Device("CUDA:0" if name == "cuda" else name.upper())
+        if o3c.cuda.is_available():
+            return o3c.Device("CUDA:0" if name == "cuda" else name.upper())
+        log.warning("this Open3D build has no CUDA or sees no GPU: the TSDF runs on the CPU")
+        name = "cpu"
     if name == "cpu":
         return o3c.Device("CPU:0")
     raise InputError(f"unknown device {name!r}; choose auto, cpu or cuda")
@@ -63,6 +68,18 @@ class FusionSettings:
             raise InputError(f"voxel size must be positive, got {self.voxel_size_mm} mm")
         if self.truncation_mm < self.voxel_size_mm:
             raise InputError(f"truncation ({self.truncation_mm} mm) must be at least one voxel ({self.voxel_size_mm} mm)")
+
+
+def to_torch(tensor: o3d.core.Tensor):
+    """An Open3D tensor as a torch tensor on the same device, sharing memory (DLPack); a copy on
+    the CPU when this torch cannot take it (a CPU-only torch beside a CUDA Open3D)."""
+    import torch
+    import torch.utils.dlpack
+
+    try:
+        return torch.utils.dlpack.from_dlpack(tensor.to_dlpack())
+    except (RuntimeError, TypeError, BufferError):
+        return torch.from_numpy(tensor.cpu().numpy())
 
 
 def _intrinsic(K: np.ndarray) -> o3d.core.Tensor:
@@ -133,7 +150,7 @@ class TsdfFusion:
         casting all blocks of a large volume is slow and, in Open3D 0.20, can hang. Open3D's
         cast places the surface up to ~0.8 voxel off (measured on planes), which would make
         tracking drift by as much per frame, so each hit is refined on the trilinearly
-        interpolated TSDF (:meth:`sdf_mm`) by a secant step along its ray.
+        interpolated TSDF (:meth:`sdf_mm`) along its ray.
 
         Returns:
             (depth_mm H x W float32 with NaN where the model is not hit, colour H x W x 3 float32
@@ -175,24 +192,26 @@ class TsdfFusion:
         def sdf_at(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return self.sdf_mm(origin_dirs * z[:, None] + t)
 
-        z = depth[v, u].astype(np.float64)
-        step = self.settings.voxel_size_mm
-        # Within the truncation band the TSDF is close to linear along a ray, so one secant step
-        # lands on the zero crossing (measured: < 0.01 mm from it on planes).
-        s0, ok0 = sdf_at(z)
-        s1, ok1 = sdf_at(z + step)
-        slope = (s1 - s0) / step  # about -1: the TSDF falls by 1 mm per mm behind the surface
-        ok = ok0 & ok1 & (slope < -0.2)
-        out[v[ok], u[ok]] = (z[ok] - s0[ok] / slope[ok]).astype(np.float32)
+        z0 = depth[v, u].astype(np.float64)
+        # Within the truncation band the TSDF is close to linear along a ray with slope -1 mm
+        # per mm: a Newton step with that slope, then a secant step through both samples,
+        # lands on the zero crossing from anywhere in the band (< 0.05 mm on spheres).
+        s0, ok0 = sdf_at(z0)
+        z1 = z0 + np.where(ok0, s0, 0.0)
+        s1, ok1 = sdf_at(z1)
+        dz = z1 - z0
+        moved = np.abs(dz) > 1e-6
+        slope = np.where(moved, (s1 - s0) / np.where(moved, dz, 1.0), -1.0)
+        ok = ok0 & ok1 & (slope < -0.2) & (slope > -5.0)
+        z2 = z1 - s1 / np.where(ok, slope, -1.0)
+        out[v[ok], u[ok]] = z2[ok].astype(np.float32)
         return out
 
     def sdf_mm(self, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Trilinearly interpolated signed distance (mm, positive in front of the surface) at
         N x 3 world points, and whether all 8 surrounding voxels were observed."""
         import torch
-        import torch.utils.dlpack
 
-        to_torch = lambda t: torch.utils.dlpack.from_dlpack(t.to_dlpack())  # noqa: E731 - zero copy
         res = BLOCK_RESOLUTION
         tsdf = to_torch(self.grid.attribute("tsdf")).reshape(-1, res, res, res)  # [block, z, y, x]
         weight = to_torch(self.grid.attribute("weight")).reshape(-1, res, res, res)
@@ -205,7 +224,7 @@ class TsdfFusion:
         corners = base.int()[:, None, :] + offsets[None]  # N x 8 x (x, y, z) voxel coordinates
         blocks = torch.div(corners, res, rounding_mode="floor")
         local = (corners - blocks * res).reshape(-1, 3).long()
-        keys = o3c.Tensor.from_dlpack(torch.utils.dlpack.to_dlpack(blocks.reshape(-1, 3).contiguous()))
+        keys = o3c.Tensor(blocks.reshape(-1, 3).cpu().numpy()).to(self.device)
         buf, found = self.grid.hashmap().find(keys)
         idx = to_torch(buf).reshape(-1).long().clamp_(min=0)
         values = tsdf[idx, local[:, 2], local[:, 1], local[:, 0]].reshape(-1, 8)

@@ -137,16 +137,15 @@ class SgbmMatcher:
         )
 
     @classmethod
-    def for_depth_range(cls, focal_px: float, baseline_mm: float, depth_range_mm: tuple[float, float],
-                        doffs_px: float = 0.0, image_width: int | None = None, **kwargs) -> "SgbmMatcher":
-        """A matcher whose search range covers exactly the disparities of ``depth_range_mm``."""
-        near, far = depth_range_mm
-        d_min = int(np.floor(focal_px * baseline_mm / far + doffs_px))
-        d_max = int(np.ceil(focal_px * baseline_mm / near + doffs_px))
-        count = d_max - d_min + 1
+    def for_disparity_range(cls, smallest_px: float, largest_px: float, image_width: int | None = None,
+                            **kwargs) -> "SgbmMatcher":
+        """A matcher searching exactly ``smallest_px .. largest_px`` (e.g. the disparities of the
+        depth range, :func:`endostereo.depth.disparity_range_px`), at most half the image width."""
+        d_min = max(int(np.floor(smallest_px)), 0)
+        count = int(np.ceil(largest_px)) - d_min + 1
         if image_width is not None:
             count = min(count, max(16, (image_width // 2) // 16 * 16))
-        return cls(min_disparity_px=max(d_min, 0), num_disparities=count, **kwargs)
+        return cls(min_disparity_px=d_min, num_disparities=count, **kwargs)
 
     def describe(self) -> dict:
         return {"name": self.name, "min_disparity_px": self.min_disparity_px,

@@ -9,6 +9,7 @@ measures, as in the Middlebury and DTU benchmarks), in mm.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -66,3 +67,30 @@ def surface_metrics(reconstruction: Mesh, truth: Mesh, reference_points_mm: np.n
         threshold_mm=float(threshold_mm), vertices=int(len(reconstruction.vertices)),
         reference_points=int(len(reference_points_mm)),
     )
+
+
+def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: int = 5) -> np.ndarray:
+    """Reference points of a synthetic recording (``endostereo synth``): its ground-truth depth
+    at the pixels both views see, back-projected into the world (frame 0's raw left camera) with
+    the true poses; every ``step``-th point. N x 3, mm."""
+    import cv2
+    import yaml
+
+    from endostereo.depth import backproject
+    from endostereo.io.exr import read_exr
+    from endostereo.io.poses import read_poses
+
+    gt = Path(case_dir) / "ground_truth"
+    rect = yaml.safe_load((gt / "rectification.yaml").read_text(encoding="utf-8"))
+    K = np.asarray(rect["P1"], dtype=np.float64)[:3, :3]
+    raw_from_rect = np.eye(4)
+    raw_from_rect[:3, :3] = np.asarray(rect["R1"], dtype=np.float64).T
+    poses = read_poses(gt / "poses.txt")
+    points = []
+    for i in frames:
+        depth = read_exr(gt / "depth" / f"{i:06d}.exr")
+        occlusion = cv2.imread(str(gt / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        cam = backproject(np.where(occlusion == 0, depth, np.nan), K).astype(np.float64)  # 0 = visible
+        world_from_rect = poses.pose(i, 0.0, 1e9) @ raw_from_rect
+        points.append(cam @ world_from_rect[:3, :3].T + world_from_rect[:3, 3])
+    return np.concatenate(points)[::step].astype(np.float32) if points else np.zeros((0, 3), np.float32)

@@ -109,6 +109,15 @@ class Rectification:
         z[~(d > 0)] = np.nan
         return z.astype(np.float32)
 
+    def disparity_from_depth(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Disparity in px of depths along the rectified left optical axis (the inverse of
+        :meth:`depth_from_disparity`): ``f * B / Z - (cx_r - cx_l)``; NaN where depth is not positive."""
+        z = np.asarray(depth_mm, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = self.focal_px * self.baseline_mm / z - self.doffs_px
+        d[~(z > 0)] = np.nan
+        return d.astype(np.float32)
+
     # -- images ---------------------------------------------------------------------------
     def rectify(self, left: np.ndarray, right: np.ndarray,
                 interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, np.ndarray]:

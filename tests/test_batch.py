@@ -28,7 +28,7 @@ FAST = {"matcher": "sgbm", "rerun": "off"}
 @pytest.fixture(scope="module")
 def ray_cluster():
     """One local Ray for the whole module; afterwards, none of its processes may be left."""
-    with connect("local", num_cpus=2) as cluster:
+    with connect("local", num_cpus=2, num_gpus=0) as cluster:
         ray_processes = psutil.Process().children(recursive=True)
         assert cluster.cpus == 2 and cluster.started_here
         yield cluster
@@ -136,7 +136,9 @@ def test_killed_worker_is_retried_and_the_case_resumes(ray_cluster, archive, tmp
     # The retry resumed: frames the killed attempt journaled were not computed again.
     assert report["frames"]["done_before"] >= first["frames"]
     assert report["frames"]["done_this_run"] == 10 - report["frames"]["done_before"]
-    assert case.frames_this_run == 10
+    # Frames computed over the attempts as each reported them; a frame the killed worker finished
+    # after its last report is redone by the retry and counted once.
+    assert case.frames_this_run == first["frames"] + report["frames"]["done_this_run"]
     assert _batch_json(out)["by_name"]["long"]["attempts"][0]["outcome"] == "worker lost"
 
 
@@ -173,3 +175,26 @@ def test_cli_refuses_batches_it_cannot_run(archive, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["reconstruct", "--help"])
     assert "--ray [ADDRESS]" in capsys.readouterr().out
+
+
+def test_resources_per_case(ray_cluster):
+    import ray
+
+    from endostereo.batch.cluster import ClusterInfo, fits, gpus_per_case
+
+    with_gpus = ClusterInfo("auto", nodes=2, cpus=64, gpus=4, started_here=False)
+    assert gpus_per_case(None, with_gpus, "auto") == 1.0  # a GPU per case when there are GPUs
+    assert gpus_per_case(None, with_gpus, "cpu") == 0.0
+    assert gpus_per_case(0.5, with_gpus, "auto") == 0.5
+    assert gpus_per_case(None, ray_cluster, "cuda") == 0.0  # the test cluster has none
+    with pytest.raises(InputError, match="no GPU"):
+        gpus_per_case(1, ray_cluster, "auto")
+    assert fits(ray, {"CPU": 2.0, "GPU": 0.0}) and not fits(ray, {"CPU": 3.0}) and not fits(ray, {"CPU": 1.0, "GPU": 1.0})
+
+
+def test_local_ray_talks_on_loopback_only(ray_cluster):
+    import ray
+
+    host = ray.get_runtime_context().gcs_address.rsplit(":", 1)[0]
+    assert host == "127.0.0.1", f"a local Ray must use loopback, it uses {host}"
+    assert all(node["NodeManagerAddress"] == "127.0.0.1" for node in ray.nodes())

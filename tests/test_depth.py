@@ -80,3 +80,17 @@ def test_raw_resampling_of_a_plane_in_the_raw_camera():
     # Dropped pixels stay dropped: nearest-neighbour sampling never blends a NaN away.
     depth_rect[:, : w // 2] = np.nan
     assert np.isnan(RawDepthResampler(calib, rect)(depth_rect)[:, :10]).all()
+
+
+def test_disparity_and_depth_are_inverse_with_a_principal_point_offset():
+    import dataclasses
+
+    rect = Rectification.from_calibration(rig())
+    P2 = rect.P2.copy()
+    P2[0, 2] += 7.5  # cx_right - cx_left = 7.5 px, as without CALIB_ZERO_DISPARITY
+    shifted = dataclasses.replace(rect, P2=P2)
+    depth = np.array([25.0, 80.0, 240.0])
+    d = shifted.disparity_from_depth(depth)
+    assert np.allclose(d, shifted.focal_px * shifted.baseline_mm / depth - 7.5, rtol=1e-6)
+    assert np.allclose(shifted.depth_from_disparity(d), depth, rtol=1e-5)
+    assert np.isnan(shifted.disparity_from_depth(np.array([np.nan, 0.0]))).all()

@@ -63,12 +63,12 @@ def test_sgbm_finds_disparities_and_occlusions_of_a_square_scene():
     assert np.mean(worse.confidence) < 0.5 * np.mean(result.confidence)
 
 
-def test_sgbm_search_range_follows_the_depth_range():
-    m = SgbmMatcher.for_depth_range(focal_px=1000.0, baseline_mm=4.0, depth_range_mm=(20.0, 250.0))
-    assert m.min_disparity_px == 16  # 4000 / 250
-    assert m.min_disparity_px + m.num_disparities >= 200  # 4000 / 20
+def test_sgbm_search_range_covers_the_disparity_range():
+    m = SgbmMatcher.for_disparity_range(16.0, 200.0)  # f B = 4000 px mm, 20..250 mm
+    assert m.min_disparity_px == 16
+    assert m.min_disparity_px + m.num_disparities >= 201
     assert m.num_disparities % 16 == 0
-    narrow = SgbmMatcher.for_depth_range(1000.0, 4.0, (20.0, 250.0), image_width=160)
+    narrow = SgbmMatcher.for_disparity_range(16.0, 200.0, image_width=160)
     assert narrow.num_disparities <= 80
 
 

@@ -161,20 +161,51 @@ def test_a_crash_keeps_what_was_written_and_resume_gives_the_same_result(synth_c
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "failed" and "disk on fire" in report["error"]
     done = [json.loads(l)["index"] for l in (out / "frames.jsonl").read_text().splitlines()]
-    assert done == [0, 1, 2] and (out / "mesh.ply").is_file()
+    # The journal records frames once their files are written; the failing sink runs behind.
+    assert done[:3] == [0, 1, 2] and done == list(range(len(done))) and (out / "mesh.ply").is_file()
     summary = reconstruct(synth_case, out, settings(synth_case, resume=True))
-    assert summary.report["frames"]["done_before"] == 3 and summary.report["frames"]["done_this_run"] == 2
+    assert summary.report["frames"]["done_before"] == len(done)
+    assert summary.report["frames"]["done_this_run"] == 5 - len(done)
     assert_same_result(out, reference)
     # A finished run resumed again returns at once.
     again = reconstruct(synth_case, out, settings(synth_case, resume=True))
     assert again.frames_done == [0, 1, 2, 3, 4] and len(again.mesh.vertices) > 0
 
 
-def test_ctrl_c_is_reported_as_interrupted(synth_case, tmp_path):
+SLOW_MATCHER_CLI = """
+import sys, time
+import endostereo.pipeline.runner as runner
+from endostereo.matching import SgbmMatcher
+class Slow(SgbmMatcher):
+    def match(self, left, right):
+        time.sleep(0.5)
+        return super().match(left, right)
+runner.build_matcher = lambda settings, rect: Slow(0, 48)
+from endostereo.cli import main
+sys.exit(main(["reconstruct", sys.argv[1], "--out", sys.argv[2], "--matcher", "sgbm", "--rerun", "off", "--quiet"]))
+"""
+
+
+def _wait_for_journal(proc: subprocess.Popen, journal: Path, lines: int) -> None:
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if journal.is_file() and len(journal.read_text().splitlines()) >= lines:
+            return
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+
+
+def test_ctrl_c_keeps_what_was_written(synth_case, tmp_path):
     out = tmp_path / "out"
-    with pytest.raises(KeyboardInterrupt):
-        reconstruct(synth_case, out, settings(synth_case), sinks=[FailAt(1, KeyboardInterrupt())])
-    assert json.loads((out / "report.json").read_text())["status"] == "interrupted"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_MATCHER_CLI, str(synth_case), str(out)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_journal(proc, out / "frames.jsonl", 1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted; everything written so far is kept" in err
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "interrupted" and 1 <= report["frames"]["done"] < 5
+    assert (out / "mesh.ply").is_file() and (out / "trajectory.txt").is_file()
     assert (out / "depth" / "000000.exr").is_file()
 
 
@@ -196,13 +227,8 @@ def test_a_killed_process_resumes_to_the_same_result(synth_case, reference, tmp_
     proc = subprocess.Popen([sys.executable, "-c", SLOW_RUN, str(synth_case), str(out)], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "frames.jsonl"
-    deadline = time.monotonic() + 120
     try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if journal.is_file() and len(journal.read_text().splitlines()) >= 2:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, "the run ended before it could be killed"
+        _wait_for_journal(proc, journal, 2)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait(timeout=30)
@@ -261,18 +287,18 @@ class TimedSink(FailAt):
         self.log.append(("sink", threading.current_thread().name, t0, time.monotonic()))
 
 
-def test_writing_runs_behind_the_matcher_on_its_own_thread(synth_case, tmp_path, monkeypatch):
+def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path, monkeypatch):
     log: list = []
-    import endostereo.pipeline as pipeline
+    import endostereo.pipeline.runner as runner
 
-    monkeypatch.setattr(pipeline, "build_matcher",
+    monkeypatch.setattr(runner, "build_matcher",
                         lambda s, rect: TimedMatcher(log, min_disparity_px=0, num_disparities=48))
     reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[TimedSink(log)])
     matches = [e for e in log if e[0] == "match"]
     sinks = [e for e in log if e[0] == "sink"]
     assert len(matches) == len(sinks) == 5
     assert {e[1] for e in matches} == {threading.main_thread().name}
-    assert {e[1] for e in sinks} == {"endostereo-writer"}
+    assert {e[1] for e in sinks} == {"endostereo-sink-0"}
     # While frame i was written, the matcher already worked on a later frame.
     overlaps = sum(any(m[2] < s[3] and s[2] < m[3] for m in matches[i + 1:]) for i, s in enumerate(sinks[:-1]))
     assert overlaps >= 3

@@ -16,11 +16,10 @@ import pytest
 import torch
 
 from endostereo.cli import main
-from endostereo.depth import backproject
 from endostereo.fusion import read_mesh_ply
 from endostereo.io.exr import read_exr
 from endostereo.io.poses import read_poses
-from endostereo.mesh_eval import surface_metrics
+from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, is_complete, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
@@ -47,20 +46,6 @@ def static_run(static_case) -> Path:
     code = main(["reconstruct", str(static_case), "--matcher", "sgbm", "--depth-frame", "raw", "--quiet"])
     assert code == 0
     return out
-
-
-def visible_truth_points(case: Path, frames: list[int]) -> np.ndarray:
-    """Ground-truth surface points seen by both views, in the first raw left camera (mm)."""
-    import yaml
-
-    rect = yaml.safe_load((case / "ground_truth" / "rectification.yaml").read_text())
-    K, R1 = np.asarray(rect["P1"])[:3, :3], np.asarray(rect["R1"])
-    points = []
-    for i in frames:
-        depth = read_exr(case / "ground_truth" / "depth" / f"{i:06d}.exr")
-        occ = cv2.imread(str(case / "ground_truth" / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
-        points.append(backproject(np.where(occ == VISIBLE, depth, np.nan), K) @ R1)  # rect -> raw: R1^T x
-    return np.concatenate(points)[::5]
 
 
 def test_outputs_units_and_report(static_run, static_case):
@@ -91,7 +76,8 @@ def test_seconds_per_stage_and_throughput_in_report(static_run):
     timing = json.loads((static_run / "report.json").read_text())["timing"]
     for stage in ("decode", "rectify", "match", "filter", "fuse", "write"):
         assert timing["stages"][stage]["total_s"] > 0, stage
-    assert set(timing["thread_busy_s"]) == {"reader", "matcher", "fusion", "writer"}
+    assert {"reader", "matcher", "fusion", "writer"} <= set(timing["thread_busy_s"])
+    assert any(k.startswith("sink 0 (RerunSink)") for k in timing["thread_busy_s"])  # on its own thread
     assert timing["bottleneck"] in timing["thread_busy_s"]
     assert 0 < timing["matcher_busy_fraction"] <= 1.0
     assert timing["frames_per_s"] > 0 and timing["matcher_frames_per_s"] >= timing["frames_per_s"]
@@ -100,7 +86,7 @@ def test_seconds_per_stage_and_throughput_in_report(static_run):
 def test_mesh_accuracy_and_completeness_against_the_true_surface(static_run, static_case):
     mesh = read_mesh_ply(static_run / "mesh.ply")
     truth = read_mesh_ply(static_case / "ground_truth" / "mesh.ply")
-    metrics = surface_metrics(mesh, truth, visible_truth_points(static_case, [0, 3]), threshold_mm=3.0)
+    metrics = surface_metrics(mesh, truth, synthetic_reference_points(static_case, [0, 3]), threshold_mm=3.0)
     # Stated bounds (SGBM at 320 x 256, f = 253 px, B = 5.2 mm, 65-116 mm away: 0.3 px of
     # disparity noise is ~2 mm of depth): measured median 1.4 mm, completeness 0.98.
     assert metrics.accuracy_median_mm <= 2.0

@@ -18,8 +18,9 @@ LOCAL = "local"
 
 @dataclass(frozen=True)
 class ClusterInfo:
-    """The cluster a batch runs on: ``address`` as given (``local`` for one started here), its
-    node count and total CPUs / GPUs, and whether this process started it."""
+    """The cluster a batch runs on: ``address`` as given (``local`` for one started here,
+    ``existing`` for a Ray this process had initialised before), its node count and total CPUs /
+    GPUs, and whether this process started it (and shuts it down)."""
 
     address: str
     nodes: int
@@ -38,6 +39,18 @@ def _import_ray():
     except ImportError:
         raise InputError("batch reconstruction needs Ray: pip install 'endostereo[batch]'") from None
     return ray
+
+
+def _loopback_only(ray) -> None:
+    """Make a Ray started here bind and talk on 127.0.0.1 only.
+
+    By default Ray picks the address of the machine's outward interface for its own servers, so
+    even a single-machine instance sends its internal traffic to that address. Ray's switch for
+    its single-machine mode (meant for macOS and Windows) keeps everything on loopback: set in
+    the environment for the processes Ray starts and in its constants for this one.
+    """
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    ray._private.ray_constants.ENABLE_RAY_CLUSTER = False
 
 
 @contextlib.contextmanager
@@ -66,6 +79,7 @@ def connect(address: str | None = None, num_cpus: int | None = None, num_gpus: i
     common = {"log_to_driver": False, "configure_logging": True, "logging_level": logging.WARNING}
     try:
         if local:
+            _loopback_only(ray)
             ray.init(address=LOCAL, num_cpus=num_cpus or os.cpu_count(), num_gpus=num_gpus,
                      include_dashboard=False, **common)
         else:
@@ -73,9 +87,10 @@ def connect(address: str | None = None, num_cpus: int | None = None, num_gpus: i
                 raise InputError("--num-cpus / --num-gpus size a local Ray instance; a cluster has its own size")
             ray.init(address=address, **common)
     except ConnectionError as exc:
-        raise InputError(f"cannot reach the Ray cluster at {address}: {exc}") from None
+        raise InputError(f"cannot reach the Ray cluster at {address}: {exc} (a cluster with token "
+                         "authentication needs RAY_AUTH_MODE=token and its token, see docs/batch.md)") from None
     try:
-        yield describe(ray, address, started_here=True)
+        yield describe(ray, address, started_here=local)
     finally:
         ray.shutdown()
 

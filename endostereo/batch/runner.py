@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from endostereo.batch.cases import Case, collect_cases
-from endostereo.batch.cluster import LOCAL, ClusterInfo, connect, fits, gpus_per_case
+from endostereo.batch.cluster import ClusterInfo, connect, fits, gpus_per_case
 from endostereo.batch.live import BatchProgress, LiveSummary
-from endostereo.batch.worker import WORKER_LOST, Monitor, run_case
+from endostereo.batch.worker import WORKER_LOST, Monitor, report_frames, run_case
 from endostereo.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -42,7 +42,7 @@ class BatchOptions:
         address: None: ``RAY_ADDRESS`` if set, else a Ray started on this machine; ``"local"``:
             always start one here; ``"auto"``, ``"HOST:PORT"``, ``"ray://HOST:10001"``: join.
         num_cpus, num_gpus: size of a Ray started here (default: the whole machine).
-        cpus_per_case: CPUs each case reserves (torch uses that many threads).
+        cpus_per_case: CPUs each case reserves (its torch and OpenCV use that many threads).
         gpus_per_case: GPUs each case reserves (None: 1 when the cluster has GPUs and
             ``--device`` is not cpu; fractions share a GPU).
         retries: further attempts after a case fails, and after a worker is lost under it.
@@ -174,7 +174,7 @@ class _Batch:
             if report is not None:
                 self.outcomes[name].status = "complete"
                 self.outcomes[name].already_complete = True
-                self.outcomes[name].frames = _report_frames(report)
+                self.outcomes[name].frames = report_frames(report)
         return sum(not o.already_complete for o in self.outcomes.values())
 
     def start(self, ray, cluster: ClusterInfo) -> None:
@@ -184,7 +184,7 @@ class _Batch:
         if not fits(ray, self.resources):
             message = (f"no node of the Ray cluster has {self.resources['CPU']:g} CPUs and {self.resources['GPU']:g} "
                        "GPUs free for a case (see --cpus-per-case, --gpus-per-case)")
-            if cluster.started_here and cluster.address == LOCAL:
+            if cluster.started_here:
                 raise InputError(message)
             log.warning("%s; the cases wait until such a node joins", message)
         self.t0 = time.monotonic()
@@ -275,8 +275,9 @@ class _Batch:
         if self.inflight:
             self.ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=10)
         self._poll_monitor()
+        started = self.snapshot.get("cases", {})
         for name, _ in self.inflight.values():
-            self.outcomes[name].status = "interrupted"
+            self.outcomes[name].status = "interrupted" if name in started else "pending"
         self.inflight.clear()
 
     def close(self) -> None:
@@ -327,11 +328,6 @@ class _Batch:
         }
         write_json(self.out / BATCH_NAME, data)
         return data
-
-
-def _report_frames(report: dict) -> dict:
-    frames = report.get("frames", {})
-    return {"selected": frames.get("selected"), "done": frames.get("done"), "skipped": len(frames.get("skipped", {}))}
 
 
 def run_batch(cases: Sequence[Case | str | Path], out_dir: str | Path, overrides: dict | None = None,

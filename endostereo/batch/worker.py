@@ -84,7 +84,8 @@ class MonitorSink:
         pass
 
 
-def _frames(report: dict | None) -> dict:
+def report_frames(report: dict | None) -> dict:
+    """Frames selected, done and skipped (corrupt) from a case's report.json."""
     frames = (report or {}).get("frames", {})
     return {"selected": frames.get("selected"), "done": frames.get("done"),
             "skipped": len(frames.get("skipped", {}))}
@@ -101,6 +102,21 @@ def _start(monitor: Any, name: str) -> int:
         return 1  # no monitor: assume a retry, so the case resumes rather than starts over
 
 
+def _use_reserved_cpus() -> None:
+    """Size torch's and OpenCV's thread pools to the CPUs Ray reserved for this task. Ray sets
+    OMP_NUM_THREADS per task, but a reused worker's torch keeps the pool of its first task, and
+    OpenCV would use every core of the node, oversubscribing it with the other cases."""
+    import cv2
+    import ray
+    import torch
+
+    cpus = ray.get_runtime_context().get_assigned_resources().get("CPU")
+    if cpus:
+        threads = max(1, int(cpus))
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
 def run_case(video_dir: str, out_dir: str, name: str, overrides: dict, overwrite: bool, monitor: Any) -> dict:
     """The Ray task: reconstruct one case as ``endostereo reconstruct VIDEO_DIR --out OUT_DIR``
     with ``overrides`` (flags given on the command line; each case's endostereo.yaml fills in
@@ -113,6 +129,7 @@ def run_case(video_dir: str, out_dir: str, name: str, overrides: dict, overwrite
     """
     from endostereo.pipeline import ReconstructSettings, read_report, reconstruct
 
+    _use_reserved_cpus()
     fresh = _start(monitor, name) == 0 and overwrite
     result: dict[str, Any] = {"status": "failed", "error": None, "traceback": None, "host": socket.gethostname()}
     outcome = "interrupted"
@@ -122,11 +139,11 @@ def run_case(video_dir: str, out_dir: str, name: str, overrides: dict, overwrite
             values["partial_mesh_every"] = 0  # no live viewer wants partial meshes: do not extract them
         settings = ReconstructSettings.load(video_dir, **values)
         summary = reconstruct(video_dir, out_dir, settings, sinks=[MonitorSink(monitor, name)])
-        result.update(status=summary.report.get("status", "complete"), frames=_frames(summary.report))
+        result.update(status=summary.report.get("status", "complete"), frames=report_frames(summary.report))
         outcome = result["status"]
     except Exception as exc:  # noqa: BLE001 - any error of one case is reported, never fatal to the batch
         result.update(error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(),
-                      frames=_frames(read_report(out_dir)))
+                      frames=report_frames(read_report(out_dir)))
         outcome = result["error"]
     finally:
         _finish(monitor, name, outcome)

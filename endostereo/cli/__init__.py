@@ -22,23 +22,11 @@ _COMMANDS = (
     "bench",
 )
 
-
-from endostereo.errors import EndostereoError
+from endostereo.errors import EndostereoError  # noqa: E402
 
 
 class CliError(EndostereoError):
     """A usage error found by the CLI itself (bad flag combination, ...)."""
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """argparse ``type`` for an image size ``WxH`` in px (e.g. 320x256)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 320x256, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"size {text} must be positive")
-    return w, h
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--retries", type=int, default=defaults.retries, metavar="N",
                    help=f"attempts after a case fails, and after a worker dies under it (default {defaults.retries})")
     g.add_argument("--cpus-per-case", type=float, default=defaults.cpus_per_case, metavar="N",
-                   help=f"CPUs each case reserves; torch uses as many threads (default {defaults.cpus_per_case:g})")
+                   help=f"CPUs each case reserves; torch and OpenCV use as many threads (default {defaults.cpus_per_case:g})")
     g.add_argument("--gpus-per-case", type=float, default=None, metavar="N",
                    help="GPUs each case reserves, fractions share one (default 1 when the cluster has GPUs "
                         "and --device is not cpu, else 0)")

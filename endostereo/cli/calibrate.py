@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from endostereo.cli._args import size_wxh
 from endostereo.errors import InputError
 
 _FORMATTER = argparse.RawDescriptionHelpFormatter
@@ -266,26 +267,16 @@ def _register_export(sub) -> None:
     p.add_argument("--format", required=True, choices=("endostereo", "scared", "opencv", "json"))
     p.add_argument("--out", type=Path, required=True,
                    help="file to write, or a folder (the format's usual file name inside)")
-    p.add_argument("--image-size", help="WIDTHxHEIGHT px, for input files that carry none (SCARED)")
+    p.add_argument("--image-size", type=size_wxh, metavar="WxH", help="WIDTHxHEIGHT px, for input files that carry none (SCARED)")
     p.add_argument("--distortion-model", choices=("opencv", "rational", "fisheye"),
                    help="model of a foreign input file (they do not name one)")
     p.set_defaults(func=_export)
 
 
-def _parse_size(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--image-size must be WIDTHxHEIGHT, e.g. 1280x1024; got {text!r}") from None
-    return w, h
-
-
 def _export(args) -> int:
     from endostereo.calibration import formats
 
-    calib = formats.load(args.calibration, image_size=_parse_size(args.image_size),
+    calib = formats.load(args.calibration, image_size=args.image_size,
                          distortion_model=args.distortion_model)
     written = formats.save(calib, args.out, format=args.format)
     print(f"wrote {written} ({args.format})", file=sys.stdout)

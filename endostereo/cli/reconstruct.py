@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
 from endostereo.cli import _batch
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.io.video_dir import LAYOUTS
-from endostereo.pipeline import DEFAULT_MIN_CONFIDENCE, MATCHERS, ReconstructSettings, reconstruct
+from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.rectify import DEFAULT_ALPHA
+from endostereo.sinks.progress import log_above_progress_bars
 
 EPILOG = """\
 VIDEO_DIR holds one recording and its calibration:
@@ -93,8 +92,7 @@ def register(subparsers) -> None:
     g.add_argument("--occlusion-threshold", type=float, default=S, metavar="P",
                    help="drop pixels whose occlusion probability exceeds P (default 0.5)")
     g.add_argument("--min-confidence", type=float, default=S, metavar="C",
-                   help="drop pixels whose confidence is below C (default: "
-                        + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_MIN_CONFIDENCE.items()) + ")")
+                   help="drop pixels whose confidence is below C (default 0: the occlusion test decides)")
     g.add_argument("--depth-range", type=_depth_range, nargs=2, default=S, metavar=("NEAR", "FAR"),
                    help="keep depths within NEAR..FAR mm (default %g %g)" % DEFAULT_DEPTH_RANGE_MM)
 
@@ -126,19 +124,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _configure_logging() -> None:
-    logger = logging.getLogger("endostereo")
-    if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("endostereo: %(message)s"))
-        logger.addHandler(handler)
-        logger.setLevel(logging.INFO)
-
-
 def overrides_from_args(args: argparse.Namespace) -> dict:
-    """The settings the user gave as flags (the rest come from each VIDEO_DIR's manifest)."""
-    given = {k: v for k, v in vars(args).items()
-             if k not in ("video_dir", "out", "quiet", "func", "command", *_batch.DESTS)}
+    """The settings the user gave as flags (``ReconstructSettings`` field names); flags left out
+    fall back to VIDEO_DIR's endostereo.yaml, then the defaults."""
+    skip = {"video_dir", "out", "quiet", "func", "command", *_batch.DESTS}
+    given = {k: v for k, v in vars(args).items() if k not in skip}
     if "depth_range" in given:
         given["depth_range_mm"] = tuple(given.pop("depth_range"))
     for flag, field_name in (("voxel_size", "voxel_size_mm"), ("truncation", "truncation_mm")):
@@ -155,7 +145,7 @@ def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
 
 
 def run(args: argparse.Namespace) -> int:
-    _configure_logging()
+    log_above_progress_bars()
     if _batch.wanted(args):
         return _batch.run(args, overrides_from_args(args))
     args.video_dir = args.video_dir[0]

@@ -6,14 +6,15 @@ import argparse
 from endostereo.io.video_dir import LAYOUTS, FrameRange
 from endostereo.pipeline import rectify_recording
 from endostereo.rectify import DEFAULT_ALPHA
+from endostereo.sinks.progress import log_above_progress_bars
 
 EPILOG = f"""\
 writes:
   OUT/left/NNNNNN.png, OUT/right/NNNNNN.png   rectified views (16-bit input stays 16-bit)
   OUT/rectification.yaml                      R1, R2, P1, P2, Q, image size, alpha
 
-alpha (OpenCV's free scaling): 0 keeps only valid pixels (no black borders; the default,
-{DEFAULT_ALPHA:g}), 1 keeps every raw pixel, -1 is OpenCV's own default (what the published STTR
+alpha (OpenCV's free scaling; default {DEFAULT_ALPHA:g}): 0 keeps only valid pixels (no black
+borders), 1 keeps every raw pixel, -1 is OpenCV's own default (what the published STTR
 preprocessing of SCARED used, before cropping 100 px on each side).
 
 examples:
@@ -49,6 +50,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    log_above_progress_bars()
     result = rectify_recording(
         args.video_dir, args.out, alpha=args.alpha, layout=args.layout, calibration=args.calibration,
         frame_range=FrameRange(args.start, args.end, args.every), strict=args.strict, progress=not args.quiet,

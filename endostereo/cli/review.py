@@ -5,7 +5,8 @@ import argparse
 import signal
 import sys
 
-from endostereo.cli import CliError, parse_size
+from endostereo.cli import CliError
+from endostereo.cli._args import size_wxh
 from endostereo.review import (
     DEFAULT_WEB_PORT, WebViewer, find_recording, has_display, no_display_help, open_native, screenshot,
 )
@@ -25,7 +26,7 @@ The servers listen on 127.0.0.1 only; from another machine forward both printed 
 
 
 def _window_size(text: str) -> tuple[int, int]:
-    w, h = parse_size(text)
+    w, h = size_wxh(text)
     if w < 200 or h < 200:
         raise argparse.ArgumentTypeError(f"window size {text} is too small (at least 200x200)")
     return w, h

@@ -1,6 +1,7 @@
 """A progress bar (tqdm, on stderr): frames done of the run, frames per second, ETA, share kept."""
 from __future__ import annotations
 
+import logging
 import sys
 from typing import TextIO
 
@@ -42,10 +43,11 @@ class ProgressSink:
         self._bar.update(1)
 
     def on_skipped(self, index: int, reason: str) -> None:
-        """A frame that could not be read (the pipeline calls this beside the Sink protocol)."""
+        """A frame that could not be read (the pipeline calls this beside the Sink protocol and
+        logs the reason)."""
         self._skipped += 1
         if self._bar is not None:
-            self._bar.write(f"skipped frame {index}: {reason}", file=self.file)
+            self._bar.set_postfix({"skipped": self._skipped}, refresh=False)
             self._bar.update(1)
 
     def on_partial_mesh(self, index: int, mesh: Mesh) -> None:
@@ -55,3 +57,20 @@ class ProgressSink:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+
+class _AboveBars(logging.Handler):
+    """Writes log lines on the current stderr above running progress bars (not through them)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        tqdm.write(self.format(record), file=sys.stderr)
+
+
+def log_above_progress_bars() -> None:
+    """Show endostereo's log messages (INFO and up) as ``endostereo: ...`` lines on stderr."""
+    logger = logging.getLogger("endostereo")
+    if not any(isinstance(h, _AboveBars) for h in logger.handlers):
+        handler = _AboveBars()
+        handler.setFormatter(logging.Formatter("endostereo: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)

@@ -164,6 +164,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.precision)
     scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" and device.type == "cuda" else None
     log_path = out / "log.csv"
+    _truncate_log(log_path, start)
     new_log = not log_path.exists()
     fields = ["step", "aggregated", "rr", "l1_raw", "l1", "occ_be", "epe", "px3_error", "iou", "seconds"]
     last: dict[str, Any] = {}
@@ -216,6 +217,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 break
         bar.close()
     return last
+
+
+def _truncate_log(log_csv: Path, step: int) -> None:
+    """Drop log lines after the checkpoint's step: a resumed run redoes those steps."""
+    if not log_csv.exists():
+        return
+    rows = list(csv.DictReader(log_csv.open()))
+    if rows and int(rows[-1]["step"]) > step:
+        fields = list(rows[0].keys())
+        with log_csv.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(r for r in rows if int(r["step"]) <= step)
 
 
 def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, last: dict) -> None:

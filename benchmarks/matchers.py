@@ -1,0 +1,120 @@
+"""STTR against SGBM through the same pipeline and fusion, on synthetic recordings with ground truth.
+
+    python3 benchmarks/matchers.py [--cases 3] [--size 320x256] [--frames 6] [--model default|FILE]
+                                   [--ideal] [--motion handheld] [--out DIR]
+
+For every case (``endostereo synth``, seeds 0..N-1, no instruments so the true mesh is the whole
+scene; camera poses from the ground truth so both matchers get the same fusion) and every matcher,
+runs ``endostereo.pipeline.reconstruct`` and prints one table:
+
+* acc med / acc p90: distance of the mesh's vertices to the true surface, mm (lower is better);
+* compl: share of the truly visible surface within --threshold mm of the mesh (higher is better);
+* occ drop / vis drop: share of truly occluded (or out-of-view) pixels dropped, and of visible
+  ones dropped;
+* depth err: median |depth - true depth| of the kept pixels, mm;
+* fps: frames per second of the whole pipeline, and of the matcher alone.
+
+STTR rows need trained weights (``--model``; the shipped ``default`` once it exists); without them
+the table says so and shows SGBM alone. Timings depend on what else the machine runs.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endostereo.errors import InputError
+from endostereo.fusion import read_mesh_ply
+from endostereo.io.exr import read_exr
+from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
+from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.synth.recording import SynthConfig, write_recording
+from endostereo.synth.sensor import Effects
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
+    """Dropped shares and depth error of a run against the case's ground truth."""
+    occluded, visible, errors = [], [], []
+    for i in frames:
+        depth = read_exr(out / "depth" / f"{i:06d}.exr")
+        truth = read_exr(case / "ground_truth" / "depth" / f"{i:06d}.exr")
+        occ = cv2.imread(str(case / "ground_truth" / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        dropped = ~np.isfinite(depth)
+        occluded.append(dropped[occ != 0])
+        visible.append(dropped[occ == 0])
+        errors.append(np.abs(depth - truth)[~dropped & np.isfinite(truth)])
+    occluded, visible, errors = (np.concatenate(x) for x in (occluded, visible, errors))
+    return {"occ_drop": float(occluded.mean()) if occluded.size else float("nan"),
+            "vis_drop": float(visible.mean()), "depth_err_mm": float(np.median(errors)) if errors.size else float("nan")}
+
+
+def run_case(case: Path, out: Path, matcher: str, model: str, threshold_mm: float) -> dict:
+    settings = ReconstructSettings.load(case, matcher=matcher, model=model, poses=str(case / "ground_truth" / "poses.txt"),
+                                        rerun="off", progress=False, overwrite=True)
+    summary = reconstruct(case, out, settings)
+    frames = summary.frames_done
+    metrics = surface_metrics(read_mesh_ply(out / "mesh.ply"), read_mesh_ply(case / "ground_truth" / "mesh.ply"),
+                              synthetic_reference_points(case, frames), threshold_mm)
+    timing = summary.report["timing"]
+    return {**metrics.to_dict(), **pixel_scores(case, out, frames), "fps": timing["frames_per_s"],
+            "matcher_fps": timing["matcher_frames_per_s"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", type=int, default=3, help="synthetic cases (seeds 0..N-1)")
+    parser.add_argument("--size", type=_size, default=(320, 256), help="WxH of each view")
+    parser.add_argument("--frames", type=int, default=6)
+    parser.add_argument("--motion", default="handheld", help="camera motion of the cases (poses come from ground truth)")
+    parser.add_argument("--ideal", action="store_true", help="no photometric differences between the views")
+    parser.add_argument("--model", default="default", help="STTR weights: default or a checkpoint file")
+    parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
+    parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.out or tmp)
+        rows, notes = [], []
+        for seed in range(args.cases):
+            case = root / f"case{seed}"
+            if not (case / "ground_truth").is_dir():
+                effects = Effects.ideal() if args.ideal else Effects()
+                write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, motion=args.motion,
+                                                  instruments=0, effects=effects), progress=False)
+            for matcher in ("sttr", "sgbm"):
+                try:
+                    rows.append((f"case{seed}", matcher, run_case(case, root / f"case{seed}_{matcher}", matcher,
+                                                                  args.model, args.threshold)))
+                except InputError as exc:
+                    notes.append(f"{matcher} on case{seed}: {exc}")
+
+        w, h = args.size
+        print(f"\nSTTR vs SGBM, same fusion; {args.cases} synthetic cases {w}x{h}, {args.frames} frames, "
+              f"motion {args.motion}{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
+        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm", "fps", "matcher fps")
+        print(" | ".join(f"{c:>12}" for c in header))
+        for case, matcher, r in rows:
+            values = (case, matcher, f"{r['accuracy_median_mm']:.2f}", f"{r['accuracy_p90_mm']:.2f}", f"{r['completeness']:.3f}",
+                      f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['fps']:.2f}",
+                      f"{r['matcher_fps']:.2f}")
+            print(" | ".join(f"{v:>12}" for v in values))
+        for matcher in ("sttr", "sgbm"):
+            mine = [r for _, m, r in rows if m == matcher]
+            if mine:
+                print(f"{'mean':>12} | {matcher:>12} | " + " | ".join(
+                    f"{np.mean([r[k] for r in mine]):>12.3f}" for k in
+                    ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm")))
+        for note in dict.fromkeys(notes):
+            print("note:", note)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""The per-frame loop of ``endostereo reconstruct``: decode -> rectify -> match -> filter ->
+depth -> pose -> TSDF fusion -> sinks, with resume.
+
+Threads (so the pipeline runs at the matcher's speed), joined by bounded queues::
+
+    reader thread     decode + rectify, up to ``prefetch`` frames ahead
+    calling thread    the matcher (the network), then filtering and depth
+    fusion thread     pose (static / file / frame-to-model tracking) + TSDF integration
+    writer thread     the files, the journal, the progress bar
+    one per sink      Rerun and any other sink, in frame order
+
+Every finished frame is appended to ``OUT/frames.jsonl`` after its files are written, so a run
+killed at any point resumes (``resume=True``) from the frames it finished, rebuilding the fusion
+from their saved depth maps.
+
+Modules: ``settings`` (ReconstructSettings), ``recording`` (opening VIDEO_DIR), ``journal``
+(frames.jsonl, report.json status, resume checks), ``threads`` (queues and threads),
+``stages`` (the threads' work), ``runner`` (reconstruct, rectify_recording).
+
+Use from Python::
+
+    from endostereo.pipeline import ReconstructSettings, reconstruct
+    settings = ReconstructSettings.load("case/", matcher="sgbm")   # manifest + overrides
+    summary = reconstruct("case/", "case/endostereo", settings)
+"""
+from endostereo.pipeline.journal import JOURNAL_NAME, Journal, is_complete, read_report
+from endostereo.pipeline.recording import Recording, open_recording
+from endostereo.pipeline.runner import DEFAULT_OUT_NAME, build_matcher, reconstruct, rectify_recording
+from endostereo.pipeline.settings import MATCHERS, ReconstructSettings
+
+__all__ = ["DEFAULT_OUT_NAME", "JOURNAL_NAME", "MATCHERS", "Journal", "Recording", "ReconstructSettings",
+           "build_matcher", "is_complete", "open_recording", "read_report", "reconstruct", "rectify_recording"]

@@ -1,0 +1,141 @@
+"""``ReconstructSettings``: every option of ``endostereo reconstruct``, typed, from flags or the
+manifest."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
+from endostereo.errors import InputError
+from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.io.video_dir import FrameRange, Manifest
+from endostereo.rectify import DEFAULT_ALPHA
+
+MATCHERS = ("sttr", "sgbm")
+RERUN_MODES = ("save", "spawn", "connect", "off")
+#: Settings that do not change results: a run may be resumed with other values.
+#: (The input's identity is checked through the rectification, so the layout and the
+#: calibration's path may differ too.)
+_RUN_CONTROL = ("resume", "overwrite", "strict", "end", "prefetch", "progress", "rerun",
+                "partial_mesh_every", "device", "layout", "calibration")
+
+
+@dataclass
+class ReconstructSettings:
+    """Every option of ``endostereo reconstruct`` (CLI flag ``--a-b`` is field ``a_b``).
+
+    Ingest (None: from ``endostereo.yaml``, else detected / the default):
+        layout, calibration (file), fps; start, end (exclusive), every; alpha (rectification).
+    Matching:
+        matcher ("sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
+        ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda").
+    Filtering and depth:
+        occlusion_threshold (drop above), min_confidence (drop below), depth_range_mm (near, far).
+    Fusion:
+        voxel_size_mm, truncation_mm, mesh_min_weight (None: min(3, frames fused)),
+        poses ("static" | "estimate" | a file; None: the manifest's file, else static),
+        pose_unit (translation unit of a poses file: mm, cm or m).
+    Outputs:
+        depth_frame ("rectified" | "raw": also depth_raw/), rerun ("save" | "spawn" |
+        "connect[=URL]" | "off"), partial_mesh_every (frames between meshes sent to live sinks).
+    Run control:
+        resume, overwrite, strict (a corrupt frame is fatal), prefetch (frames decoded ahead),
+        progress (show a progress bar).
+    """
+
+    layout: str | None = None
+    calibration: str | None = None
+    fps: float | None = None
+    start: int = 0
+    end: int | None = None
+    every: int = 1
+    alpha: float = DEFAULT_ALPHA
+
+    matcher: str = "sttr"
+    model: str = "default"
+    stride: int = 3
+    mode: str = "exact"
+    device: str = "auto"
+
+    occlusion_threshold: float = 0.5
+    min_confidence: float = 0.0
+    depth_range_mm: tuple[float, float] = DEFAULT_DEPTH_RANGE_MM
+
+    voxel_size_mm: float = DEFAULT_VOXEL_SIZE_MM
+    truncation_mm: float = DEFAULT_TRUNCATION_MM
+    mesh_min_weight: float | None = None
+    poses: str | None = None
+    pose_unit: str = "mm"
+
+    depth_frame: str = "rectified"
+    rerun: str = "save"
+    partial_mesh_every: int = 30
+
+    resume: bool = False
+    overwrite: bool = False
+    strict: bool = False
+    prefetch: int = 4
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.depth_range_mm = tuple(float(v) for v in self.depth_range_mm)  # type: ignore[assignment]
+
+    @classmethod
+    def load(cls, video_dir: str | Path, **overrides: Any) -> "ReconstructSettings":
+        """Defaults, then ``video_dir/endostereo.yaml`` (its ingest keys and ``reconstruct:``
+        section), then ``overrides`` (what the user passed)."""
+        manifest = Manifest.load(video_dir)
+        values: dict[str, Any] = {}
+        for key in ("layout", "calibration", "fps", "start", "end", "every", "poses"):
+            if getattr(manifest, key) is not None:
+                values[key] = getattr(manifest, key)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(manifest.reconstruct) - known)
+        if unknown:
+            raise InputError(f"{manifest.path}: unknown reconstruct settings {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        values.update(manifest.reconstruct)
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise TypeError(f"unknown settings {', '.join(bad)}")
+        values.update(overrides)
+        settings = cls(**values)
+        # Paths in the manifest are relative to its folder.
+        for key in ("calibration", "poses"):
+            value = getattr(settings, key)
+            if key not in overrides and key in values and value not in (None, "static", "estimate"):
+                setattr(settings, key, str(Path(video_dir) / value))
+        return settings
+
+    def validate(self) -> None:
+        """Raise InputError for a value no run can use."""
+        def need(ok: bool, message: str) -> None:
+            if not ok:
+                raise InputError(message)
+
+        need(self.matcher in MATCHERS, f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        need(self.mode in ("exact", "fast"), f"--mode must be exact or fast, got {self.mode!r}")
+        need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
+        need(0.0 <= self.occlusion_threshold <= 1.0, f"--occlusion-threshold must lie in [0, 1], got {self.occlusion_threshold}")
+        need(0.0 <= self.min_confidence <= 1.0, f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
+        near, far = self.depth_range_mm
+        need(0 < near < far, f"--depth-range needs 0 < NEAR < FAR, got {near} {far}")
+        need(self.voxel_size_mm > 0, f"--voxel-size must be positive, got {self.voxel_size_mm}")
+        need(self.truncation_mm >= self.voxel_size_mm,
+             f"--truncation ({self.truncation_mm} mm) must be at least the voxel size ({self.voxel_size_mm} mm)")
+        need(self.depth_frame in ("rectified", "raw"), f"--depth-frame must be rectified or raw, got {self.depth_frame!r}")
+        need(self.rerun.split("=", 1)[0] in RERUN_MODES, f"--rerun must be save, spawn, connect[=URL] or off, got {self.rerun!r}")
+        need(self.prefetch >= 1, f"--prefetch must be >= 1, got {self.prefetch}")
+        need(self.partial_mesh_every >= 0, f"--mesh-every must be >= 0, got {self.partial_mesh_every}")
+        need(not (self.resume and self.overwrite), "--resume and --overwrite exclude each other")
+        FrameRange(self.start, self.end, self.every)
+
+    def to_dict(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["depth_range_mm"] = list(self.depth_range_mm)
+        return data
+
+    def fingerprint(self) -> dict:
+        """The settings that determine results (compared on resume)."""
+        return {k: v for k, v in self.to_dict().items() if k not in _RUN_CONTROL}

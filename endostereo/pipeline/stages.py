@@ -1,0 +1,301 @@
+"""The stages of one reconstruction on their threads (see :mod:`endostereo.pipeline`): reader
+(decode + rectify), matcher (the calling thread), fusion (pose + TSDF), writer (files, journal,
+progress) and one thread per further sink."""
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from endostereo.depth import DepthFilter, RawDepthResampler
+from endostereo.errors import InputError
+from endostereo.fusion import FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
+from endostereo.io.poses import read_poses
+from endostereo.io.video_dir import FrameRange, SkippedFrame, StereoFrame
+from endostereo.matching import Matcher, MatchResult
+from endostereo.pipeline.journal import JOURNAL_NAME, Journal
+from endostereo.pipeline.recording import Recording
+from endostereo.pipeline.settings import ReconstructSettings
+from endostereo.pipeline.threads import END, Abort, Flags, SinkWorker, get, make_thread, put
+from endostereo.rectify import Rectification
+from endostereo.results import FrameResult, Mesh
+from endostereo.sinks.files import FilesSink
+from endostereo.sinks.progress import ProgressSink
+
+log = logging.getLogger("endostereo.pipeline")
+
+
+def make_poses(settings: ReconstructSettings, rect: Rectification, fusion: TsdfFusion,
+               fps: float) -> StaticPoses | FilePoses | ModelTracker:
+    """The pose source the settings name (``static``, ``estimate`` or a poses file)."""
+    kind = settings.poses or "static"
+    if kind == "static":
+        return StaticPoses(rect.raw_from_rect)
+    if kind == "estimate":
+        return ModelTracker(fusion, rect.K, rect.image_size, settings.depth_range_mm, rect.raw_from_rect)
+    return FilePoses(read_poses(kind, settings.pose_unit), rect.raw_from_rect, tolerance_s=0.5 / fps)
+
+
+@dataclass
+class _Decoded:
+    """Reader -> matcher: a rectified frame; for a frame done by an earlier run (replay), also
+    its saved maps and journal record."""
+
+    frame: StereoFrame
+    left_rect: np.ndarray
+    right_rect: np.ndarray
+    timings_s: dict[str, float]
+    saved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # replay: depth, confidence, occlusion
+    record: dict | None = None
+
+
+@dataclass
+class _Matched:
+    """Matcher -> fusion: the match, what the filter kept, depth in mm (NaN where dropped)."""
+
+    decoded: _Decoded
+    match: MatchResult
+    keep: np.ndarray
+    depth_mm: np.ndarray
+
+
+@dataclass
+class _PartialMesh:
+    """Fusion -> live sinks: the mesh so far, after frame ``index``."""
+
+    index: int
+    mesh: Mesh
+
+
+class Run:
+    """One reconstruction: holds the stages' state; :meth:`execute` runs the threads."""
+
+    def __init__(self, recording: Recording, out: Path, settings: ReconstructSettings, matcher: Matcher,
+                 sinks: list, done: dict[int, dict], wanted: list[int]) -> None:
+        self.rec = recording
+        self.rect = recording.rectification
+        self.out = out
+        self.settings = settings
+        self.matcher = matcher
+        self.done_before = done
+        self.wanted = wanted
+        self.filter = DepthFilter(settings.occlusion_threshold, settings.min_confidence, settings.depth_range_mm)
+        self.fusion = TsdfFusion(FusionSettings(settings.voxel_size_mm, settings.truncation_mm,
+                                                settings.depth_range_mm[1], settings.mesh_min_weight), settings.device)
+        self.poses = make_poses(settings, self.rect, self.fusion, recording.source.fps)
+        resampler = RawDepthResampler(recording.calibration, self.rect) if settings.depth_frame == "raw" else None
+        self.files = FilesSink(out, self.rect.raw_from_rect, resampler)
+        self.sinks = [self.files, *sinks]
+        # The files sink and the progress bar run on the writer thread; every other sink (Rerun,
+        # a caller's) gets a thread and queue of its own, so a slow one delays nothing else.
+        self.inline_sinks = [s for s in sinks if isinstance(s, ProgressSink)]
+        self.live_sinks = [s for s in sinks if not isinstance(s, ProgressSink)]
+        self.sink_workers = [SinkWorker(s, i, settings.prefetch) for i, s in enumerate(self.live_sinks)]
+        self.journal = Journal(out / JOURNAL_NAME)
+        self.flags = Flags()
+        self.world_from_rect: dict[int, np.ndarray] = {}
+        self.times_s: dict[int, float] = {}
+        self.skipped: dict[int, str] = {}
+        self.new_done: list[int] = []
+        self.stage_s: dict[str, float] = {}
+        self.wait_s = {"match_waiting_for_frames": 0.0, "match_waiting_for_fusion": 0.0}
+        self.loop_s = 0.0
+        self.error: BaseException | None = None
+
+    # reader thread: decode + rectify ahead of the matcher
+    def _read(self, q_in: queue.Queue) -> None:
+        frames = self.rec.source.frames(FrameRange(self.settings.start, self.settings.end, self.settings.every))
+        try:
+            while not self.flags.halt.is_set():
+                t0 = time.perf_counter()
+                item = next(frames, END)
+                t_decode = time.perf_counter() - t0
+                if item is END:
+                    break
+                if isinstance(item, StereoFrame):
+                    t1 = time.perf_counter()
+                    left_rect, right_rect = self.rect.rectify(item.left, item.right)
+                    timings = {"decode": t_decode, "rectify": time.perf_counter() - t1}
+                    record = self.done_before.get(item.index)
+                    saved = self.files.read_frame(item.index) if record is not None else None
+                    item = _Decoded(item, left_rect, right_rect, timings, saved, record)
+                if not put(q_in, item, self.flags, stop_on_halt=True):
+                    return
+        finally:
+            frames.close()
+            put(q_in, END, self.flags, stop_on_halt=True)  # halted: the matcher no longer reads
+
+    # fusion thread: pose + integration
+    def _fuse(self, q_fuse: queue.Queue, q_write: queue.Queue) -> None:
+        since_mesh = 0
+        every = self.settings.partial_mesh_every if self.live_sinks else 0
+        while True:
+            item = get(q_fuse, self.flags)
+            if item is END:
+                break
+            if isinstance(item, SkippedFrame):
+                if not put(q_write, item, self.flags):
+                    return
+                continue
+            result = self._fuse_one(item)
+            if not put(q_write, result, self.flags):
+                return
+            since_mesh += 0 if result.replayed else 1
+            if every and since_mesh >= every:
+                since_mesh = 0
+                mesh = self.fusion.extract_mesh()
+                if mesh is not None and not put(q_write, _PartialMesh(result.index, mesh), self.flags):
+                    return
+        put(q_write, END, self.flags)
+
+    def _fuse_one(self, item: "_Decoded | _Matched") -> FrameResult:
+        t0 = time.perf_counter()
+        if isinstance(item, _Decoded):  # replayed from an earlier run
+            decoded = item
+            depth, confidence, occlusion = decoded.saved
+            keep = np.isfinite(depth)
+            disparity = self.rect.disparity_from_depth(depth)
+            world_from_rect = np.asarray(decoded.record["world_from_raw"], dtype=np.float64).reshape(4, 4) @ self.rect.raw_from_rect
+            self.poses.observe(decoded.frame.index, decoded.frame.time_s, world_from_rect)
+            replayed = True
+        else:
+            decoded = item.decoded
+            depth, confidence, occlusion = item.depth_mm, item.match.confidence, item.match.occlusion_prob
+            keep, disparity = item.keep, item.match.disparity_px
+            world_from_rect = self.poses.locate(decoded.frame.index, decoded.frame.time_s, depth, decoded.left_rect)
+            replayed = False
+        self.fusion.integrate(depth, decoded.left_rect, self.rect.K, world_from_rect)
+        timings = dict(decoded.timings_s)
+        timings["fuse"] = time.perf_counter() - t0
+        return FrameResult(
+            index=decoded.frame.index, time_s=decoded.frame.time_s, left_rect=decoded.left_rect,
+            right_rect=decoded.right_rect, disparity_px=disparity, occlusion_prob=occlusion,
+            confidence=confidence, keep=keep, depth_mm=depth, K_rect=self.rect.K,
+            world_from_rect=world_from_rect, timings_s=timings, replayed=replayed,
+        )
+
+    # writer thread: files, journal, progress; then hand the frame to the other sinks
+    def _write(self, q_write: queue.Queue) -> None:
+        try:
+            while True:
+                item = get(q_write, self.flags)
+                if item is END:
+                    return
+                if isinstance(item, _PartialMesh):
+                    self._forward("on_partial_mesh", item.index, item.mesh)
+                elif isinstance(item, SkippedFrame):
+                    self._write_skipped(item)
+                else:
+                    self._write_frame(item)
+        finally:
+            for worker in self.sink_workers:
+                put(worker.queue, END, self.flags)
+
+    def _forward(self, method: str, *args) -> None:
+        for worker in self.sink_workers:
+            if not put(worker.queue, (method, args), self.flags):
+                raise Abort()
+
+    def _write_skipped(self, item: SkippedFrame) -> None:
+        log.warning("skipping frame %d: %s", item.index, item.reason)
+        self.skipped[item.index] = item.reason
+        self.journal.append({"index": item.index, "time_s": item.time_s, "status": "skipped", "reason": item.reason})
+        for sink in self.inline_sinks:
+            sink.on_skipped(item.index, item.reason)
+        if any(hasattr(w.sink, "on_skipped") for w in self.sink_workers):
+            self._forward("on_skipped", item.index, item.reason)
+
+    def _write_frame(self, result: FrameResult) -> None:
+        t0 = time.perf_counter()
+        self.files.on_frame(result)
+        self.world_from_rect[result.index] = result.world_from_rect
+        self.times_s[result.index] = result.time_s
+        if not result.replayed:
+            result.timings_s["write"] = time.perf_counter() - t0
+            for stage, seconds in result.timings_s.items():
+                self.stage_s[stage] = self.stage_s.get(stage, 0.0) + seconds
+            self.journal.append(self._record(result))
+            self.new_done.append(result.index)
+        for sink in self.inline_sinks:
+            sink.on_frame(result)
+        self._forward("on_frame", result)
+
+    def _record(self, result: FrameResult) -> dict:
+        """The journal line of a finished frame (what --resume needs: its pose)."""
+        world_from_raw = result.world_from_rect @ np.linalg.inv(self.rect.raw_from_rect)
+        record = {"index": result.index, "time_s": result.time_s, "status": "done",
+                  "kept_fraction": round(result.kept_fraction, 6),
+                  "world_from_raw": [float(v) for v in world_from_raw.ravel()],
+                  "timings_s": {k: round(v, 6) for k, v in result.timings_s.items()}}
+        fitness = getattr(self.poses, "fitness", {}).get(result.index)
+        if fitness is not None:
+            record["tracking_fitness"] = round(fitness, 4)
+        return record
+
+    # calling thread: the matcher
+    def _match(self, q_in: queue.Queue, q_fuse: queue.Queue) -> None:
+        while True:
+            t0 = time.perf_counter()
+            item = get(q_in, self.flags)
+            self.wait_s["match_waiting_for_frames"] += time.perf_counter() - t0
+            if item is END:
+                break
+            if isinstance(item, SkippedFrame) and self.settings.strict:
+                raise InputError(f"{item.reason} (--strict: a corrupt frame is fatal; frames before it are kept)")
+            if isinstance(item, _Decoded) and item.record is None:
+                t1 = time.perf_counter()
+                match = self.matcher.match(item.left_rect, item.right_rect)
+                t2 = time.perf_counter()
+                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left)
+                item.timings_s["match"] = t2 - t1
+                item.timings_s["filter"] = time.perf_counter() - t2
+                item = _Matched(item, match, keep, depth)
+            t3 = time.perf_counter()
+            if not put(q_fuse, item, self.flags):
+                raise Abort()
+            self.wait_s["match_waiting_for_fusion"] += time.perf_counter() - t3
+
+    def execute(self) -> str:
+        """Run the threads; returns the status ("complete" | "interrupted" | "failed") and
+        re-raises what stopped the run after the stages have drained."""
+        depth = self.settings.prefetch
+        q_in, q_fuse, q_write = queue.Queue(depth), queue.Queue(depth), queue.Queue(depth)
+        threads = [
+            make_thread("reader", lambda: self._read(q_in), self.flags),
+            make_thread("fusion", lambda: self._fuse(q_fuse, q_write), self.flags),
+            make_thread("writer", lambda: self._write(q_write), self.flags),
+            *(make_thread(f"sink-{w.number}", lambda w=w: w.run(self.flags), self.flags) for w in self.sink_workers),
+        ]
+        for t in threads:
+            t.start()
+        start = time.perf_counter()
+        raised: BaseException | None = None
+        try:
+            self._match(q_in, q_fuse)
+        except Abort:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - KeyboardInterrupt included: drain, then re-raise
+            raised = exc
+            self.flags.halt.set()
+        finally:
+            # Frames already matched still get fused and written; the reader stops producing.
+            self.flags.halt.set()
+            put(q_fuse, END, self.flags)
+            try:
+                for t in threads:
+                    while t.is_alive():
+                        t.join(timeout=0.2)
+            except KeyboardInterrupt:  # a second Ctrl-C: stop now, files are atomic
+                self.flags.abort.set()
+                raised = raised or KeyboardInterrupt()
+            self.loop_s = time.perf_counter() - start
+            self.journal.close()
+        error = raised or (self.flags.errors[0] if self.flags.errors else None)
+        self.error = error
+        if error is None:
+            return "complete"
+        return "interrupted" if isinstance(error, KeyboardInterrupt) else "failed"
