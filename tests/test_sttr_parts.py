@@ -183,3 +183,13 @@ def test_predict_returns_disparity_occlusion_confidence_in_both_modes():
         assert np.isfinite(p.disparity_px).all()
         assert ((p.occlusion_prob >= 0) & (p.occlusion_prob <= 1)).all()
         assert ((p.confidence >= 0) & (p.confidence <= 1)).all()
+
+
+def test_keep_freed_memory_is_idempotent():
+    from endostereo.sttr.runtime import keep_freed_memory
+
+    first = keep_freed_memory()
+    assert keep_freed_memory() == first
+    import sys
+    if sys.platform.startswith("linux"):
+        assert first is True

@@ -100,7 +100,10 @@ class RelativeMultiheadAttention(nn.Module):
         k_rows = k.transpose(0, 1).reshape(h, b * w, d)
         s_q = torch.bmm(q_rows, rel.k_r.transpose(1, 2)).view(h, b, w, 2 * w - 1)
         s_k = torch.bmm(k_rows, rel.q_r.flip(1).transpose(1, 2)).view(h, b, w, 2 * w - 1)
-        bias = gather_relative(s_q) + gather_relative(s_k).transpose(-1, -2)
+        # The key-side term is read transposed: a blocked transpose copy followed by an in-place
+        # add is over twice as fast as adding the strided views directly.
+        bias = gather_relative(s_k).transpose(-1, -2).contiguous()
+        bias.add_(gather_relative(s_q))
         return bias.transpose(0, 1)
 
     def forward(

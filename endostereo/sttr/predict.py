@@ -10,6 +10,7 @@ import torch
 
 from endostereo.errors import InputError
 from endostereo.sttr.model import DEFAULT_ROW_BUDGET_MB, MIN_SIZE_PX, STTR
+from endostereo.sttr.runtime import keep_freed_memory
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -81,6 +82,7 @@ def predict(model: STTR, left: np.ndarray, right: np.ndarray, stride: int | None
         row_budget_mb: memory budget of one chunk of rows in the transformer.
     """
     check_pair(left, right)
+    keep_freed_memory()
     device = next(model.parameters()).device
     if model.fixed_stride is not None:
         stride = model.fixed_stride

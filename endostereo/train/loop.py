@@ -132,6 +132,9 @@ def build_model(cfg: TrainConfig) -> sttr.STTR:
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
+    from endostereo.sttr.runtime import keep_freed_memory
+
+    keep_freed_memory()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     device = _device(cfg.device)

@@ -1,0 +1,36 @@
+"""Process-level settings that make STTR inference fast on CPUs.
+
+STTR allocates and frees tensors of tens of MB in every layer. glibc serves allocations above
+its mmap threshold (at most 32 MB by default) with fresh pages from the kernel and returns them
+on free, so every layer pays page faults on memory it just released; keeping freed memory in the
+heap removes that (about 30 % of the transformer's time at 640 x 512 on the development machine,
+docs/benchmarks.md). Peak memory is unchanged: freed blocks are reused, not accumulated.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_applied = False
+
+
+def keep_freed_memory(mmap_threshold_bytes: int = 1 << 30, trim_threshold_bytes: int = 1 << 31) -> bool:
+    """Ask glibc to serve allocations below ``mmap_threshold_bytes`` from its heap and to keep
+    up to ``trim_threshold_bytes`` of freed memory. Idempotent; returns False where glibc is not
+    the allocator (macOS, Windows, musl), where nothing changes."""
+    global _applied
+    if _applied:
+        return True
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1 and mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
+    _applied = ok
+    return ok
