@@ -44,18 +44,18 @@ def test_inference_matches_published_outputs(name):
 def test_raw_attention_matches_published(name):
     v = _vector(name)
     model = _model(v).eval()
-    captured = {}
+    chunks = []
     forward = model.transformer.forward
 
     def spy(*args):
-        captured["raw"] = forward(*args)
-        return captured["raw"]
+        chunks.append(forward(*args))
+        return chunks[-1]
 
     model.transformer.forward = spy
     with torch.no_grad():
         model(v["left"], v["right"], stride=_stride(v))
     ref = v["intermediate"]["transformer_raw_attention"][0]
-    raw = captured["raw"].view(ref.shape)
+    raw = torch.cat(chunks).view(ref.shape)
     finite = torch.isfinite(ref)
     assert torch.equal(finite, torch.isfinite(raw)), "the x_R <= x_L mask differs"
     assert (raw[finite] - ref[finite]).abs().max() <= 1e-3

@@ -46,6 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="data loader processes (default 1)")
     p.add_argument("--save-every", type=int, default=50, metavar="STEPS")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop with a checkpoint after this wall time (rerun to resume)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"), help="write RUN_DIR's weights as an endostereo checkpoint and exit")
     p.set_defaults(func=run)
@@ -63,7 +64,8 @@ def run(args) -> int:
     cfg = TrainConfig(out_dir=args.out, model=args.model_config or dict(DEFAULT_MODEL), init=args.init, data=args.data,
                       render_size=args.render_size, steps=args.steps, batch_size=args.batch_size, stride=args.stride,
                       lr=args.lr, lr_regression=2 * args.lr, precision=args.precision, seed=args.seed,
-                      workers=args.workers, save_every=args.save_every, device=args.device)
+                      workers=args.workers, save_every=args.save_every, max_minutes=args.max_minutes,
+                      device=args.device)
     cfg = replace(cfg, augment=AugmentConfig(crop=args.crop))
     last = train(cfg)
     print(json.dumps(last, indent=2))

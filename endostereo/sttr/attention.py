@@ -96,7 +96,7 @@ class RelativeMultiheadAttention(nn.Module):
         table un-broadcast and the matrix products large.
         """
         b, h, w, d = q.shape
-        q_rows = q.transpose(0, 1).reshape(h, b * w, d)
+        q_rows = q.transpose(0, 1).reshape(h, b * w, d)  # a view: no copy for projected inputs
         k_rows = k.transpose(0, 1).reshape(h, b * w, d)
         s_q = torch.bmm(q_rows, rel.k_r.transpose(1, 2)).view(h, b, w, 2 * w - 1)
         s_k = torch.bmm(k_rows, rel.q_r.flip(1).transpose(1, 2)).view(h, b, w, 2 * w - 1)

@@ -53,6 +53,7 @@ class TrainConfig:
     distinct_samples: int | None = None   # cycle over this many samples (None: fresh data every step)
     workers: int = 1
     save_every: int = 50
+    max_minutes: float | None = None      # stop (with a checkpoint) after this wall time
     device: str = "auto"
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -177,6 +178,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             writer.writeheader()
         bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=not progress)
         step = start
+        deadline = None if cfg.max_minutes is None else time.monotonic() + 60.0 * cfg.max_minutes
         for batch in loader:
             t0 = time.perf_counter()
             left = batch["left"].permute(0, 3, 1, 2).float().div(255).to(device)
@@ -213,10 +215,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             fh.flush()
             bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
             bar.update(1)
-            if step % cfg.save_every == 0 or step >= cfg.steps:
+            out_of_time = deadline is not None and time.monotonic() >= deadline
+            if step % cfg.save_every == 0 or step >= cfg.steps or out_of_time:
                 _save(ckpt_path, model, optim, step, gen, last)
                 plot_losses(log_path, out / "loss.png")
-            if step >= cfg.steps:
+            if step >= cfg.steps or out_of_time:
                 break
         bar.close()
     return last
