@@ -35,6 +35,45 @@ def gather_relative(scores: Tensor) -> Tensor:
     return scores.as_strided(size, stride, scores.storage_offset() + w - 1)
 
 
+#: Query positions per block of :func:`banded_relative` in float32: each block needs W + BLOCK - 1
+#: table rows instead of 2W - 1, at the cost of one matrix product per block (transformer at
+#: 640 x 512, stride 3: 6.9 s with one block, 5.5 s with blocks of 64). In bfloat16 the products
+#: are cheap enough that one block is fastest.
+RELATIVE_BLOCK = 64
+
+
+def banded_relative(x: Tensor, table: Tensor, block: int | None = None,
+                    accumulate_into: Tensor | None = None) -> Tensor:
+    """``out[h, b, a, j] = x[h, b, a] . table[h, W - 1 - a + j]`` for a, j < W.
+
+    For every block of ``block`` positions a, only the W + block - 1 table rows the block
+    reaches are multiplied (a full product would compute 2W - 1 columns of which W are used);
+    the band is then read with a zero-copy diagonal view.
+
+    Args:
+        x: heads x B x W x d (any strides).
+        table: heads x (2W - 1) x d.
+        accumulate_into: heads x B x W x W tensor to add the result to (returned), or None.
+    Returns:
+        heads x B x W x W.
+    """
+    h, b, w, d = x.shape
+    if block is None:
+        block = RELATIVE_BLOCK if x.dtype == torch.float32 else w
+    out = x.new_empty(h, b, w, w) if accumulate_into is None else accumulate_into
+    for p0 in range(0, w, block):
+        p1 = min(p0 + block, w)
+        n = p1 - p0
+        lo, hi = w - p1, 2 * w - 1 - p0  # table rows reached by positions p1 - 1 ... p0
+        scores = torch.bmm(x[:, :, p0:p1].reshape(h, b * n, d), table[:, lo:hi].transpose(1, 2)).view(h, b, n, hi - lo)
+        band = scores.as_strided((h, b, n, w), (scores.stride(0), scores.stride(1), hi - lo - 1, 1), scores.storage_offset() + n - 1)
+        if accumulate_into is None:
+            out[:, :, p0:p1] = band
+        else:
+            out[:, :, p0:p1] += band
+    return out
+
+
 @dataclass(frozen=True)
 class RelativeProjections:
     """The relative encodings projected by one attention module's query and key weights.
@@ -90,20 +129,15 @@ class RelativeMultiheadAttention(nn.Module):
     def _relative_bias(self, q: Tensor, k: Tensor, rel: RelativeProjections) -> Tensor:
         """The two relative terms, B x heads x W x W.
 
-        ``q_i . k_r(i - j)`` sits in table row W-1-i+j; ``q_r(i - j) . k_j``, with the table
-        reversed, in row W-1+i-j: both are diagonal gathers of a line-times-table product. The
-        products run per head over all lines at once (heads x BW x (2W-1)), which keeps the
-        table un-broadcast and the matrix products large.
+        ``q_i . k_r(i - j)`` sits in table row W-1-i+j (:func:`banded_relative` of the queries);
+        ``q_r(i - j) . k_j``, with the table reversed, in row W-1+i-j, the same band indexed by
+        key j first, so it is computed for the keys and transposed.
         """
-        b, h, w, d = q.shape
-        q_rows = q.transpose(0, 1).reshape(h, b * w, d)  # a view: no copy for projected inputs
-        k_rows = k.transpose(0, 1).reshape(h, b * w, d)
-        s_q = torch.bmm(q_rows, rel.k_r.transpose(1, 2)).view(h, b, w, 2 * w - 1)
-        s_k = torch.bmm(k_rows, rel.q_r.flip(1).transpose(1, 2)).view(h, b, w, 2 * w - 1)
-        # The key-side term is read transposed: a blocked transpose copy followed by an in-place
-        # add is over twice as fast as adding the strided views directly.
-        bias = gather_relative(s_k).transpose(-1, -2).contiguous()
-        bias.add_(gather_relative(s_q))
+        q_t, k_t = q.transpose(0, 1), k.transpose(0, 1)  # heads x B x W x head_dim
+        # A blocked transpose copy followed by an in-place add is over twice as fast as adding
+        # strided views directly.
+        bias = banded_relative(k_t, rel.q_r.flip(1)).transpose(-1, -2).contiguous()
+        banded_relative(q_t, rel.k_r, accumulate_into=bias)
         return bias.transpose(0, 1)
 
     def forward(
