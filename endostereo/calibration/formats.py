@@ -42,6 +42,7 @@ import yaml
 
 from endostereo.calibration.model import StereoCalibration
 from endostereo.errors import CalibrationError
+from endostereo.io.plain import to_builtin
 
 Format = Literal["endostereo", "scared", "opencv", "json"]
 FORMATS: tuple[str, ...] = ("endostereo", "scared", "opencv", "json")
@@ -375,28 +376,13 @@ def _own_text(calib: StereoCalibration) -> str:
         "camera2": {"name": "right", "K": listed(calib.K2), "D": listed(calib.D2)},
         "R": listed(calib.R),
         "T": listed(calib.T),
-        "metadata": _plain({k: v for k, v in calib.metadata.items() if k != "source"}),
+        "metadata": to_builtin({k: v for k, v in calib.metadata.items() if k != "source"}),
     }
     header = (
         "# endostereo stereo calibration. Camera 1 = left. X2 = R @ X1 + T (T in `units`).\n"
         "# K in px; D: opencv k1 k2 p1 p2 k3 | rational k1 k2 p1 p2 k3 k4 k5 k6 | fisheye k1..k4.\n"
     )
     return header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
-
-
-def _plain(obj: Any) -> Any:
-    """Metadata as YAML-safe builtins (numpy scalars/arrays to floats/lists)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _json_text(calib: StereoCalibration) -> str:

@@ -23,6 +23,7 @@ from endostereo.depth import RawDepthResampler
 from endostereo.fusion import write_mesh_ply
 from endostereo.io.exr import read_exr, write_exr
 from endostereo.io.images import read_rgb, write_rgb
+from endostereo.io.plain import to_builtin
 from endostereo.io.poses import write_tum
 from endostereo.results import FrameResult, Mesh, RunSummary
 
@@ -40,19 +41,9 @@ def write_json(path: Path, data: dict) -> Path:
     """Write JSON atomically (temporary file beside it, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    tmp.write_text(json.dumps(to_builtin(data), indent=2) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return path
-
-
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def _write_exr_atomic(path: Path, image: np.ndarray) -> None:
