@@ -8,7 +8,7 @@ import torch
 
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
-from endostereo.sttr.attention import RelativeMultiheadAttention, gather_relative
+from endostereo.sttr.attention import RelativeMultiheadAttention, banded_relative
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.regression import optimal_transport, windowed_disparity
 
@@ -16,13 +16,17 @@ SMALL = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks":
          "cal_expansion_ratio": 2}
 
 
-def test_gather_relative_picks_the_diagonals():
-    w = 5
-    scores = torch.arange(3 * w * (2 * w - 1), dtype=torch.float32).view(3, w, 2 * w - 1)
-    out = gather_relative(scores)
+@pytest.mark.parametrize("block", [1, 2, 3, 5, 64])
+def test_banded_relative_picks_the_diagonals(block):
+    torch.manual_seed(4)
+    h, b, w, d = 2, 3, 5, 4
+    x, table = torch.randn(h, b, w, d), torch.randn(h, 2 * w - 1, d)
+    out = banded_relative(x, table, block=block)
     for a in range(w):
-        for b in range(w):
-            assert out[1, a, b] == scores[1, a, w - 1 - a + b]
+        for j in range(w):
+            assert torch.allclose(out[:, :, a, j], (x[:, :, a] * table[:, None, w - 1 - a + j]).sum(-1), atol=1e-6)
+    acc = torch.ones(h, b, w, w)
+    assert torch.allclose(banded_relative(x, table, block=block, accumulate_into=acc), out + 1, atol=1e-6)
 
 
 def test_relative_attention_equals_explicit_w_by_w_encoding():

@@ -60,16 +60,10 @@ def test_train_cli_help_teaches():
 def test_occlusion_from_disparities_agrees_with_scene_flow_masks():
     data = FolderStereoDataset(shared_path("data", "sceneflow_flyingthings3d_A0032_0006"), "sceneflow")
     sample = data[0]
-    occ_l, occ_r = occlusion_from_disparities(sample.disp_right if False else _raw_left(sample), sample.disp_right)
+    occ_l, _ = occlusion_from_disparities(sample.disp, sample.disp_right)
     agreement = (occ_l == sample.occ_mask).mean()
     assert agreement > 0.97, agreement
     assert occ_l.sum() > 0.5 * sample.occ_mask.sum()
-
-
-def _raw_left(sample: StereoSample) -> np.ndarray:
-    from endostereo.io.pfm import read_pfm
-
-    return read_pfm(shared_path("data", "sceneflow_flyingthings3d_A0032_0006", "disparity_left.pfm"))
 
 
 def test_dataset_readers_on_shared_samples():

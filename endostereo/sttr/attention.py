@@ -21,20 +21,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
-def gather_relative(scores: Tensor) -> Tensor:
-    """Pick ``scores[..., a, W - 1 - a + b]`` for every (a, b): ... x W x (2W-1) -> ... x W x W.
-
-    A strided view (row a starts W - 1 - a elements into the row), so no copy is made.
-    """
-    scores = scores.contiguous()
-    *batch, w, m = scores.shape
-    if m != 2 * w - 1:
-        raise ValueError(f"expected a last dimension of {2 * w - 1}, got {m}")
-    size = (*batch, w, w)
-    stride = (*scores.stride()[:-2], m - 1, 1)
-    return scores.as_strided(size, stride, scores.storage_offset() + w - 1)
-
-
 #: Query positions per block of :func:`banded_relative` in float32: each block needs W + BLOCK - 1
 #: table rows instead of 2W - 1, at the cost of one matrix product per block (transformer at
 #: 640 x 512, stride 3: 6.9 s with one block, 5.5 s with blocks of 64). In bfloat16 the products
