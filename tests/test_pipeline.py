@@ -209,16 +209,23 @@ def test_ctrl_c_keeps_what_was_written(synth_case, tmp_path):
     assert (out / "depth" / "000000.exr").is_file()
 
 
+# The matcher is what paces the journal: a slow caller sink has a thread of its own and would not.
 SLOW_RUN = """
 import sys, time
+import endostereo.pipeline.runner as runner
 from endostereo.pipeline import ReconstructSettings, reconstruct
-class Slow:
-    def on_start(self, meta): pass
-    def on_frame(self, result): time.sleep(0.5)
-    def on_partial_mesh(self, index, mesh): pass
-    def on_finish(self, summary): pass
+build = runner.build_matcher
+def slow_matcher(settings, rect):
+    matcher = build(settings, rect)
+    match = matcher.match
+    def slow_match(left, right):
+        time.sleep(0.5)
+        return match(left, right)
+    matcher.match = slow_match
+    return matcher
+runner.build_matcher = slow_matcher
 s = ReconstructSettings.load(sys.argv[1], matcher="sgbm", rerun="off", progress=False)
-reconstruct(sys.argv[1], sys.argv[2], s, sinks=[Slow()])
+reconstruct(sys.argv[1], sys.argv[2], s)
 """
 
 
