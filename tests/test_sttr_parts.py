@@ -9,6 +9,7 @@ import torch
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
 from endostereo.sttr.attention import RelativeMultiheadAttention, banded_relative
+from endostereo.sttr.context_adjustment import cat_channels_last
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.regression import optimal_transport, windowed_disparity
 
@@ -26,7 +27,10 @@ def test_banded_relative_picks_the_diagonals(block):
         for j in range(w):
             assert torch.allclose(out[:, :, a, j], (x[:, :, a] * table[:, None, w - 1 - a + j]).sum(-1), atol=1e-6)
     acc = torch.ones(h, b, w, w)
-    assert torch.allclose(banded_relative(x, table, block=block, accumulate_into=acc), out + 1, atol=1e-6)
+    assert torch.allclose(banded_relative(x, table, block=block, out=acc, accumulate=True), out + 1, atol=1e-6)
+    transposed = torch.empty(h, b, w, w)
+    banded_relative(x, table, block=block, out=transposed.transpose(-1, -2))
+    assert torch.equal(transposed, out.transpose(-1, -2))
 
 
 def test_relative_attention_equals_explicit_w_by_w_encoding():
@@ -197,3 +201,10 @@ def test_keep_freed_memory_is_idempotent():
     import sys
     if sys.platform.startswith("linux"):
         assert first is True
+
+
+def test_cat_channels_last_equals_cat():
+    torch.manual_seed(1)
+    a, b = torch.randn(2, 1, 9, 11), torch.randn(2, 5, 9, 11).contiguous(memory_format=torch.channels_last)
+    out = cat_channels_last([a, b])
+    assert torch.equal(out, torch.cat([a, b], dim=1)) and out.is_contiguous(memory_format=torch.channels_last)

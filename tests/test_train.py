@@ -15,7 +15,8 @@ from endostereo.matching import MatchResult
 from endostereo.train.augment import AugmentConfig
 from endostereo.train.datasets import FolderStereoDataset, StereoSample, occlusion_from_disparities
 from endostereo.train.evaluate import score
-from endostereo.train.loop import TrainConfig, export, train
+from endostereo.synth.shapes import ShapesStereoDataset
+from endostereo.train.loop import MIXED_LAPAROSCOPY_EVERY, TrainConfig, export, make_dataset, train
 from tests.conftest import shared_path
 
 TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
@@ -23,7 +24,7 @@ TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 
 
 
 def _cfg(out, steps):
-    cfg = TrainConfig(out_dir=str(out), model=dict(TINY), steps=steps, batch_size=1, render_size=(192, 160),
+    cfg = TrainConfig(out_dir=str(out), model=dict(TINY), data="synthetic", steps=steps, batch_size=1, render_size=(192, 160),
                       distinct_samples=1, workers=0, save_every=10, precision="fp32", lr=1e-3)
     return replace(cfg, augment=AugmentConfig(crop=(160, 128), probability=0.0))
 
@@ -52,9 +53,24 @@ def test_training_resumes_where_it_stopped_and_exports(tmp_path):
     assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()
 
 
+def test_mixed_data_interleaves_shapes_and_laparoscopy_at_the_crop_size():
+    cfg = replace(TrainConfig(data="mixed", render_size=(256, 192), seed=3), augment=AugmentConfig(crop=(160, 128)))
+    data = make_dataset(cfg, length=8)
+    items = [data[i] for i in range(MIXED_LAPAROSCOPY_EVERY)]
+    assert all(item["left"].shape == (128, 160, 3) and item["disp"].shape == (128, 160) for item in items)
+    # Flying shapes are drawn from their own generator, so a second dataset gives the same pixels.
+    again = make_dataset(cfg, length=8)
+    assert np.array_equal(again[0]["left"], items[0]["left"])
+    shapes = ShapesStereoDataset(size=(160, 128), seed=3, length=8)
+    assert np.array_equal(items[0]["left"], shapes[0]["left"])
+    assert not np.array_equal(items[-1]["left"], shapes[MIXED_LAPAROSCOPY_EVERY - 1]["left"])
+    with pytest.raises(ValueError, match="unknown training data"):
+        make_dataset(replace(cfg, data="flying"), length=8)
+
+
 def test_train_cli_help_teaches():
     out = subprocess.run([sys.executable, "-m", "endostereo", "train", "--help"], capture_output=True, text=True)
-    assert out.returncode == 0 and "--init" in out.stdout and "resumes" in out.stdout
+    assert out.returncode == 0 and "--init" in out.stdout and "resumes" in out.stdout and "shapes" in out.stdout
 
 
 def test_occlusion_from_disparities_agrees_with_scene_flow_masks():

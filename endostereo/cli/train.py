@@ -8,14 +8,16 @@ from endostereo.cli._args import size_wxh
 
 EPILOG = """\
 examples:
-  endostereo train --out runs/synth --steps 20000                 # default model, synthetic data
+  endostereo train --out runs/synth --steps 20000                 # default model, synthetic data (mixed)
   endostereo train --out runs/synth                                # rerun: resumes where it stopped
   endostereo train --out runs/ft --init default --data scared:/data/scared_keyframes --steps 2000
   endostereo train --out runs/pub --init sceneflow_pretrained_model.pth.tar --data generic:/data/mine
   endostereo train --export runs/synth endostereo/weights/sttr_default.pt   # ship the weights
 
-DATA is 'synthetic' (rendered on the fly, endless) or KIND:PATH with KIND one of sceneflow,
-middlebury, kitti, scared, generic (see docs/model-card.md for the layouts). The run folder holds
+DATA is rendered on the fly and endless: 'mixed' (the default: three flying-shapes pairs to one
+laparoscopy pair), 'shapes' (textured slanted planes, many textures and depth edges, disparities up
+to 40 % of the crop width) or 'synthetic' (laparoscopy scenes only); or KIND:PATH with KIND one of
+sceneflow, middlebury, kitti, scared, generic (see docs/model-card.md for the layouts). The run folder holds
 checkpoint_last.pt, log.csv (one line per step) and loss.png.
 """
 
@@ -31,7 +33,7 @@ def register(subparsers) -> None:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", default="runs/default", help="run folder: checkpoints, log.csv, loss.png (default runs/default)")
-    p.add_argument("--data", default="synthetic", help="'synthetic' or KIND:PATH (default synthetic)")
+    p.add_argument("--data", default="mixed", help="mixed, shapes, synthetic or KIND:PATH (default mixed)")
     p.add_argument("--init", default="none", help="none (random), default (shipped weights) or a checkpoint file, published ones included")
     p.add_argument("--model-config", type=json.loads, default=None, metavar="JSON",
                    help='STTR configuration for --init none, published argument names, e.g. \'{"channel_dim": 128}\'')
@@ -39,7 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--crop", type=size_wxh, default=(256, 192), metavar="WxH", help="training crop (default 256x192)")
     p.add_argument("--render-size", type=size_wxh, default=(512, 384), metavar="WxH",
-                   help="synthetic render size before cropping (default 512x384)")
+                   help="laparoscopy render size before cropping (default 512x384); shapes render at the crop size")
     p.add_argument("--stride", type=int, default=3, help="attention stride during training (default 3)")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--precision", choices=("bf16", "fp16", "fp32"), default="bf16")

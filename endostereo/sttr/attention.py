@@ -28,8 +28,8 @@ from torch import Tensor, nn
 RELATIVE_BLOCK = 64
 
 
-def banded_relative(x: Tensor, table: Tensor, block: int | None = None,
-                    accumulate_into: Tensor | None = None) -> Tensor:
+def banded_relative(x: Tensor, table: Tensor, block: int | None = None, out: Tensor | None = None,
+                    accumulate: bool = False) -> Tensor:
     """``out[h, b, a, j] = x[h, b, a] . table[h, W - 1 - a + j]`` for a, j < W.
 
     For every block of ``block`` positions a, only the W + block - 1 table rows the block
@@ -39,24 +39,27 @@ def banded_relative(x: Tensor, table: Tensor, block: int | None = None,
     Args:
         x: heads x B x W x d (any strides).
         table: heads x (2W - 1) x d.
-        accumulate_into: heads x B x W x W tensor to add the result to (returned), or None.
+        out: heads x B x W x W tensor (any strides: a transposed view of a contiguous buffer
+            writes the result transposed at no extra cost) to write or add to, or None.
+        accumulate: add to ``out`` instead of overwriting it.
     Returns:
-        heads x B x W x W.
+        ``out`` (a new contiguous tensor when None was given).
     """
     h, b, w, d = x.shape
     if block is None:
         block = RELATIVE_BLOCK if x.dtype == torch.float32 else w
-    out = x.new_empty(h, b, w, w) if accumulate_into is None else accumulate_into
+    if out is None:
+        out = x.new_zeros(h, b, w, w) if accumulate else x.new_empty(h, b, w, w)
     for p0 in range(0, w, block):
         p1 = min(p0 + block, w)
         n = p1 - p0
         lo, hi = w - p1, 2 * w - 1 - p0  # table rows reached by positions p1 - 1 ... p0
         scores = torch.bmm(x[:, :, p0:p1].reshape(h, b * n, d), table[:, lo:hi].transpose(1, 2)).view(h, b, n, hi - lo)
         band = scores.as_strided((h, b, n, w), (scores.stride(0), scores.stride(1), hi - lo - 1, 1), scores.storage_offset() + n - 1)
-        if accumulate_into is None:
-            out[:, :, p0:p1] = band
-        else:
+        if accumulate:
             out[:, :, p0:p1] += band
+        else:
+            out[:, :, p0:p1] = band
     return out
 
 
@@ -66,15 +69,25 @@ class RelativeProjections:
 
     Attributes:
         k_r: heads x (2W-1) x head_dim, key projection of the table rows (distance W-1-m).
-        q_r: heads x (2W-1) x head_dim, query projection, already scaled by head_dim ** -0.5.
+        q_r_flipped: heads x (2W-1) x head_dim, query projection of the rows in reverse order
+            (distance m-W+1), already scaled by head_dim ** -0.5: the order the position-data
+            term reads it in.
+        k_r_flipped, q_r: the same two in the other order, for :meth:`reversed`.
     """
 
     k_r: Tensor
+    q_r_flipped: Tensor
+    k_r_flipped: Tensor
     q_r: Tensor
+
+    @staticmethod
+    def of(k_r: Tensor, q_r: Tensor) -> "RelativeProjections":
+        """From the projections of the table rows in table order (flips made once, here)."""
+        return RelativeProjections(k_r, q_r.flip(1), k_r.flip(1), q_r)
 
     def reversed(self) -> "RelativeProjections":
         """The projections of the reversed table: distances measured the other way round."""
-        return RelativeProjections(self.k_r.flip(1), self.q_r.flip(1))
+        return RelativeProjections(self.k_r_flipped, self.q_r, self.k_r, self.q_r_flipped)
 
 
 class RelativeMultiheadAttention(nn.Module):
@@ -109,8 +122,8 @@ class RelativeMultiheadAttention(nn.Module):
         w_q, w_k, _ = self.in_proj_weight.split(e)
         b_q, b_k, _ = self.in_proj_bias.split(e)
         heads = lambda t: t.view(-1, self.num_heads, self.head_dim).transpose(0, 1)  # noqa: E731
-        return RelativeProjections(heads(F.linear(pos_table, w_k, b_k)),
-                                   heads(F.linear(pos_table, w_q, b_q) * self.scaling))
+        return RelativeProjections.of(heads(F.linear(pos_table, w_k, b_k)),
+                                      heads(F.linear(pos_table, w_q, b_q) * self.scaling))
 
     def _relative_bias(self, q: Tensor, k: Tensor, rel: RelativeProjections) -> Tensor:
         """The two relative terms, B x heads x W x W.
@@ -120,10 +133,12 @@ class RelativeMultiheadAttention(nn.Module):
         key j first, so it is computed for the keys and transposed.
         """
         q_t, k_t = q.transpose(0, 1), k.transpose(0, 1)  # heads x B x W x head_dim
-        # A blocked transpose copy followed by an in-place add is over twice as fast as adding
-        # strided views directly.
-        bias = banded_relative(k_t, rel.q_r.flip(1)).transpose(-1, -2).contiguous()
-        banded_relative(q_t, rel.k_r, accumulate_into=bias)
+        h, b, w, _ = q_t.shape
+        bias = q.new_empty(h, b, w, w)
+        # Writing the key-indexed term straight into the transposed buffer costs one pass; a
+        # separate band copy and transpose cost two (and reading transposed is slower still).
+        banded_relative(k_t, rel.q_r_flipped, out=bias.transpose(-1, -2))
+        banded_relative(q_t, rel.k_r, out=bias, accumulate=True)
         return bias.transpose(0, 1)
 
     def forward(

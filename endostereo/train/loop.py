@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
 import endostereo.sttr as sttr
+from endostereo.errors import InputError
 from endostereo.sttr.losses import sttr_losses, sttr_metrics
 from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
 from endostereo.train.augment import AugmentConfig, augment_pair, random_crop
@@ -39,7 +40,7 @@ class TrainConfig:
     out_dir: str = "runs/default"
     model: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_MODEL))
     init: str = "none"                    # "none", "default" or a checkpoint path
-    data: str = "synthetic"               # "synthetic" or "KIND:PATH" (endostereo.train.datasets)
+    data: str = "mixed"                   # "mixed", "shapes", "synthetic" (laparoscopy) or "KIND:PATH"
     render_size: tuple[int, int] = (320, 256)
     steps: int = 1000
     batch_size: int = 2
@@ -98,16 +99,47 @@ class _Cropped(Dataset):
         return item
 
 
-def make_dataset(cfg: TrainConfig, length: int) -> Dataset:
-    if cfg.data == "synthetic":
-        from endostereo.synth.dataset import SyntheticStereoDataset
+class _Interleaved(Dataset):
+    """Item i is ``rare[i // every]`` when ``i % every == every - 1``, else ``common[i]``."""
 
-        base = SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=cfg.distinct_samples or length)
-    else:
+    def __init__(self, common: Dataset, rare: Dataset, every: int) -> None:
+        self.common, self.rare, self.every = common, rare, every
+
+    def __len__(self) -> int:
+        return len(self.common)
+
+    def __getitem__(self, index: int):
+        if index % self.every == self.every - 1:
+            return self.rare[(index // self.every) % len(self.rare)]
+        return self.common[index]
+
+
+#: In ``data="mixed"``, one item in this many is a laparoscopy scene, the others flying shapes.
+MIXED_LAPAROSCOPY_EVERY = 4
+
+
+def make_dataset(cfg: TrainConfig, length: int) -> Dataset:
+    n = cfg.distinct_samples or length
+    if cfg.data in ("synthetic", "shapes", "mixed"):
+        from endostereo.synth.dataset import SyntheticStereoDataset
+        from endostereo.synth.shapes import ShapesStereoDataset
+
+        # Shapes cost nothing to render, so they are drawn at the crop size (a crop would waste them).
+        shapes = lambda: ShapesStereoDataset(size=cfg.augment.crop, seed=cfg.seed, length=n)  # noqa: E731
+        laparoscopy = lambda m: SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=m)  # noqa: E731
+        if cfg.data == "synthetic":
+            base = laparoscopy(n)
+        elif cfg.data == "shapes":
+            base = shapes()
+        else:
+            base = _Interleaved(shapes(), laparoscopy(n // MIXED_LAPAROSCOPY_EVERY + 1), MIXED_LAPAROSCOPY_EVERY)
+    elif ":" in cfg.data:
         from endostereo.train.datasets import FolderStereoDataset
 
         kind, _, path = cfg.data.partition(":")
         base = FolderStereoDataset(path, kind)
+    else:
+        raise InputError(f"unknown training data {cfg.data!r}: use mixed, shapes, synthetic or KIND:PATH")
     # With a fixed set of samples the crops repeat too (index modulo the set).
     crop_seed_period = cfg.distinct_samples
     return _Cropped(base, cfg.augment.crop, cfg.seed, length, crop_seed_period)
