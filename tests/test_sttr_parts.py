@@ -208,3 +208,15 @@ def test_cat_channels_last_equals_cat():
     a, b = torch.randn(2, 1, 9, 11), torch.randn(2, 5, 9, 11).contiguous(memory_format=torch.channels_last)
     out = cat_channels_last([a, b])
     assert torch.equal(out, torch.cat([a, b], dim=1)) and out.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_double_conv_consume_equals_forward_and_takes_the_input():
+    from endostereo.sttr.feature_extractor import DoubleConv
+
+    torch.manual_seed(2)
+    block = DoubleConv(5, 4)
+    x = torch.randn(2, 5, 9, 10)
+    holder = [x.clone()]
+    with torch.no_grad():
+        out = block.consume(holder)
+        assert holder == [] and torch.allclose(out, block(x), atol=1e-6)

@@ -141,6 +141,23 @@ class RelativeMultiheadAttention(nn.Module):
         banded_relative(q_t, rel.k_r, out=bias, accumulate=True)
         return bias.transpose(0, 1)
 
+    @staticmethod
+    def _summed_logits(q: Tensor, k: Tensor, rel: RelativeProjections | None, causal: bool) -> Tensor:
+        """The raw attention summed over heads, B x W x W, from B x W x E queries and keys.
+
+        Summed over heads, every term is one product over all E channels (``sum_h q_hi . k_hj =
+        q_i . k_j``, likewise for the relative terms), so no per-head W x W maps are built.
+        """
+        logits = q @ k.transpose(-1, -2)
+        if rel is not None:
+            merged = lambda t: t.transpose(0, 1).reshape(1, t.shape[1], -1)  # noqa: E731 - heads x L x d -> 1 x L x E
+            banded_relative(k[None], merged(rel.q_r_flipped), out=logits[None].transpose(-1, -2), accumulate=True)
+            banded_relative(q[None], merged(rel.k_r), out=logits[None], accumulate=True)
+        if causal:
+            w = q.shape[1]
+            logits.masked_fill_(torch.ones(w, w, dtype=torch.bool, device=q.device).triu(1), float("-inf"))
+        return logits
+
     def forward(
         self,
         query: Tensor,
@@ -166,8 +183,11 @@ class RelativeMultiheadAttention(nn.Module):
         w_q, w_k, w_v = self.in_proj_weight.split(e)
         b_q, b_k, b_v = self.in_proj_bias.split(e)
         source = query if key is None else key
-        q = self._heads(F.linear(query, w_q, b_q) * self.scaling)
-        k = self._heads(F.linear(source, w_k, b_k))
+        q_all = F.linear(query, w_q, b_q) * self.scaling
+        k_all = F.linear(source, w_k, b_k)
+        if logits_only:
+            return self._summed_logits(q_all, k_all, rel, causal)
+        q, k = self._heads(q_all), self._heads(k_all)
         bias = None
         if rel is not None:
             bias = self._relative_bias(q, k, rel)
@@ -176,11 +196,6 @@ class RelativeMultiheadAttention(nn.Module):
             forbidden = torch.ones(w, w, dtype=torch.bool, device=query.device).triu(1)
             mask = torch.zeros(w, w, dtype=q.dtype, device=query.device).masked_fill(forbidden, float("-inf"))
             bias = mask if bias is None else bias + mask
-        if logits_only:
-            logits = q @ k.transpose(-1, -2)
-            if bias is not None:
-                logits = logits + bias
-            return logits.sum(dim=1)
         v = self._heads(F.linear(source, w_v, b_v))
         if bias is not None:
             bias = bias.to(q.dtype)

@@ -170,6 +170,20 @@ class DoubleConv(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         return self.double_conv(x)
 
+    def consume(self, holder: list[Tensor]) -> Tensor:
+        """The same for the one input in ``holder``, which is taken out of it and freed after the
+        first convolution. At full resolution this halves the peak memory: two full-size tensors
+        are alive at any time instead of four (a caller's reference would keep the input alive
+        to the end)."""
+        x = holder.pop()
+        conv1, norm1, relu1, conv2, norm2, relu2 = self.double_conv
+        y = conv1(x)
+        del x
+        y = relu1(norm1(y))
+        z = conv2(y)
+        del y
+        return relu2(norm2(z))
+
 
 class Tokenizer(nn.Module):
     """Expanding path from 1/16 back to full resolution (STTR) or 1/4 (STTR-light).
@@ -214,4 +228,6 @@ class Tokenizer(nn.Module):
         out = out[:, -self.new_channels:]
         if images is None:
             raise ValueError("the full-resolution tokenizer needs the input images")
-        return self.dense_block[2](self.up[2](out, images))
+        full = [self.up[2](out, images)]
+        del out
+        return self.dense_block[2].consume(full)

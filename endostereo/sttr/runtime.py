@@ -4,7 +4,10 @@ STTR allocates and frees tensors of tens of MB in every layer. glibc serves allo
 its mmap threshold (at most 32 MB by default) with fresh pages from the kernel and returns them
 on free, so every layer pays page faults on memory it just released; keeping freed memory in the
 heap removes that (about 30 % of the transformer's time at 640 x 512 on the development machine,
-docs/benchmarks.md). Peak memory is unchanged: freed blocks are reused, not accumulated.
+docs/benchmarks.md). Freed blocks are reused, not accumulated, as long as every thread allocates
+from the same heap: with glibc's default of one arena per thread, memory freed in one thread's
+arena is invisible to another's, and the peak at 640 x 512 varied between 1.6 and 2.8 GB from run
+to run (one arena: 1.9 - 2.0 GB).
 """
 from __future__ import annotations
 
@@ -14,13 +17,15 @@ import sys
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
 _applied = False
 
 
 def keep_freed_memory(mmap_threshold_bytes: int = 1 << 30, trim_threshold_bytes: int = 1 << 31) -> bool:
-    """Ask glibc to serve allocations below ``mmap_threshold_bytes`` from its heap and to keep
-    up to ``trim_threshold_bytes`` of freed memory. Idempotent; returns False where glibc is not
-    the allocator (macOS, Windows, musl), where nothing changes."""
+    """Ask glibc to serve allocations below ``mmap_threshold_bytes`` from its heap, to keep up
+    to ``trim_threshold_bytes`` of freed memory, and to give every thread the same heap.
+    Idempotent; returns False where glibc is not the allocator (macOS, Windows, musl), where
+    nothing changes."""
     global _applied
     if _applied:
         return True
@@ -31,6 +36,8 @@ def keep_freed_memory(mmap_threshold_bytes: int = 1 << 30, trim_threshold_bytes:
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1 and mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
+    ok = (mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
+          and mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
+          and mallopt(_M_ARENA_MAX, 1) == 1)
     _applied = ok
     return ok
