@@ -7,7 +7,10 @@ heap removes that (about 30 % of the transformer's time at 640 x 512 on the deve
 docs/benchmarks.md). Freed blocks are reused, not accumulated, as long as every thread allocates
 from the same heap: with glibc's default of one arena per thread, memory freed in one thread's
 arena is invisible to another's, and the peak at 640 x 512 varied between 1.6 and 2.8 GB from run
-to run (one arena: 1.9 - 2.0 GB).
+to run (one arena: 1.5 - 2.0 GB). The largest tensors (full-resolution feature maps: 128 channels
+at 640 x 512 are 168 MB) still come from the kernel: there are few of them per frame, so their page
+faults cost little, and blocks that large left in the heap fragment it (peak at 640 x 512 with an
+mmap threshold of 1 GB: 1.52 - 1.77 GB; of 96 MB: 1.35 - 1.43 GB, the time within the noise).
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ _M_ARENA_MAX = -8
 _applied = False
 
 
-def keep_freed_memory(mmap_threshold_bytes: int = 1 << 30, trim_threshold_bytes: int = 1 << 31) -> bool:
+def keep_freed_memory(mmap_threshold_bytes: int = 96 << 20, trim_threshold_bytes: int = 1 << 31) -> bool:
     """Ask glibc to serve allocations below ``mmap_threshold_bytes`` from its heap, to keep up
     to ``trim_threshold_bytes`` of freed memory, and to give every thread the same heap.
     Idempotent; returns False where glibc is not the allocator (macOS, Windows, musl), where
