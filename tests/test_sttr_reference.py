@@ -71,7 +71,7 @@ def test_training_losses_and_metrics_match_published(name):
     losses = sttr_losses(out, t["disp"], t["occ_mask"])
     for key in ("rr", "l1_raw", "l1", "occ_be", "aggregated"):
         ref = t["losses"][key]
-        assert abs(float(losses[key]) - ref) <= 1e-4 * abs(ref), key
+        assert abs(float(losses[key].detach()) - ref) <= 1e-4 * abs(ref), key
     metrics = sttr_metrics(out["disparity"], out["occlusion"], t["disp"], t["occ_mask"])
     assert metrics["error_px"] == t["losses"]["error_px"]
     assert metrics["total_px"] == t["losses"]["total_px"]
