@@ -46,7 +46,7 @@ def main() -> None:
     if args.torchvision_src:
         theirs_cmd += ["--torchvision-src", str(args.torchvision_src)]
 
-    print(f"{args.size}, stride {args.stride}, exact float32, 2 threads; {platform.machine()}, "
+    print(f"{args.size}, stride {args.stride}, exact float32; {platform.machine()}, "
           f"{datetime.now():%Y-%m-%d %H:%M}")
     print("| round | endostereo s | published s | speed-up | endostereo peak RSS GB | published peak RSS GB |")
     print("|---|---|---|---|---|---|")
@@ -59,7 +59,7 @@ def main() -> None:
         print(f"| {round_index} | {ours['seconds_per_frame']:.2f} | {theirs['seconds_per_frame']:.2f} | {ratio:.2f}x "
               f"| {ours['peak_rss_gb']:.2f} | {theirs['peak_rss_gb']:.2f} |", flush=True)
     print(f"\nspeed-up per round: min {min(ratios):.2f}x, median {statistics.median(ratios):.2f}x, "
-          f"max {max(ratios):.2f}x")
+          f"max {max(ratios):.2f}x; threads: endostereo {ours['threads']}, published {theirs['threads']}")
 
 
 if __name__ == "__main__":

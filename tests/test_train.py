@@ -43,11 +43,15 @@ def test_thirty_steps_on_synthetic_data_reduce_the_loss(tmp_path):
 
 
 def test_training_resumes_where_it_stopped_and_exports(tmp_path):
-    train(_cfg(tmp_path, 4), progress=False)
-    train(_cfg(tmp_path, 6), progress=False)
-    steps = [int(r["step"]) for r in csv.DictReader((tmp_path / "log.csv").open())]
+    init = sttr.save(sttr.build(TINY), tmp_path / "init" / "start.pt")
+    run = tmp_path / "run"
+    train(replace(_cfg(run, 4), init=str(init)), progress=False)
+    train(_cfg(run, 6), progress=False)
+    steps = [int(r["step"]) for r in csv.DictReader((run / "log.csv").open())]
     assert steps == [1, 2, 3, 4, 5, 6]
-    path = export(tmp_path, tmp_path / "weights.pt")
+    recorded = json.loads((run / "config.json").read_text())
+    assert recorded["init"] == str(init) and recorded["steps"] == 6  # the resume keeps where the weights began
+    path = export(run, tmp_path / "weights.pt")
     model = sttr.load(path)
     assert model.config.channel_dim == 16
     assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()

@@ -190,7 +190,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         optim.load_state_dict(state["optimizer"])
         start = int(state["step"])
         gen.set_state(state["augment_rng"])
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=list))
+    record = asdict(cfg)
+    config_path = out / "config.json"
+    if state and config_path.exists():
+        # --init only acts on a fresh run; a resume keeps the record of what the weights started from.
+        record["init"] = json.loads(config_path.read_text()).get("init", record["init"])
+    config_path.write_text(json.dumps(record, indent=2, default=list))
     if start >= cfg.steps:
         return state.get("last", {})
 
