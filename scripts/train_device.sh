@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 MINUTES=${1:-9}
 python3 -m pip install -q --no-deps -e . >/dev/null 2>&1 || true
 export PYTHONUNBUFFERED=1
-python3 -m endostereo train --out training/mixed --data mixed --lr 2e-4 --seed 1 --crop 384x160 --device cuda --precision bf16 \
+python3 -m endostereo train --out training/mixed --data mixed --lr 2e-4 --seed 1 --crop 512x128 --device cuda --precision bf16 \
   --batch-size 8 --workers 8 --steps 1000000 --save-every 200 --max-minutes "$MINUTES"
 mkdir -p "${OUT:-/tmp/out}"
 cp training/mixed/checkpoint_last.pt training/mixed/log.csv training/mixed/loss.png "${OUT:-/tmp/out}/"

@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 import endostereo.sttr as sttr
 from endostereo.matching import MatchResult
@@ -51,6 +52,10 @@ def test_training_resumes_where_it_stopped_and_exports(tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6]
     recorded = json.loads((run / "config.json").read_text())
     assert recorded["init"] == str(init) and recorded["steps"] == 6  # the resume keeps where the weights began
+    # A resume at a lower learning rate trains at that rate, not at the one saved with the optimizer.
+    train(replace(_cfg(run, 7), lr=1e-5, lr_regression=2e-5), progress=False)
+    groups = torch.load(run / "checkpoint_last.pt", weights_only=False)["optimizer"]["param_groups"]
+    assert [g["lr"] for g in groups] == [1e-5, 2e-5]
     path = export(run, tmp_path / "weights.pt")
     model = sttr.load(path)
     assert model.config.channel_dim == 16

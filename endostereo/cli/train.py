@@ -43,7 +43,10 @@ def register(subparsers) -> None:
     p.add_argument("--render-size", type=size_wxh, default=(512, 384), metavar="WxH",
                    help="laparoscopy render size before cropping (default 512x384); shapes render at the crop size")
     p.add_argument("--stride", type=int, default=3, help="attention stride during training (default 3)")
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr", type=float, default=1e-4,
+                   help="learning rate of the feature extractor and transformer; the regression head (context adjustment "
+                        "layer and dustbin) gets twice it, as in the paper. On a resume it replaces the saved rate, "
+                        "so a run can be stepped down (default 1e-4)")
     p.add_argument("--precision", choices=("bf16", "fp16", "fp32"), default="bf16")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="data loader processes (default 1)")

@@ -188,6 +188,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(cfg.seed)
     if state:
         optim.load_state_dict(state["optimizer"])
+        # The saved optimizer state carries the old run's learning rates; the command line must win so
+        # that a resume can lower them (the paper decays its rate; we step it down for a final stretch).
+        for group, lr in zip(optim.param_groups, (cfg.lr, cfg.lr_regression)):
+            group["lr"], group["weight_decay"] = lr, cfg.weight_decay
         start = int(state["step"])
         gen.set_state(state["augment_rng"])
     record = asdict(cfg)
