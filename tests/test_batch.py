@@ -22,6 +22,8 @@ from endostereo.errors import InputError
 from endostereo.synth.recording import SynthConfig, write_recording
 
 SIZE = (160, 128)
+# Long enough that the batch's progress poll (about twice a second) sees the case mid-run before it ends.
+LONG_FRAMES = 40
 FAST = {"matcher": "sgbm", "rerun": "off"}
 
 
@@ -38,9 +40,9 @@ def ray_cluster():
 
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory) -> Path:
-    """archive/case_a, case_b (3 frames each), case_bad (left.mp4 truncated), long (10 frames)."""
+    """archive/case_a, case_b (3 frames each), case_bad (left.mp4 truncated), long (40 frames)."""
     root = tmp_path_factory.mktemp("archive")
-    for name, seed, frames in (("case_a", 1, 3), ("case_b", 2, 3), ("case_bad", 3, 3), ("long", 4, 10)):
+    for name, seed, frames in (("case_a", 1, 3), ("case_b", 2, 3), ("case_bad", 3, 3), ("long", 4, LONG_FRAMES)):
         write_recording(root / name, SynthConfig(size=SIZE, frames=frames, seed=seed, motion="static"), progress=False)
     video = root / "case_bad" / "left.mp4"
     (root / "case_bad.left.mp4").write_bytes(video.read_bytes())  # the intact video, to repair it later
@@ -132,10 +134,10 @@ def test_killed_worker_is_retried_and_the_case_resumes(ray_cluster, archive, tmp
     assert first["pid"] == killed[0] and first["outcome"] == "worker lost" and first["frames"] >= 1
     assert later[-1]["outcome"] == "complete" and later[-1]["pid"] != killed[0]
     report = json.loads((out / "long" / "report.json").read_text())
-    assert report["status"] == "complete" and report["frames"]["done"] == 10
+    assert report["status"] == "complete" and report["frames"]["done"] == LONG_FRAMES
     # The retry resumed: frames the killed attempt journaled were not computed again.
     assert report["frames"]["done_before"] >= first["frames"]
-    assert report["frames"]["done_this_run"] == 10 - report["frames"]["done_before"]
+    assert report["frames"]["done_this_run"] == LONG_FRAMES - report["frames"]["done_before"]
     # Frames computed over the attempts as each reported them; a frame the killed worker finished
     # after its last report is redone by the retry and counted once.
     assert case.frames_this_run == first["frames"] + report["frames"]["done_this_run"]
