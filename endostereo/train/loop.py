@@ -182,7 +182,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     head = list(model.regression_head.parameters())
     head_ids = {id(p) for p in head}
     rest = [p for p in model.parameters() if id(p) not in head_ids]
-    optim = torch.optim.AdamW([{"params": rest, "lr": cfg.lr}, {"params": head, "lr": cfg.lr_regression}],
+    rates = (cfg.lr, cfg.lr_regression)
+    optim = torch.optim.AdamW([{"params": group, "lr": lr} for group, lr in zip((rest, head), rates)],
                               weight_decay=cfg.weight_decay)
     start = 0
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -190,7 +191,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         optim.load_state_dict(state["optimizer"])
         # The saved optimizer state carries the old run's learning rates; the command line must win so
         # that a resume can lower them (the paper decays its rate; we step it down for a final stretch).
-        for group, lr in zip(optim.param_groups, (cfg.lr, cfg.lr_regression)):
+        for group, lr in zip(optim.param_groups, rates):
             group["lr"], group["weight_decay"] = lr, cfg.weight_decay
         start = int(state["step"])
         gen.set_state(state["augment_rng"])
