@@ -35,9 +35,12 @@ def test_right_view_warped_with_the_disparity_reproduces_the_left(items):
         warped = cv2.remap(right, x - item["disp"], y, cv2.INTER_LINEAR)
         err = np.abs(warped - left).mean(axis=2)
         visible, occluded = ~item["occ_mask"], item["occ_mask"]
-        # Visible pixels agree up to interpolation at texture edges; occluded ones do not.
+        # Visible pixels agree up to interpolation at texture edges (the warp back resamples a
+        # second time, and dead-leaves textures are mostly edges); occluded ones do not.
+        kernel = np.ones((3, 3), np.uint8)
+        edges = (cv2.dilate(item["left"], kernel) - cv2.erode(item["left"], kernel)).max(axis=2) > 24
         assert np.median(err[visible]) < 1.0
-        assert np.mean(err[visible] < 4.0) > 0.9
+        assert np.mean(err[visible & ~edges] < 4.0) > 0.9
         if occluded.sum() > 50:
             assert np.median(err[occluded]) > 5 * max(np.median(err[visible]), 0.5)
 
@@ -80,3 +83,34 @@ def test_textures_are_textured():
         tex = random_texture(rng, 64, 64)
         assert tex.shape == (64, 64, 3) and np.isfinite(tex).all()
         assert tex.std() > 0.01
+
+
+def test_dead_leaves_cover_the_view_with_many_sharp_edged_leaves():
+    from endostereo.synth.shapes import _dead_leaves
+
+    rng = np.random.default_rng(4)
+    tex = _dead_leaves(rng, 128, 192)
+    assert tex.shape == (128, 192, 3) and tex.dtype == np.float32
+    assert tex.min() >= 0.0 and tex.max() <= 1.0
+    # Covered about three times over: leaves of many colours, little background left.
+    colours = np.unique(np.round(tex * 15).reshape(-1, 3), axis=0)
+    assert len(colours) > 200
+    # Colour edges everywhere, at every scale: a large share of pixels sit at a sharp edge, and
+    # large leaves leave flat areas too.
+    step = np.abs(np.diff(tex, axis=1)).max(axis=2)
+    assert 0.05 < np.mean(step > 0.15) < 0.6
+    assert np.mean(step < 0.01) > 0.2
+    assert not np.array_equal(tex, _dead_leaves(np.random.default_rng(5), 128, 192))
+
+
+def test_random_textures_stay_in_their_range_and_half_are_dead_leaves(monkeypatch):
+    import endostereo.synth.shapes as shapes
+
+    calls = []
+    real = shapes._dead_leaves
+    monkeypatch.setattr(shapes, "_dead_leaves", lambda rng, h, w: calls.append(1) or real(rng, h, w))
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        tex = random_texture(rng, 48, 64)
+        assert tex.min() >= 0.0 and tex.max() <= 1.75
+    assert 18 <= len(calls) <= 42  # DEAD_LEAVES_SHARE = 0.5 of 60 draws

@@ -62,6 +62,25 @@ def test_training_resumes_where_it_stopped_and_exports(tmp_path):
     assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()
 
 
+def test_train_only_cal_changes_the_context_adjustment_layer_and_nothing_else(tmp_path):
+    init = sttr.save(sttr.build(TINY), tmp_path / "init.pt")
+    before = {k: v.clone() for k, v in sttr.load(init).state_dict().items()}
+    run = tmp_path / "cal"
+    train(replace(_cfg(run, 5), init=str(init), train_only="cal"), progress=False)
+    after = torch.load(run / "checkpoint_last.pt", weights_only=False)["model"]["state_dict"]
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("regression_head.cal.") for k in changed), sorted(changed)
+    assert any(k.startswith("regression_head.cal.occ_head") for k in changed)  # the occlusion head learns too
+    # BatchNorm statistics of the frozen feature extractor stay as they were.
+    assert not any("running" in k for k in changed)
+    groups = torch.load(run / "checkpoint_last.pt", weights_only=False)["optimizer"]["param_groups"]
+    assert [g["lr"] for g in groups] == [2e-4]  # the regression head's rate (lr_regression)
+    with pytest.raises(ValueError, match="another train_only setting"):
+        train(_cfg(run, 6), progress=False)
+    with pytest.raises(ValueError, match="train_only must be one of"):
+        train(replace(_cfg(tmp_path / "bad", 1), train_only="transformer"), progress=False)
+
+
 def test_mixed_data_interleaves_shapes_and_laparoscopy_at_the_crop_size():
     cfg = replace(TrainConfig(data="mixed", render_size=(256, 192), seed=3), augment=AugmentConfig(crop=(160, 128)))
     data = make_dataset(cfg, length=8)

@@ -12,6 +12,7 @@ examples:
   endostereo train --out runs/synth                                # rerun: resumes where it stopped
   endostereo train --out runs/ft --init default --data scared:/data/scared_keyframes --steps 2000
   endostereo train --out runs/pub --init sceneflow_pretrained_model.pth.tar --data generic:/data/mine
+  endostereo train --out runs/cal --init runs/synth/export.pt --train-only cal --steps 1000   # refine the CAL alone
   endostereo train --export runs/synth endostereo/weights/sttr_default.pt   # ship the weights
 
 DATA is rendered on the fly and endless: 'mixed' (the default: three flying-shapes pairs to one
@@ -53,6 +54,9 @@ def register(subparsers) -> None:
     p.add_argument("--save-every", type=int, default=50, metavar="STEPS")
     p.add_argument("--max-minutes", type=float, default=None, help="stop with a checkpoint after this wall time (rerun to resume)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    p.add_argument("--train-only", choices=("all", "cal"), default="all",
+                   help="all (the paper: the whole network) or cal: freeze everything but the context adjustment "
+                        "layer, which then learns at twice --lr; a fine-tuning stage, a quarter of the step cost (default all)")
     p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"), help="write RUN_DIR's weights as an endostereo checkpoint and exit")
     p.set_defaults(func=run)
 
@@ -70,7 +74,7 @@ def run(args) -> int:
                       render_size=args.render_size, steps=args.steps, batch_size=args.batch_size, stride=args.stride,
                       lr=args.lr, lr_regression=2 * args.lr, precision=args.precision, seed=args.seed,
                       workers=args.workers, save_every=args.save_every, max_minutes=args.max_minutes,
-                      device=args.device)
+                      device=args.device, train_only=args.train_only)
     cfg = replace(cfg, augment=AugmentConfig(crop=args.crop))
     last = train(cfg)
     print(json.dumps(last, indent=2))

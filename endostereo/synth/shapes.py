@@ -68,9 +68,44 @@ def _blobs(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return img
 
 
+def _dead_leaves(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A dead-leaves image, H x W x 3 in [0, 1]: opaque discs, ellipses and squares of random
+    colours stacked until the view is covered about three times, radii drawn from p(r) ~ r^-3
+    (the law that gives natural images their scale invariance), then a slight random defocus."""
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = rng.random(3)
+    r_min, r_max = float(rng.uniform(1.5, 4.0)), max(h, w) / 4.0
+    mean_area = np.pi * 2.0 * r_min**2 * np.log(r_max / r_min)
+    u = rng.random(int(3 * h * w / mean_area))
+    for r in (r_min**-2 - u * (r_min**-2 - r_max**-2)) ** -0.5:  # inverse CDF of p(r) ~ r^-3
+        colour = tuple(float(v) for v in rng.random(3))
+        cx, cy, size = int(rng.integers(0, w)), int(rng.integers(0, h)), max(1, int(r))
+        kind = rng.integers(3)
+        if kind == 0:
+            cv2.circle(img, (cx, cy), size, colour, -1, cv2.LINE_AA)
+        elif kind == 1:
+            axes = (size, max(1, int(r * rng.uniform(0.2, 1.0))))
+            cv2.ellipse(img, (cx, cy), axes, float(rng.uniform(0, 180)), 0, 360, colour, -1, cv2.LINE_AA)
+        else:
+            cv2.rectangle(img, (cx - size, cy - size), (cx + size, cy + int(size * rng.uniform(0.2, 1.5))), colour, -1)
+    sigma = float(rng.uniform(0.0, 1.2))
+    return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0.3 else img
+
+
+#: Share of textures that are dead leaves. Their sharp colour edges inside one surface teach the
+#: context adjustment layer that an image edge is not a depth edge; without them it copied real
+#: scenes' texture into the disparity (docs/model-card.md, "The context adjustment layer").
+DEAD_LEAVES_SHARE = 0.5
+
+
 def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A random texture, H x W x 3 float32 in [0, 1]: noise, gratings or blobs, mixed with noise,
-    under a smooth shading ramp."""
+    """A random texture, H x W x 3 float32: half of them dead leaves at a random contrast (in
+    [0, 1]), the others noise, gratings or blobs, mixed with noise, under a smooth shading ramp
+    (in [0, 1.75]: the 8-bit conversion clips, so some surfaces saturate, as real ones do)."""
+    if rng.random() < DEAD_LEAVES_SHARE:
+        lo, hi = sorted(rng.uniform(0.0, 1.0, 2))
+        hi = max(hi, lo + 0.5)
+        return np.clip(lo + (hi - lo) * _dead_leaves(rng, h, w), 0.0, 1.0)
     kind = rng.integers(3)
     tex = (_noise, _gratings, _blobs)[kind](rng, h, w)
     if kind != 0:

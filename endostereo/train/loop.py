@@ -6,6 +6,11 @@ transformer and 2e-4 for the regression head (context adjustment layer and dustb
 checkpointing per attention layer; bfloat16 autocast (CPU) or float16/bfloat16 (CUDA); gradient
 clipping; asymmetric augmentation; random crops; attention stride 3.
 
+``train_only="cal"`` is a fine-tuning stage of our own, not the paper's: the feature extractor,
+transformer and dustbin are frozen (BatchNorm statistics included) and only the context adjustment
+layer learns, from the two loss terms that reach it (smooth L1 on the final disparity, occlusion
+entropy). A step costs about a quarter of a full one on a CPU (docs/model-card.md).
+
 A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state), ``log.csv``
 (one line per step) and ``loss.png``; rerunning with the same directory resumes.
 """
@@ -56,6 +61,7 @@ class TrainConfig:
     save_every: int = 50
     max_minutes: float | None = None      # stop (with a checkpoint) after this wall time
     device: str = "auto"
+    train_only: str = "all"               # "all", or "cal": the context adjustment layer alone
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -163,6 +169,38 @@ def build_model(cfg: TrainConfig) -> sttr.STTR:
     return sttr.load(cfg.init)
 
 
+TRAIN_ONLY = ("all", "cal")
+
+
+def _param_groups(model: sttr.STTR, cfg: TrainConfig) -> list[tuple[list[torch.nn.Parameter], float]]:
+    """(parameters, learning rate) per optimiser group; with ``train_only="cal"`` everything but
+    the context adjustment layer is frozen and left out."""
+    if cfg.train_only not in TRAIN_ONLY:
+        raise InputError(f"train_only must be one of {TRAIN_ONLY}, got {cfg.train_only!r}")
+    head = list(model.regression_head.parameters())
+    if cfg.train_only == "cal":
+        if model.regression_head.cal is None:
+            raise InputError("train_only='cal' needs a model with a context adjustment layer")
+        cal = list(model.regression_head.cal.parameters())
+        cal_ids = {id(p) for p in cal}
+        for p in model.parameters():
+            p.requires_grad_(id(p) in cal_ids)
+        return [(cal, cfg.lr_regression)]
+    head_ids = {id(p) for p in head}
+    return [([p for p in model.parameters() if id(p) not in head_ids], cfg.lr), (head, cfg.lr_regression)]
+
+
+def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
+    if cfg.train_only == "cal":
+        # The frozen trunk runs as at inference: BatchNorm keeps its statistics and, with no
+        # gradient to keep, the attention needs no checkpointing.
+        model.eval()
+        model.regression_head.cal.train()
+    else:
+        model.train()
+        model.transformer.gradient_checkpointing = True
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
     from endostereo.sttr.runtime import keep_freed_memory
@@ -177,17 +215,17 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"])) if state else build_model(cfg)
     if state:
         model.load_state_dict(state["model"]["state_dict"])
-    model.to(device).train()
-    model.transformer.gradient_checkpointing = True
-    head = list(model.regression_head.parameters())
-    head_ids = {id(p) for p in head}
-    rest = [p for p in model.parameters() if id(p) not in head_ids]
-    rates = (cfg.lr, cfg.lr_regression)
-    optim = torch.optim.AdamW([{"params": group, "lr": lr} for group, lr in zip((rest, head), rates)],
-                              weight_decay=cfg.weight_decay)
+    model.to(device)
+    _set_train_mode(model, cfg)
+    groups = _param_groups(model, cfg)
+    rates = [lr for _, lr in groups]
+    optim = torch.optim.AdamW([{"params": params, "lr": lr} for params, lr in groups], weight_decay=cfg.weight_decay)
     start = 0
     gen = torch.Generator().manual_seed(cfg.seed)
     if state:
+        if len(state["optimizer"]["param_groups"]) != len(groups):
+            raise InputError(f"{ckpt_path} was trained with another train_only setting; resume it with that "
+                             "setting or start a new run folder with --init")
         optim.load_state_dict(state["optimizer"])
         # The saved optimizer state carries the old run's learning rates; the command line must win so
         # that a resume can lower them (the paper decays its rate; we step it down for a final stretch).
@@ -243,7 +281,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 scaler.unscale_(optim)
             else:
                 losses["aggregated"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_norm)
+            torch.nn.utils.clip_grad_norm_([p for params, _ in groups for p in params], cfg.clip_norm)
             if scaler:
                 scaler.step(optim)
                 scaler.update()

@@ -1,0 +1,86 @@
+"""What the context adjustment layer (CAL) does to STTR's disparity, on the shared samples.
+
+    python3 benchmarks/cal_effect.py [--model default|FILE ...] [--stride 3] [--mode fast|exact]
+
+For every model and every sample with disparity ground truth (Middlebury 2014, Scene Flow), prints
+3 px error (%) and EPE (px) by the paper's rules (docs/model-card.md) for three disparities that
+share the network's final occlusion flags, so only the disparity differs:
+
+* final: the network's output (raw disparity refined by the CAL with the left image);
+* raw: the raw disparity, up-sampled by nearest neighbour as the CAL receives it (CAL bypassed);
+* CAL, flat image: the CAL applied to the same raw disparity with a constant (mean-grey) image,
+  which shows how much of the CAL's effect comes from what it reads in the image.
+
+Not a speed benchmark; it measures where the error comes from, which is why it lives here.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import endostereo.sttr as sttr
+from endostereo.sttr.predict import normalise, precision_context
+from endostereo.train.datasets import FolderStereoDataset
+from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"))
+
+
+def _scores(disparity_px: np.ndarray, flagged: np.ndarray, sample) -> tuple[float, float]:
+    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
+    err = np.abs(np.where(flagged, 0.0, disparity_px) - sample.disp)[scored]
+    return 100.0 * float(np.mean(err > THRESHOLD_PX)), float(err.mean())
+
+
+@torch.no_grad()
+def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> dict[str, tuple[float, float]]:
+    """{row name: (3 px error %, EPE px)} of one model on one sample."""
+    device = next(model.parameters()).device
+    seen: dict[str, tuple] = {}
+    # The hook must return None (a returned value would replace the layer's output).
+    hook = model.regression_head.cal.register_forward_hook(lambda _m, inputs, _out: seen.update(inputs=inputs))
+    left, right = normalise(sample.left, device), normalise(sample.right, device)
+    try:
+        with precision_context(mode, device):
+            out = model(left, right, stride=stride)
+    finally:
+        hook.remove()
+    flagged = out["occlusion"][0].float().cpu().numpy() > OCCLUDED_ABOVE
+    raw = F.interpolate(out["disparity_low_res"][:, None].float(), size=sample.disp.shape, mode="nearest")
+    # The CAL works on the disparity normalised by its mean and std (model.RegressionHead.refine).
+    mean, std = raw.mean(), raw.std() + 1e-6
+    disp_n, occ_n, _image = seen["inputs"]
+    with precision_context(mode, device):
+        flat_n, _ = model.regression_head.cal(disp_n, occ_n, torch.zeros_like(left))
+    flat = (flat_n.float() * std + mean)[0, 0]
+    return {
+        "final": _scores(out["disparity"][0].float().cpu().numpy(), flagged, sample),
+        "raw (CAL bypassed)": _scores(raw[0, 0].cpu().numpy(), flagged, sample),
+        "CAL, flat image": _scores(flat.cpu().numpy(), flagged, sample),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", nargs="+", default=["default"], help="default and/or checkpoint files")
+    parser.add_argument("--stride", type=int, default=3)
+    parser.add_argument("--mode", choices=("fast", "exact"), default="fast")
+    parser.add_argument("--data", type=Path, default=SHARED, help=f"the shared samples (default {SHARED})")
+    args = parser.parse_args()
+    samples = [(kind, FolderStereoDataset(args.data / name, kind)[0]) for name, kind in SAMPLES]
+    print(f"| model | sample | disparity | 3 px error % | EPE px |  (stride {args.stride}, {args.mode} mode)")
+    print("|---|---|---|---|---|")
+    for source in args.model:
+        model = sttr.load(source)
+        for kind, sample in samples:
+            for row, (px3, epe) in cal_effect(model, sample, args.stride, args.mode).items():
+                print(f"| {source} | {kind} | {row} | {px3:.2f} | {epe:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
