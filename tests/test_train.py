@@ -71,8 +71,6 @@ def test_train_only_cal_changes_the_context_adjustment_layer_and_nothing_else(tm
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and all(k.startswith("regression_head.cal.") for k in changed), sorted(changed)
     assert any(k.startswith("regression_head.cal.occ_head") for k in changed)  # the occlusion head learns too
-    # BatchNorm statistics of the frozen feature extractor stay as they were.
-    assert not any("running" in k for k in changed)
     groups = torch.load(run / "checkpoint_last.pt", weights_only=False)["optimizer"]["param_groups"]
     assert [g["lr"] for g in groups] == [2e-4]  # the regression head's rate (lr_regression)
     with pytest.raises(ValueError, match="another train_only setting"):

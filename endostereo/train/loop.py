@@ -7,8 +7,7 @@ checkpointing per attention layer; bfloat16 autocast (CPU) or float16/bfloat16 (
 clipping; asymmetric augmentation; random crops; attention stride 3.
 
 ``train_only="cal"`` is a fine-tuning stage of our own, not the paper's: the feature extractor,
-transformer and dustbin are frozen (BatchNorm statistics included) and only the context adjustment
-layer learns, from the two loss terms that reach it (smooth L1 on the final disparity, occlusion
+transformer and dustbin are frozen and only the context adjustment layer learns, from the two loss terms that reach it (smooth L1 on the final disparity, occlusion
 entropy). A step costs about a quarter of a full one on a CPU (docs/model-card.md).
 
 A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state), ``log.csv``
@@ -177,7 +176,6 @@ def _param_groups(model: sttr.STTR, cfg: TrainConfig) -> list[tuple[list[torch.n
     the context adjustment layer is frozen and left out."""
     if cfg.train_only not in TRAIN_ONLY:
         raise InputError(f"train_only must be one of {TRAIN_ONLY}, got {cfg.train_only!r}")
-    head = list(model.regression_head.parameters())
     if cfg.train_only == "cal":
         if model.regression_head.cal is None:
             raise InputError("train_only='cal' needs a model with a context adjustment layer")
@@ -186,14 +184,16 @@ def _param_groups(model: sttr.STTR, cfg: TrainConfig) -> list[tuple[list[torch.n
         for p in model.parameters():
             p.requires_grad_(id(p) in cal_ids)
         return [(cal, cfg.lr_regression)]
+    head = list(model.regression_head.parameters())
     head_ids = {id(p) for p in head}
     return [([p for p in model.parameters() if id(p) not in head_ids], cfg.lr), (head, cfg.lr_regression)]
 
 
 def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
     if cfg.train_only == "cal":
-        # The frozen trunk runs as at inference: BatchNorm keeps its statistics and, with no
-        # gradient to keep, the attention needs no checkpointing.
+        # The frozen trunk runs as at inference (its batch normalisation has no running statistics,
+        # as published, so that is the same computation): the attention goes in memory-bounded row
+        # chunks and, with no gradient to keep, needs no checkpointing.
         model.eval()
         model.regression_head.cal.train()
     else:
