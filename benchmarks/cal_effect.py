@@ -1,6 +1,6 @@
 """What the context adjustment layer (CAL) does to STTR's disparity, on the shared samples.
 
-    python3 benchmarks/cal_effect.py [--model default|FILE ...] [--stride 3] [--mode fast|exact]
+    python3 benchmarks/cal_effect.py [--model default|FILE ...] [--stride 3] [--mode fast|exact] [--breakdown]
 
 For every model and every sample with disparity ground truth (Middlebury 2014, Scene Flow), prints
 3 px error (%) and EPE (px) by the paper's rules (docs/model-card.md) for three disparities that
@@ -11,6 +11,11 @@ share the network's final occlusion flags, so only the disparity differs:
 * CAL, flat image: the CAL applied to the same raw disparity with a constant (mean-grey) image,
   which shows how much of the CAL's effect comes from what it reads in the image.
 
+With ``--breakdown``, also the 3 px error of final and raw disparity by how textured the left image
+is (standard deviation of the grey image over 7 x 7 px, grey levels) and by the distance to the
+nearest depth edge of the ground truth (|gradient| of the disparity > 8 px per Sobel unit, or an
+occluded pixel), px.
+
 Not a speed benchmark; it measures where the error comes from, which is why it lives here.
 """
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -38,8 +44,9 @@ def _scores(disparity_px: np.ndarray, flagged: np.ndarray, sample) -> tuple[floa
 
 
 @torch.no_grad()
-def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> dict[str, tuple[float, float]]:
-    """{row name: (3 px error %, EPE px)} of one model on one sample."""
+def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> tuple[dict[str, tuple[float, float]], tuple]:
+    """({row name: (3 px error %, EPE px)}, (final, raw, flagged)) of one model on one sample; the
+    last three are H x W arrays: final and raw disparity (px) and the final occlusion flags."""
     device = next(model.parameters()).device
     seen: dict[str, tuple] = {}
     # The hook must return None (a returned value would replace the layer's output).
@@ -58,11 +65,38 @@ def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> dict[str, tu
     with precision_context(mode, device):
         flat_n, _ = model.regression_head.cal(disp_n, occ_n, torch.zeros_like(left))
     flat = (flat_n.float() * std + mean)[0, 0]
+    final = out["disparity"][0].float().cpu().numpy()
+    raw_px = raw[0, 0].cpu().numpy()
     return {
-        "final": _scores(out["disparity"][0].float().cpu().numpy(), flagged, sample),
-        "raw (CAL bypassed)": _scores(raw[0, 0].cpu().numpy(), flagged, sample),
+        "final": _scores(final, flagged, sample),
+        "raw (CAL bypassed)": _scores(raw_px, flagged, sample),
         "CAL, flat image": _scores(flat.cpu().numpy(), flagged, sample),
-    }
+    }, (final, raw_px, flagged)
+
+
+TEXTURE_BINS = ((0, 3), (3, 6), (6, 12), (12, 25), (25, 256))
+EDGE_BINS_PX = ((0, 2), (2, 5), (5, 10), (10, 20), (20, 10_000))
+
+
+def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sample) -> list[tuple[str, int, float, float]]:
+    """(bin, scored pixels, final 3 px error %, raw 3 px error %) by texture and by edge distance."""
+    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
+    bad = {name: (np.abs(np.where(flagged, 0.0, d) - sample.disp) > THRESHOLD_PX) for name, d in
+           (("final", final_px), ("raw", raw_px))}
+    grey = cv2.cvtColor(sample.left, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    mean = cv2.blur(grey, (7, 7))
+    texture = np.sqrt(np.maximum(cv2.blur(grey * grey, (7, 7)) - mean * mean, 0.0))
+    gt = sample.disp.astype(np.float32)
+    gradient = np.abs(cv2.Sobel(gt, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gt, cv2.CV_32F, 0, 1))
+    edges = ((gradient > 8) & (gt > 0)) | (sample.occ_mask & sample.valid)
+    edge_px = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 3)
+    rows = []
+    for label, values, bins in (("texture sd", texture, TEXTURE_BINS), ("edge distance px", edge_px, EDGE_BINS_PX)):
+        for lo, hi in bins:
+            m = scored & (values >= lo) & (values < hi)
+            if m.any():
+                rows.append((f"{label} {lo} - {hi}", int(m.sum()), 100.0 * bad["final"][m].mean(), 100.0 * bad["raw"][m].mean()))
+    return rows
 
 
 def main() -> None:
@@ -71,6 +105,7 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=3)
     parser.add_argument("--mode", choices=("fast", "exact"), default="fast")
     parser.add_argument("--data", type=Path, default=SHARED, help=f"the shared samples (default {SHARED})")
+    parser.add_argument("--breakdown", action="store_true", help="also 3 px error by texture and by distance to depth edges")
     args = parser.parse_args()
     samples = [(kind, FolderStereoDataset(args.data / name, kind)[0]) for name, kind in SAMPLES]
     print(f"| model | sample | disparity | 3 px error % | EPE px |  (stride {args.stride}, {args.mode} mode)")
@@ -78,8 +113,12 @@ def main() -> None:
     for source in args.model:
         model = sttr.load(source)
         for kind, sample in samples:
-            for row, (px3, epe) in cal_effect(model, sample, args.stride, args.mode).items():
+            scores, maps = cal_effect(model, sample, args.stride, args.mode)
+            for row, (px3, epe) in scores.items():
                 print(f"| {source} | {kind} | {row} | {px3:.2f} | {epe:.2f} |", flush=True)
+            if args.breakdown:
+                for name, n, final_err, raw_err in breakdown(*maps, sample):
+                    print(f"|   | {kind} | {name} ({n} px) | final {final_err:.1f} / raw {raw_err:.1f} | |", flush=True)
 
 
 if __name__ == "__main__":
