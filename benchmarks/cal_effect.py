@@ -30,17 +30,18 @@ import torch.nn.functional as F
 
 import endostereo.sttr as sttr
 from endostereo.sttr.predict import normalise, precision_context
+from endostereo.matching import MatchResult
 from endostereo.train.datasets import FolderStereoDataset
-from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX
+from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX, score
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"))
 
 
-def _scores(disparity_px: np.ndarray, flagged: np.ndarray, sample) -> tuple[float, float]:
-    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
-    err = np.abs(np.where(flagged, 0.0, disparity_px) - sample.disp)[scored]
-    return 100.0 * float(np.mean(err > THRESHOLD_PX)), float(err.mean())
+def _scores(disparity_px: np.ndarray, occlusion_prob: np.ndarray, sample) -> tuple[float, float]:
+    """(3 px error %, EPE px) by endostereo evaluate's rules."""
+    m = score(MatchResult(disparity_px, occlusion_prob, np.ones_like(occlusion_prob)), sample).metrics()
+    return m["px3_error"], m["epe"]
 
 
 @torch.no_grad()
@@ -48,30 +49,21 @@ def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> tuple[dict[s
     """({row name: (3 px error %, EPE px)}, (final, raw, flagged)) of one model on one sample; the
     last three are H x W arrays: final and raw disparity (px) and the final occlusion flags."""
     device = next(model.parameters()).device
-    seen: dict[str, tuple] = {}
-    # The hook must return None (a returned value would replace the layer's output).
-    hook = model.regression_head.cal.register_forward_hook(lambda _m, inputs, _out: seen.update(inputs=inputs))
     left, right = normalise(sample.left, device), normalise(sample.right, device)
-    try:
-        with precision_context(mode, device):
-            out = model(left, right, stride=stride)
-    finally:
-        hook.remove()
-    flagged = out["occlusion"][0].float().cpu().numpy() > OCCLUDED_ABOVE
-    raw = F.interpolate(out["disparity_low_res"][:, None].float(), size=sample.disp.shape, mode="nearest")
-    # The CAL works on the disparity normalised by its mean and std (model.RegressionHead.refine).
-    mean, std = raw.mean(), raw.std() + 1e-6
-    disp_n, occ_n, _image = seen["inputs"]
     with precision_context(mode, device):
-        flat_n, _ = model.regression_head.cal(disp_n, occ_n, torch.zeros_like(left))
-    flat = (flat_n.float() * std + mean)[0, 0]
+        out = model(left, right, stride=stride)
+        low_res = out["disparity_low_res"]
+        # The layer's disparity branch never sees the occlusion, so zeros stand in for it; the
+        # all-zero normalised image is the ImageNet mean grey.
+        flat, _ = model.regression_head.refine(low_res, torch.zeros_like(low_res), torch.zeros_like(left))
+    occlusion = out["occlusion"][0].float().cpu().numpy()
+    raw = F.interpolate(low_res[:, None].float(), size=sample.disp.shape, mode="nearest")[0, 0].cpu().numpy()
     final = out["disparity"][0].float().cpu().numpy()
-    raw_px = raw[0, 0].cpu().numpy()
     return {
-        "final": _scores(final, flagged, sample),
-        "raw (CAL bypassed)": _scores(raw_px, flagged, sample),
-        "CAL, flat image": _scores(flat.cpu().numpy(), flagged, sample),
-    }, (final, raw_px, flagged)
+        "final": _scores(final, occlusion, sample),
+        "raw (CAL bypassed)": _scores(raw, occlusion, sample),
+        "CAL, flat image": _scores(flat[0].float().cpu().numpy(), occlusion, sample),
+    }, (final, raw, occlusion > OCCLUDED_ABOVE)
 
 
 TEXTURE_BINS = ((0, 3), (3, 6), (6, 12), (12, 25), (25, 256))

@@ -219,6 +219,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     _set_train_mode(model, cfg)
     groups = _param_groups(model, cfg)
     rates = [lr for _, lr in groups]
+    trainable = [p for params, _ in groups for p in params]
     optim = torch.optim.AdamW([{"params": params, "lr": lr} for params, lr in groups], weight_decay=cfg.weight_decay)
     start = 0
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -281,7 +282,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 scaler.unscale_(optim)
             else:
                 losses["aggregated"].backward()
-            torch.nn.utils.clip_grad_norm_([p for params, _ in groups for p in params], cfg.clip_norm)
+            torch.nn.utils.clip_grad_norm_(trainable, cfg.clip_norm)
             if scaler:
                 scaler.step(optim)
                 scaler.update()
