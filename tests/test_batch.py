@@ -22,8 +22,10 @@ from endostereo.errors import InputError
 from endostereo.synth.recording import SynthConfig, write_recording
 
 SIZE = (160, 128)
-# Long enough that the batch's progress poll (about twice a second) sees the case mid-run before it ends.
 LONG_FRAMES = 40
+# The kill test looks at progress every 20 ms: the case's 40 frames take far longer than one look
+# (at the default half second a fast machine could finish the case between two looks).
+KILL_POLL_S = 0.02
 FAST = {"matcher": "sgbm", "rerun": "off"}
 
 
@@ -125,7 +127,8 @@ def test_killed_worker_is_retried_and_the_case_resumes(ray_cluster, archive, tmp
             os.kill(attempt["pid"], signal.SIGKILL)
             killed.append(attempt["pid"])
 
-    summary = run_batch([archive / "long"], out, FAST, BatchOptions(retries=2, progress=False), on_progress=kill_once)
+    summary = run_batch([archive / "long"], out, FAST, BatchOptions(retries=2, progress=False, poll_s=KILL_POLL_S),
+                        on_progress=kill_once)
 
     assert killed, "the case finished before the test could kill its worker"
     (case,) = summary.cases
@@ -177,6 +180,17 @@ def test_cli_refuses_batches_it_cannot_run(archive, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["reconstruct", "--help"])
     assert "--ray [ADDRESS]" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    (BatchOptions(retries=-1), "--retries must be >= 0"),
+    (BatchOptions(cpus_per_case=0), "--cpus-per-case must be positive"),
+    (BatchOptions(poll_s=0), "poll_s must be positive"),
+])
+def test_run_batch_refuses_bad_options(archive, tmp_path, options, message):
+    with pytest.raises(InputError, match=message):
+        run_batch([archive / "case_a"], tmp_path / "out", FAST, options)
+    assert not (tmp_path / "out" / BATCH_NAME).exists()
 
 
 def test_resources_per_case(ray_cluster):

@@ -28,7 +28,6 @@ from endostereo.errors import InputError
 log = logging.getLogger(__name__)
 
 BATCH_NAME = "batch.json"
-POLL_S = 0.5
 #: Settings that name files: made absolute here, since workers do not share the driver's folder.
 _PATH_SETTINGS = ("calibration", "model", "poses")
 _NOT_PATHS = ("default", "static", "estimate")
@@ -47,6 +46,8 @@ class BatchOptions:
             ``--device`` is not cpu; fractions share a GPU).
         retries: further attempts after a case fails, and after a worker is lost under it.
         progress: show the live summary.
+        poll_s: seconds between looks at the cases' progress (the live summary, ``on_progress``);
+            the batch's speed does not depend on it, since finished cases end a wait early.
     """
 
     address: str | None = None
@@ -56,6 +57,7 @@ class BatchOptions:
     gpus_per_case: float | None = None
     retries: int = 2
     progress: bool = True
+    poll_s: float = 0.5
 
 
 @dataclass
@@ -212,7 +214,7 @@ class _Batch:
     # -- the loop -----------------------------------------------------------------------
     def loop(self) -> None:
         while self.inflight:
-            ready, _ = self.ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=POLL_S)
+            ready, _ = self.ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=self.options.poll_s)
             self._poll_monitor()
             for ref in ready:
                 self._finish(ref)
@@ -343,7 +345,7 @@ def run_batch(cases: Sequence[Case | str | Path], out_dir: str | Path, overrides
         overrides: settings given for every case (:class:`~endostereo.pipeline.ReconstructSettings`
             field names); each case's endostereo.yaml fills in the rest.
         options: cluster use and retries (default :class:`BatchOptions`).
-        on_progress: called after each poll (about twice a second) with the batch's state.
+        on_progress: called after each poll (every ``options.poll_s``, about twice a second by default) with the batch's state.
     Returns:
         The summary (also in batch.json). Failed cases are in it, not raised.
     Raises:
@@ -355,6 +357,8 @@ def run_batch(cases: Sequence[Case | str | Path], out_dir: str | Path, overrides
         raise InputError(f"--retries must be >= 0, got {options.retries}")
     if options.cpus_per_case <= 0:
         raise InputError(f"--cpus-per-case must be positive, got {options.cpus_per_case}")
+    if options.poll_s <= 0:
+        raise InputError(f"poll_s must be positive, got {options.poll_s}")
     out = Path(out_dir).expanduser().resolve()
     if not all(isinstance(c, Case) for c in cases):
         cases = collect_cases([str(c) for c in cases], out)
