@@ -14,7 +14,9 @@ share the network's final occlusion flags, so only the disparity differs:
 With ``--breakdown``, also the 3 px error of final and raw disparity by how textured the left image
 is (standard deviation of the grey image over 7 x 7 px, grey levels) and by the distance to the
 nearest depth edge of the ground truth (|gradient| of the disparity > 8 px per Sobel unit, or an
-occluded pixel), px.
+occluded pixel), px; and, where the raw disparity is already within 1 px of the truth, how far the
+layer moves it (percentiles of |final - raw|, px) and its median signed error (final - truth, px):
+what the layer costs on pixels it cannot improve.
 
 Not a speed benchmark; it measures where the error comes from, which is why it lives here.
 """
@@ -91,6 +93,15 @@ def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sam
     return rows
 
 
+def residual_on_good(final_px: np.ndarray, raw_px: np.ndarray, sample) -> tuple[int, np.ndarray, float]:
+    """(pixels, |final - raw| at the 50/75/90/95th percentiles (px), median final - truth (px)) over
+    the scored pixels whose raw disparity is within 1 px of the truth."""
+    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
+    good = scored & (np.abs(raw_px - sample.disp) < 1.0)
+    moved = np.abs(final_px - raw_px)[good]
+    return int(good.sum()), np.percentile(moved, [50, 75, 90, 95]), float(np.median((final_px - sample.disp)[good]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", nargs="+", default=["default"], help="default and/or checkpoint files")
@@ -111,6 +122,10 @@ def main() -> None:
             if args.breakdown:
                 for name, n, final_err, raw_err in breakdown(*maps, sample):
                     print(f"|   | {kind} | {name} ({n} px) | final {final_err:.1f} / raw {raw_err:.1f} | |", flush=True)
+                final, raw, _ = maps
+                n, moved, bias = residual_on_good(final, raw, sample)
+                print(f"|   | {kind} | raw within 1 px ({n} px): layer moves it 50/75/90/95 % "
+                      f"{' / '.join(f'{v:.2f}' for v in moved)} px, median final - truth {bias:+.2f} px | | |", flush=True)
 
 
 if __name__ == "__main__":
