@@ -345,7 +345,8 @@ def run_batch(cases: Sequence[Case | str | Path], out_dir: str | Path, overrides
         overrides: settings given for every case (:class:`~endostereo.pipeline.ReconstructSettings`
             field names); each case's endostereo.yaml fills in the rest.
         options: cluster use and retries (default :class:`BatchOptions`).
-        on_progress: called after each poll (every ``options.poll_s``, about twice a second by default) with the batch's state.
+        on_progress: called after each poll (every ``options.poll_s``; about twice a second by
+            default) with the batch's state.
     Returns:
         The summary (also in batch.json). Failed cases are in it, not raised.
     Raises:
