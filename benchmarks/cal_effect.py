@@ -34,7 +34,7 @@ import endostereo.sttr as sttr
 from endostereo.sttr.predict import normalise, precision_context
 from endostereo.matching import MatchResult
 from endostereo.train.datasets import FolderStereoDataset
-from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX, score
+from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX, score, scored_pixels
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"))
@@ -74,7 +74,7 @@ EDGE_BINS_PX = ((0, 2), (2, 5), (5, 10), (10, 20), (20, 10_000))
 
 def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sample) -> list[tuple[str, int, float, float]]:
     """(bin, scored pixels, final 3 px error %, raw 3 px error %) by texture and by edge distance."""
-    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
+    scored = scored_pixels(sample)
     bad = {name: (np.abs(np.where(flagged, 0.0, d) - sample.disp) > THRESHOLD_PX) for name, d in
            (("final", final_px), ("raw", raw_px))}
     grey = cv2.cvtColor(sample.left, cv2.COLOR_RGB2GRAY).astype(np.float32)
@@ -96,8 +96,7 @@ def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sam
 def residual_on_good(final_px: np.ndarray, raw_px: np.ndarray, sample) -> tuple[int, np.ndarray, float]:
     """(pixels, |final - raw| at the 50/75/90/95th percentiles (px), median final - truth (px)) over
     the scored pixels whose raw disparity is within 1 px of the truth."""
-    scored = sample.valid & ~sample.occ_mask & (sample.disp > 0)
-    good = scored & (np.abs(raw_px - sample.disp) < 1.0)
+    good = scored_pixels(sample) & (np.abs(raw_px - sample.disp) < 1.0)
     moved = np.abs(final_px - raw_px)[good]
     return int(good.sum()), np.percentile(moved, [50, 75, 90, 95]), float(np.median((final_px - sample.disp)[good]))
 

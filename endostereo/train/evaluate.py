@@ -50,6 +50,15 @@ class Counts:
         }
 
 
+def scored_pixels(sample: StereoSample, with_disparity: bool = True) -> np.ndarray:
+    """H x W bool: the pixels the paper's rules score (labelled, not occluded, and with a ground-truth
+    disparity when ``with_disparity``)."""
+    mask = sample.valid & ~sample.occ_mask
+    if with_disparity:
+        mask &= sample.disp > 0
+    return mask
+
+
 def score(result: MatchResult, sample: StereoSample, threshold_px: float = THRESHOLD_PX,
           with_disparity: bool = True) -> Counts:
     """Counts for one prediction against one sample (``with_disparity=False`` when the sample
@@ -58,9 +67,7 @@ def score(result: MatchResult, sample: StereoSample, threshold_px: float = THRES
     flagged = np.asarray(result.occlusion_prob) > OCCLUDED_ABOVE
     kept = ~flagged & np.isfinite(disp)
     pred = np.where(kept, disp, 0.0)
-    gt_ok = sample.valid & ~sample.occ_mask
-    if with_disparity:
-        gt_ok &= sample.disp > 0
+    gt_ok = scored_pixels(sample, with_disparity)
     occ = sample.occ_mask & sample.valid
     invalid = ~gt_ok
     inter_occ = np.count_nonzero(flagged & occ)
