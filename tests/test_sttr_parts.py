@@ -2,6 +2,9 @@
 window, stride sampling, checkpoints and input errors."""
 from __future__ import annotations
 
+import warnings
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +14,7 @@ from endostereo.errors import InputError
 from endostereo.sttr.attention import RelativeMultiheadAttention, banded_relative
 from endostereo.sttr.context_adjustment import cat_channels_last
 from endostereo.sttr.position_encoding import relative_sine_table
+from endostereo.sttr.predict import bfloat16_is_fast
 from endostereo.sttr.regression import optimal_transport, windowed_disparity
 
 SMALL = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 4,
@@ -185,12 +189,29 @@ def test_predict_returns_disparity_occlusion_confidence_in_both_modes():
     left = rng.integers(0, 255, (128, 160, 3), dtype=np.uint8)
     right = np.roll(left, -4, axis=1)
     exact = sttr.predict(model, left, right, stride=2, mode="exact")
-    fast = sttr.predict(model, left, right, stride=2, mode="fast")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fast = sttr.predict(model, left, right, stride=2, mode="fast")
+    slow_warnings = [w for w in caught if "slower than 'exact'" in str(w.message)]
+    assert len(slow_warnings) == (0 if bfloat16_is_fast(torch.device("cpu")) else 1)
     for p in (exact, fast):
         assert p.disparity_px.shape == (128, 160) and p.disparity_px.dtype == np.float32
         assert np.isfinite(p.disparity_px).all()
         assert ((p.occlusion_prob >= 0) & (p.occlusion_prob <= 1)).all()
         assert ((p.confidence >= 0) & (p.confidence <= 1)).all()
+
+
+def _cpuinfo_flags() -> set[str]:
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.exists():
+        pytest.skip("no /proc/cpuinfo to check the bfloat16 query against (not Linux)")
+    line = next((ln for ln in cpuinfo.read_text().splitlines() if ln.startswith("flags")), "")
+    return set(line.split(":", 1)[-1].split())
+
+
+def test_bfloat16_is_fast_agrees_with_the_cpu_flags():
+    flags = _cpuinfo_flags()
+    assert bfloat16_is_fast(torch.device("cpu")) == bool({"amx_bf16", "avx512_bf16"} & flags)
 
 
 def test_keep_freed_memory_is_idempotent():

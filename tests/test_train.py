@@ -12,12 +12,13 @@ import pytest
 import torch
 
 import endostereo.sttr as sttr
+from endostereo.errors import InputError
 from endostereo.matching import MatchResult
 from endostereo.train.augment import AugmentConfig
 from endostereo.train.datasets import FolderStereoDataset, StereoSample, occlusion_from_disparities
 from endostereo.train.evaluate import score
 from endostereo.synth.shapes import ShapesStereoDataset
-from endostereo.train.loop import MIXED_LAPAROSCOPY_EVERY, TrainConfig, export, make_dataset, train
+from endostereo.train.loop import MIXED_LAPAROSCOPY_EVERY, TrainConfig, export, make_dataset, resolve_precision, train
 from tests.conftest import shared_path
 
 TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
@@ -92,6 +93,19 @@ def test_mixed_data_interleaves_shapes_and_laparoscopy_at_the_crop_size():
     assert not np.array_equal(items[-1]["left"], shapes[MIXED_LAPAROSCOPY_EVERY - 1]["left"])
     with pytest.raises(ValueError, match="unknown training data"):
         make_dataset(replace(cfg, data="flying"), length=8)
+
+
+def test_auto_precision_is_bf16_only_where_the_device_multiplies_it_in_hardware(tmp_path):
+    from endostereo.sttr.predict import bfloat16_is_fast
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("auto", cpu) == ("bf16" if bfloat16_is_fast(cpu) else "fp32")
+    assert [resolve_precision(p, cpu) for p in ("bf16", "fp32")] == ["bf16", "fp32"]
+    with pytest.raises(InputError, match="precision"):
+        resolve_precision("int8", cpu)
+    # The run's config.json records what ran, not "auto", so a resume on other hardware is visible.
+    train(replace(_cfg(tmp_path, 1), precision="auto"), progress=False)
+    assert json.loads((tmp_path / "config.json").read_text())["precision"] == resolve_precision("auto", cpu)
 
 
 def test_train_cli_help_teaches():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -59,12 +60,31 @@ def normalise(image: np.ndarray, device: torch.device) -> torch.Tensor:
     return (t - mean) / std
 
 
+def bfloat16_is_fast(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 matrices in hardware: a CUDA GPU with bfloat16
+    support, or a CPU with AMX-BF16 or AVX512-BF16. Elsewhere bfloat16 is emulated: a 2048 x 2048
+    product took 3.7x as long as in float32 on such a CPU (docs/benchmarks.md)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    try:
+        caps = torch.cpu.get_capabilities()
+    except (AttributeError, RuntimeError):  # torch builds without the capability query
+        return False
+    return bool(caps.get("amx_bf16") or caps.get("avx512_bf16"))
+
+
 def precision_context(mode: Mode, device: torch.device):
     """``exact``: float32 throughout. ``fast``: bfloat16 autocast for convolutions and matrix
-    products (AMX on recent x86 CPUs, tensor cores on CUDA); the regression stays float32."""
+    products (AMX on recent x86 CPUs, tensor cores on CUDA); the regression stays float32.
+    Fast mode warns where bfloat16 is emulated, since it is then slower than exact."""
     if mode == "exact":
         return contextlib.nullcontext()
     if mode == "fast":
+        if not bfloat16_is_fast(device):
+            warnings.warn(f"{device.type} has no bfloat16 matrix units (AMX or AVX512-BF16 on CPUs): "
+                          "mode 'fast' runs slower than 'exact' here", RuntimeWarning, stacklevel=2)
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     raise InputError(f"mode must be 'exact' or 'fast', got {mode!r}")
 

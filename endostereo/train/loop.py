@@ -3,8 +3,9 @@
 Loss = relative response + smooth L1 (raw and final disparity) + binary entropy (occlusion), all
 weights 1; AdamW (weight decay 1e-4) with learning rate 1e-4 for the feature extractor and the
 transformer and 2e-4 for the regression head (context adjustment layer and dustbin); gradient
-checkpointing per attention layer; bfloat16 autocast (CPU) or float16/bfloat16 (CUDA); gradient
-clipping; asymmetric augmentation; random crops; attention stride 3.
+checkpointing per attention layer; bfloat16 autocast where the device has bfloat16 matrix units
+(AMX CPUs, CUDA; float16 also on CUDA) and float32 elsewhere; gradient clipping; asymmetric
+augmentation; random crops; attention stride 3.
 
 ``train_only="cal"`` is a fine-tuning stage of our own, not the paper's: the feature extractor,
 transformer and dustbin are frozen and only the context adjustment layer learns, from the two loss terms that reach it (smooth L1 on the final disparity, occlusion
@@ -30,7 +31,7 @@ from tqdm import tqdm
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
 from endostereo.sttr.losses import sttr_losses, sttr_metrics
-from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
+from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD, bfloat16_is_fast
 from endostereo.train.augment import AugmentConfig, augment_pair, random_crop
 
 #: The default model's configuration: smaller than the published one, which trains better per
@@ -53,7 +54,7 @@ class TrainConfig:
     lr_regression: float = 2e-4
     weight_decay: float = 1e-4
     clip_norm: float = 0.1
-    precision: str = "bf16"               # "bf16", "fp16" (CUDA) or "fp32"
+    precision: str = "auto"               # "auto", "bf16", "fp16" (CUDA) or "fp32"
     seed: int = 0
     distinct_samples: int | None = None   # cycle over this many samples (None: fresh data every step)
     workers: int = 1
@@ -234,7 +235,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             group["lr"], group["weight_decay"] = lr, cfg.weight_decay
         start = int(state["step"])
         gen.set_state(state["augment_rng"])
+    precision = resolve_precision(cfg.precision, device)
     record = asdict(cfg)
+    record["precision"] = precision
     config_path = out / "config.json"
     if state and config_path.exists():
         # --init only acts on a fresh run; a resume keeps the record of what the weights started from.
@@ -246,8 +249,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     data = make_dataset(cfg, length=cfg.steps * cfg.batch_size)
     loader = DataLoader(data, batch_size=cfg.batch_size, sampler=_FromStep(start * cfg.batch_size, len(data)),
                         num_workers=cfg.workers, persistent_workers=False)
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.precision)
-    scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" and device.type == "cuda" else None
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+    scaler = torch.amp.GradScaler("cuda") if precision == "fp16" and device.type == "cuda" else None
     log_path = out / "log.csv"
     _truncate_log(log_path, start)
     new_log = not log_path.exists()
@@ -304,6 +307,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 break
         bar.close()
     return last
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` becomes bf16 where the device multiplies bfloat16 in hardware and fp32 elsewhere
+    (emulated bfloat16 made a step 1.4x slower than float32 on a CPU without AMX); other values pass."""
+    if precision == "auto":
+        return "bf16" if bfloat16_is_fast(device) else "fp32"
+    if precision not in ("bf16", "fp16", "fp32"):
+        raise InputError(f"precision must be auto, bf16, fp16 or fp32, got {precision!r}")
+    return precision
 
 
 def _truncate_log(log_csv: Path, step: int) -> None:
