@@ -29,7 +29,8 @@ def register(subparsers) -> None:
         description=(
             "Train STTR: relative response + smooth L1 (raw and final disparity) + occlusion binary "
             "entropy, AdamW (lr 1e-4, 2e-4 for the regression head, weight decay 1e-4), gradient "
-            "checkpointing, bfloat16 autocast, gradient clipping, asymmetric augmentation, random crops."
+            "checkpointing, bfloat16 autocast where the hardware has it (--precision), gradient clipping, "
+            "asymmetric augmentation, random crops."
         ),
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
