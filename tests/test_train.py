@@ -161,3 +161,22 @@ def test_evaluate_cli_writes_json(tmp_path):
     assert res.returncode == 0, res.stderr
     report = json.loads(out.read_text())
     assert 0 < report["total"]["px3_error"] < 100 and report["total"]["scored_px"] > 100000
+
+
+#: Issue 7's bars for the shipped weights: a plain OpenCV SGBM's 3 px errors on the two samples with
+#: disparity ground truth, and the occlusion IoU asked for on SCARED (docs/model-card.md).
+SHIPPED_BARS = {"middlebury2014_motorcycle_quarter": ("middlebury", "px3_error", 13.9),
+                "sceneflow_flyingthings3d_A0032_0006": ("sceneflow", "px3_error", 58.4),
+                "scared_d1_keyframe1_rectified": ("scared", "occ_iou", 0.9)}
+
+
+@pytest.mark.parametrize("sample", sorted(SHIPPED_BARS))
+def test_shipped_weights_meet_the_bars_of_issue_7(sample):
+    from endostereo.matching import SttrMatcher
+    from endostereo.train.evaluate import evaluate
+
+    kind, metric, bar = SHIPPED_BARS[sample]
+    data = FolderStereoDataset(shared_path("data", sample), kind)
+    matcher = SttrMatcher.load("default", stride=3, mode="exact")
+    value = evaluate(matcher, (data[i] for i in range(len(data))), progress=False).total[metric]
+    assert (value < bar) if metric == "px3_error" else (value >= bar), (sample, metric, value)
