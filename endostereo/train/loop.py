@@ -39,6 +39,9 @@ from endostereo.train.augment import AugmentConfig, augment_pair, random_crop
 DEFAULT_MODEL = {"channel_dim": 64, "nheads": 4, "num_attn_layers": 4, "cal_num_blocks": 4,
                  "cal_feat_dim": 16, "cal_expansion_ratio": 2}
 
+#: Autocast type of each explicit ``--precision`` (None: no autocast).
+AUTOCAST_DTYPES: dict[str, torch.dtype | None] = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": None}
+
 
 @dataclass
 class TrainConfig:
@@ -249,7 +252,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     data = make_dataset(cfg, length=cfg.steps * cfg.batch_size)
     loader = DataLoader(data, batch_size=cfg.batch_size, sampler=_FromStep(start * cfg.batch_size, len(data)),
                         num_workers=cfg.workers, persistent_workers=False)
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+    amp_dtype = AUTOCAST_DTYPES[precision]
     scaler = torch.amp.GradScaler("cuda") if precision == "fp16" and device.type == "cuda" else None
     log_path = out / "log.csv"
     _truncate_log(log_path, start)
@@ -314,8 +317,8 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     (emulated bfloat16 made a step 1.4x slower than float32 on a CPU without AMX); other values pass."""
     if precision == "auto":
         return "bf16" if bfloat16_is_fast(device) else "fp32"
-    if precision not in ("bf16", "fp16", "fp32"):
-        raise InputError(f"precision must be auto, bf16, fp16 or fp32, got {precision!r}")
+    if precision not in AUTOCAST_DTYPES:
+        raise InputError(f"precision must be auto or one of {', '.join(AUTOCAST_DTYPES)}, got {precision!r}")
     return precision
 
 
