@@ -25,9 +25,9 @@ from endostereo.errors import EndostereoError, InputError
 from endostereo.io.exr import read_exr
 from endostereo.results import Mesh
 from endostereo.review import find_recording
-from endostereo.sinks.rerun import (
-    LEFT, STATS, TRUTH, TRUTH_MESH, RecordingWriter, downsample, frame_times, review_hints, truth_blueprint,
-)
+from endostereo.sinks.rerun import RecordingWriter, frame_times, review_hints, truth_blueprint
+from endostereo.sinks.rerun.encode import downsample
+from endostereo.sinks.rerun.layout import LEFT, STATS, TRUTH, TRUTH_MESH
 
 NO_TRUTH, KEPT_VISIBLE, DROPPED_VISIBLE, KEPT_HIDDEN, DROPPED_HIDDEN = range(5)
 OUTCOME_CLASSES = [

@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 
 from endostereo.errors import InputError
-from endostereo.fusion import read_mesh_ply
 from endostereo.io.exr import read_exr
+from endostereo.io.ply import read_mesh_ply
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording

@@ -4,10 +4,10 @@
         [--torchvision-src DIR] [--size 640x512] [--stride 3] [--rounds 3]
 
 Shared machines drift by tens of percent within minutes, so a speed-up quoted from two separate
-sessions means little. Each round here runs one fresh process of each implementation back to back
-(`endostereo bench sttr --mode exact --runs 1` and `benchmarks/published_driver.py --runs 1`, one
-warm-up and one timed forward pass each), and the table gives every round's times, their ratio and
-peak resident memory. Prints a markdown table.
+runs, on different days or machines, means little. Each round here runs one fresh process of each
+implementation back to back (`endostereo bench sttr --mode exact --runs 1` and
+`benchmarks/published_driver.py --runs 1`, one warm-up and one timed forward pass each), and the
+table gives every round's times, their ratio and peak resident memory. Prints a markdown table.
 """
 from __future__ import annotations
 

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 
 from endostereo.calibration.model import StereoCalibration
+from endostereo.calibration.rectify import Rectification
 from endostereo.matching import MatchResult
-from endostereo.rectify import Rectification
 
 #: Default working range of a laparoscope, mm: tissue is rarely nearer than 2 cm (out of focus)
 #: and 25 cm is beyond the far wall of an insufflated abdomen.

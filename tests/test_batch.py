@@ -17,8 +17,9 @@ import pytest
 
 from endostereo.batch import BATCH_NAME, BatchOptions, BatchProgress, collect_cases, run_batch
 from endostereo.batch.cluster import connect
+from endostereo.batch.worker import INPUT_ERROR_NOT_RETRIED, is_input_error
 from endostereo.cli import main
-from endostereo.errors import InputError
+from endostereo.errors import CalibrationError, EndostereoError, InputError
 from endostereo.synth.recording import SynthConfig, write_recording
 
 SIZE = (160, 128)
@@ -86,7 +87,9 @@ def test_corrupt_case_is_reported_and_rerun_redoes_nothing(ray_cluster, archive,
     bad = first["by_name"]["case_bad"]
     assert bad["status"] == "failed"
     assert "case_bad/left.mp4" in bad["error"] and "InputError" in bad["error"]
-    assert len(bad["attempts"]) == 2 and all(a["outcome"] == bad["error"] for a in bad["attempts"])  # --retries 1
+    # An input error: one attempt despite --retries 1, and batch.json says why.
+    assert [a["outcome"] for a in bad["attempts"]] == [bad["error"]]
+    assert bad["not_retried"] == INPUT_ERROR_NOT_RETRIED and "input error" in bad["not_retried"]
     assert "Traceback" in bad["traceback"]
     before = {name: _written(out / name) for name in ("case_a", "case_b")}
     assert all(any(f.startswith("depth/") for f in files) for files in before.values())
@@ -145,6 +148,79 @@ def test_killed_worker_is_retried_and_the_case_resumes(ray_cluster, archive, tmp
     # after its last report is redone by the retry and counted once.
     assert case.frames_this_run == first["frames"] + report["frames"]["done_this_run"]
     assert _batch_json(out)["by_name"]["long"]["attempts"][0]["outcome"] == "worker lost"
+
+
+def test_unreadable_video_fails_after_one_attempt(ray_cluster, archive, tmp_path):
+    case_dir = tmp_path / "garbage"
+    shutil.copytree(archive / "case_a", case_dir)  # its calibration is valid
+    video = (case_dir / "left.mp4").resolve()
+    video.write_bytes(b"this is not a video\n" * 500)
+    out = tmp_path / "results"
+
+    summary = run_batch([case_dir], out, FAST, BatchOptions(retries=2, progress=False))
+
+    (case,) = summary.cases
+    assert case.status == "failed" and summary.totals["failed"] == 1
+    assert case.error.startswith("InputError: ") and str(video) in case.error
+    assert case.not_retried == INPUT_ERROR_NOT_RETRIED
+    assert len(case.attempts) == 1 and case.attempts[0]["outcome"] == case.error  # not 3, although retries=2
+    written = _batch_json(out)["by_name"]["garbage"]
+    assert written["not_retried"] == INPUT_ERROR_NOT_RETRIED and len(written["attempts"]) == 1
+
+
+def test_crash_is_retried(ray_cluster, archive, tmp_path, monkeypatch):
+    from endostereo.batch import runner
+
+    marker = tmp_path / "crashed_once"
+
+    def crash_first_attempt(video_dir, out_dir, name, overrides, overwrite, monitor):
+        """run_case, with the pipeline raising a RuntimeError in the first attempt (runs on a worker)."""
+        import endostereo.pipeline as pipeline
+        from endostereo.batch.worker import run_case
+
+        if marker.exists():
+            return run_case(video_dir, out_dir, name, overrides, overwrite, monitor)
+        marker.touch()
+
+        def crash(*args, **kwargs):
+            raise RuntimeError("simulated crash")
+
+        real, pipeline.reconstruct = pipeline.reconstruct, crash
+        try:
+            return run_case(video_dir, out_dir, name, overrides, overwrite, monitor)
+        finally:
+            pipeline.reconstruct = real
+
+    monkeypatch.setattr(runner, "run_case", crash_first_attempt)
+    summary = run_batch([archive / "case_a"], tmp_path / "results", FAST, BatchOptions(retries=2, progress=False))
+
+    assert marker.exists(), "the first attempt did not run the crashing task"
+    (case,) = summary.cases
+    assert case.status == "complete" and case.error is None and case.not_retried is None
+    assert [a["outcome"] for a in case.attempts] == ["RuntimeError: simulated crash", "complete"]
+    assert case.frames == {"selected": 3, "done": 3, "skipped": 0}
+
+    # Without retries the crash is final, but it is not called an input error.
+    marker.unlink()
+    summary = run_batch([archive / "case_b"], tmp_path / "results", FAST, BatchOptions(retries=0, progress=False))
+    (case,) = summary.cases
+    assert case.status == "failed" and case.error == "RuntimeError: simulated crash" and case.not_retried is None
+    assert len(case.attempts) == 1
+
+
+def test_which_failures_are_input_errors():
+    from ray.exceptions import RayTaskError, WorkerCrashedError
+
+    class BadVideo(InputError):
+        pass
+
+    assert all(is_input_error(e) for e in (InputError("x"), CalibrationError("x"), BadVideo("x")))
+    assert not any(is_input_error(e) for e in (RuntimeError("x"), ValueError("x"), OSError("x"),
+                                               EndostereoError("viewer missing"), WorkerCrashedError()))
+    # Ray wraps what a task raises; the wrapped error decides.
+    wrapped = RayTaskError("run_case", "Traceback ...", CalibrationError("no calibration"))
+    assert is_input_error(wrapped) and is_input_error(wrapped.as_instanceof_cause())
+    assert not is_input_error(RayTaskError("run_case", "Traceback ...", RuntimeError("crash")))
 
 
 def test_collect_cases_globs_lists_and_names(tmp_path):

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from endostereo.calibration.model import StereoCalibration
+from endostereo.calibration.rectify import Rectification
 from endostereo.depth import DepthFilter, RawDepthResampler, backproject, disparity_range_px
 from endostereo.matching import MatchResult
-from endostereo.rectify import Rectification
 
 
 def rig(width: int = 160, height: int = 128) -> StereoCalibration:

@@ -4,9 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endostereo.fusion import (
-    FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion, read_mesh_ply, write_mesh_ply,
-)
+from endostereo.fusion import FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
+from endostereo.io.ply import read_mesh_ply, write_mesh_ply
 from endostereo.io.poses import read_poses
 from endostereo.mesh_eval import distances_to_surface, surface_metrics
 from endostereo.results import Mesh

@@ -10,10 +10,10 @@ import yaml
 
 from endostereo.calibration import formats
 from endostereo.calibration.model import StereoCalibration
-from endostereo.errors import CalibrationError, InputError
+from endostereo.errors import InputError
 from endostereo.io.images import read_rgb, to_rgb, write_rgb
 from endostereo.io.video_dir import (
-    FrameRange, Manifest, SkippedFrame, StereoFrame, load_calibration, natural_key, open_video_dir,
+    FrameRange, Manifest, SkippedFrame, StereoFrame, natural_key, open_video_dir,
 )
 
 W, H = 96, 64
@@ -217,28 +217,6 @@ def test_corrupt_image_in_a_sequence_is_reported_and_skipped(tmp_path):
     items = list(open_video_dir(folder).frames())
     assert isinstance(items[1], SkippedFrame) and "000001.png" in items[1].reason and "frame 1" in items[1].reason
     assert isinstance(items[0], StereoFrame) and isinstance(items[2], StereoFrame)
-
-
-# -- calibration --------------------------------------------------------------------------
-def test_calibration_without_size_takes_the_frame_size(tmp_path):
-    folder = make_separate(tmp_path / "c")
-    calib = load_calibration(folder, (W, H), "left.avi")
-    assert calib.image_size == (W, H)
-
-
-def test_calibration_for_another_size_is_an_input_error(tmp_path):
-    folder = make_separate(tmp_path / "c")
-    (folder / "endoscope_calibration.yaml").unlink()
-    save_calibration(folder, size=(2 * W, 2 * H), fmt="endostereo")
-    with pytest.raises(InputError, match=rf"left.avi frames are {W}x{H} px but the calibration .* is for {2 * W}x{2 * H} px"):
-        load_calibration(folder, (W, H), "left.avi")
-
-
-def test_missing_calibration_says_what_was_looked_for(tmp_path):
-    folder = make_separate(tmp_path / "c")
-    (folder / "endoscope_calibration.yaml").unlink()
-    with pytest.raises(CalibrationError, match=r"no calibration in .*endoscope_calibration.yaml.*--calibration"):
-        load_calibration(folder, (W, H), "left.avi")
 
 
 def test_to_rgb_conversions():

@@ -18,8 +18,8 @@ import pytest
 
 from endostereo.cli import main
 from endostereo.errors import InputError
-from endostereo.fusion import read_mesh_ply
 from endostereo.io.exr import read_exr
+from endostereo.io.ply import read_mesh_ply
 from endostereo.matching import SgbmMatcher
 from endostereo.pipeline import ReconstructSettings, is_complete, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
@@ -174,8 +174,8 @@ def test_a_crash_keeps_what_was_written_and_resume_gives_the_same_result(synth_c
 
 SLOW_MATCHER_CLI = """
 import sys, time
-import endostereo.pipeline.runner as runner
 from endostereo.matching import SgbmMatcher
+import endostereo.pipeline.runner as runner
 class Slow(SgbmMatcher):
     def match(self, left, right):
         time.sleep(0.5)
@@ -212,8 +212,8 @@ def test_ctrl_c_keeps_what_was_written(synth_case, tmp_path):
 # The matcher is what paces the journal: a slow caller sink has a thread of its own and would not.
 SLOW_RUN = """
 import sys, time
-import endostereo.pipeline.runner as runner
 from endostereo.pipeline import ReconstructSettings, reconstruct
+import endostereo.pipeline.runner as runner
 build = runner.build_matcher
 def slow_matcher(settings, rect):
     matcher = build(settings, rect)

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from endostereo.cli import main
-from endostereo.fusion import read_mesh_ply
 from endostereo.io.exr import read_exr
+from endostereo.io.ply import read_mesh_ply
 from endostereo.io.poses import read_poses
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, is_complete, reconstruct

@@ -6,9 +6,9 @@ import numpy as np
 import yaml
 
 from endostereo.calibration import formats
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.cli import main
 from endostereo.io.images import read_rgb, write_rgb
-from endostereo.rectify import DEFAULT_ALPHA, Rectification
 from tests.test_io_video_dir import save_calibration
 
 

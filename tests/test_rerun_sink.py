@@ -15,9 +15,10 @@ from endostereo.errors import InputError
 from endostereo.results import FrameResult, Mesh, RunSummary
 from endostereo.review import free_port, rerun_executable, wait_for_port
 from endostereo.sinks.base import Sink
-from endostereo.sinks.rerun import (
-    MAX_POINTS, RerunSink, decimate_kept, depth_scale_mm, depth_units, disparity_scale_px, even_subsample,
-    kept_points_world, review_factor, review_hints,
+from endostereo.sinks.rerun import RerunSink, review_hints
+from endostereo.sinks.rerun.encode import (
+    MAX_POINTS, decimate_kept, depth_scale_mm, depth_units, disparity_scale_px, even_subsample, kept_points_world,
+    review_factor,
 )
 
 BASELINE_MM = 5.0

@@ -182,7 +182,10 @@ def test_predict_checks_its_input():
         sttr.predict(model, img, img, mode="turbo")
 
 
-def test_predict_returns_disparity_occlusion_confidence_in_both_modes():
+@pytest.mark.parametrize("capabilities, warnings_expected", [({"amx_bf16": True}, 0), ({"avx2": True}, 1)])
+def test_predict_returns_disparity_occlusion_confidence_in_both_modes(monkeypatch, capabilities, warnings_expected):
+    # 'fast' warns exactly where bfloat16 is emulated (no AMX-BF16 / AVX512-BF16 units).
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
     torch.manual_seed(3)
     model = sttr.build(SMALL).eval()
     rng = np.random.default_rng(0)
@@ -193,7 +196,7 @@ def test_predict_returns_disparity_occlusion_confidence_in_both_modes():
         warnings.simplefilter("always")
         fast = sttr.predict(model, left, right, stride=2, mode="fast")
     slow_warnings = [w for w in caught if "slower than 'exact'" in str(w.message)]
-    assert len(slow_warnings) == (0 if bfloat16_is_fast(torch.device("cpu")) else 1)
+    assert len(slow_warnings) == warnings_expected
     for p in (exact, fast):
         assert p.disparity_px.shape == (128, 160) and p.disparity_px.dtype == np.float32
         assert np.isfinite(p.disparity_px).all()

@@ -9,12 +9,13 @@ import pytest
 import yaml
 
 from endostereo.calibration import formats
+from endostereo.calibration.rectify import Rectification
 from endostereo.cli import main
 from endostereo.io.exr import read_exr
 from endostereo.io.images import read_rgb
 from endostereo.io.poses import read_poses
-from endostereo.io.video_dir import Manifest, load_calibration, open_video_dir
-from endostereo.rectify import Rectification
+from endostereo.io.video_dir import Manifest, open_video_dir
+from endostereo.pipeline.recording import load_calibration
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 from endostereo.synth.world import build_world

@@ -15,10 +15,12 @@ import endostereo.sttr as sttr
 from endostereo.errors import InputError
 from endostereo.matching import MatchResult
 from endostereo.train.augment import AugmentConfig
-from endostereo.train.datasets import FolderStereoDataset, StereoSample, occlusion_from_disparities
-from endostereo.train.evaluate import score
 from endostereo.synth.shapes import ShapesStereoDataset
-from endostereo.train.loop import MIXED_LAPAROSCOPY_EVERY, TrainConfig, export, make_dataset, resolve_precision, train
+from endostereo.train.datasets import (
+    MIXED_LAPAROSCOPY_EVERY, FolderStereoDataset, StereoSample, occlusion_from_disparities, training_dataset,
+)
+from endostereo.train.evaluate import score
+from endostereo.train.loop import TrainConfig, export, resolve_precision, train
 from tests.conftest import shared_path
 
 TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
@@ -81,31 +83,37 @@ def test_train_only_cal_changes_the_context_adjustment_layer_and_nothing_else(tm
 
 
 def test_mixed_data_interleaves_shapes_and_laparoscopy_at_the_crop_size():
-    cfg = replace(TrainConfig(data="mixed", render_size=(256, 192), seed=3), augment=AugmentConfig(crop=(160, 128)))
-    data = make_dataset(cfg, length=8)
+    data = training_dataset("mixed", 8, crop=(160, 128), render_size=(256, 192), seed=3)
     items = [data[i] for i in range(MIXED_LAPAROSCOPY_EVERY)]
     assert all(item["left"].shape == (128, 160, 3) and item["disp"].shape == (128, 160) for item in items)
     # Flying shapes are drawn from their own generator, so a second dataset gives the same pixels.
-    again = make_dataset(cfg, length=8)
+    again = training_dataset("mixed", 8, crop=(160, 128), render_size=(256, 192), seed=3)
     assert np.array_equal(again[0]["left"], items[0]["left"])
     shapes = ShapesStereoDataset(size=(160, 128), seed=3, length=8)
     assert np.array_equal(items[0]["left"], shapes[0]["left"])
     assert not np.array_equal(items[-1]["left"], shapes[MIXED_LAPAROSCOPY_EVERY - 1]["left"])
     with pytest.raises(ValueError, match="unknown training data"):
-        make_dataset(replace(cfg, data="flying"), length=8)
+        training_dataset("flying", 8, crop=(160, 128))
 
 
-def test_auto_precision_is_bf16_only_where_the_device_multiplies_it_in_hardware(tmp_path):
-    from endostereo.sttr.predict import bfloat16_is_fast
-
+@pytest.mark.parametrize("capabilities, expected", [({"amx_bf16": True, "avx2": True}, "bf16"),
+                                                    ({"avx512_bf16": True}, "bf16"),
+                                                    ({"avx2": True, "avx512": True}, "fp32"), ({}, "fp32")])
+def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_in_hardware(monkeypatch, capabilities, expected):
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
     cpu = torch.device("cpu")
-    assert resolve_precision("auto", cpu) == ("bf16" if bfloat16_is_fast(cpu) else "fp32")
+    assert resolve_precision("auto", cpu) == expected
     assert [resolve_precision(p, cpu) for p in ("bf16", "fp32")] == ["bf16", "fp32"]
     with pytest.raises(InputError, match="precision"):
         resolve_precision("int8", cpu)
-    # The run's config.json records what ran, not "auto", so a resume on other hardware is visible.
+
+
+@pytest.mark.parametrize("capabilities, expected", [({"amx_bf16": True}, "bf16"), ({"avx2": True}, "fp32")])
+def test_a_run_records_the_precision_auto_resolved_to(tmp_path, monkeypatch, capabilities, expected):
+    # config.json records what ran, not "auto", so a resume on other hardware is visible.
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
     train(replace(_cfg(tmp_path, 1), precision="auto"), progress=False)
-    assert json.loads((tmp_path / "config.json").read_text())["precision"] == resolve_precision("auto", cpu)
+    assert json.loads((tmp_path / "config.json").read_text())["precision"] == expected
 
 
 def test_train_cli_help_teaches():
@@ -163,15 +171,15 @@ def test_evaluate_cli_writes_json(tmp_path):
     assert 0 < report["total"]["px3_error"] < 100 and report["total"]["scored_px"] > 100000
 
 
-#: Issue 7's bars for the shipped weights: a plain OpenCV SGBM's 3 px errors on the two samples with
-#: disparity ground truth, and the occlusion IoU asked for on SCARED (docs/model-card.md).
+#: What the shipped weights must reach: a plain OpenCV SGBM's 3 px errors on the two samples with
+#: disparity ground truth, and an occlusion IoU of 0.9 on SCARED (docs/model-card.md).
 SHIPPED_BARS = {"middlebury2014_motorcycle_quarter": ("middlebury", "px3_error", 13.9),
                 "sceneflow_flyingthings3d_A0032_0006": ("sceneflow", "px3_error", 58.4),
                 "scared_d1_keyframe1_rectified": ("scared", "occ_iou", 0.9)}
 
 
 @pytest.mark.parametrize("sample", sorted(SHIPPED_BARS))
-def test_shipped_weights_meet_the_bars_of_issue_7(sample):
+def test_shipped_weights_beat_plain_sgbm_and_find_occlusions(sample):
     from endostereo.matching import SttrMatcher
     from endostereo.train.evaluate import evaluate
 

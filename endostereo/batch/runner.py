@@ -3,8 +3,11 @@ keep ``OUT/batch.json`` up to date.
 
 Fault handling:
 
-* a case that raises is retried up to ``retries`` times (each retry resumes it), then reported
-  with its error; it never stops the other cases;
+* a case that fails with an input error (InputError, CalibrationError: an unreadable video, a bad
+  calibration, changed settings) is reported at once with its error, never retried: every
+  attempt would fail the same way (:func:`~endostereo.batch.worker.is_input_error`);
+* a case that crashes (any other exception) is retried up to ``retries`` times (each retry
+  resumes it), then reported with its error; no failure stops the other cases;
 * a worker process or node lost mid-case is retried by Ray itself (task ``max_retries``, also
   ``retries``) on whatever node is free; the case resumes from the frames it had journaled;
 * a case whose ``report.json`` says complete, with the same settings, is not run again, so
@@ -22,7 +25,8 @@ from typing import Any, Callable, Sequence
 from endostereo.batch.cases import Case, collect_cases
 from endostereo.batch.cluster import ClusterInfo, connect, fits, gpus_per_case
 from endostereo.batch.live import BatchProgress, LiveSummary
-from endostereo.batch.worker import WORKER_LOST, Monitor, report_frames, run_case
+from endostereo.batch.worker import (INPUT_ERROR_NOT_RETRIED, WORKER_LOST, Monitor, is_input_error, report_frames,
+                                     run_case)
 from endostereo.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -44,7 +48,8 @@ class BatchOptions:
         cpus_per_case: CPUs each case reserves (its torch and OpenCV use that many threads).
         gpus_per_case: GPUs each case reserves (None: 1 when the cluster has GPUs and
             ``--device`` is not cpu; fractions share a GPU).
-        retries: further attempts after a case fails, and after a worker is lost under it.
+        retries: further attempts after a case crashes, and after a worker is lost under it; a
+            case that fails with an input error is never retried.
         progress: show the live summary.
         poll_s: seconds between looks at the cases' progress (the live summary, ``on_progress``);
             the batch's speed does not depend on it, since finished cases end a wait early.
@@ -69,6 +74,8 @@ class CaseOutcome:
         already_complete: finished by an earlier run, so not run again.
         error: the last attempt's error ("Type: message"), None when complete.
         traceback: where that error came from (in the worker).
+        not_retried: why a failed case was not run again (:data:`INPUT_ERROR_NOT_RETRIED` for an
+            input error), None otherwise.
         frames: from the case's report.json: selected, done, skipped (None before a report exists).
         frames_this_run: frames computed in this batch, over all attempts.
         seconds: time this batch spent on the case, over all attempts (0 when already complete).
@@ -83,6 +90,7 @@ class CaseOutcome:
     already_complete: bool = False
     error: str | None = None
     traceback: str | None = None
+    not_retried: str | None = None
     frames: dict = field(default_factory=dict)
     frames_this_run: int = 0
     seconds: float = 0.0
@@ -236,23 +244,26 @@ class _Batch:
         try:
             result = self.ray.get(ref)
         except self.ray.exceptions.RayTaskError as exc:  # the task itself could not run (import, unpickling)
-            result = {"status": "failed", "error": _short(exc.cause or exc), "traceback": str(exc)}
+            result = {"status": "failed", "error": _short(exc.cause or exc), "traceback": str(exc),
+                      "input_error": is_input_error(exc)}
         except self.ray.exceptions.RayError as exc:  # its workers were lost more than `retries` times
             result = {"status": "failed", "error": _short(exc), "traceback": None}
             lost = True
         if result.get("frames"):
             outcome.frames = result["frames"]
         if result["status"] == "complete":
-            outcome.status, outcome.error, outcome.traceback = "complete", None, None
+            outcome.status, outcome.error, outcome.traceback, outcome.not_retried = "complete", None, None, None
             self.live.message(f"complete  {name}: {(outcome.frames or {}).get('done')} frames")
             return
         outcome.error, outcome.traceback = result["error"], result.get("traceback")
-        if not lost and attempt < self.options.retries:
+        input_error = bool(result.get("input_error"))
+        if not lost and not input_error and attempt < self.options.retries:
             self.live.message(f"retrying  {name} (attempt {attempt + 2} of {self.options.retries + 1}): {outcome.error}")
             self._submit(name, attempt + 1)
             return
         outcome.status = "failed"
-        self.live.message(f"failed    {name}: {outcome.error}")
+        outcome.not_retried = INPUT_ERROR_NOT_RETRIED if input_error else None
+        self.live.message(f"failed    {name}: {outcome.error}" + (f" ({outcome.not_retried})" if input_error else ""))
 
     def progress(self) -> BatchProgress:
         states = self.snapshot.get("cases", {})

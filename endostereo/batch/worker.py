@@ -13,8 +13,24 @@ import time
 import traceback
 from typing import Any
 
+from endostereo.errors import CalibrationError, InputError
+
 #: What an attempt's ``outcome`` says when its worker process or node died under it.
 WORKER_LOST = "worker lost"
+#: A case's ``not_retried`` when it failed with an input error (see :func:`is_input_error`).
+INPUT_ERROR_NOT_RETRIED = ("not retried: an input error fails the same way on every attempt "
+                           "(fix the input and run the batch again)")
+
+
+def is_input_error(exc: BaseException) -> bool:
+    """Whether ``exc`` reports bad input: an :class:`~endostereo.errors.InputError` or
+    :class:`~endostereo.errors.CalibrationError` (or a subclass), directly or as the cause of a
+    Ray ``RayTaskError``. Such a failure is deterministic, so its case fails at once; any other
+    exception (a crash: a bug, a transient I/O or memory error) is retried, and so is a lost
+    worker. Any other :class:`~endostereo.errors.EndostereoError` (a missing viewer or tool) is
+    about the machine, not the input, and is retried too (another node may have what it lacks)."""
+    deterministic = (InputError, CalibrationError)
+    return isinstance(exc, deterministic) or isinstance(getattr(exc, "cause", None), deterministic)
 
 
 class Monitor:
@@ -124,14 +140,16 @@ def run_case(video_dir: str, out_dir: str, name: str, overrides: dict, overwrite
     batch's first attempt of the case starts over; a retry resumes it.
 
     Returns:
-        ``{"status": "complete" | "failed", "error", "traceback", "frames", "host"}``; errors of
-        the case are returned, not raised, so the driver decides about retries.
+        ``{"status": "complete" | "failed", "error", "traceback", "input_error", "frames",
+        "host"}``; errors of the case are returned, not raised, so the driver decides about
+        retries (``input_error``: :func:`is_input_error`, never retried).
     """
     from endostereo.pipeline import ReconstructSettings, read_report, reconstruct
 
     _use_reserved_cpus()
     fresh = _start(monitor, name) == 0 and overwrite
-    result: dict[str, Any] = {"status": "failed", "error": None, "traceback": None, "host": socket.gethostname()}
+    result: dict[str, Any] = {"status": "failed", "error": None, "traceback": None, "input_error": False,
+                              "host": socket.gethostname()}
     outcome = "interrupted"
     try:
         values = {**overrides, "progress": False, "resume": not fresh, "overwrite": fresh}
@@ -143,7 +161,7 @@ def run_case(video_dir: str, out_dir: str, name: str, overrides: dict, overwrite
         outcome = result["status"]
     except Exception as exc:  # noqa: BLE001 - any error of one case is reported, never fatal to the batch
         result.update(error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(),
-                      frames=report_frames(read_report(out_dir)))
+                      input_error=is_input_error(exc), frames=report_frames(read_report(out_dir)))
         outcome = result["error"]
     finally:
         _finish(monitor, name, outcome)

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from endostereo.calibration.detect import to_gray
 from endostereo.calibration.model import StereoCalibration
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.errors import InputError
 
 #: Median |vertical offset| above this (px) calls the calibration drifted.
@@ -75,8 +76,6 @@ def check_calibration(calib: StereoCalibration, frames: Iterable[tuple[str, np.n
     Raises:
         InputError: a frame of another size than the calibration, or too few matches overall.
     """
-    from endostereo.rectify import DEFAULT_ALPHA, Rectification
-
     rect = Rectification.from_calibration(calib)
     sift = cv2.SIFT_create(nfeatures=4000)
     white = np.full((calib.height, calib.width), 255, np.uint8)

@@ -41,8 +41,9 @@ import numpy as np
 import yaml
 
 from endostereo.calibration.model import StereoCalibration
+from endostereo.calibration.rectify import Rectification
 from endostereo.errors import CalibrationError
-from endostereo.io.plain import to_builtin
+from endostereo.plain import to_builtin
 
 Format = Literal["endostereo", "scared", "opencv", "json"]
 FORMATS: tuple[str, ...] = ("endostereo", "scared", "opencv", "json")
@@ -261,10 +262,7 @@ def load(path: str | Path, image_size: tuple[int, int] | None = None,
     if path.is_dir():
         found = find_in_dir(path)
         if found is None:
-            raise CalibrationError(
-                f"no calibration in {path} (looked for {OWN_NAME}, {SCARED_NAME}, {JSON_NAME}, "
-                f"{INTRINSICS_NAME} + {EXTRINSICS_NAME})"
-            )
+            raise CalibrationError(missing_message(path))
         path = found
     data = _read_mapping(path)
     if data.get("format") == FORMAT_KEY:
@@ -284,15 +282,19 @@ def load(path: str | Path, image_size: tuple[int, int] | None = None,
 
 
 def find_in_dir(directory: str | Path) -> Path | None:
-    """The calibration file in ``directory``, or None.
+    """The calibration file in ``directory``, or None when it holds none.
 
     Order: our ``calibration.yaml`` (only if it has the ``format: endostereo-calibration`` key),
     ``endoscope_calibration.yaml``, ``calibration.json``, ``intrinsics.yml`` + ``extrinsics.yml``
     (returns the intrinsics file; ``.yaml`` spellings count too).
+
+    Raises:
+        CalibrationError: ``calibration.yaml`` is there but cannot be read or parsed (the message
+            names the file and the parser's error): a broken file of ours is never taken for no file.
     """
     directory = Path(directory)
     own = directory / OWN_NAME
-    if own.is_file() and _is_own(own):
+    if own.is_file() and _read_mapping(own).get("format") == FORMAT_KEY:
         return own
     for name in (SCARED_NAME, JSON_NAME):
         if (directory / name).is_file():
@@ -304,11 +306,17 @@ def find_in_dir(directory: str | Path) -> Path | None:
     return None
 
 
-def _is_own(path: Path) -> bool:
-    try:
-        return _read_mapping(path).get("format") == FORMAT_KEY
-    except CalibrationError:
-        return False
+def missing_message(directory: str | Path) -> str:
+    """What to tell a user whose ``directory`` holds no calibration :func:`find_in_dir` accepts."""
+    directory = Path(directory)
+    text = (f"no calibration in {directory}: expected {OWN_NAME}, {SCARED_NAME}, {JSON_NAME} or "
+            f"{INTRINSICS_NAME} + {EXTRINSICS_NAME}")
+    if (directory / OWN_NAME).is_file():
+        text += f" ({directory / OWN_NAME} has no 'format: {FORMAT_KEY}' key, so it is not read as ours)"
+    intr = [directory / f"intrinsics{e}" for e in (".yml", ".yaml") if (directory / f"intrinsics{e}").is_file()]
+    if intr:
+        text += f" ({intr[0]} has no extrinsics.yml beside it)"
+    return text
 
 
 # -- writing ------------------------------------------------------------------------------
@@ -356,8 +364,6 @@ def _pinhole_keys(calib: StereoCalibration, k: str) -> dict[str, np.ndarray]:
 
 def _rectification_keys(calib: StereoCalibration) -> dict[str, Any]:
     """R1, R2, P1, P2, Q as OpenCV's stereo sample writes them (informative; never read back)."""
-    from endostereo.rectify import Rectification  # rectify imports this package
-
     rect = Rectification.from_calibration(calib)
     return {**{k: np.asarray(getattr(rect, k)) for k in ("R1", "R2", "P1", "P2", "Q")}, "rect_alpha": rect.alpha}
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from endostereo.calibration.boards import BoardSpec
 from endostereo.calibration.model import StereoCalibration
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.calibration.solve import Solution
 
 REPORT_FORMAT = "endostereo-calibration-report"
@@ -46,8 +47,6 @@ def vertical_errors(calib: StereoCalibration, pairs: list[tuple[np.ndarray, np.n
 
     Rectification as ``endostereo rectify`` builds it (``Rectification.from_calibration``, default alpha).
     """
-    from endostereo.rectify import DEFAULT_ALPHA, Rectification
-
     rect = Rectification.from_calibration(calib, DEFAULT_ALPHA if alpha is None else alpha)
     dy = [np.abs(rectified_points(calib, l, 1, rect.R1, rect.P1)[:, 1] - rectified_points(calib, r, 2, rect.R2, rect.P2)[:, 1])
           for l, r in pairs]
@@ -89,8 +88,6 @@ def build_report(solution: Solution, board: BoardSpec, source: str = "") -> dict
     """The report as a JSON-ready dict."""
     calib = solution.calibration
     dy = vertical_errors(calib, solution.used_pairs)
-    from endostereo.rectify import DEFAULT_ALPHA
-
     used = [v for v in solution.views if v.used]
     cov = {"left": coverage([p[0] for p in solution.used_pairs], calib.image_size),
            "right": coverage([p[1] for p in solution.used_pairs], calib.image_size)}

@@ -294,7 +294,6 @@ def solve_stereo(views: list[StereoView], board: BoardSpec, image_size: tuple[in
     calib = StereoCalibration(calib.image_size, calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T,
                               distortion_model=calib.distortion_model, units=units or board.units)
     by_name = {p.name: e for p, e in zip(active, errors)}
-    pair_by_name = {p.name: p for p in pairs}
     results = []
     for view, (pair, reason) in zip(views, paired):
         if pair is None:

@@ -106,7 +106,7 @@ def write_target(board: BoardSpec, out: str | Path, dpi: float = 300.0) -> list[
 def _page(pixels: np.ndarray, board: BoardSpec, px_per_mm: float) -> tuple[np.ndarray, tuple[float, float]]:
     """The board centred on an A4 page (portrait, else landscape, else a page just large enough)
     with the spec text and a scale bar below it -> (page raster, (width, height) of the page, mm)."""
-    lines = [f"{{bar:g}} mm scale bar: print at 100 % (no fit to page), then measure it", board.describe(),
+    lines = ["{bar:g} mm scale bar: print at 100 % (no fit to page), then measure it", board.describe(),
              "endostereo calibrate board"]
     scale = 0.09 * px_per_mm
     thick = max(1, int(round(0.1 * px_per_mm)))

@@ -57,5 +57,5 @@ def run(args: argparse.Namespace, overrides: dict) -> int:
         print(f"  {totals['frames_this_run']} frames in {totals['wall_s']:.1f} s over the cluster "
               f"({totals['frames_per_s']:.2f} frames/s)")
     for case in summary.failed:
-        print(f"  {case.status} {case.name}: {case.error}")
+        print(f"  {case.status} {case.name}: {case.error}" + (f" ({case.not_retried})" if case.not_retried else ""))
     return 1 if summary.failed else 0

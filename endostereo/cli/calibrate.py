@@ -123,7 +123,7 @@ def _solve(args) -> int:
     from endostereo.calibration import formats
     from endostereo.calibration.report import summary, write_json, write_picture
     from endostereo.calibration.solve import SolveOptions
-    from endostereo.calibration.workflow import WorkflowOptions, calibrate
+    from endostereo.pipeline.calibrate import WorkflowOptions, calibrate
 
     board = _board_from(args)
     if args.max_views < 4:
@@ -211,18 +211,18 @@ def _register_check(sub) -> None:
 
 def _check_frames(source: Path, layout: str | None, count: int):
     """(frames iterator, total, (width, height)) of ``count`` frames spread over ``source``."""
-    from endostereo.calibration import sources
+    from endostereo.io import pairs
     from endostereo.io.images import read_rgb
 
-    if sources.is_pair_folder(source):
-        pairs = sources.list_pairs(source)
-        step = max(1, len(pairs) // count)
-        chosen = pairs[::step][:count]
+    if pairs.is_pair_folder(source):
+        found = pairs.list_pairs(source)
+        step = max(1, len(found) // count)
+        chosen = found[::step][:count]
         first = read_rgb(chosen[0].left)
-        return sources.iter_pair_images(chosen), len(chosen), (first.shape[1], first.shape[0])
-    recording = sources.open_recording(source, layout)
+        return pairs.iter_pair_images(chosen), len(chosen), (first.shape[1], first.shape[0])
+    recording = pairs.open_recording(source, layout)
     every = max(1, recording.frame_count // count)
-    frames = sources.iter_recording(recording, every)
+    frames = pairs.iter_recording(recording, every)
     total = min(count, len(range(0, recording.frame_count, every)))
     return (f for _, f in zip(range(count), frames)), total, recording.image_size
 

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.cli import _batch
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
-from endostereo.io.video_dir import LAYOUTS
+from endostereo.io.manifest import LAYOUTS
 from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
-from endostereo.rectify import DEFAULT_ALPHA
 from endostereo.sinks.progress import log_above_progress_bars
 
 EPILOG = """\

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import argparse
 
-from endostereo.io.video_dir import LAYOUTS, FrameRange
+from endostereo.calibration.rectify import DEFAULT_ALPHA
+from endostereo.io.frames import FrameRange
+from endostereo.io.manifest import LAYOUTS
 from endostereo.pipeline import rectify_recording
-from endostereo.rectify import DEFAULT_ALPHA
 from endostereo.sinks.progress import log_above_progress_bars
 
 EPILOG = f"""\

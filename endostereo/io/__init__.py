@@ -1,12 +1,13 @@
-"""Input/output: VIDEO_DIR layouts and frame sources, EXR float images, PLY helpers.
+"""Ingest and file formats: recordings, stereo pairs, images, EXR, PFM, PLY, poses.
 
-``video_dir`` (layouts, manifest, frames, calibration lookup), ``images`` (RGB at the boundary),
-``poses`` (pose files, TUM), ``pfm`` (PFM disparities), ``exr`` (float EXR).
+``video_dir`` (VIDEO_DIR layouts), ``manifest`` (``endostereo.yaml``), ``frames`` (frames and
+their sources), ``pairs`` (calibration views from pair folders or recordings), ``images`` (RGB at
+the boundary), ``exr`` (float EXR), ``pfm`` (PFM disparities), ``ply`` (meshes and point clouds),
+``poses`` (pose files, TUM).
 """
 
-from endostereo.io.video_dir import (
-    FrameRange, Manifest, SkippedFrame, StereoFrame, StereoSource, load_calibration, open_video_dir,
-)
+from endostereo.io.frames import FrameRange, SkippedFrame, StereoFrame, StereoSource
+from endostereo.io.manifest import Manifest
+from endostereo.io.video_dir import open_video_dir
 
-__all__ = ["FrameRange", "Manifest", "SkippedFrame", "StereoFrame", "StereoSource", "load_calibration",
-           "open_video_dir"]
+__all__ = ["FrameRange", "Manifest", "SkippedFrame", "StereoFrame", "StereoSource", "open_video_dir"]

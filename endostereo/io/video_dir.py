@@ -24,183 +24,22 @@ corrupt frame is fatal.
 """
 from __future__ import annotations
 
-import re
-from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import cv2
 import numpy as np
-import yaml
 
-from endostereo.calibration import formats as calibration_formats
-from endostereo.calibration.model import StereoCalibration
-from endostereo.errors import CalibrationError, InputError
-from endostereo.io.images import IMAGE_EXTENSIONS, read_rgb, to_rgb
+from endostereo.errors import InputError
+from endostereo.io.frames import FrameRange, SkippedFrame, StereoFrame, StereoSource, natural_key
+from endostereo.io.images import IMAGE_EXTENSIONS, image_size_of, read_rgb, to_rgb
+from endostereo.io.manifest import LAYOUTS, Manifest
 
-LAYOUTS: tuple[str, ...] = ("separate", "top-bottom", "side-by-side", "images", "pair")
 VIDEO_EXTENSIONS: tuple[str, ...] = (
     ".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv", ".ts", ".mts",
 )
-MANIFEST_NAME = "endostereo.yaml"
 #: Frame rate assumed for image sequences when neither the manifest nor the caller gives one.
 DEFAULT_IMAGE_FPS = 30.0
-
-
-# -- manifest -----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Manifest:
-    """Contents of ``VIDEO_DIR/endostereo.yaml``; every key is optional.
-
-    Attributes:
-        path: the manifest file (None when there is none).
-        layout: one of :data:`LAYOUTS`.
-        left, right: file names (videos, images or folders) of the two views, relative to VIDEO_DIR.
-        video: the single stacked video (top-bottom / side-by-side), relative to VIDEO_DIR.
-        calibration: calibration file, relative to VIDEO_DIR.
-        fps: frame rate of the recording, frames per second.
-        start, end, every: frame range (``end`` exclusive) and step.
-        poses: camera poses file, relative to VIDEO_DIR.
-        reconstruct: settings of ``endostereo reconstruct`` (names as in ``ReconstructSettings``).
-    """
-
-    path: Path | None = None
-    layout: str | None = None
-    left: str | None = None
-    right: str | None = None
-    video: str | None = None
-    calibration: str | None = None
-    fps: float | None = None
-    start: int | None = None
-    end: int | None = None
-    every: int | None = None
-    poses: str | None = None
-    reconstruct: dict = field(default_factory=dict)
-
-    @classmethod
-    def load(cls, video_dir: str | Path) -> "Manifest":
-        """Read ``video_dir/endostereo.yaml``; an empty manifest when the file does not exist.
-
-        Keys not listed above are ignored (other tools keep their own notes in the file).
-        Raises InputError for unreadable YAML or values of the wrong type.
-        """
-        path = Path(video_dir) / MANIFEST_NAME
-        if not path.is_file():
-            return cls()
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise InputError(f"{path}: cannot read the manifest ({exc})") from exc
-        if not isinstance(data, dict):
-            raise InputError(f"{path}: the manifest must be a key/value mapping")
-        values: dict = {"path": path}
-        for key, kind in (("layout", str), ("left", str), ("right", str), ("video", str),
-                          ("calibration", str), ("poses", str), ("fps", float),
-                          ("start", int), ("end", int), ("every", int)):
-            if data.get(key) is not None:
-                values[key] = _typed(data[key], kind, f"{path}: {key}")
-        if values.get("layout") is not None and values["layout"] not in LAYOUTS:
-            raise InputError(f"{path}: layout {values['layout']!r} is not one of {', '.join(LAYOUTS)}")
-        section = data.get("reconstruct") or {}
-        if not isinstance(section, dict):
-            raise InputError(f"{path}: 'reconstruct' must be a mapping of settings")
-        values["reconstruct"] = dict(section)
-        return cls(**values)
-
-    def resolve(self, video_dir: Path, name: str | None) -> Path | None:
-        return None if name is None else (Path(video_dir) / name)
-
-
-def _typed(value, kind: type, what: str):
-    """``value`` as ``kind`` (str, float or a whole-number int); InputError otherwise."""
-    if kind is str and isinstance(value, str):
-        return value
-    if kind in (int, float) and isinstance(value, (int, float)) and not isinstance(value, bool):
-        if kind is float or float(value).is_integer():
-            return kind(value)
-    raise InputError(f"{what} must be {'a whole number' if kind is int else 'a ' + kind.__name__}, got {value!r}")
-
-
-# -- frames -------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class StereoFrame:
-    """One raw stereo pair.
-
-    Attributes:
-        index: frame number in the recording (0-based).
-        time_s: ``index / fps``, seconds from the start of the recording.
-        left, right: H x W x 3 RGB, uint8 (uint16 for 16-bit sequences read with ``keep_16bit``).
-    """
-
-    index: int
-    time_s: float
-    left: np.ndarray
-    right: np.ndarray
-
-
-@dataclass(frozen=True)
-class SkippedFrame:
-    """A frame that could not be decoded; ``reason`` names the file and frame."""
-
-    index: int
-    time_s: float
-    reason: str
-
-
-def natural_key(name: str) -> list:
-    """Sort key that puts ``frame2`` before ``frame10``."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
-
-
-@dataclass(frozen=True)
-class FrameRange:
-    """Frames ``start <= i < end`` taking every ``every``-th; ``end=None`` runs to the last."""
-
-    start: int = 0
-    end: int | None = None
-    every: int = 1
-
-    def __post_init__(self) -> None:
-        if self.start < 0:
-            raise InputError(f"--start must be >= 0, got {self.start}")
-        if self.end is not None and self.end <= self.start:
-            raise InputError(f"--end ({self.end}) must be greater than --start ({self.start})")
-        if self.every < 1:
-            raise InputError(f"--every must be >= 1, got {self.every}")
-
-    def indices(self, frame_count: int) -> range:
-        stop = frame_count if self.end is None else min(self.end, frame_count)
-        return range(self.start, max(stop, self.start), self.every)
-
-
-class StereoSource(ABC):
-    """A stereo recording: its layout, size, frame count and frame rate, and its frames."""
-
-    layout: str
-    image_size: tuple[int, int]
-    frame_count: int
-    fps: float
-    fps_source: str
-    files: tuple[Path, ...]
-
-    def time_of(self, index: int) -> float:
-        return index / self.fps
-
-    @abstractmethod
-    def frames(self, frame_range: FrameRange = FrameRange()) -> Iterator[StereoFrame | SkippedFrame]:
-        """Frames in ``frame_range`` in order; undecodable ones as :class:`SkippedFrame`."""
-
-    def describe(self) -> dict:
-        """What report.json records about the input."""
-        return {
-            "layout": self.layout,
-            "files": [str(p) for p in self.files],
-            "image_size": {"width": self.image_size[0], "height": self.image_size[1]},
-            "frame_count": self.frame_count,
-            "fps": self.fps,
-            "fps_source": self.fps_source,
-        }
 
 
 # -- videos -------------------------------------------------------------------------------
@@ -351,7 +190,7 @@ class ImageSequenceSource(StereoSource):
         self.keep_16bit = keep_16bit
         self.left_paths, self.right_paths = left, right
         self.files = (left[0].parent, right[0].parent) if layout == "images" else (left[0], right[0])
-        sizes = {p: _image_size(p) for p in (left[0], right[0])}
+        sizes = {p: image_size_of(p) for p in (left[0], right[0])}
         if sizes[left[0]] != sizes[right[0]]:
             raise InputError(
                 f"unequal image sizes: {left[0]} is {sizes[left[0]][0]}x{sizes[left[0]][1]} px, "
@@ -377,11 +216,6 @@ class ImageSequenceSource(StereoSource):
                 yield SkippedFrame(index, self.time_of(index), f"frame {index}: {exc}")
                 continue
             yield StereoFrame(index, self.time_of(index), left, right)
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    image = read_rgb(path, keep_16bit=True)
-    return int(image.shape[1]), int(image.shape[0])
 
 
 def _list_images(folder: Path) -> list[Path]:
@@ -543,49 +377,3 @@ def open_video_dir(video_dir: str | Path, layout: str | None = None, fps: float 
         if not p.is_file():
             raise InputError(f"{p}: no such image file")
     return ImageSequenceSource([left], [right], "pair", fps, keep_16bit)
-
-
-# -- calibration --------------------------------------------------------------------------
-def load_calibration(video_dir: str | Path, image_size: tuple[int, int], source_name: str,
-                     path: str | Path | None = None, manifest: Manifest | None = None) -> StereoCalibration:
-    """The calibration of the recording, checked against its frame size.
-
-    Args:
-        video_dir: the folder; searched (``calibration.find_in_dir``) unless ``path`` or the
-            manifest names a file.
-        image_size: (width, height) px of the recording's frames; used as the calibration's size
-            when the file has none (SCARED).
-        source_name: what to call the frames in errors (e.g. the video file).
-        path: explicit calibration file (a relative path is relative to the working directory).
-    Raises:
-        CalibrationError: no calibration found, or it cannot be read.
-        InputError: the calibration is for another image size than the frames.
-    """
-    video_dir = Path(video_dir)
-    manifest = Manifest.load(video_dir) if manifest is None else manifest
-    if path is None and manifest.calibration:
-        path = video_dir / manifest.calibration
-    if path is None:
-        path = calibration_formats.find_in_dir(video_dir)
-        if path is None:
-            raise CalibrationError(
-                f"no calibration in {video_dir}: expected {calibration_formats.OWN_NAME}, "
-                f"{calibration_formats.SCARED_NAME}, {calibration_formats.JSON_NAME} or "
-                f"{calibration_formats.INTRINSICS_NAME} + {calibration_formats.EXTRINSICS_NAME} "
-                "(or pass --calibration FILE)"
-            )
-    path = Path(path)
-    try:
-        calib = calibration_formats.load(path)
-    except CalibrationError:
-        # A file without an image size (SCARED) is for the frames it comes with; any other
-        # problem raises again, with the same message.
-        calib = calibration_formats.load(path, image_size=image_size)
-    if tuple(calib.image_size) != tuple(image_size):
-        w, h = calib.image_size
-        raise InputError(
-            f"{source_name} frames are {image_size[0]}x{image_size[1]} px but the calibration "
-            f"{path} is for {w}x{h} px images; use the calibration of this recording (or resize "
-            "the video to the calibrated size)"
-        )
-    return calib

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
 from endostereo.pipeline.settings import ReconstructSettings
-from endostereo.rectify import Rectification
 from endostereo.sinks.files import MESH_NAME, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"

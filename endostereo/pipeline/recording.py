@@ -4,9 +4,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from endostereo.calibration import formats as calibration_formats
 from endostereo.calibration.model import StereoCalibration
-from endostereo.io.video_dir import Manifest, StereoSource, load_calibration, open_video_dir
-from endostereo.rectify import DEFAULT_ALPHA, Rectification
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
+from endostereo.errors import CalibrationError, InputError
+from endostereo.io.frames import StereoSource
+from endostereo.io.manifest import Manifest
+from endostereo.io.video_dir import open_video_dir
 
 
 @dataclass
@@ -30,3 +34,43 @@ def open_recording(video_dir: str | Path, layout: str | None = None, calibration
     calib = load_calibration(video_dir, source.image_size, source_name=", ".join(p.name for p in source.files),
                              path=calibration, manifest=manifest)
     return Recording(video_dir, source, calib, Rectification.from_calibration(calib, alpha=alpha), manifest)
+
+
+def load_calibration(video_dir: str | Path, image_size: tuple[int, int], source_name: str,
+                     path: str | Path | None = None, manifest: Manifest | None = None) -> StereoCalibration:
+    """The calibration of the recording, checked against its frame size.
+
+    Args:
+        video_dir: the folder; searched (``calibration.formats.find_in_dir``) unless ``path`` or the
+            manifest names a file.
+        image_size: (width, height) px of the recording's frames; used as the calibration's size
+            when the file has none (SCARED).
+        source_name: what to call the frames in errors (e.g. the video file).
+        path: explicit calibration file (a relative path is relative to the working directory).
+    Raises:
+        CalibrationError: no calibration found, or it cannot be read or parsed (the message names the file).
+        InputError: the calibration is for another image size than the frames.
+    """
+    video_dir = Path(video_dir)
+    manifest = Manifest.load(video_dir) if manifest is None else manifest
+    if path is None and manifest.calibration:
+        path = video_dir / manifest.calibration
+    if path is None:
+        path = calibration_formats.find_in_dir(video_dir)
+        if path is None:
+            raise CalibrationError(f"{calibration_formats.missing_message(video_dir)}; or pass --calibration FILE")
+    path = Path(path)
+    try:
+        calib = calibration_formats.load(path)
+    except CalibrationError:
+        # A file without an image size (SCARED) is for the frames it comes with; any other
+        # problem raises again, with the same message.
+        calib = calibration_formats.load(path, image_size=image_size)
+    if tuple(calib.image_size) != tuple(image_size):
+        w, h = calib.image_size
+        raise InputError(
+            f"{source_name} frames are {image_size[0]}x{image_size[1]} px but the calibration "
+            f"{path} is for {w}x{h} px images; use the calibration of this recording (or resize "
+            "the video to the calibrated size)"
+        )
+    return calib

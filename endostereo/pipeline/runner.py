@@ -13,10 +13,12 @@ from typing import Any, Iterable
 import numpy as np
 
 from endostereo import __version__
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.depth import disparity_range_px
 from endostereo.errors import InputError
-from endostereo.fusion import read_mesh_ply
-from endostereo.io.video_dir import FrameRange, Manifest, SkippedFrame
+from endostereo.io.frames import FrameRange, SkippedFrame
+from endostereo.io.manifest import Manifest
+from endostereo.io.ply import read_mesh_ply
 from endostereo.matching import Matcher, SgbmMatcher, SttrMatcher
 from endostereo.pipeline.journal import (
     JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
@@ -24,7 +26,6 @@ from endostereo.pipeline.journal import (
 from endostereo.pipeline.recording import open_recording
 from endostereo.pipeline.settings import ReconstructSettings
 from endostereo.pipeline.stages import Run
-from endostereo.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.results import RunSummary
 from endostereo.sinks.files import MESH_NAME, TRAJECTORY_NAME, frame_name
 from endostereo.sinks.progress import ProgressSink

@@ -7,11 +7,12 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
 from endostereo.errors import InputError
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
-from endostereo.io.video_dir import FrameRange, Manifest
-from endostereo.rectify import DEFAULT_ALPHA
+from endostereo.io.frames import FrameRange
+from endostereo.io.manifest import Manifest
 
 MATCHERS = ("sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")

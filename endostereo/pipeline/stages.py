@@ -11,17 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
+from endostereo.calibration.rectify import Rectification
 from endostereo.depth import DepthFilter, RawDepthResampler
 from endostereo.errors import InputError
 from endostereo.fusion import FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
+from endostereo.io.frames import FrameRange, SkippedFrame, StereoFrame
 from endostereo.io.poses import read_poses
-from endostereo.io.video_dir import FrameRange, SkippedFrame, StereoFrame
 from endostereo.matching import Matcher, MatchResult
 from endostereo.pipeline.journal import JOURNAL_NAME, Journal
 from endostereo.pipeline.recording import Recording
 from endostereo.pipeline.settings import ReconstructSettings
 from endostereo.pipeline.threads import END, Abort, Flags, SinkWorker, get, make_thread, put
-from endostereo.rectify import Rectification
 from endostereo.results import FrameResult, Mesh
 from endostereo.sinks.files import FilesSink
 from endostereo.sinks.progress import ProgressSink

@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from endostereo.depth import RawDepthResampler
-from endostereo.fusion import write_mesh_ply
 from endostereo.io.exr import read_exr, write_exr
 from endostereo.io.images import read_rgb, write_rgb
-from endostereo.io.plain import to_builtin
+from endostereo.io.ply import write_mesh_ply
 from endostereo.io.poses import write_tum
+from endostereo.plain import to_builtin
 from endostereo.results import FrameResult, Mesh, RunSummary
 
 FRAME_DIRS = ("depth", "depth_raw", "confidence", "occlusion")

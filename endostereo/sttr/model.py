@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from endostereo.sttr.config import SttrConfig
 from endostereo.sttr.context_adjustment import ContextAdjustmentLayer
 from endostereo.sttr.feature_extractor import SppBackbone, Tokenizer
+from endostereo.sttr.norm import BatchStatNorm2d
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.regression import dustbin_softmax, optimal_transport, sample_line, windowed_disparity
 from endostereo.sttr.transformer import Transformer
@@ -85,7 +86,7 @@ class STTR(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.LayerNorm) or type(m).__name__ == "BatchStatNorm2d":
+            elif isinstance(m, (nn.LayerNorm, BatchStatNorm2d)):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 

@@ -14,8 +14,6 @@ PERITONEUM = 0  # the background wall: pink, mottled, vessels, fat patches
 ORGAN = 1       # an organ lying in front (liver-, bowel- or uterus-like)
 METAL = 2       # instrument jaws and clevis: bright, glossy
 SHAFT = 3       # instrument shaft: black insulation or brushed metal
-N_MATERIALS = 4
-TISSUE_MATERIALS = (PERITONEUM, ORGAN)
 INSTRUMENT_MATERIALS = (METAL, SHAFT)
 
 

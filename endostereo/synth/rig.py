@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from endostereo.calibration.model import StereoCalibration
-from endostereo.rectify import DEFAULT_ALPHA, Rectification
+from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 
 #: cv2.undistortPoints iterates until the reprojection error is below 1e-9 px (the default
 #: 5 iterations leave visible errors in the corners with strong distortion).

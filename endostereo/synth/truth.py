@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from endostereo.calibration.rectify import Rectification
 from endostereo.synth.materials import INSTRUMENT_MATERIALS
 from endostereo.synth.raycast import Caster
 from endostereo.synth.render import ViewHits
-from endostereo.rectify import Rectification
 
 #: Values of the occlusion PNGs.
 VISIBLE, OUTSIDE, OCCLUDED = 0, 128, 255

@@ -17,6 +17,9 @@ validity mask, and the left (and, when known, right) occlusion masks. Folder rea
 
 Where a dataset has both disparities but no occlusion masks, occlusion is derived by a
 left-right consistency check (:func:`occlusion_from_disparities`).
+
+Training draws its items from :func:`training_dataset`: random crops (:class:`Cropped`) of the
+synthetic scenes, the flying shapes or one of these folders, in a resumable order (:class:`FromStep`).
 """
 from __future__ import annotations
 
@@ -25,12 +28,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.images import read_rgb
 from endostereo.io.pfm import read_pfm
+from endostereo.synth.dataset import SyntheticStereoDataset
+from endostereo.synth.shapes import ShapesStereoDataset
+from endostereo.train.augment import random_crop
 
 DATASETS = ("sceneflow", "middlebury", "kitti", "scared", "generic")
 
@@ -220,3 +226,94 @@ class FolderStereoDataset(Dataset):
         occ = cv2.imread(str(occ_path), cv2.IMREAD_GRAYSCALE) > 0 if occ_path else None
         return _sample(stem, read_rgb(item), read_rgb(self.root / "right" / item.name), read_disparity(disp_path), occ,
                        read_disparity(disp_r_path) if disp_r_path else None)
+
+
+# -- training items ---------------------------------------------------------------------
+class FromStep(Sampler):
+    """Indices start, start + 1, ... so a resumed run sees the data it has not seen."""
+
+    def __init__(self, start: int, length: int) -> None:
+        self.start, self.length = start, length
+
+    def __iter__(self):
+        return iter(range(self.start, self.length))
+
+    def __len__(self) -> int:
+        return self.length - self.start
+
+
+class Cropped(Dataset):
+    """Random crops of another dataset's items (dicts or StereoSample), deterministic per index."""
+
+    def __init__(self, base, crop: tuple[int, int], seed: int, length: int | None = None,
+                 period: int | None = None) -> None:
+        self.base, self.crop, self.seed, self.period = base, crop, seed, period
+        self.length = length or len(base)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.base[index % len(self.base)]
+        if not isinstance(item, dict):
+            item = {"left": item.left, "right": item.right, "disp": item.disp, "occ_mask": item.occ_mask,
+                    "occ_mask_right": item.occ_mask_right if item.occ_mask_right is not None
+                    else np.zeros_like(item.occ_mask)}
+        item = {k: item[k] for k in ("left", "right", "disp", "occ_mask", "occ_mask_right")}
+        crop_index = index % self.period if self.period else index
+        item = random_crop(item, self.crop, np.random.default_rng([self.seed, crop_index, 7]))
+        disp = item["disp"].astype(np.float32).copy()
+        # Occluded pixels carry no disparity supervision (they supervise the dustbin instead).
+        disp[item["occ_mask"]] = 0.0
+        item["disp"] = disp
+        return item
+
+
+class Interleaved(Dataset):
+    """Item i is ``rare[i // every]`` when ``i % every == every - 1``, else ``common[i]``."""
+
+    def __init__(self, common: Dataset, rare: Dataset, every: int) -> None:
+        self.common, self.rare, self.every = common, rare, every
+
+    def __len__(self) -> int:
+        return len(self.common)
+
+    def __getitem__(self, index: int):
+        if index % self.every == self.every - 1:
+            return self.rare[(index // self.every) % len(self.rare)]
+        return self.common[index]
+
+
+#: In ``data="mixed"``, one item in this many is a laparoscopy scene, the others flying shapes.
+MIXED_LAPAROSCOPY_EVERY = 4
+
+
+def training_dataset(data: str, length: int, *, crop: tuple[int, int], render_size: tuple[int, int] = (320, 256),
+                     seed: int = 0, distinct_samples: int | None = None) -> Dataset:
+    """``length`` training items (dicts of crops) from ``data``.
+
+    Args:
+        data: "mixed" (flying shapes, every :data:`MIXED_LAPAROSCOPY_EVERY`-th item a laparoscopy
+            scene), "shapes", "synthetic" (laparoscopy) or "KIND:PATH" (a :class:`FolderStereoDataset`).
+        crop: (width, height) of the random crops, px; shapes are drawn at this size.
+        render_size: (width, height) laparoscopy scenes are rendered at, px.
+        distinct_samples: cycle over this many samples, crops included (None: fresh data every item).
+    """
+    n = distinct_samples or length
+    if data in ("synthetic", "shapes", "mixed"):
+        # Shapes cost nothing to render, so they are drawn at the crop size (a crop would waste them).
+        shapes = lambda: ShapesStereoDataset(size=crop, seed=seed, length=n)  # noqa: E731
+        laparoscopy = lambda m: SyntheticStereoDataset(size=render_size, seed=seed, length=m)  # noqa: E731
+        if data == "synthetic":
+            base = laparoscopy(n)
+        elif data == "shapes":
+            base = shapes()
+        else:
+            base = Interleaved(shapes(), laparoscopy(n // MIXED_LAPAROSCOPY_EVERY + 1), MIXED_LAPAROSCOPY_EVERY)
+    elif ":" in data:
+        kind, _, path = data.partition(":")
+        base = FolderStereoDataset(path, kind)
+    else:
+        raise InputError(f"unknown training data {data!r}: use mixed, shapes, synthetic or KIND:PATH")
+    # With a fixed set of samples the crops repeat too (index modulo the set).
+    return Cropped(base, crop, seed, length, distinct_samples)

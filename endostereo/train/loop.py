@@ -25,14 +25,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
+from endostereo.matching import torch_device
 from endostereo.sttr.losses import sttr_losses, sttr_metrics
 from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD, bfloat16_is_fast
-from endostereo.train.augment import AugmentConfig, augment_pair, random_crop
+from endostereo.train.augment import AugmentConfig, augment_pair
+from endostereo.train.datasets import FromStep, training_dataset
 
 #: The default model's configuration: smaller than the published one, which trains better per
 #: hour on a CPU (see docs/model-card.md).
@@ -66,98 +68,6 @@ class TrainConfig:
     device: str = "auto"
     train_only: str = "all"               # "all", or "cal": the context adjustment layer alone
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-
-
-class _FromStep(Sampler):
-    """Indices start, start + 1, ... so a resumed run sees the data it has not seen."""
-
-    def __init__(self, start: int, length: int) -> None:
-        self.start, self.length = start, length
-
-    def __iter__(self):
-        return iter(range(self.start, self.length))
-
-    def __len__(self) -> int:
-        return self.length - self.start
-
-
-class _Cropped(Dataset):
-    """Random crops of another dataset's items (dicts or StereoSample), deterministic per index."""
-
-    def __init__(self, base, crop: tuple[int, int], seed: int, length: int | None = None,
-                 period: int | None = None) -> None:
-        self.base, self.crop, self.seed, self.period = base, crop, seed, period
-        self.length = length or len(base)
-
-    def __len__(self) -> int:
-        return self.length
-
-    def __getitem__(self, index: int) -> dict:
-        item = self.base[index % len(self.base)]
-        if not isinstance(item, dict):
-            item = {"left": item.left, "right": item.right, "disp": item.disp, "occ_mask": item.occ_mask,
-                    "occ_mask_right": item.occ_mask_right if item.occ_mask_right is not None
-                    else np.zeros_like(item.occ_mask)}
-        item = {k: item[k] for k in ("left", "right", "disp", "occ_mask", "occ_mask_right")}
-        crop_index = index % self.period if self.period else index
-        item = random_crop(item, self.crop, np.random.default_rng([self.seed, crop_index, 7]))
-        disp = item["disp"].astype(np.float32).copy()
-        # Occluded pixels carry no disparity supervision (they supervise the dustbin instead).
-        disp[item["occ_mask"]] = 0.0
-        item["disp"] = disp
-        return item
-
-
-class _Interleaved(Dataset):
-    """Item i is ``rare[i // every]`` when ``i % every == every - 1``, else ``common[i]``."""
-
-    def __init__(self, common: Dataset, rare: Dataset, every: int) -> None:
-        self.common, self.rare, self.every = common, rare, every
-
-    def __len__(self) -> int:
-        return len(self.common)
-
-    def __getitem__(self, index: int):
-        if index % self.every == self.every - 1:
-            return self.rare[(index // self.every) % len(self.rare)]
-        return self.common[index]
-
-
-#: In ``data="mixed"``, one item in this many is a laparoscopy scene, the others flying shapes.
-MIXED_LAPAROSCOPY_EVERY = 4
-
-
-def make_dataset(cfg: TrainConfig, length: int) -> Dataset:
-    n = cfg.distinct_samples or length
-    if cfg.data in ("synthetic", "shapes", "mixed"):
-        from endostereo.synth.dataset import SyntheticStereoDataset
-        from endostereo.synth.shapes import ShapesStereoDataset
-
-        # Shapes cost nothing to render, so they are drawn at the crop size (a crop would waste them).
-        shapes = lambda: ShapesStereoDataset(size=cfg.augment.crop, seed=cfg.seed, length=n)  # noqa: E731
-        laparoscopy = lambda m: SyntheticStereoDataset(size=cfg.render_size, seed=cfg.seed, length=m)  # noqa: E731
-        if cfg.data == "synthetic":
-            base = laparoscopy(n)
-        elif cfg.data == "shapes":
-            base = shapes()
-        else:
-            base = _Interleaved(shapes(), laparoscopy(n // MIXED_LAPAROSCOPY_EVERY + 1), MIXED_LAPAROSCOPY_EVERY)
-    elif ":" in cfg.data:
-        from endostereo.train.datasets import FolderStereoDataset
-
-        kind, _, path = cfg.data.partition(":")
-        base = FolderStereoDataset(path, kind)
-    else:
-        raise InputError(f"unknown training data {cfg.data!r}: use mixed, shapes, synthetic or KIND:PATH")
-    # With a fixed set of samples the crops repeat too (index modulo the set).
-    crop_seed_period = cfg.distinct_samples
-    return _Cropped(base, cfg.augment.crop, cfg.seed, length, crop_seed_period)
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def _normalise(img: torch.Tensor) -> torch.Tensor:
@@ -212,13 +122,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     keep_freed_memory()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    device = _device(cfg.device)
+    device = torch.device(torch_device(cfg.device))
     torch.manual_seed(cfg.seed)
     ckpt_path = out / "checkpoint_last.pt"
     state = torch.load(ckpt_path, map_location="cpu", weights_only=False) if ckpt_path.exists() else None
-    model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"])) if state else build_model(cfg)
-    if state:
-        model.load_state_dict(state["model"]["state_dict"])
+    model = _model_from(state) if state else build_model(cfg)
     model.to(device)
     _set_train_mode(model, cfg)
     groups = _param_groups(model, cfg)
@@ -249,8 +157,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     if start >= cfg.steps:
         return state.get("last", {})
 
-    data = make_dataset(cfg, length=cfg.steps * cfg.batch_size)
-    loader = DataLoader(data, batch_size=cfg.batch_size, sampler=_FromStep(start * cfg.batch_size, len(data)),
+    data = training_dataset(cfg.data, cfg.steps * cfg.batch_size, crop=cfg.augment.crop, render_size=cfg.render_size,
+                            seed=cfg.seed, distinct_samples=cfg.distinct_samples)
+    loader = DataLoader(data, batch_size=cfg.batch_size, sampler=FromStep(start * cfg.batch_size, len(data)),
                         num_workers=cfg.workers, persistent_workers=False)
     amp_dtype = AUTOCAST_DTYPES[precision]
     scaler = torch.amp.GradScaler("cuda") if precision == "fp16" and device.type == "cuda" else None
@@ -335,6 +244,13 @@ def _truncate_log(log_csv: Path, step: int) -> None:
             writer.writerows(r for r in rows if int(r["step"]) <= step)
 
 
+def _model_from(state: dict) -> sttr.STTR:
+    """The network saved in a training state (``checkpoint_last.pt``)."""
+    model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"]))
+    model.load_state_dict(state["model"]["state_dict"])
+    return model
+
+
 def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, last: dict) -> None:
     blob = {
         "model": {"config": model.config.to_dict(), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}},
@@ -351,8 +267,7 @@ def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, 
 def export(run_dir: str | Path, dest: str | Path, meta: dict | None = None) -> Path:
     """Write the run's current weights as an endostereo checkpoint (e.g. the shipped default)."""
     state = torch.load(Path(run_dir) / "checkpoint_last.pt", map_location="cpu", weights_only=False)
-    model = sttr.STTR(sttr.SttrConfig.from_dict(state["model"]["config"]))
-    model.load_state_dict(state["model"]["state_dict"])
+    model = _model_from(state)
     return sttr.save(model, dest, meta={"steps": state["step"], "last": state.get("last", {}), **(meta or {})})
 
 

@@ -19,7 +19,7 @@ from endostereo.calibration.detect import BoardDetector, sharpness
 from endostereo.calibration.report import build_report
 from endostereo.calibration.select import Candidate, pose_descriptor, select_views
 from endostereo.calibration.solve import Solution, SolveOptions, StereoView, solve_stereo
-from endostereo.calibration.sources import is_pair_folder, iter_pair_images, iter_recording, list_pairs, open_recording
+from endostereo.io.pairs import is_pair_folder, iter_pair_images, iter_recording, list_pairs, open_recording
 from endostereo.errors import InputError
 
 #: Candidate frames examined in a recording when ``every`` is not given.

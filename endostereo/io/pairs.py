@@ -1,4 +1,4 @@
-"""Where calibration views come from: a folder of stereo pairs or a stereo recording.
+"""Stereo pairs from a folder of pairs or a stereo recording: the views `endostereo calibrate` reads.
 
 Folder of pairs: files whose names contain ``left`` / ``right`` (``left01.jpg`` + ``right01.jpg``,
 ``cam_left_3.png`` + ``cam_right_3.png``), or subfolders ``left/`` and ``right/`` with equal file
@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from endostereo.errors import InputError
+from endostereo.io.frames import FrameRange, SkippedFrame, StereoSource, natural_key
 from endostereo.io.images import IMAGE_EXTENSIONS, read_rgb
-from endostereo.io.video_dir import FrameRange, Manifest, SkippedFrame, StereoSource, natural_key, open_video_dir
+from endostereo.io.manifest import Manifest
+from endostereo.io.video_dir import open_video_dir
 
 _SIDE = re.compile(r"(left|right)", re.IGNORECASE)
 
