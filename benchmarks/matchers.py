@@ -1,7 +1,8 @@
 """STTR against SGBM through the same pipeline and fusion, on synthetic recordings with ground truth.
 
     python3 benchmarks/matchers.py [--cases 3] [--size 320x256] [--frames 6] [--model default|FILE]
-                                   [--ideal] [--motion handheld] [--out DIR]
+                                   [--ideal] [--motion handheld] [--instruments 0] [--out DIR]
+                                   [--variant MATCHER[:KEY=VALUE,...] ...]
 
 For every case (``endostereo synth``, seeds 0..N-1, no instruments so the true mesh is the whole
 scene; camera poses from the ground truth so both matchers get the same fusion) and every matcher,
@@ -13,6 +14,10 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
   ones dropped;
 * depth err: median |depth - true depth| of the kept pixels, mm;
 * fps: frames per second of the whole pipeline, and of the matcher alone.
+
+``--variant`` replaces the two default rows (``sttr`` and ``sgbm``, each with the default
+settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
+sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such.
 
 STTR rows need trained weights (``--model``; the shipped ``default`` once it exists); without them
 the table says so and shows SGBM alone. Timings depend on what else the machine runs.
@@ -56,8 +61,21 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
             "vis_drop": float(visible.mean()), "depth_err_mm": float(np.median(errors)) if errors.size else float("nan")}
 
 
-def run_case(case: Path, out: Path, matcher: str, model: str, threshold_mm: float) -> dict:
-    settings = ReconstructSettings.load(case, matcher=matcher, model=model, poses=str(case / "ground_truth" / "poses.txt"),
+def _variant(text: str) -> tuple[str, dict]:
+    """``MATCHER[:KEY=VALUE,...]`` -> (label, settings overrides)."""
+    matcher, _, rest = text.partition(":")
+    overrides: dict = {"matcher": matcher}
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = float(value) if "." in value or "e" in value.lower() else int(value)
+        except ValueError:
+            overrides[key] = value
+    return text, overrides
+
+
+def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float) -> dict:
+    settings = ReconstructSettings.load(case, **{"model": model, **overrides}, poses=str(case / "ground_truth" / "poses.txt"),
                                         rerun="off", progress=False, overwrite=True)
     summary = reconstruct(case, out, settings)
     frames = summary.frames_done
@@ -77,8 +95,12 @@ def main() -> None:
     parser.add_argument("--ideal", action="store_true", help="no photometric differences between the views")
     parser.add_argument("--model", default="default", help="STTR weights: default or a checkpoint file")
     parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
+    parser.add_argument("--instruments", type=int, default=0, help="instruments in each case (their pixels are no tissue)")
+    parser.add_argument("--variant", action="append", type=_variant, default=None,
+                        help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: sttr and sgbm)")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
     args = parser.parse_args()
+    variants = args.variant or [_variant("sttr"), _variant("sgbm")]
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
@@ -88,17 +110,17 @@ def main() -> None:
             if not (case / "ground_truth").is_dir():
                 effects = Effects.ideal() if args.ideal else Effects()
                 write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, motion=args.motion,
-                                                  instruments=0, effects=effects), progress=False)
-            for matcher in ("sttr", "sgbm"):
+                                                  instruments=args.instruments, effects=effects), progress=False)
+            for k, (label, overrides) in enumerate(variants):
                 try:
-                    rows.append((f"case{seed}", matcher, run_case(case, root / f"case{seed}_{matcher}", matcher,
-                                                                  args.model, args.threshold)))
+                    rows.append((f"case{seed}", label, run_case(case, root / f"case{seed}_run{k}", overrides,
+                                                                args.model, args.threshold)))
                 except InputError as exc:
-                    notes.append(f"{matcher} on case{seed}: {exc}")
+                    notes.append(f"{label} on case{seed}: {exc}")
 
         w, h = args.size
         print(f"\nSTTR vs SGBM, same fusion; {args.cases} synthetic cases {w}x{h}, {args.frames} frames, "
-              f"motion {args.motion}{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
+              f"motion {args.motion}, {args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
         header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm", "fps", "matcher fps")
         print(" | ".join(f"{c:>12}" for c in header))
         for case, matcher, r in rows:
@@ -106,10 +128,10 @@ def main() -> None:
                       f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['fps']:.2f}",
                       f"{r['matcher_fps']:.2f}")
             print(" | ".join(f"{v:>12}" for v in values))
-        for matcher in ("sttr", "sgbm"):
-            mine = [r for _, m, r in rows if m == matcher]
+        for label, _ in variants:
+            mine = [r for _, m, r in rows if m == label]
             if mine:
-                print(f"{'mean':>12} | {matcher:>12} | " + " | ".join(
+                print(f"{'mean':>12} | {label:>12} | " + " | ".join(
                     f"{np.mean([r[k] for r in mine]):>12.3f}" for k in
                     ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm")))
         for note in dict.fromkeys(notes):

@@ -20,6 +20,48 @@ from endostereo.matching import MatchResult
 DEFAULT_DEPTH_RANGE_MM: tuple[float, float] = (20.0, 250.0)
 
 
+#: Speckles: connected regions of at most this many kept pixels, per megapixel of the image, are
+#: dropped (an SGBM pipeline's speckle window); scaled with the image so a setting means the same
+#: at 640x512 as at 1280x1024. Chosen on the shared samples (docs/benchmarks.md, "Speckles").
+DEFAULT_SPECKLE_PX_PER_MPX = 400
+#: Neighbouring pixels belong to one region when their disparities differ by at most this, px.
+DEFAULT_SPECKLE_RANGE_PX = 1.0
+
+
+def remove_speckles(disparity_px: np.ndarray, keep: np.ndarray, max_area_px: int,
+                    range_px: float = DEFAULT_SPECKLE_RANGE_PX) -> np.ndarray:
+    """``keep`` without its speckles: connected regions of at most ``max_area_px`` kept pixels,
+    where 4-neighbours are connected when their disparities differ by at most ``range_px``.
+
+    A small island whose disparity disagrees with everything around it is a wrong match more often
+    than a real object; OpenCV's ``filterSpeckles`` (what SGBM pipelines run) finds the islands.
+
+    Args:
+        disparity_px: H x W float disparity, px (values of dropped pixels are ignored).
+        keep: H x W bool, pixels kept so far.
+        max_area_px: largest region removed, px (0: nothing is removed).
+        range_px: disparity step within one region, px (resolved to 1/16 px).
+    Returns:
+        H x W bool, a subset of ``keep``.
+    """
+    if disparity_px.shape != keep.shape:
+        raise ValueError(f"disparity {disparity_px.shape} and keep mask {keep.shape} differ in shape")
+    if max_area_px <= 0 or not keep.any():
+        return keep.copy()
+    dropped = np.int16(-1)
+    with np.errstate(invalid="ignore"):
+        # 1/16 px fixed point, as OpenCV's matchers write disparity; int16 holds up to 2047 px.
+        fixed = np.where(keep & np.isfinite(disparity_px), np.clip(np.rint(disparity_px * 16.0), 0, 32767), dropped)
+    fixed = fixed.astype(np.int16)
+    cv2.filterSpeckles(fixed, int(dropped), int(max_area_px), max(1, int(round(range_px * 16.0))))
+    return keep & (fixed != dropped)
+
+
+def speckle_area_px(image_size: tuple[int, int], px_per_mpx: float = DEFAULT_SPECKLE_PX_PER_MPX) -> int:
+    """The largest speckle removed in an image of ``image_size`` (width, height) px."""
+    return int(round(px_per_mpx * image_size[0] * image_size[1] / 1e6))
+
+
 @dataclass(frozen=True)
 class DepthFilter:
     """Which matched pixels to keep.
@@ -28,11 +70,16 @@ class DepthFilter:
         occlusion_threshold: drop pixels whose occlusion probability exceeds this.
         min_confidence: drop pixels whose confidence is below this.
         depth_range_mm: (near, far); drop depths outside, mm.
+        speckle_px_per_mpx: drop connected regions of at most this many pixels per megapixel of
+            the image that survive the filters above (:func:`remove_speckles`); 0 keeps them.
+        speckle_range_px: disparity step within one region, px.
     """
 
     occlusion_threshold: float = 0.5
     min_confidence: float = 0.0
     depth_range_mm: tuple[float, float] = DEFAULT_DEPTH_RANGE_MM
+    speckle_px_per_mpx: float = DEFAULT_SPECKLE_PX_PER_MPX
+    speckle_range_px: float = DEFAULT_SPECKLE_RANGE_PX
 
     def __post_init__(self) -> None:
         near, far = self.depth_range_mm
@@ -42,6 +89,10 @@ class DepthFilter:
             raise ValueError(f"occlusion threshold must lie in [0, 1], got {self.occlusion_threshold}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError(f"min confidence must lie in [0, 1], got {self.min_confidence}")
+        if self.speckle_px_per_mpx < 0:
+            raise ValueError(f"speckle size must be >= 0 px per megapixel, got {self.speckle_px_per_mpx}")
+        if self.speckle_range_px <= 0:
+            raise ValueError(f"speckle range must be positive, got {self.speckle_range_px} px")
 
     def apply(self, match: MatchResult, rect: Rectification,
               valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -66,6 +117,9 @@ class DepthFilter:
             )
         if valid is not None:
             keep &= valid
+        h, w = keep.shape
+        keep = remove_speckles(match.disparity_px, keep, speckle_area_px((w, h), self.speckle_px_per_mpx),
+                               self.speckle_range_px)
         return keep, np.where(keep, depth, np.float32(np.nan)).astype(np.float32)
 
 

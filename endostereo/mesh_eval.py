@@ -11,9 +11,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
+import yaml
 
+from endostereo.depth import backproject
+from endostereo.io.exr import read_exr
+from endostereo.io.poses import read_poses
 from endostereo.results import Mesh
 
 
@@ -73,13 +78,6 @@ def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: in
     """Reference points of a synthetic recording (``endostereo synth``): its ground-truth depth
     at the pixels both views see, back-projected into the world (frame 0's raw left camera) with
     the true poses; every ``step``-th point. N x 3, mm."""
-    import cv2
-    import yaml
-
-    from endostereo.depth import backproject
-    from endostereo.io.exr import read_exr
-    from endostereo.io.poses import read_poses
-
     gt = Path(case_dir) / "ground_truth"
     rect = yaml.safe_load((gt / "rectification.yaml").read_text(encoding="utf-8"))
     K = np.asarray(rect["P1"], dtype=np.float64)[:3, :3]

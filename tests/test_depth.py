@@ -6,7 +6,9 @@ import pytest
 
 from endostereo.calibration.model import StereoCalibration
 from endostereo.calibration.rectify import Rectification
-from endostereo.depth import DepthFilter, RawDepthResampler, backproject, disparity_range_px
+from endostereo.depth import (
+    DepthFilter, RawDepthResampler, backproject, disparity_range_px, remove_speckles, speckle_area_px,
+)
 from endostereo.matching import MatchResult
 
 
@@ -37,11 +39,62 @@ def test_filter_drops_occluded_unconfident_out_of_range_and_invalid():
     assert keep.all()
 
 
+def _slanted_plane(h: int = 120, w: int = 200) -> np.ndarray:
+    """Disparity of a plane slanted sideways: 0.1 px more per column, from 20 px."""
+    return np.tile(20.0 + 0.1 * np.arange(w, dtype=np.float32), (h, 1))
+
+
+def test_speckles_are_small_islands_that_break_off_from_their_surroundings():
+    disparity = _slanted_plane()
+    disparity[30:35, 40:45] += 9.0     # 25 px island, 9 px in front of the plane: a speckle
+    disparity[80:100, 100:140] += 9.0  # 800 px patch, as far off but large: an object
+    disparity[60:63, 150:153] += 0.6   # 9 px bump within the range: part of the plane
+    keep = np.ones(disparity.shape, bool)
+    keep[0, :] = False                 # already dropped pixels stay dropped
+    kept = remove_speckles(disparity, keep, max_area_px=100, range_px=1.0)
+    assert not kept[30:35, 40:45].any()
+    assert kept[80:100, 100:140].all() and kept[60:63, 150:153].all()
+    assert (kept <= keep).all() and not kept[0].any()
+    assert (~kept & keep).sum() == 25
+    # A larger limit takes the 800 px patch too; 0 removes nothing.
+    assert not remove_speckles(disparity, keep, max_area_px=1000)[80:100, 100:140].any()
+    assert np.array_equal(remove_speckles(disparity, keep, max_area_px=0), keep)
+
+
+def test_a_speckle_cut_off_by_dropped_pixels_is_removed_even_at_the_same_disparity():
+    disparity = _slanted_plane()
+    keep = np.ones(disparity.shape, bool)
+    keep[20:30, 20:30] = False
+    keep[24:26, 24:26] = True          # 4 px left inside a hole: nothing joins them to the plane
+    kept = remove_speckles(disparity, keep, max_area_px=10)
+    assert not kept[24:26, 24:26].any() and kept.sum() == keep.sum() - 4
+
+
+def test_speckle_size_scales_with_the_image_and_the_filter_applies_it():
+    assert speckle_area_px((1280, 1024), 400) == 524 and speckle_area_px((640, 512), 400) == 131
+    rect = Rectification.from_calibration(rig())
+    fb = rect.focal_px * rect.baseline_mm
+    disparity = np.full((128, 160), fb / 60, np.float32)
+    disparity[50:54, 70:74] = fb / 40  # 16 px nearer by 40 mm: off by far more than 1 px
+    match = MatchResult(disparity, np.zeros_like(disparity), np.ones_like(disparity))
+    keep, depth = DepthFilter().apply(match, rect)        # 400 px/Mpx of 160 x 128: regions up to 8 px
+    assert keep[50:54, 70:74].all()
+    keep, depth = DepthFilter(speckle_px_per_mpx=1000).apply(match, rect)  # up to 20 px
+    assert not keep[50:54, 70:74].any() and np.isnan(depth[50:54, 70:74]).all()
+    assert keep.sum() == keep.size - 16
+
+
 def test_filter_rejects_bad_settings():
     with pytest.raises(ValueError):
         DepthFilter(depth_range_mm=(100.0, 50.0))
     with pytest.raises(ValueError):
         DepthFilter(occlusion_threshold=1.5)
+    with pytest.raises(ValueError, match="speckle size"):
+        DepthFilter(speckle_px_per_mpx=-1)
+    with pytest.raises(ValueError, match="speckle range"):
+        DepthFilter(speckle_range_px=0)
+    with pytest.raises(ValueError, match="differ in shape"):
+        remove_speckles(np.zeros((4, 4)), np.ones((4, 5), bool), 10)
 
 
 def test_disparity_range_matches_depth_range():

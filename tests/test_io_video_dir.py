@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from endostereo.calibration import formats
+from endostereo.calibration import writing
 from endostereo.calibration.model import StereoCalibration
 from endostereo.errors import InputError
 from endostereo.io.images import read_rgb, to_rgb, write_rgb
@@ -47,7 +47,7 @@ def save_calibration(folder: Path, size: tuple[int, int] = (W, H), fmt: str = "s
     f = 0.9 * w
     K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
     calib = StereoCalibration((w, h), K, np.zeros(5), K, np.zeros(5), np.eye(3), np.array([-4.0, 0, 0]))
-    path = formats.save(calib, folder / ("endoscope_calibration.yaml" if fmt == "scared" else "calibration.yaml"), fmt)
+    path = writing.save(calib, folder / ("endoscope_calibration.yaml" if fmt == "scared" else "calibration.yaml"), fmt)
     if fmt == "scared":  # SCARED files carry no image size: drop what save() adds
         text = "\n".join(l for l in path.read_text().splitlines() if not l.startswith(("image_width", "image_height")))
         path.write_text(text + "\n")

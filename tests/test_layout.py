@@ -119,11 +119,15 @@ def _tracked_files() -> list[str]:
 
 
 def test_no_large_file_is_tracked_beyond_the_weights_and_the_resume_state():
-    large = {}
-    for name in _tracked_files():
-        path = REPO / name
-        if path.is_file() and path.stat().st_size > MAX_TRACKED_BYTES and not name.startswith(LARGE_FILES_ALLOWED):
-            large[name] = path.stat().st_size
+    # Sizes of what git holds (the index), not of the working copy.
+    entries = subprocess.run(["git", "-C", str(REPO), "ls-files", "-s", "-z"], capture_output=True, check=True).stdout
+    blobs = {line.split(b"\t", 1)[1].decode(): line.split()[1].decode() for line in entries.split(b"\0") if line}
+    batch = "".join(f"{blob}\n" for blob in blobs.values())
+    sizes = subprocess.run(["git", "-C", str(REPO), "cat-file", "--batch-check=%(objectsize)"], input=batch.encode(),
+                           capture_output=True, check=True).stdout.decode().split()
+    large = {name: int(size) for name, size in zip(blobs, sizes)
+             if int(size) > MAX_TRACKED_BYTES and not name.startswith(LARGE_FILES_ALLOWED)}
+    assert _tracked_files() and len(sizes) == len(blobs)
     assert large == {}, "large files stay in the history forever: keep them out of git"
 
 

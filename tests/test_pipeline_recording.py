@@ -1,12 +1,10 @@
 """Opening a VIDEO_DIR for reconstruction: its calibration found, parsed and checked against the frames."""
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from endostereo.calibration import formats
+from endostereo.calibration import writing
 from endostereo.calibration.model import StereoCalibration
 from endostereo.cli import main
 from endostereo.errors import CalibrationError, InputError
@@ -49,7 +47,7 @@ def test_a_foreign_calibration_yaml_is_named_when_nothing_else_is_found(tmp_path
 
 
 def _break_own(folder):
-    text = formats.save(_rig(), folder / "calibration.yaml").read_text()
+    text = writing.save(_rig(), folder / "calibration.yaml").read_text()
     (folder / "calibration.yaml").write_text(text.replace("  D: [0.0", "  D: [[0.0", 1))
     return folder / "calibration.yaml", "not valid YAML/JSON"
 
@@ -60,19 +58,19 @@ def _break_scared(folder):
 
 
 def _break_json(folder):
-    text = formats.save(_rig(), folder / "calibration.json", "json").read_text()
+    text = writing.save(_rig(), folder / "calibration.json", "json").read_text()
     (folder / "calibration.json").write_text(text[: len(text) // 2])
     return folder / "calibration.json", "not valid YAML/JSON"
 
 
 def _break_extrinsics(folder):
-    formats.save(_rig(), folder, "opencv")
+    writing.save(_rig(), folder, "opencv")
     (folder / "extrinsics.yml").write_text("%YAML:1.0\nR: [[1, 0\nT: ]\n")
     return folder / "extrinsics.yml", "not valid YAML/JSON"
 
 
 def _break_intrinsics_values(folder):
-    formats.save(_rig(), folder, "opencv")
+    writing.save(_rig(), folder, "opencv")
     text = (folder / "intrinsics.yml").read_text()
     (folder / "intrinsics.yml").write_text(text.replace("rows: 3", "rows: 2", 1))
     return folder / "intrinsics.yml", "opencv-matrix has 9 values for 2 x 3"
@@ -99,5 +97,14 @@ def test_reconstruct_reports_a_broken_calibration_yaml_by_name(tmp_path, capsys)
     err = capsys.readouterr().err
     assert code == 2
     assert str(path) in err and "not valid YAML/JSON" in err and "line" in err
-    assert not (folder / "endostereo" / "report.json").exists() or \
-        json.loads((folder / "endostereo" / "report.json").read_text()).get("status") != "complete"
+    assert not (folder / "endostereo" / "report.json").exists()
+
+
+def test_a_broken_calibration_yaml_does_not_hide_another_format_beside_it(tmp_path):
+    folder = make_separate(tmp_path / "c")  # holds a valid endoscope_calibration.yaml
+    (folder / "calibration.yaml").write_text("%YAML:1.0\nK: !!opencv-nd-matrix\n  sizes: [3\n")
+    calib = load_calibration(folder, (W, H), "left.avi")
+    assert calib.image_size == (W, H) and calib.K1[0, 0] == pytest.approx(0.9 * W)
+    (folder / "endoscope_calibration.yaml").unlink()
+    with pytest.raises(CalibrationError, match="calibration.yaml is not valid YAML/JSON"):
+        load_calibration(folder, (W, H), "left.avi")

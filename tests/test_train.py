@@ -112,8 +112,18 @@ def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_in_hardware(mon
 def test_a_run_records_the_precision_auto_resolved_to(tmp_path, monkeypatch, capabilities, expected):
     # config.json records what ran, not "auto", so a resume on other hardware is visible.
     monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
+    real_autocast, used = torch.autocast, []
+
+    def autocast(device_type, dtype=None, enabled=True, **kwargs):
+        used.append(dtype if enabled else None)
+        return real_autocast(device_type, dtype=dtype, enabled=enabled, **kwargs)
+
+    monkeypatch.setattr(torch, "autocast", autocast)
     train(replace(_cfg(tmp_path, 1), precision="auto"), progress=False)
     assert json.loads((tmp_path / "config.json").read_text())["precision"] == expected
+    # The step's outer autocast; the model turns it off inside for its float32-only parts.
+    assert used and used[0] == (torch.bfloat16 if expected == "bf16" else None)
+    assert (torch.bfloat16 in used) == (expected == "bf16")
 
 
 def test_train_cli_help_teaches():

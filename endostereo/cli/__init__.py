@@ -13,6 +13,7 @@ import sys
 # Order is the order shown in ``endostereo --help``.
 _COMMANDS = (
     "reconstruct",
+    "adapt",
     "rectify",
     "calibrate",
     "review",

@@ -120,7 +120,7 @@ def _report_paths(report: Path | None, written: Path, fmt: str) -> tuple[Path, P
 
 
 def _solve(args) -> int:
-    from endostereo.calibration import formats
+    from endostereo.calibration import writing
     from endostereo.calibration.report import summary, write_json, write_picture
     from endostereo.calibration.solve import SolveOptions
     from endostereo.pipeline.calibrate import WorkflowOptions, calibrate
@@ -138,7 +138,7 @@ def _solve(args) -> int:
         "rms_px": run.report["rms_px"], "board": board.describe(), "source": str(args.source),
         "views_used": run.report["views_used"],
         "vertical_error_px_mean": run.report["rectification"]["vertical_error_px"]["mean"]})
-    written = formats.save(calib, args.out, format=args.format)
+    written = writing.save(calib, args.out, format=args.format)
     report_path, picture_path = _report_paths(args.report, written, args.format)
     write_json(run.report, report_path)
     write_picture(run.report, run.solution, picture_path)
@@ -220,7 +220,7 @@ def _check_frames(source: Path, layout: str | None, count: int):
         chosen = found[::step][:count]
         first = read_rgb(chosen[0].left)
         return pairs.iter_pair_images(chosen), len(chosen), (first.shape[1], first.shape[0])
-    recording = pairs.open_recording(source, layout)
+    recording = pairs.open_source(source, layout)
     every = max(1, recording.frame_count // count)
     frames = pairs.iter_recording(recording, every)
     total = min(count, len(range(0, recording.frame_count, every)))
@@ -274,10 +274,10 @@ def _register_export(sub) -> None:
 
 
 def _export(args) -> int:
-    from endostereo.calibration import formats
+    from endostereo.calibration import formats, writing
 
     calib = formats.load(args.calibration, image_size=args.image_size,
                          distortion_model=args.distortion_model)
-    written = formats.save(calib, args.out, format=args.format)
+    written = writing.save(calib, args.out, format=args.format)
     print(f"wrote {written} ({args.format})", file=sys.stdout)
     return 0

@@ -5,12 +5,19 @@ import argparse
 import json
 from pathlib import Path
 
+from endostereo.cli.adapt import add_adapt_arguments, config_from_args
+
 EPILOG = """\
 examples:
   endostereo evaluate ../shared/data/middlebury2014_motorcycle_quarter --dataset middlebury
   endostereo evaluate ../shared/data/sceneflow_flyingthings3d_A0032_0006 --dataset sceneflow --matcher sgbm
   endostereo evaluate ../shared/data/scared_d1_keyframe1_rectified --dataset scared --json scared.json
   endostereo evaluate my_data/ --dataset generic --model runs/ft/export.pt --stride 2
+  endostereo evaluate ../shared/data/middlebury2014_motorcycle_quarter --dataset middlebury --adapt 5
+
+--adapt MINUTES first adapts STTR to the dataset's own image pairs (test-time adaptation; the
+ground truth is not used, see 'endostereo adapt --help'), then scores: 'total' is after
+adaptation, 'before' the same metrics with the starting weights, 'adaptation' what it did.
 
 Metrics (over non-occluded pixels with ground truth; a pixel flagged occluded or without a
 prediction counts as disparity 0, as the paper scores it): px3_error (percent of pixels off by
@@ -30,23 +37,39 @@ def register(subparsers) -> None:
     p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
     p.add_argument("--mode", choices=("exact", "fast"), default="exact")
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
+    p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
+                   help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
+    add_adapt_arguments(p)
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the report as JSON")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from endostereo.errors import InputError
     from endostereo.matching import SgbmMatcher, SttrMatcher
     from endostereo.train.datasets import FolderStereoDataset
     from endostereo.train.evaluate import evaluate
 
     data = FolderStereoDataset(args.path, args.dataset)
+    extra: dict = {}
     if args.matcher == "sgbm":
+        if args.adapt is not None:
+            raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
         matcher = SgbmMatcher(num_disparities=-(-args.max_disparity // 16) * 16, block_size=5)
     else:
         matcher = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode)
+    if args.adapt is not None:
+        from endostereo.train.adapt import adapt
+
+        samples = [data[i] for i in range(len(data))]
+        extra["before"] = evaluate(matcher, samples).total
+        cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
+        result = adapt(matcher.model, [(s.left, s.right) for s in samples], cfg)
+        matcher = SttrMatcher(result.model, stride=args.stride, mode=args.mode)
+        extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": matcher.describe() if hasattr(matcher, "describe") else args.matcher,
-                       "dataset": args.dataset, **report.to_dict()}, indent=2)
+                       "dataset": args.dataset, **report.to_dict(), **extra}, indent=2)
     print(text)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

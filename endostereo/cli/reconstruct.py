@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from pathlib import Path
 
 from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.cli import _batch
-from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
+from endostereo.cli.adapt import add_adapt_arguments, config_from_args
+from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.io.manifest import LAYOUTS
-from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
+from endostereo.errors import InputError
+from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
 from endostereo.sinks.progress import log_above_progress_bars
+
+#: Where ``--adapt`` writes its weights, in OUT.
+ADAPTED_WEIGHTS_NAME = "adapted_sttr.pt"
 
 EPILOG = """\
 VIDEO_DIR holds one recording and its calibration:
@@ -87,12 +94,20 @@ def register(subparsers) -> None:
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,
                    help="where STTR and the TSDF run (default auto: CUDA when present)")
+    g.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
+                   help="first adapt STTR to this recording for MINUTES (self-supervised, see 'endostereo adapt "
+                        "--help'); the weights go to OUT/adapted_sttr.pt, --resume reuses them")
+    add_adapt_arguments(g)
 
     g = p.add_argument_group("filtering and depth")
     g.add_argument("--occlusion-threshold", type=float, default=S, metavar="P",
                    help="drop pixels whose occlusion probability exceeds P (default 0.5)")
     g.add_argument("--min-confidence", type=float, default=S, metavar="C",
-                   help="drop pixels whose confidence is below C (default 0: the occlusion test decides)")
+                   help="drop pixels whose confidence is below C (default 0.2 for STTR, 0 for SGBM)")
+    g.add_argument("--speckle-size", type=float, default=S, metavar="N",
+                   help="drop speckles: connected regions of at most N px per megapixel of the image whose "
+                        "disparity breaks off from their surroundings by more than 1 px (default "
+                        f"{DEFAULT_SPECKLE_PX_PER_MPX:g}; 0 keeps them)")
     g.add_argument("--depth-range", type=_depth_range, nargs=2, default=S, metavar=("NEAR", "FAR"),
                    help="keep depths within NEAR..FAR mm (default %g %g)" % DEFAULT_DEPTH_RANGE_MM)
 
@@ -127,7 +142,8 @@ def register(subparsers) -> None:
 def overrides_from_args(args: argparse.Namespace) -> dict:
     """The settings the user gave as flags (``ReconstructSettings`` field names); flags left out
     fall back to VIDEO_DIR's endostereo.yaml, then the defaults."""
-    skip = {"video_dir", "out", "quiet", "func", "command", *_batch.DESTS}
+    skip = {"video_dir", "out", "quiet", "func", "command", "adapt", "adapt_steps", "adapt_crop", "adapt_lr",
+            *_batch.DESTS}
     given = {k: v for k, v in vars(args).items() if k not in skip}
     if "depth_range" in given:
         given["depth_range_mm"] = tuple(given.pop("depth_range"))
@@ -144,12 +160,42 @@ def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
     return ReconstructSettings.load(args.video_dir, **overrides_from_args(args))
 
 
+def _adapted(args: argparse.Namespace, settings: ReconstructSettings) -> ReconstructSettings:
+    """The settings with STTR adapted to the recording first (``--adapt``): its weights in
+    OUT/adapted_sttr.pt, which ``--resume`` reuses instead of adapting again."""
+    from endostereo.io.frames import FrameRange
+    from endostereo.pipeline.journal import has_previous_run
+    from endostereo.train.adapt import adapt_recording
+
+    if settings.matcher != "sttr":
+        raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
+    settings.validate()
+    out = Path(args.out) if args.out else Path(args.video_dir) / DEFAULT_OUT_NAME
+    has_previous_run(out, settings)  # refuse before spending minutes on a run that cannot start
+    weights = out / ADAPTED_WEIGHTS_NAME
+    if not (settings.resume and weights.is_file()):
+        out.mkdir(parents=True, exist_ok=True)
+        result = adapt_recording(args.video_dir, weights, model=settings.model,
+                                 cfg=config_from_args(args, args.adapt, stride=settings.stride),
+                                 frames=FrameRange(settings.start, settings.end, settings.every), device=settings.device,
+                                 layout=settings.layout, calibration=settings.calibration, progress=settings.progress)
+        print(f"adapted STTR in {result.steps} steps: held-out score {result.score_before:.2f} % -> "
+              f"{result.score_after:.2f} %{'' if result.improved else ' (no gain: the starting weights are kept)'}")
+    return dataclasses.replace(settings, model=str(weights))
+
+
 def run(args: argparse.Namespace) -> int:
     log_above_progress_bars()
     if _batch.wanted(args):
+        if args.adapt is not None:
+            raise InputError("--adapt works on one recording at a time: run 'endostereo adapt' per case, then "
+                             "the batch with --model")
         return _batch.run(args, overrides_from_args(args))
     args.video_dir = args.video_dir[0]
-    summary = reconstruct(args.video_dir, args.out, settings_from_args(args))
+    settings = settings_from_args(args)
+    if args.adapt is not None:
+        settings = _adapted(args, settings)
+    summary = reconstruct(args.video_dir, args.out, settings)
     report = summary.report
     timing = report.get("timing", {})
     frames = report["frames"]

@@ -2,7 +2,7 @@
 
 ``video_dir`` (VIDEO_DIR layouts), ``manifest`` (``endostereo.yaml``), ``frames`` (frames and
 their sources), ``pairs`` (calibration views from pair folders or recordings), ``images`` (RGB at
-the boundary), ``exr`` (float EXR), ``pfm`` (PFM disparities), ``ply`` (meshes and point clouds),
+the boundary), ``exr`` (float EXR), ``pfm`` (PFM disparities), ``ply`` (triangle meshes),
 ``poses`` (pose files, TUM).
 """
 

@@ -103,7 +103,7 @@ def iter_pair_images(pairs: list[PairFiles]) -> Iterator[tuple[str, np.ndarray, 
         yield pair.name, left, right
 
 
-def open_recording(source: Path, layout: str | None = None) -> StereoSource:
+def open_source(source: Path, layout: str | None = None) -> StereoSource:
     """The recording at ``source`` (a VIDEO_DIR, or a single video file inside one)."""
     source = Path(source)
     if source.is_file():

@@ -1,5 +1,6 @@
-"""The per-frame loop of ``endostereo reconstruct``: decode -> rectify -> match -> filter ->
-depth -> pose -> TSDF fusion -> sinks, with resume.
+"""The jobs that join ingest with processing: ``endostereo reconstruct`` (the per-frame loop
+decode -> rectify -> match -> filter -> depth -> pose -> TSDF fusion -> sinks, with resume),
+``endostereo rectify`` and ``endostereo calibrate solve`` (:mod:`endostereo.pipeline.calibrate`).
 
 Threads (so the pipeline runs at the matcher's speed), joined by bounded queues::
 
@@ -13,9 +14,10 @@ Every finished frame is appended to ``OUT/frames.jsonl`` after its files are wri
 killed at any point resumes (``resume=True``) from the frames it finished, rebuilding the fusion
 from their saved depth maps.
 
-Modules: ``settings`` (ReconstructSettings), ``recording`` (opening VIDEO_DIR), ``journal``
-(frames.jsonl, report.json status, resume checks), ``threads`` (queues and threads),
-``stages`` (the threads' work), ``runner`` (reconstruct, rectify_recording).
+Modules: ``settings`` (ReconstructSettings), ``recording`` (opening VIDEO_DIR with its
+calibration), ``journal`` (frames.jsonl, report.json status, resume checks), ``threads`` (queues
+and threads), ``stages`` (the threads' work), ``runner`` (reconstruct, rectify_recording),
+``calibrate`` (a calibration run from a folder of pairs or a recording).
 
 Use from Python::
 

@@ -19,7 +19,7 @@ from endostereo.calibration.detect import BoardDetector, sharpness
 from endostereo.calibration.report import build_report
 from endostereo.calibration.select import Candidate, pose_descriptor, select_views
 from endostereo.calibration.solve import Solution, SolveOptions, StereoView, solve_stereo
-from endostereo.io.pairs import is_pair_folder, iter_pair_images, iter_recording, list_pairs, open_recording
+from endostereo.io.pairs import is_pair_folder, iter_pair_images, iter_recording, list_pairs, open_source
 from endostereo.errors import InputError
 
 #: Candidate frames examined in a recording when ``every`` is not given.
@@ -91,7 +91,7 @@ def calibrate(source: str | Path, board: BoardSpec, options: WorkflowOptions = W
             views = [v for v in views if v.name in chosen]
         selection.update(pairs=len(pairs), chosen=len(views))
     else:
-        recording = open_recording(source, options.layout)
+        recording = open_source(source, options.layout)
         every = options.every or max(1, recording.frame_count // TARGET_CANDIDATES)
         skipped: list[str] = []
         frames = iter_recording(recording, every, skipped)

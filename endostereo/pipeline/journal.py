@@ -82,21 +82,27 @@ def clear_outputs(out: Path) -> None:
                     p.unlink()
 
 
-def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) -> dict[int, dict]:
-    """Records of frames finished by a previous run in ``out`` (resume), after checking that it
-    used the same settings; an empty dict for a fresh run."""
-    journal = Journal(out / JOURNAL_NAME)
-    has_run = (out / REPORT_NAME).is_file() or journal.path.is_file()
-    if not has_run:
-        return {}
-    if settings.overwrite:
-        clear_outputs(out)
-        return {}
-    if not settings.resume:
+def has_previous_run(out: Path, settings: ReconstructSettings) -> bool:
+    """Whether ``out`` holds a previous run; InputError when it does and the settings say
+    neither ``resume`` nor ``overwrite`` (checked before any work, so nothing is spent on a run
+    that cannot start)."""
+    found = (out / REPORT_NAME).is_file() or (out / JOURNAL_NAME).is_file()
+    if found and not (settings.resume or settings.overwrite):
         raise InputError(
             f"{out} holds a previous run; pass --resume to continue it or --overwrite to start over "
             "(or choose another --out)"
         )
+    return found
+
+
+def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) -> dict[int, dict]:
+    """Records of frames finished by a previous run in ``out`` (resume), after checking that it
+    used the same settings; an empty dict for a fresh run."""
+    if not has_previous_run(out, settings):
+        return {}
+    if settings.overwrite:
+        clear_outputs(out)
+        return {}
     report = read_report(out) or {}
     before = report.get("settings_fingerprint")
     if before is not None:
@@ -114,7 +120,7 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
                for k in ("P1", "P2", "R1", "R2")):
             raise InputError(f"cannot resume {out}: the calibration or rectification changed since the previous run")
     done = {}
-    for index, record in journal.read().items():
+    for index, record in Journal(out / JOURNAL_NAME).read().items():
         if record.get("status") == "done" and (out / "depth" / f"{frame_name(index)}.exr").is_file():
             done[index] = record
     return done

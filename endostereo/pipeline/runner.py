@@ -11,12 +11,14 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+from tqdm import tqdm
 
 from endostereo import __version__
 from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.depth import disparity_range_px
 from endostereo.errors import InputError
 from endostereo.io.frames import FrameRange, SkippedFrame
+from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
 from endostereo.io.ply import read_mesh_ply
 from endostereo.matching import Matcher, SgbmMatcher, SttrMatcher
@@ -224,10 +226,6 @@ def rectify_recording(video_dir: str | Path, out_dir: str | Path, alpha: float =
     Returns:
         {"frames": [indices written], "skipped": {index: reason}, "rectification": path}.
     """
-    from tqdm import tqdm
-
-    from endostereo.io.images import write_rgb
-
     recording = open_recording(video_dir, layout, calibration, alpha=alpha, keep_16bit=True)
     out = Path(out_dir)
     rect = recording.rectification

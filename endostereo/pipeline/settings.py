@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from endostereo.calibration.rectify import DEFAULT_ALPHA
-from endostereo.depth import DEFAULT_DEPTH_RANGE_MM
+from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.errors import InputError
 from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.io.frames import FrameRange
@@ -23,6 +23,13 @@ _RUN_CONTROL = ("resume", "overwrite", "strict", "end", "prefetch", "progress", 
                 "partial_mesh_every", "device", "layout", "calibration")
 
 
+#: The confidence below which a matcher's pixels are dropped unless --min-confidence says otherwise.
+#: STTR's (its matching mass) at 0.2 drops wrong matches that survive the occlusion and speckle
+#: tests at almost no cost in completeness; SGBM's (a ZNCC) at any threshold dropped far more
+#: right pixels than wrong ones (docs/reconstruct.md, "Decisions").
+DEFAULT_MIN_CONFIDENCE = {"sttr": 0.2, "sgbm": 0.0}
+
+
 @dataclass
 class ReconstructSettings:
     """Every option of ``endostereo reconstruct`` (CLI flag ``--a-b`` is field ``a_b``).
@@ -33,7 +40,9 @@ class ReconstructSettings:
         matcher ("sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
         ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda").
     Filtering and depth:
-        occlusion_threshold (drop above), min_confidence (drop below), depth_range_mm (near, far).
+        occlusion_threshold (drop above), min_confidence (drop below; None: the matcher's
+        :data:`DEFAULT_MIN_CONFIDENCE`), depth_range_mm (near, far),
+        speckle_size (drop regions of at most this many px per megapixel; 0 keeps them).
     Fusion:
         voxel_size_mm, truncation_mm, mesh_min_weight (None: min(3, frames fused)),
         poses ("static" | "estimate" | a file; None: the manifest's file, else static),
@@ -61,8 +70,9 @@ class ReconstructSettings:
     device: str = "auto"
 
     occlusion_threshold: float = 0.5
-    min_confidence: float = 0.0
+    min_confidence: float | None = None
     depth_range_mm: tuple[float, float] = DEFAULT_DEPTH_RANGE_MM
+    speckle_size: float = DEFAULT_SPECKLE_PX_PER_MPX
 
     voxel_size_mm: float = DEFAULT_VOXEL_SIZE_MM
     truncation_mm: float = DEFAULT_TRUNCATION_MM
@@ -119,7 +129,9 @@ class ReconstructSettings:
         need(self.mode in ("exact", "fast"), f"--mode must be exact or fast, got {self.mode!r}")
         need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
         need(0.0 <= self.occlusion_threshold <= 1.0, f"--occlusion-threshold must lie in [0, 1], got {self.occlusion_threshold}")
-        need(0.0 <= self.min_confidence <= 1.0, f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
+        need(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
+             f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
+        need(self.speckle_size >= 0, f"--speckle-size must be >= 0 px per megapixel, got {self.speckle_size}")
         near, far = self.depth_range_mm
         need(0 < near < far, f"--depth-range needs 0 < NEAR < FAR, got {near} {far}")
         need(self.voxel_size_mm > 0, f"--voxel-size must be positive, got {self.voxel_size_mm}")
@@ -131,6 +143,11 @@ class ReconstructSettings:
         need(self.partial_mesh_every >= 0, f"--mesh-every must be >= 0, got {self.partial_mesh_every}")
         need(not (self.resume and self.overwrite), "--resume and --overwrite exclude each other")
         FrameRange(self.start, self.end, self.every)
+
+    @property
+    def confidence_threshold(self) -> float:
+        """The minimum confidence in force: the one given, else the matcher's default."""
+        return DEFAULT_MIN_CONFIDENCE[self.matcher] if self.min_confidence is None else float(self.min_confidence)
 
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)

@@ -83,7 +83,8 @@ class Run:
         self.matcher = matcher
         self.done_before = done
         self.wanted = wanted
-        self.filter = DepthFilter(settings.occlusion_threshold, settings.min_confidence, settings.depth_range_mm)
+        self.filter = DepthFilter(settings.occlusion_threshold, settings.confidence_threshold, settings.depth_range_mm,
+                                  settings.speckle_size)
         self.fusion = TsdfFusion(FusionSettings(settings.voxel_size_mm, settings.truncation_mm,
                                                 settings.depth_range_mm[1], settings.mesh_min_weight), settings.device)
         self.poses = make_poses(settings, self.rect, self.fusion, recording.source.fps)

@@ -18,7 +18,7 @@ import open3d as o3d
 import yaml
 from tqdm import tqdm
 
-from endostereo.calibration import formats
+from endostereo.calibration import formats, writing
 from endostereo.errors import InputError
 from endostereo.io.exr import write_exr
 from endostereo.io.images import write_rgb
@@ -217,7 +217,7 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
     gt = out_dir / GROUND_TRUTH
     for sub in ("disparity", "depth", "occlusion", "instrument", "depth_raw", "disparity_right", "occlusion_right"):
         (gt / sub).mkdir(parents=True, exist_ok=True)
-    formats.save(world.rig.calib, out_dir / formats.SCARED_NAME, format="scared")
+    writing.save(world.rig.calib, out_dir / formats.SCARED_NAME, format="scared")
     world.rig.rect.save(gt / "rectification.yaml")
     (out_dir / "endostereo.yaml").write_text(
         "# Synthetic recording written by `endostereo synth`; ground truth in ground_truth/ (docs/synthetic.md).\n"

@@ -33,6 +33,7 @@ from endostereo.errors import InputError
 from endostereo.matching import torch_device
 from endostereo.sttr.losses import sttr_losses, sttr_metrics
 from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD, bfloat16_is_fast
+from endostereo.sttr.runtime import keep_freed_memory
 from endostereo.train.augment import AugmentConfig, augment_pair
 from endostereo.train.datasets import FromStep, training_dataset
 
@@ -117,8 +118,6 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
-    from endostereo.sttr.runtime import keep_freed_memory
-
     keep_freed_memory()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,147 @@
+"""Self-supervised adaptation: its signals, that it lowers its loss, that the guard refuses worse
+weights, and the doors (``endostereo adapt``, ``reconstruct --adapt``, ``evaluate --adapt``)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from endostereo import sttr
+from endostereo.cli import main
+from endostereo.errors import InputError
+from endostereo.synth.recording import SynthConfig, write_recording
+from endostereo.synth.shapes import ShapesStereoDataset
+from endostereo.train.adapt import AdaptConfig, adapt, split_pairs, step_loss
+from endostereo.train.selfsup import Labels, classical_labels, photometric_error, smoothness, warp_right_to_left
+from tests.conftest import shared_path
+
+TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
+        "cal_expansion_ratio": 2}
+
+
+def _pair(seed: int = 2, size: tuple[int, int] = (192, 160)):
+    sample = ShapesStereoDataset(size=size, seed=seed, length=1)[0]
+    return sample["left"], sample["right"], sample["disp"]
+
+
+def test_warping_the_right_view_at_the_true_disparity_reproduces_the_left():
+    rng = np.random.default_rng(0)
+    right = torch.from_numpy(rng.random((1, 3, 32, 64), dtype=np.float32))
+    disparity = torch.full((1, 32, 64), 5.0)
+    left = torch.zeros_like(right)
+    left[..., 5:] = right[..., :-5]  # x_right = x_left - 5
+    warped, inside = warp_right_to_left(right, disparity)
+    assert not inside[..., :5].any() and inside[..., 5:].all()
+    assert torch.allclose(warped[..., 5:], left[..., 5:], atol=1e-5)
+    error, _ = photometric_error(left, right, disparity)
+    wrong, _ = photometric_error(left, right, disparity + 2)
+    assert error[..., 8:-8].mean() < 1e-4 < wrong[..., 8:-8].mean()
+
+
+def test_smoothness_is_zero_for_a_constant_disparity_and_lower_across_image_edges():
+    flat = torch.full((1, 16, 16), 7.0)
+    image = torch.zeros(1, 3, 16, 16)
+    assert smoothness(flat, image) == 0
+    step = flat.clone()
+    step[..., 8:] = 9.0
+    edge = image.clone()
+    edge[..., 8:] = 1.0  # the disparity step lies on an image edge: cheaper there
+    assert smoothness(step, edge) < smoothness(step, image)
+
+
+def test_classical_labels_are_reliable_matches_and_their_failures_are_candidates():
+    left, right, truth = _pair()
+    labels = classical_labels(left, right, max_disparity_px=64)
+    labelled = labels.disparity_px > 0
+    assert 0.3 < labels.density < 1 and not (labelled & labels.occluded).any()
+    assert np.median(np.abs(labels.disparity_px[labelled] - truth[labelled])) < 1.0
+
+
+def test_split_keeps_pairs_aside_and_uses_a_lone_pair_for_both():
+    assert split_pairs(1, 4) == ([0], [0])
+    train, held = split_pairs(10, 4)
+    assert held == [2, 6] and sorted(train + held) == list(range(10))
+    with pytest.raises(InputError):
+        split_pairs(0, 4)
+    with pytest.raises(InputError, match="at least 128"):
+        AdaptConfig(crop=(100, 128))
+
+
+def test_adaptation_lowers_its_loss_and_its_held_out_score():
+    left, right, _ = _pair()
+    torch.manual_seed(0)
+    model = sttr.build(TINY)
+    cfg = AdaptConfig(minutes=0, max_steps=16, crop=(160, 128), lr=1e-3, score_every=4, max_disparity_px=64)
+    result = adapt(model, [(left, right)], cfg, progress=False)
+    assert result.steps == 16 and result.improved and result.score_after < result.score_before
+
+    labels = classical_labels(left, right, 64)
+    crop = (slice(16, 144), slice(16, 176))
+    crop_labels = Labels(labels.disparity_px[crop], labels.occluded[crop])
+    with torch.no_grad():
+        before = step_loss(model.train(), model, left[crop], right[crop], crop_labels, cfg)["loss"]
+        after = step_loss(result.model.train(), model, left[crop], right[crop], crop_labels, cfg)["loss"]
+    assert float(after) < float(before)
+
+
+def test_the_guard_never_returns_weights_worse_than_the_start():
+    left, right, _ = _pair()
+    model = sttr.load("default")
+    cfg = AdaptConfig(minutes=0, max_steps=2, crop=(160, 128), lr=10.0, score_every=1, max_disparity_px=64)
+    result = adapt(model, [(left, right)], cfg, progress=False)
+    assert not result.improved and result.score_after == result.score_before
+    # Each step it took scored worse, or the loss stopped being finite and adaptation ended.
+    assert all(h["held_out_score"] > result.score_before for h in result.history[1:])
+    assert len(result.history) - 1 == result.steps or result.diverged
+    start = model.state_dict()
+    assert all(torch.equal(v, start[k]) for k, v in result.model.state_dict().items())
+
+
+@pytest.fixture(scope="module")
+def small_case(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("adapt") / "case"
+    write_recording(folder, SynthConfig(size=(192, 160), frames=3, seed=4, motion="static", instruments=1),
+                    progress=False)
+    return folder
+
+
+def test_adapt_writes_weights_that_reconstruct_reads(small_case, tmp_path):
+    weights = tmp_path / "adapted.pt"
+    code = main(["adapt", str(small_case), "--out", str(weights), "--adapt-steps", "2", "--adapt-crop", "160x128",
+                 "--quiet"])
+    assert code == 0
+    model = sttr.load(weights)
+    assert isinstance(model, sttr.STTR)
+    meta = json.loads(weights.with_suffix(".json").read_text())
+    assert meta["steps"] == 2 and meta["frames"] == [0, 1, 2] and meta["held_out_pairs"] == 1
+    assert meta["held_out_score_after"] <= meta["held_out_score_before"]
+
+
+def test_reconstruct_adapts_first_and_resume_reuses_the_weights(small_case, tmp_path):
+    out = tmp_path / "out"
+    args = ["reconstruct", str(small_case), "--out", str(out), "--adapt", "1", "--adapt-steps", "1",
+            "--adapt-crop", "160x128", "--rerun", "off", "--quiet"]
+    assert main(args) == 0
+    weights = out / "adapted_sttr.pt"
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "complete" and report["settings"]["model"] == str(weights)
+    stamp = weights.stat().st_mtime_ns
+    assert main(args + ["--resume"]) == 0
+    assert weights.stat().st_mtime_ns == stamp
+    assert main(["reconstruct", str(small_case), "--out", str(out), "--adapt", "1", "--matcher", "sgbm"]) == 2
+
+
+def test_evaluate_adapt_reports_before_and_after(tmp_path):
+    path = shared_path("data", "middlebury2014_motorcycle_quarter")
+    out = tmp_path / "evaluate_adapt.json"
+    code = main(["evaluate", str(path), "--dataset", "middlebury", "--adapt", "1", "--adapt-steps", "1",
+                 "--adapt-crop", "256x128", "--json", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert set(report["before"]) == set(report["total"]) and report["adaptation"]["steps"] == 1
+    # the guard: never worse on its own measure
+    assert report["adaptation"]["held_out_score_after"] <= report["adaptation"]["held_out_score_before"]
+    assert 5 < report["before"]["px3_error"] < 30
