@@ -52,8 +52,8 @@ def remove_speckles(disparity_px: np.ndarray, keep: np.ndarray, max_area_px: int
     with np.errstate(invalid="ignore"):
         # 1/16 px fixed point, as OpenCV's matchers write disparity; int16 holds up to 2047 px.
         fixed = np.where(keep & np.isfinite(disparity_px), np.clip(np.rint(disparity_px * 16.0), 0, 32767), dropped)
-    fixed = fixed.astype(np.int16)
-    cv2.filterSpeckles(fixed, int(dropped), int(max_area_px), max(1, int(round(range_px * 16.0))))
+    fixed, _ = cv2.filterSpeckles(fixed.astype(np.int16), int(dropped), int(max_area_px),
+                                  max(1, int(round(range_px * 16.0))))
     return keep & (fixed != dropped)
 
 

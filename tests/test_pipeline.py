@@ -309,3 +309,21 @@ def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path, 
     # While frame i was written, the matcher already worked on a later frame.
     overlaps = sum(any(m[2] < s[3] and s[2] < m[3] for m in matches[i + 1:]) for i, s in enumerate(sinks[:-1]))
     assert overlaps >= 3
+
+
+def test_the_confidence_threshold_is_the_matchers_unless_given(tmp_path):
+    case = tmp_path / "case"
+    write_recording(case, SynthConfig(size=(160, 128), frames=1, seed=2), progress=False)
+    assert ReconstructSettings.load(case).confidence_threshold == 0.2
+    assert ReconstructSettings.load(case, matcher="sgbm").confidence_threshold == 0.0
+    assert ReconstructSettings.load(case, matcher="sgbm", min_confidence=0.4).confidence_threshold == 0.4
+    with pytest.raises(InputError, match="min-confidence"):
+        ReconstructSettings.load(case, min_confidence=2.0).validate()
+    with pytest.raises(InputError, match="speckle-size"):
+        ReconstructSettings.load(case, speckle_size=-1).validate()
+    # The flags reach the run and the report records what ran.
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(case), "--out", str(out), "--matcher", "sgbm", "--speckle-size", "0",
+                 "--rerun", "off", "--quiet"]) == 0
+    settings = json.loads((out / "report.json").read_text())["settings"]
+    assert settings["speckle_size"] == 0 and settings["confidence_threshold"] == 0.0

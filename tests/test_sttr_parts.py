@@ -244,3 +244,17 @@ def test_double_conv_consume_equals_forward_and_takes_the_input():
     with torch.no_grad():
         out = block.consume(holder)
         assert holder == [] and torch.allclose(out, block(x), atol=1e-6)
+
+
+def test_a_direct_forward_applies_the_allocator_settings_once():
+    # predict() is not the only way in: a direct call of the module gets the same process settings.
+    import subprocess
+    import sys
+
+    code = ("import torch, endostereo.sttr as sttr, endostereo.sttr.runtime as rt\n"
+            f"net = sttr.build({SMALL!r}).eval()\n"
+            "before = rt._applied\n"
+            "with torch.no_grad(): net(torch.randn(1, 3, 128, 160), torch.randn(1, 3, 128, 160), stride=2)\n"
+            "print(before, rt._applied)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]

@@ -14,7 +14,7 @@ from endostereo.cli import main
 from endostereo.errors import InputError
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.shapes import ShapesStereoDataset
-from endostereo.train.adapt import AdaptConfig, adapt, split_pairs, step_loss
+from endostereo.train.adapt import AdaptConfig, adapt, crop_labels, recording_pairs, split_pairs, step_loss
 from endostereo.train.selfsup import Labels, classical_labels, photometric_error, smoothness, warp_right_to_left
 from tests.conftest import shared_path
 
@@ -64,10 +64,25 @@ def test_split_keeps_pairs_aside_and_uses_a_lone_pair_for_both():
     assert split_pairs(1, 4) == ([0], [0])
     train, held = split_pairs(10, 4)
     assert held == [2, 6] and sorted(train + held) == list(range(10))
+    train, held = split_pairs(24, 4, most=2)
+    assert held == [2, 22] and len(train) == 22
     with pytest.raises(InputError):
         split_pairs(0, 4)
     with pytest.raises(InputError, match="at least 128"):
         AdaptConfig(crop=(100, 128))
+
+
+def test_a_crop_drops_the_labels_whose_match_lies_left_of_it():
+    disparity = np.full((4, 10), 3.0, np.float32)
+    occluded = np.zeros((4, 10), bool)
+    occluded[:, 1] = occluded[:, 6] = True
+    cropped = crop_labels(Labels(disparity, occluded), slice(0, 4), slice(4, 10))
+    # Crop columns 0-2 would match at -3..-1: outside the right crop.
+    assert (cropped.disparity_px[:, :3] == 0).all() and (cropped.disparity_px[:, 3:] == 3).all()
+    # Column 6 of the image (crop column 2) was an occlusion candidate; outside, it is dropped too.
+    assert not cropped.occluded.any()
+    whole = crop_labels(Labels(disparity, occluded), slice(0, 4), slice(0, 10))
+    assert whole.occluded[:, 6].all() and not whole.occluded[:, 1].any() and (whole.disparity_px[:, :3] == 0).all()
 
 
 def test_adaptation_lowers_its_loss_and_its_held_out_score():
@@ -93,9 +108,8 @@ def test_the_guard_never_returns_weights_worse_than_the_start():
     cfg = AdaptConfig(minutes=0, max_steps=2, crop=(160, 128), lr=10.0, score_every=1, max_disparity_px=64)
     result = adapt(model, [(left, right)], cfg, progress=False)
     assert not result.improved and result.score_after == result.score_before
-    # Each step it took scored worse, or the loss stopped being finite and adaptation ended.
-    assert all(h["held_out_score"] > result.score_before for h in result.history[1:])
-    assert len(result.history) - 1 == result.steps or result.diverged
+    # At least one step was taken and scored worse; the start was kept.
+    assert len(result.history) >= 2 and all(h["held_out_score"] > result.score_before for h in result.history[1:])
     start = model.state_dict()
     assert all(torch.equal(v, start[k]) for k, v in result.model.state_dict().items())
 
@@ -117,7 +131,18 @@ def test_adapt_writes_weights_that_reconstruct_reads(small_case, tmp_path):
     assert isinstance(model, sttr.STTR)
     meta = json.loads(weights.with_suffix(".json").read_text())
     assert meta["steps"] == 2 and meta["frames"] == [0, 1, 2] and meta["held_out_pairs"] == 1
-    assert meta["held_out_score_after"] <= meta["held_out_score_before"]
+    assert meta["train_pairs"] == 2 and 0 < meta["label_density"] < 1
+    # The written weights are the best the guard saw: the start unless a step scored better.
+    start = sttr.load("default").state_dict()
+    same = all(torch.equal(v, start[k]) for k, v in model.state_dict().items())
+    assert same == (not meta["improved"])
+
+
+def test_recording_pairs_spread_over_the_range(small_case):
+    pairs, indices, largest = recording_pairs(small_case, max_pairs=2)
+    assert indices == [0, 2] and len(pairs) == 2 and pairs[0][0].shape == (160, 192, 3) and largest > 0
+    with pytest.raises(InputError, match="max-pairs"):
+        recording_pairs(small_case, max_pairs=0)
 
 
 def test_reconstruct_adapts_first_and_resume_reuses_the_weights(small_case, tmp_path):
@@ -134,6 +159,15 @@ def test_reconstruct_adapts_first_and_resume_reuses_the_weights(small_case, tmp_
     assert main(["reconstruct", str(small_case), "--out", str(out), "--adapt", "1", "--matcher", "sgbm"]) == 2
 
 
+def test_resume_with_adapt_refuses_a_run_made_with_other_weights(small_case, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(small_case), "--out", str(out), "--rerun", "off", "--quiet"]) == 0
+    code = main(["reconstruct", str(small_case), "--out", str(out), "--adapt", "1", "--adapt-steps", "1",
+                 "--rerun", "off", "--quiet", "--resume"])
+    assert code == 2 and "cannot resume" in capsys.readouterr().err
+    assert not (out / "adapted_sttr.pt").exists()  # refused before adapting
+
+
 def test_evaluate_adapt_reports_before_and_after(tmp_path):
     path = shared_path("data", "middlebury2014_motorcycle_quarter")
     out = tmp_path / "evaluate_adapt.json"
@@ -142,6 +176,7 @@ def test_evaluate_adapt_reports_before_and_after(tmp_path):
     assert code == 0
     report = json.loads(out.read_text())
     assert set(report["before"]) == set(report["total"]) and report["adaptation"]["steps"] == 1
-    # the guard: never worse on its own measure
-    assert report["adaptation"]["held_out_score_after"] <= report["adaptation"]["held_out_score_before"]
     assert 5 < report["before"]["px3_error"] < 30
+    # Unless the step scored better on the held-out measure, the scores after are those before.
+    if not report["adaptation"]["improved"]:
+        assert report["total"] == report["before"]

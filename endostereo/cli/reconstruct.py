@@ -164,23 +164,30 @@ def _adapted(args: argparse.Namespace, settings: ReconstructSettings) -> Reconst
     """The settings with STTR adapted to the recording first (``--adapt``): its weights in
     OUT/adapted_sttr.pt, which ``--resume`` reuses instead of adapting again."""
     from endostereo.io.frames import FrameRange
-    from endostereo.pipeline.journal import has_previous_run
+    from endostereo.pipeline.journal import has_previous_run, read_report
     from endostereo.train.adapt import adapt_recording
 
     if settings.matcher != "sttr":
         raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
     settings.validate()
     out = Path(args.out) if args.out else Path(args.video_dir) / DEFAULT_OUT_NAME
-    has_previous_run(out, settings)  # refuse before spending minutes on a run that cannot start
     weights = out / ADAPTED_WEIGHTS_NAME
-    if not (settings.resume and weights.is_file()):
-        out.mkdir(parents=True, exist_ok=True)
-        result = adapt_recording(args.video_dir, weights, model=settings.model,
-                                 cfg=config_from_args(args, args.adapt, stride=settings.stride),
-                                 frames=FrameRange(settings.start, settings.end, settings.every), device=settings.device,
-                                 layout=settings.layout, calibration=settings.calibration, progress=settings.progress)
-        print(f"adapted STTR in {result.steps} steps: held-out score {result.score_before:.2f} % -> "
-              f"{result.score_after:.2f} %{'' if result.improved else ' (no gain: the starting weights are kept)'}")
+    # Refuse before spending minutes on a run that cannot start: a resume must continue a run
+    # made with these very weights, or frames of two networks would be fused together.
+    if has_previous_run(out, settings) and settings.resume:
+        before = (read_report(out) or {}).get("settings_fingerprint", {}).get("model")
+        if before != str(weights) or not weights.is_file():
+            raise InputError(f"cannot resume {out} with --adapt: the previous run used "
+                             f"{before or 'other weights'}{'' if weights.is_file() else f' and {weights} is gone'}; "
+                             "resume without --adapt, or --overwrite")
+        return dataclasses.replace(settings, model=str(weights))
+    out.mkdir(parents=True, exist_ok=True)
+    result = adapt_recording(args.video_dir, weights, model=settings.model,
+                             cfg=config_from_args(args, args.adapt, stride=settings.stride),
+                             frames=FrameRange(settings.start, settings.end, settings.every), device=settings.device,
+                             layout=settings.layout, calibration=settings.calibration, progress=settings.progress)
+    print(f"adapted STTR in {result.steps} steps: held-out score {result.score_before:.2f} % -> "
+          f"{result.score_after:.2f} %{'' if result.improved else ' (no gain: the starting weights are kept)'}")
     return dataclasses.replace(settings, model=str(weights))
 
 

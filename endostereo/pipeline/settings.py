@@ -152,6 +152,7 @@ class ReconstructSettings:
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)
         data["depth_range_mm"] = list(self.depth_range_mm)
+        data["confidence_threshold"] = self.confidence_threshold  # what ran, whoever chose it
         return data
 
     def fingerprint(self) -> dict:

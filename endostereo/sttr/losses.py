@@ -40,7 +40,7 @@ def sttr_losses(outputs: dict, disp: Tensor, occ_mask: Tensor, weights: LossWeig
 
     Returns:
         ``rr``, ``l1_raw``, ``l1``, ``occ_be`` and their weighted sum ``aggregated`` (scalars),
-        or None when no pixel has ground truth.
+        or None when no pixel (or no pixel the attention samples) has ground truth.
     """
     invalid = disp <= 0.0
     if max_disp is not None:
@@ -49,6 +49,8 @@ def sttr_losses(outputs: dict, disp: Tensor, occ_mask: Tensor, weights: LossWeig
         return None
     rows, cols = outputs["sampled_rows"], outputs["sampled_cols"]
     invalid_s = _sample(invalid, rows, cols)
+    if bool(invalid_s.all()):  # no label at the attention's rows and columns: nothing to learn here
+        return None
 
     rr_terms = [-torch.log(outputs["gt_response"] + EPS)[~invalid_s]]
     for key in ("gt_response_occ_left", "gt_response_occ_right"):

@@ -21,6 +21,7 @@ from endostereo.sttr.feature_extractor import SppBackbone, Tokenizer
 from endostereo.sttr.norm import BatchStatNorm2d
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.regression import dustbin_softmax, optimal_transport, sample_line, windowed_disparity
+from endostereo.sttr.runtime import keep_freed_memory
 from endostereo.sttr.transformer import Transformer
 
 #: Smallest input side: the 16 x 16 pyramid pooling at 1/8 resolution needs 128 px.
@@ -144,6 +145,8 @@ class STTR(nn.Module):
             ``gt_response_occ_right`` (1-D, at the occluded pixels), plus ``sampled_rows`` and
             ``sampled_cols``.
         """
+        # The allocator settings STTR's speed needs hold for a direct call as for predict (once per process).
+        keep_freed_memory()
         stride = self._check_inputs(left, right, stride)
         n, _, h, w = left.shape
         rows, cols = (idx.to(left.device) for idx in self.sampled_indices(h, w, stride))

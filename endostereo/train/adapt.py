@@ -41,6 +41,8 @@ from endostereo.train.selfsup import Labels, classical_labels, photometric_error
 
 #: A held-out pixel counts as wrong when the network is further than this from its label, px.
 HELD_OUT_THRESHOLD_PX = 3.0
+#: Crops in a row whose loss is not finite after which adaptation stops (with the best so far).
+MAX_NON_FINITE_STEPS = 3
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,9 @@ class AdaptConfig:
         distill_weight, photometric_weight, smoothness_weight: weights of the three signals.
         score_every: steps between held-out scores.
         held_out_every: every n-th pair is held out (with fewer than two pairs: the pair itself).
+        max_held_out: at most this many held-out pairs are scored (evenly spread), each on its
+            centred ``score_crop``: the guard's cost stays a few inferences of that size.
+        score_crop: (width, height) of the held-out crops, px (clipped to the images).
         max_disparity_px: the largest disparity SGBM searches for labels, px.
         seed: crops and pair order.
     """
@@ -70,6 +75,8 @@ class AdaptConfig:
     smoothness_weight: float = 0.01
     score_every: int = 5
     held_out_every: int = 4
+    max_held_out: int = 2
+    score_crop: tuple[int, int] = (640, 384)
     max_disparity_px: float = 192.0
     seed: int = 0
 
@@ -80,8 +87,8 @@ class AdaptConfig:
             raise InputError(f"max_steps must be >= 1, got {self.max_steps}")
         if min(self.crop) < 128:
             raise InputError(f"crops must be at least 128 x 128 px (STTR's minimum), got {self.crop[0]} x {self.crop[1]}")
-        if self.lr <= 0 or self.score_every < 1 or self.held_out_every < 2:
-            raise InputError("lr must be positive, score_every >= 1 and held_out_every >= 2")
+        if self.lr <= 0 or self.score_every < 1 or self.held_out_every < 2 or self.max_held_out < 1:
+            raise InputError("lr must be positive, score_every >= 1, held_out_every >= 2 and max_held_out >= 1")
 
 
 @dataclass
@@ -113,24 +120,31 @@ class AdaptResult:
                 "history": self.history}
 
 
-def split_pairs(count: int, every: int) -> tuple[list[int], list[int]]:
+def split_pairs(count: int, every: int, most: int | None = None) -> tuple[list[int], list[int]]:
     """(training indices, held-out indices): every ``every``-th pair from the middle of each
-    stretch is held out; with one pair it is both."""
+    stretch is held out, at most ``most`` of them (evenly spread; the rest train); with one pair
+    it is both."""
     if count < 1:
         raise InputError("adaptation needs at least one stereo pair")
     if count == 1:
         return [0], [0]
     held = [i for i in range(count) if i % every == every // 2] or [count // 2]
+    if most is not None and len(held) > most:
+        held = [held[int(k)] for k in np.linspace(0, len(held) - 1, most).round()]
     return [i for i in range(count) if i not in held], held
 
 
 def held_out_score(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], labels: list[Labels],
-                   stride: int) -> float:
+                   stride: int, crop: tuple[int, int] | None = None) -> float:
     """Share of labelled pixels (%) the network places more than 3 px from the label or calls
-    occluded, over ``pairs``: lower is better, 0 agrees with every reliable classical match."""
+    occluded, over ``pairs`` (their centred ``crop`` when given): lower is better, 0 agrees with
+    every reliable classical match."""
     model.eval()
     wrong = total = 0
     for (left, right), label in zip(pairs, labels):
+        if crop is not None:
+            rows, cols = _crop_at(None, left.shape[:2], crop)
+            left, right, label = left[rows, cols], right[rows, cols], crop_labels(label, rows, cols)
         pred = predict(model, left, right, stride=stride)
         labelled = label.disparity_px > 0
         off = (np.abs(pred.disparity_px - label.disparity_px) > HELD_OUT_THRESHOLD_PX) | (pred.occlusion_prob > 0.5)
@@ -146,10 +160,24 @@ def _param_groups(model: STTR, lr: float) -> list[dict]:
             {"params": head, "lr": 2 * lr}]
 
 
-def _crop_at(rng: np.random.Generator, size: tuple[int, int], crop: tuple[int, int]) -> tuple[slice, slice]:
+def _crop_at(rng: np.random.Generator | None, size: tuple[int, int], crop: tuple[int, int]) -> tuple[slice, slice]:
+    """A ``crop`` (width, height) window of an image of ``size`` (height, width): random, or the
+    centred one when ``rng`` is None."""
     (h, w), (cw, ch) = size, (min(crop[0], size[1]), min(crop[1], size[0]))
-    y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    if rng is None:
+        y, x = (h - ch) // 2, (w - cw) // 2
+    else:
+        y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
     return slice(y, y + ch), slice(x, x + cw)
+
+
+def crop_labels(labels: Labels, rows: slice, cols: slice) -> Labels:
+    """The labels of a crop. A pixel whose match lies left of the crop cannot be matched inside
+    it: its label is dropped (neither a disparity nor an occlusion to learn from the crop)."""
+    disparity = labels.disparity_px[rows, cols]
+    occluded = labels.occluded[rows, cols]
+    outside = np.arange(disparity.shape[1], dtype=np.float32)[None, :] - disparity < 0
+    return Labels(np.where(outside, 0.0, disparity).astype(np.float32), occluded & ~outside)
 
 
 def step_loss(model: STTR, teacher: STTR, left: np.ndarray, right: np.ndarray, label: Labels,
@@ -185,7 +213,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
     keep_freed_memory()
     t0 = time.monotonic()
     deadline = t0 + 60.0 * cfg.minutes if cfg.minutes > 0 else None
-    train_idx, held_idx = split_pairs(len(pairs), cfg.held_out_every)
+    train_idx, held_idx = split_pairs(len(pairs), cfg.held_out_every, cfg.max_held_out)
     start = copy.deepcopy(model).eval()
     for p in start.parameters():
         p.requires_grad_(False)
@@ -199,27 +227,29 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
 
     held_pairs = [pairs[i] for i in held_idx]
     held_labels = [label_of(i) for i in held_idx]
-    before = held_out_score(start, held_pairs, held_labels, cfg.stride)
+    before = held_out_score(start, held_pairs, held_labels, cfg.stride, cfg.score_crop)
     best_score, best_step, best_state = before, 0, None
     optim = torch.optim.AdamW(_param_groups(student, cfg.lr), weight_decay=1e-4)
     rng = np.random.default_rng(cfg.seed)
     history: list[dict] = [{"step": 0, "held_out_score": round(before, 3), "seconds": 0.0}]
     bar = tqdm(total=cfg.max_steps, desc="adapt", unit="step", disable=not progress)
     bar.set_postfix(held_out=f"{before:.2f}%")
-    step, interrupted, diverged, losses = 0, False, False, []
+    step, interrupted, diverged, losses, bad_in_a_row = 0, False, False, [], 0
     try:
         while (cfg.max_steps is None or step < cfg.max_steps) and (deadline is None or time.monotonic() < deadline):
             i = train_idx[int(rng.integers(len(train_idx)))]
             left, right = pairs[i]
             rows, cols = _crop_at(rng, left.shape[:2], cfg.crop)
-            label = label_of(i)
-            crop_label = Labels(label.disparity_px[rows, cols], label.occluded[rows, cols])
             student.train()
             student.transformer.gradient_checkpointing = True
-            terms = step_loss(student, start, left[rows, cols], right[rows, cols], crop_label, cfg)
+            terms = step_loss(student, start, left[rows, cols], right[rows, cols], crop_labels(label_of(i), rows, cols), cfg)
             if not torch.isfinite(terms["loss"]):
-                diverged = True  # the weights are beyond repair: keep the best so far
-                break
+                bad_in_a_row += 1
+                if bad_in_a_row >= MAX_NON_FINITE_STEPS:
+                    diverged = True  # the weights are beyond repair: keep the best so far
+                    break
+                continue
+            bad_in_a_row = 0
             optim.zero_grad(set_to_none=True)
             terms["loss"].backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), 0.1)
@@ -229,7 +259,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
             bar.update(1)
             last = step >= (cfg.max_steps or np.inf) or (deadline is not None and time.monotonic() >= deadline)
             if step % cfg.score_every == 0 or last:
-                score = held_out_score(student, held_pairs, held_labels, cfg.stride)
+                score = held_out_score(student, held_pairs, held_labels, cfg.stride, cfg.score_crop)
                 history.append({"step": step, "loss": round(float(np.mean(losses[-cfg.score_every:])), 4),
                                 "held_out_score": round(score, 3), "seconds": round(time.monotonic() - t0, 1)})
                 if score < best_score:
@@ -246,7 +276,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
     if best_state is not None:
         best.load_state_dict(best_state)
     best.eval()
-    train_density = float(np.mean([label_of(i).density for i in sorted(labels)]))
+    train_density = float(np.mean([labels[i].density for i in train_idx if i in labels] or [0.0]))
     return AdaptResult(best, step, time.monotonic() - t0, before, best_score, best_step, len(train_idx),
                        len(held_idx), train_density, interrupted, diverged, history)
 
@@ -263,10 +293,12 @@ def recording_pairs(video_dir: str | Path, frames: FrameRange = FrameRange(), ma
     ``frames``, evenly spread; also their frame indices and the largest disparity of the default
     depth range (px), which bounds the classical labels' search."""
     recording = open_recording(video_dir, layout, calibration)
+    if max_pairs < 1:
+        raise InputError(f"--max-pairs must be >= 1, got {max_pairs}")
     selected = list(frames.indices(recording.source.frame_count))
     if not selected:
         raise InputError(f"{video_dir}: no frames in the range {frames} to adapt on")
-    chosen = set(selected[:: max(1, -(-len(selected) // max_pairs))][:max_pairs])
+    chosen = {selected[int(k)] for k in np.linspace(0, len(selected) - 1, min(len(selected), max_pairs)).round()}
     pairs, indices = [], []
     for frame in recording.source.frames(FrameRange(min(chosen), max(chosen) + 1)):
         if isinstance(frame, SkippedFrame) or frame.index not in chosen:
