@@ -1,7 +1,7 @@
 """Speckles and the confidence threshold: what each filter setting keeps, and how wrong it is.
 
     python3 benchmarks/speckles.py [--model default|FILE] [--sizes 0,100,200,400,800,1600]
-                                   [--confidences 0,0.05,0.1,0.2,0.3] [--picture PNG] [--cache DIR]
+                                   [--confidences 0,0.05,0.1,0.2,0.3] [--range 1] [--picture PNG] [--cache DIR]
 
 Runs STTR (stride 3, exact) once per sample, then applies ``DepthFilter`` with every speckle size
 (px per megapixel, ``--sizes``) and minimum confidence (``--confidences``):
@@ -96,7 +96,7 @@ def regions_by_size(disparity_px: np.ndarray, keep: np.ndarray) -> list[int]:
     return [int(((sizes >= low) & (sizes <= high)).sum()) for low, high in REGION_BINS]
 
 
-def truth_rows(matcher, sizes, confidences, cache):
+def truth_rows(matcher, sizes, confidences, cache, range_px: float = DEFAULT_SPECKLE_RANGE_PX):
     print("| sample | min confidence | speckle px/Mpx | density % | 3 px error of kept % | removed as speckles % | 3 px error of removed % |")
     print("|---|---|---|---|---|---|---|")
     for name, kind in TRUTH_SAMPLES:
@@ -107,7 +107,8 @@ def truth_rows(matcher, sizes, confidences, cache):
         for conf in confidences:
             before, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=0).apply(match, _Identity())
             for size in sizes:
-                keep, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=size).apply(match, _Identity())
+                keep, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=size,
+                                      speckle_range_px=range_px).apply(match, _Identity())
                 removed = before & ~keep & scored
                 kept = keep & scored
                 print(f"| {kind} | {conf:g} | {size:g} | {100 * kept.sum() / scored.sum():.1f} | "
@@ -168,13 +169,15 @@ def main() -> None:
     parser.add_argument("--model", default="default")
     parser.add_argument("--sizes", default="0,100,200,400,800,1600", help="speckle sizes, px per megapixel")
     parser.add_argument("--confidences", default="0,0.05,0.1,0.2,0.3", help="minimum confidences")
+    parser.add_argument("--range", type=float, default=DEFAULT_SPECKLE_RANGE_PX,
+                        help="disparity step within one region on the ground-truth samples, px (default 1)")
     parser.add_argument("--picture", type=Path, help="write the SCARED depth maps before / after as this PNG")
     parser.add_argument("--cache", type=Path, help="keep the network's outputs in this folder")
     args = parser.parse_args()
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
     matcher = SttrMatcher.load(args.model, stride=3, mode="exact")
-    truth_rows(matcher, sizes, confidences, args.cache)
+    truth_rows(matcher, sizes, confidences, args.cache, args.range)
     scared_rows(matcher, sizes, confidences, args.cache, args.picture)
 
 

@@ -95,10 +95,10 @@ def test_adaptation_lowers_its_loss_and_its_held_out_score():
 
     labels = classical_labels(left, right, 64)
     crop = (slice(16, 144), slice(16, 176))
-    crop_labels = Labels(labels.disparity_px[crop], labels.occluded[crop])
+    cropped = crop_labels(labels, *crop)  # as adaptation crops them
     with torch.no_grad():
-        before = step_loss(model.train(), model, left[crop], right[crop], crop_labels, cfg)["loss"]
-        after = step_loss(result.model.train(), model, left[crop], right[crop], crop_labels, cfg)["loss"]
+        before = step_loss(model.train(), model, left[crop], right[crop], cropped, cfg)["loss"]
+        after = step_loss(result.model.train(), model, left[crop], right[crop], cropped, cfg)["loss"]
     assert float(after) < float(before)
 
 
@@ -180,3 +180,10 @@ def test_evaluate_adapt_reports_before_and_after(tmp_path):
     # Unless the step scored better on the held-out measure, the scores after are those before.
     if not report["adaptation"]["improved"]:
         assert report["total"] == report["before"]
+
+
+def test_smoothness_stays_bounded_when_the_disparity_is_near_zero():
+    image = torch.zeros(1, 3, 16, 16)
+    tiny = torch.zeros(1, 16, 16)
+    tiny[..., ::2] = 1e-3  # a near-zero, jagged prediction, as an untrained network makes
+    assert smoothness(tiny, image) < 1e-2

@@ -51,10 +51,10 @@ def classical_labels(left_rgb: np.ndarray, right_rgb: np.ndarray, max_disparity_
 
     Args:
         left_rgb, right_rgb: H x W x 3 uint8 rectified pair.
-        max_disparity_px: the largest disparity searched, px (at most half the width).
+        max_disparity_px: how many disparities are searched, from 0, px (at most half the width).
     """
-    w = left_rgb.shape[1]
-    sgbm = SgbmMatcher(num_disparities=min(max(16, int(np.ceil(max_disparity_px))), max(16, w // 2)), block_size=5)
+    # Disparities 0 .. max - 1: max_disparity_px of them, as SGBM counts its search range.
+    sgbm = SgbmMatcher.for_disparity_range(0, max_disparity_px - 1, image_width=left_rgb.shape[1], block_size=5)
     match = sgbm.match(left_rgb, right_rgb)
     failed = ~(match.occlusion_prob < 0.5)
     with np.errstate(invalid="ignore"):
@@ -99,8 +99,9 @@ def photometric_error(left: Tensor, right: Tensor, disparity_px: Tensor) -> tupl
 
 def smoothness(disparity_px: Tensor, left: Tensor) -> Tensor:
     """Edge-aware smoothness: |disparity gradient| weighted by exp(-|image gradient|), mean over
-    pixels, on disparity divided by its mean (so the term does not favour shrinking it)."""
-    d = disparity_px / disparity_px.detach().mean(dim=(1, 2), keepdim=True).clamp(min=1e-3)
+    pixels, on disparity divided by its mean (so the term does not favour shrinking it; the mean
+    counts as at least 1 px, or a near-zero prediction would blow the term up)."""
+    d = disparity_px / disparity_px.detach().mean(dim=(1, 2), keepdim=True).clamp(min=1.0)
     dx, dy = (d[:, :, 1:] - d[:, :, :-1]).abs(), (d[:, 1:] - d[:, :-1]).abs()
     ix = (left[..., 1:] - left[..., :-1]).abs().mean(1)
     iy = (left[..., 1:, :] - left[..., :-1, :]).abs().mean(1)
