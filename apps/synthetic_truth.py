@@ -9,6 +9,10 @@ and the outcome of every drop decision, plus the true surface. Prints a per-fram
 Drop outcomes (``ground_truth/occlusion``: 0 visible, 128 outside the right view, 255 occluded):
 kept and visible (fine, not drawn), dropped but visible (yellow: lost), kept but not visible in
 the right view (red: should have been dropped), dropped and not visible (cyan: right).
+
+Instrument masks (when the run wrote ``instrument/NNNNNN.png``), against
+``ground_truth/instrument``: masked instrument (blue: right), instrument left unmasked (red: it
+reaches the mesh), tissue masked (yellow: lost); the table and a time series give the IoU.
 """
 from __future__ import annotations
 
@@ -37,7 +41,23 @@ OUTCOME_CLASSES = [
     (KEPT_HIDDEN, "kept but not visible in the right view", (255, 30, 30, 255)),
     (DROPPED_HIDDEN, "dropped, not visible in the right view", (0, 220, 255, 255)),
 ]
+INSTRUMENT_CLASSES = [
+    (0, "tissue, kept", (0, 0, 0, 0)),
+    (1, "instrument, masked", (40, 120, 255, 255)),
+    (2, "instrument left unmasked", (255, 30, 30, 255)),
+    (3, "tissue masked", (255, 220, 0, 255)),
+]
 _INDEX = re.compile(r"^(\d{6})\.exr$")
+
+
+def instrument_outcome(masked: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-pixel class of :data:`INSTRUMENT_CLASSES` and the IoU of ``masked`` against ``truth``."""
+    outcome = np.zeros(masked.shape, np.uint8)
+    outcome[masked & truth] = 1
+    outcome[~masked & truth] = 2
+    outcome[masked & ~truth] = 3
+    union = np.count_nonzero(masked | truth)
+    return outcome, (1.0 if union == 0 else np.count_nonzero(masked & truth) / union)
 
 EPILOG = """\
 examples:
@@ -145,6 +165,12 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
             writer.log_colormap(f"{LEFT}/{TRUTH}/error", downsample(judged.error_mm, factor), error_max_mm)
             writer.log_classes(f"{LEFT}/{TRUTH}/outcome", downsample(judged.outcome, factor), OUTCOME_CLASSES)
             stats = per_frame[i]
+            masked_path, true_path = run_dir / "instrument" / f"{name}.png", truth_dir / "instrument" / f"{name}.png"
+            if masked_path.is_file() and true_path.is_file():
+                masked = cv2.imread(str(masked_path), cv2.IMREAD_GRAYSCALE) > 0
+                outcome, stats["instrument_iou"] = instrument_outcome(masked, cv2.imread(str(true_path), cv2.IMREAD_GRAYSCALE) > 0)
+                writer.log_classes(f"{LEFT}/{TRUTH}/instruments", downsample(outcome, factor), INSTRUMENT_CLASSES)
+                writer.log_scalar(f"{STATS}/{TRUTH}/instrument_iou", stats["instrument_iou"])
             for key in ("median_error_mm", "p95_error_mm"):
                 if np.isfinite(stats[key]):
                     writer.log_scalar(f"{STATS}/{TRUTH}/error_mm/{key.split('_')[0]}", stats[key])
@@ -157,10 +183,12 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
 
 
 def format_table(per_frame: dict[int, dict[str, float]]) -> str:
-    lines = ["frame  median |err| mm  p95 |err| mm  hidden dropped  visible dropped"]
+    masks = any("instrument_iou" in s for s in per_frame.values())
+    lines = ["frame  median |err| mm  p95 |err| mm  hidden dropped  visible dropped" + ("  instrument IoU" if masks else "")]
     for i, s in per_frame.items():
+        iou = f"  {s['instrument_iou']:14.3f}" if "instrument_iou" in s else ""
         lines.append(f"{i:5d}  {s['median_error_mm']:15.3f}  {s['p95_error_mm']:12.3f}  "
-                     f"{100 * s['hidden_dropped']:13.1f}%  {100 * s['visible_dropped']:14.1f}%")
+                     f"{100 * s['hidden_dropped']:13.1f}%  {100 * s['visible_dropped']:14.1f}%" + iou)
     return "\n".join(lines)
 
 

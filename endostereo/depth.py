@@ -94,8 +94,8 @@ class DepthFilter:
         if self.speckle_range_px <= 0:
             raise ValueError(f"speckle range must be positive, got {self.speckle_range_px} px")
 
-    def apply(self, match: MatchResult, rect: Rectification,
-              valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def apply(self, match: MatchResult, rect: Rectification, valid: np.ndarray | None = None,
+              exclude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Filter ``match`` and convert it to depth.
 
         Args:
@@ -103,6 +103,8 @@ class DepthFilter:
             rect: the rectification (focal length, baseline, principal points).
             valid: optional H x W bool, rectified pixels that see the raw image (see
                 :meth:`Rectification.valid_left`); pixels outside are dropped.
+            exclude: optional H x W bool, pixels to drop whatever they matched (instruments);
+                dropped before the speckle test, so tissue islands they cut off go too.
         Returns:
             (keep, depth_mm): H x W bool and H x W float32 depth in mm, NaN where not kept.
         """
@@ -117,6 +119,8 @@ class DepthFilter:
             )
         if valid is not None:
             keep &= valid
+        if exclude is not None:
+            keep &= ~exclude
         h, w = keep.shape
         keep = remove_speckles(match.disparity_px, keep, speckle_area_px((w, h), self.speckle_px_per_mpx),
                                self.speckle_range_px)

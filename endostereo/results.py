@@ -29,6 +29,8 @@ class FrameResult:
         replayed: True when the frame was computed by an earlier, interrupted run and is only
             re-sent (from its saved files) by ``--resume``; disparity is then known only where
             depth was kept, and file sinks must not write it again.
+        instrument: H x W bool, pixels showing an instrument (never fused), or None when the
+            run does not mask instruments.
     """
 
     index: int
@@ -44,6 +46,7 @@ class FrameResult:
     world_from_rect: np.ndarray
     timings_s: dict[str, float] = field(default_factory=dict)
     replayed: bool = False
+    instrument: np.ndarray | None = None
 
     @property
     def kept_fraction(self) -> float:

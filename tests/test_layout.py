@@ -23,7 +23,7 @@ LAYERS: list[set[str]] = [
     {"io"},                              # ingest and file formats
     {"calibration"},                     # calibration and rectification
     {"sttr"},                            # the network
-    {"matching"},                        # STTR and SGBM behind one protocol
+    {"matching", "instruments"},         # STTR and SGBM behind one protocol; instrument masks
     {"depth"},                           # filter, disparity -> depth
     {"fusion", "mesh_eval"},             # TSDF fusion, poses; mesh accuracy
     {"synth"},                           # synthetic recordings with ground truth

@@ -91,6 +91,26 @@ def test_synthetic_truth_adds_error_maps_and_drop_outcomes(tmp_path):
     assert values == [[1.0]] * FRAMES
 
 
+def test_synthetic_truth_scores_instrument_masks(tmp_path):
+    case, run = _synthetic_case(tmp_path)
+    truth = np.zeros((128, 160), np.uint8)
+    truth[20:60, 40:80] = 255  # 1600 px of instrument
+    masked = np.zeros_like(truth)
+    masked[20:60, 60:100] = 255  # half of it found, 800 px of tissue masked: IoU 800 / 2400
+    for i in range(FRAMES):
+        for folder, mask in ((case / "ground_truth" / "instrument", truth), (run / "instrument", masked)):
+            folder.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(folder / f"{i:06d}.png"), mask)
+    done = run_app("synthetic_truth.py", case)
+    assert done.returncode == 0, done.stderr
+    assert "instrument IoU" in done.stdout
+    rows = [line.split() for line in done.stdout.splitlines() if line.strip()[:1].isdigit()]
+    assert [float(r[5]) for r in rows] == pytest.approx([1 / 3] * FRAMES, abs=1e-3)
+    store = rr.chunk.RrdReader(run / "truth.rrd").store()
+    assert frame_values(store, "/world/camera/left/truth/instruments") == list(range(FRAMES))
+    assert frame_values(store, "/stats/truth/instrument_iou") == list(range(FRAMES))
+
+
 def test_synthetic_truth_names_what_is_missing(tmp_path):
     record_run(tmp_path / "run" / "recording.rrd", 1, size=(160, 128))
     done = run_app("synthetic_truth.py", tmp_path, "--run", tmp_path / "run")

@@ -19,6 +19,7 @@ _COMMANDS = (
     "review",
     "synth",
     "train",
+    "train-instruments",
     "evaluate",
     "bench",
 )
@@ -53,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMANDS:
         try:
-            module = importlib.import_module(f"endostereo.cli.{name}")
+            module = importlib.import_module(f"endostereo.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name != f"endostereo.cli.{name}":
+            if exc.name != f"endostereo.cli.{name.replace('-', '_')}":
                 raise
             continue
         module.register(sub)

@@ -10,7 +10,8 @@ from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.cli import _batch
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
-from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import LAYOUTS
 from endostereo.errors import InputError
 from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
@@ -32,6 +33,8 @@ examples:
   endostereo reconstruct case/ --poses estimate         # moving scope: frame-to-model tracking
   endostereo reconstruct case/ --poses poses.txt        # known poses (4x4 per frame or TUM)
   endostereo reconstruct case/ --start 100 --end 400 --every 2 --depth-frame raw
+  endostereo reconstruct case/ --scene dynamic          # breathing tissue, moving instruments
+  endostereo reconstruct case/ --instrument-masks masks/  # your instrument masks instead of the segmenter
   endostereo reconstruct case/ --resume                 # continue an interrupted run
   endostereo reconstruct case/ --rerun spawn            # watch it live in the Rerun viewer
 
@@ -40,7 +43,9 @@ outputs (OUT = --out, default VIDEO_DIR/endostereo):
   depth_raw/NNNNNN.exr   (--depth-frame raw) depth resampled to the raw left image
   confidence/NNNNNN.exr  float32 confidence in [0, 1]
   occlusion/NNNNNN.png   occlusion probability x 255
+  instrument/NNNNNN.png  255 where an instrument was found and masked out (--instrument-masks)
   mesh.ply               fused mesh, mm, in the first frame's raw left camera (calibration camera 1)
+  meshes/NNNNNN.ply      (--scene dynamic) the surface at each keyframe, same frame and units
   trajectory.txt         TUM poses (time_s tx ty tz qx qy qz qw) of the raw left camera, mm
   rectification.yaml     R1 R2 P1 P2 Q, image size, alpha
   recording.rrd          Rerun recording (endostereo review OUT)
@@ -111,6 +116,18 @@ def register(subparsers) -> None:
     g.add_argument("--depth-range", type=_depth_range, nargs=2, default=S, metavar=("NEAR", "FAR"),
                    help="keep depths within NEAR..FAR mm (default %g %g)" % DEFAULT_DEPTH_RANGE_MM)
 
+    g = p.add_argument_group("instruments")
+    g.add_argument("--instrument-masks", default=S, metavar="auto|off|DIR",
+                   help="auto (default): the built-in segmenter finds instruments in each rectified left frame; "
+                        "DIR: your masks, one image per raw left frame named by frame number (000012.png, "
+                        "frame012.png), non-zero = instrument, as EndoVis ships them; off: fuse everything. "
+                        "Masked pixels never reach the mesh; the masks go to OUT/instrument/")
+    g.add_argument("--instrument-segmenter", default=S, metavar="FILE",
+                   help="weights for --instrument-masks auto (default: the shipped ones; endostereo train-instruments)")
+    g.add_argument("--instrument-margin", dest="instrument_margin_px", type=int, default=S, metavar="PX",
+                   help=f"also drop PX pixels around each instrument, where depth edges bleed (default "
+                        f"{DEFAULT_INSTRUMENT_MARGIN_PX})")
+
     g = p.add_argument_group("fusion")
     g.add_argument("--voxel-size", type=float, default=S, metavar="MM", help=f"TSDF voxel size in mm (default {DEFAULT_VOXEL_SIZE_MM:g})")
     g.add_argument("--truncation", type=float, default=S, metavar="MM", help=f"TSDF truncation distance in mm (default {DEFAULT_TRUNCATION_MM:g})")
@@ -120,6 +137,14 @@ def register(subparsers) -> None:
                    help="camera poses: static (default), estimate (frame-to-model tracking) or a file "
                         "(4x4 per frame, 'frame [time] 4x4' lines, or TUM)")
     g.add_argument("--pose-unit", choices=("mm", "cm", "m"), default=S, help="translation unit of a poses file (default mm)")
+    g.add_argument("--scene", default=S, metavar="static|dynamic",
+                   help="static (default): a rigid scene, every observation counts alike; dynamic: breathing "
+                        "tissue and moving instruments, old observations fade and a mesh is kept per keyframe")
+    g.add_argument("--memory-s", type=float, default=S, metavar="S",
+                   help=f"--scene dynamic: half-life of an observation, seconds of frame time; a surface unseen "
+                        f"for S seconds leaves the mesh (default {DEFAULT_MEMORY_S:g})")
+    g.add_argument("--keyframe-every", type=int, default=S, metavar="N",
+                   help=f"--scene dynamic: write OUT/meshes/NNNNNN.ply every N processed frames (default {DEFAULT_KEYFRAME_EVERY})")
 
     g = p.add_argument_group("outputs")
     g.add_argument("--depth-frame", choices=("rectified", "raw"), default=S,
@@ -212,4 +237,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {timing['frames_per_s']:.2f} frames/s (matcher alone {timing['matcher_frames_per_s']:.2f}); "
               f"bottleneck: {timing['bottleneck']}")
     print(f"  mesh: {mesh.get('vertices', 0)} vertices, {mesh.get('triangles', 0)} triangles in {summary.out_dir / 'mesh.ply'}")
+    if "keyframes" in mesh:
+        print(f"  keyframe meshes: {mesh['keyframes']['count']} in {summary.out_dir / 'meshes'}")
     return 0

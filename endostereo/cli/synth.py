@@ -6,7 +6,8 @@ import time
 
 from endostereo.cli._args import size_wxh
 from endostereo.synth.motion import MOTIONS
-from endostereo.synth.recording import LAYOUTS, SynthConfig, write_recording
+from endostereo.synth.deformation import PERIOD_RANGE_S
+from endostereo.synth.recording import LAYOUTS, MAX_DEFORM_MM, SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 
 EPILOG = """\
@@ -16,6 +17,7 @@ examples:
   endostereo synth still/ --motion static --layout images            # PNG frames, fixed camera
   endostereo synth smoky/ --smoke 0.5 --blur 1.0 --instruments 2     # harder conditions
   endostereo synth clean/ --ideal                                    # no highlights, noise, vignetting
+  endostereo synth moving/ --deform 5 --instrument-motion --frames 40 # breathing tissue, working tools
 
 OUT_DIR then works like a real recording:
   endostereo rectify OUT_DIR --out rect/   # its rectified views are the ones ground_truth/ describes
@@ -24,7 +26,9 @@ OUT_DIR then works like a real recording:
 OUT_DIR gets the videos (or left/ and right/ PNG folders), endoscope_calibration.yaml (SCARED
 layout), endostereo.yaml (layout, fps) and ground_truth/: disparity/ and depth/ (EXR, px and mm)
 and occlusion/ (PNG) of the rectified left view for the default rectification, depth_raw/,
-disparity_right/, occlusion_right/, instrument/, poses.txt, mesh.ply, rectification.yaml.
+disparity_right/, occlusion_right/, instrument/, poses.txt, mesh.ply, rectification.yaml,
+instruments/NNNNNN.ply (the instruments' surface per frame) and, when the tissue moves
+(--deform, --instrument-motion), mesh/NNNNNN.ply (the tissue surface per frame).
 See docs/synthetic.md for the scene and rig models and every file's units and frame.
 """
 
@@ -59,6 +63,14 @@ def register(subparsers) -> None:
                    help="number of instruments (default: 1-2 from the seed)")
     p.add_argument("--organs", type=int, default=None, metavar="N",
                    help="organs in front of the tissue wall (default: 1-2 from the seed)")
+    p.add_argument("--deform", type=float, default=0.0, metavar="MM",
+                   help=f"breathing amplitude in mm: the tissue (wall and organs) recedes from the scope "
+                        f"and returns, periodically (period {PERIOD_RANGE_S[0]:g}-{PERIOD_RANGE_S[1]:g} s from "
+                        f"the seed, zero at frame 0); each point moves 0.5-1 x MM, mostly along the view. "
+                        f"0 = no breathing (default), at most {MAX_DEFORM_MM:g}")
+    p.add_argument("--instrument-motion", action="store_true",
+                   help="instruments work in cycles of a few seconds: enter along the shaft, sweep over the "
+                        "tissue, grasp it (denting it 2-4 mm), retract out of view (default: they hover)")
     p.add_argument("--smoke", type=float, default=0.0, metavar="D", help="surgical smoke density 0..1 (default 0)")
     p.add_argument("--blur", type=float, default=0.0, metavar="PX", help="defocus blur sigma in px (default 0)")
     p.add_argument("--noise", type=float, default=None, metavar="S",
@@ -79,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     effects = effects.with_(smoke=args.smoke, blur_px=args.blur)
     config = SynthConfig(size=args.size, frames=args.frames, seed=args.seed, fps=args.fps, layout=args.layout,
                          motion=args.motion, instruments=args.instruments, organs=args.organs, effects=effects,
-                         codec=args.codec)
+                         codec=args.codec, deform_mm=args.deform, instrument_motion=args.instrument_motion)
     start = time.perf_counter()
     summary = write_recording(args.out_dir, config, progress=not args.quiet, overwrite=args.overwrite)
     w, h = config.size

@@ -67,15 +67,18 @@ class FusionSettings:
             raise InputError(f"truncation ({self.truncation_mm} mm) must be at least one voxel ({self.voxel_size_mm} mm)")
 
 
-def to_torch(tensor: o3d.core.Tensor):
+def to_torch(tensor: o3d.core.Tensor, copy_ok: bool = True):
     """An Open3D tensor as a torch tensor on the same device, sharing memory (DLPack); a copy on
-    the CPU when this torch cannot take it (a CPU-only torch beside a CUDA Open3D)."""
+    the CPU when this torch cannot take it (a CPU-only torch beside a CUDA Open3D), or, with
+    ``copy_ok=False``, BufferError then (for callers that write through the view)."""
     import torch
     import torch.utils.dlpack
 
     try:
         return torch.utils.dlpack.from_dlpack(tensor.to_dlpack())
-    except (RuntimeError, TypeError, BufferError):
+    except (RuntimeError, TypeError, BufferError) as exc:
+        if not copy_ok:
+            raise BufferError(f"torch cannot share this Open3D tensor's memory ({exc})") from exc
         return torch.from_numpy(tensor.cpu().numpy())
 
 
@@ -114,7 +117,7 @@ class TsdfFusion:
         return float(self.settings.truncation_mm / self.settings.voxel_size_mm)
 
     def integrate(self, depth_mm: np.ndarray, color_rgb: np.ndarray, K: np.ndarray,
-                  world_from_cam: np.ndarray) -> None:
+                  world_from_cam: np.ndarray, time_s: float | None = None) -> None:
         """Integrate one frame.
 
         Args:
@@ -122,6 +125,7 @@ class TsdfFusion:
             color_rgb: H x W x 3 uint8 RGB of the same camera.
             K: 3 x 3 intrinsics of that camera, px.
             world_from_cam: 4 x 4 pose of that camera, mm.
+            time_s: the frame's time, s (a rigid scene does not need it; fading fusion does).
         """
         depth = np.nan_to_num(np.asarray(depth_mm, dtype=np.float32), nan=0.0)  # 0 = no data for Open3D
         if not np.any(depth > 0):

@@ -12,7 +12,7 @@ import yaml
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
 from endostereo.pipeline.settings import ReconstructSettings
-from endostereo.sinks.files import MESH_NAME, REPORT_NAME, TRAJECTORY_NAME, frame_name
+from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
 RECTIFICATION_NAME = "rectification.yaml"
@@ -80,6 +80,10 @@ def clear_outputs(out: Path) -> None:
             for p in folder.iterdir():
                 if p.is_file() and p.stem.isdigit() and p.suffix in (".exr", ".png"):
                     p.unlink()
+    if (out / MESHES_DIR).is_dir():
+        for p in (out / MESHES_DIR).iterdir():
+            if p.is_file() and p.stem.isdigit() and p.suffix == ".ply":
+                p.unlink()
 
 
 def has_previous_run(out: Path, settings: ReconstructSettings) -> bool:

@@ -17,6 +17,7 @@ from endostereo import __version__
 from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.depth import disparity_range_px
 from endostereo.errors import InputError
+from endostereo.instruments import InstrumentMasks
 from endostereo.io.frames import FrameRange, SkippedFrame
 from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
@@ -29,7 +30,8 @@ from endostereo.pipeline.recording import open_recording
 from endostereo.pipeline.settings import ReconstructSettings
 from endostereo.pipeline.stages import Run
 from endostereo.results import RunSummary
-from endostereo.sinks.files import MESH_NAME, TRAJECTORY_NAME, frame_name
+from endostereo.fusion.fading import KEEP_FRACTION
+from endostereo.sinks.files import MESH_NAME, MESHES_DIR, TRAJECTORY_NAME, frame_name
 from endostereo.sinks.progress import ProgressSink
 
 log = logging.getLogger("endostereo.pipeline")
@@ -65,9 +67,9 @@ def _stage_report(run: Run) -> dict:
     stages = {k: {"total_s": round(v, 4), "per_frame_ms": round(1000 * v / n, 2)} for k, v in sorted(run.stage_s.items())}
     match_s = run.stage_s.get("match", 0.0)
     per_thread = {
-        "reader": run.stage_s.get("decode", 0.0) + run.stage_s.get("rectify", 0.0),
+        "reader": run.stage_s.get("decode", 0.0) + run.stage_s.get("rectify", 0.0) + run.stage_s.get("instruments", 0.0),
         "matcher": match_s + run.stage_s.get("filter", 0.0),
-        "fusion": run.stage_s.get("fuse", 0.0),
+        "fusion": run.stage_s.get("fuse", 0.0) + run.stage_s.get("keyframe", 0.0),
         "writer": run.stage_s.get("write", 0.0),
         **{w.name: w.busy_s for w in run.sink_workers},
     }
@@ -145,13 +147,18 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
             return _finished_summary(out, report)
     done = {i: r for i, r in previous_run(out, settings, rect).items() if i in set(wanted)}
     matcher = build_matcher(settings, rect)
+    instruments = InstrumentMasks.from_setting(settings.instrument_masks, rect, wanted,
+                                               "cpu" if settings.device == "auto" else settings.device,
+                                               settings.instrument_segmenter)
 
     out.mkdir(parents=True, exist_ok=True)
     rect.save(out / RECTIFICATION_NAME)
     extra = list(sinks or [])
     rerun = _rerun_sink(settings, out)
     progress = ProgressSink(disable=not settings.progress)
-    run = Run(recording, out, settings, matcher, [*extra, *([rerun] if rerun else []), progress], done, wanted)
+    run = Run(recording, out, settings, matcher, [*extra, *([rerun] if rerun else []), progress], done, wanted,
+              instruments)
+    dynamic = settings.scene == "dynamic"
 
     report: dict[str, Any] = {
         "format": "endostereo-report", "version": 1, "status": "running",
@@ -166,8 +173,13 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
                           "baseline_mm": rect.baseline_mm,
                           "disparity_range_px": list(disparity_range_px(rect, settings.depth_range_mm))},
         "matcher": matcher.describe() if hasattr(matcher, "describe") else {"name": matcher.name},
+        "instruments": ({"masks": "off"} if instruments is None else
+                        {"masks": settings.instrument_masks, "margin_px": settings.instrument_margin_px,
+                         **instruments.describe()}),
         "fusion": {"device": str(run.fusion.device), "voxel_size_mm": settings.voxel_size_mm,
-                   "truncation_mm": settings.truncation_mm, "poses": run.poses.kind},
+                   "truncation_mm": settings.truncation_mm, "poses": run.poses.kind, "scene": settings.scene,
+                   **({"memory_s": settings.memory_s, "keyframe_every": settings.keyframe_every,
+                       "keep_fraction": KEEP_FRACTION} if dynamic else {})},
         "frames": {"selected": len(wanted), "first": wanted[0], "last": wanted[-1], "every": settings.every,
                    "done_before": len(done)},
     }
@@ -193,11 +205,17 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         "mesh": {"file": MESH_NAME if mesh is not None else None,
                  "vertices": 0 if mesh is None else int(len(mesh.vertices)),
                  "triangles": 0 if mesh is None else int(len(mesh.triangles)),
-                 "min_weight": run.fusion.min_weight(), "frame": "first processed frame's raw left camera, mm"},
+                 "min_weight": run.fusion.min_weight(), "frame": "first processed frame's raw left camera, mm",
+                 "voxel_blocks": int(run.fusion.grid.hashmap().size()),
+                 **({"at": "the last frame's model", "blocks_freed": run.fusion.blocks_freed,
+                     "keyframes": {"count": len(run.keyframes), "frames": sorted(run.keyframes),
+                                   "files": f"{MESHES_DIR}/NNNNNN.ply"}} if dynamic else {})},
         "outputs": {"depth": "depth/NNNNNN.exr", "confidence": "confidence/NNNNNN.exr",
-                    "occlusion": "occlusion/NNNNNN.png", "mesh": MESH_NAME, "trajectory": TRAJECTORY_NAME,
+                    "occlusion": "occlusion/NNNNNN.png", "mesh": MESH_NAME,
+                    **({"instrument": "instrument/NNNNNN.png"} if instruments is not None else {}), "trajectory": TRAJECTORY_NAME,
                     "rectification": RECTIFICATION_NAME, "journal": JOURNAL_NAME,
                     **({"depth_raw": "depth_raw/NNNNNN.exr"} if settings.depth_frame == "raw" else {}),
+                    **({"meshes": f"{MESHES_DIR}/NNNNNN.ply"} if dynamic else {}),
                     **({"recording": RECORDING_NAME} if rerun is not None else {})},
     })
     if run.error is not None:

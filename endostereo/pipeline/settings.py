@@ -10,12 +10,17 @@ from typing import Any
 from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.errors import InputError
-from endostereo.fusion import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.io.frames import FrameRange
+from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import Manifest
 
 MATCHERS = ("sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
+SCENES = ("static", "dynamic")
+#: Settings of the dynamic scene only: a static run's fingerprint leaves them (and ``scene``)
+#: out, so runs made before scenes existed can still be resumed.
+_DYNAMIC_ONLY = ("scene", "memory_s", "keyframe_every")
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)
@@ -43,10 +48,16 @@ class ReconstructSettings:
         occlusion_threshold (drop above), min_confidence (drop below; None: the matcher's
         :data:`DEFAULT_MIN_CONFIDENCE`), depth_range_mm (near, far),
         speckle_size (drop regions of at most this many px per megapixel; 0 keeps them).
+    Instruments:
+        instrument_masks ("auto": the built-in segmenter | "off" | a folder of one mask per raw
+        left frame), instrument_segmenter ("default" | a weights file for "auto"),
+        instrument_margin_px (masks grow by this much before pixels are dropped).
     Fusion:
         voxel_size_mm, truncation_mm, mesh_min_weight (None: min(3, frames fused)),
         poses ("static" | "estimate" | a file; None: the manifest's file, else static),
-        pose_unit (translation unit of a poses file: mm, cm or m).
+        pose_unit (translation unit of a poses file: mm, cm or m),
+        scene ("static": a rigid scene, every observation counts alike; "dynamic": observations
+        fade with half-life memory_s seconds, and a mesh is kept every keyframe_every frames).
     Outputs:
         depth_frame ("rectified" | "raw": also depth_raw/), rerun ("save" | "spawn" |
         "connect[=URL]" | "off"), partial_mesh_every (frames between meshes sent to live sinks).
@@ -74,11 +85,18 @@ class ReconstructSettings:
     depth_range_mm: tuple[float, float] = DEFAULT_DEPTH_RANGE_MM
     speckle_size: float = DEFAULT_SPECKLE_PX_PER_MPX
 
+    instrument_masks: str = "auto"
+    instrument_segmenter: str = "default"
+    instrument_margin_px: int = DEFAULT_INSTRUMENT_MARGIN_PX
+
     voxel_size_mm: float = DEFAULT_VOXEL_SIZE_MM
     truncation_mm: float = DEFAULT_TRUNCATION_MM
     mesh_min_weight: float | None = None
     poses: str | None = None
     pose_unit: str = "mm"
+    scene: str = "static"
+    memory_s: float = DEFAULT_MEMORY_S
+    keyframe_every: int = DEFAULT_KEYFRAME_EVERY
 
     depth_frame: str = "rectified"
     rerun: str = "save"
@@ -113,9 +131,10 @@ class ReconstructSettings:
         values.update(overrides)
         settings = cls(**values)
         # Paths in the manifest are relative to its folder.
-        for key in ("calibration", "poses"):
+        for key in ("calibration", "poses", "instrument_masks", "instrument_segmenter"):
             value = getattr(settings, key)
-            if key not in overrides and key in values and value not in (None, "static", "estimate"):
+            if key not in overrides and key in values and value not in (None, "static", "estimate", "auto", "off",
+                                                                        "default"):
                 setattr(settings, key, str(Path(video_dir) / value))
         return settings
 
@@ -132,11 +151,16 @@ class ReconstructSettings:
         need(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
              f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
         need(self.speckle_size >= 0, f"--speckle-size must be >= 0 px per megapixel, got {self.speckle_size}")
+        need(bool(str(self.instrument_masks).strip()), "--instrument-masks must be auto, off or a folder of masks")
+        need(self.instrument_margin_px >= 0, f"--instrument-margin must be >= 0 px, got {self.instrument_margin_px}")
         near, far = self.depth_range_mm
         need(0 < near < far, f"--depth-range needs 0 < NEAR < FAR, got {near} {far}")
         need(self.voxel_size_mm > 0, f"--voxel-size must be positive, got {self.voxel_size_mm}")
         need(self.truncation_mm >= self.voxel_size_mm,
              f"--truncation ({self.truncation_mm} mm) must be at least the voxel size ({self.voxel_size_mm} mm)")
+        need(self.scene in SCENES, f"--scene must be static or dynamic, got {self.scene!r}")
+        need(self.memory_s > 0, f"--memory-s must be a positive number of seconds, got {self.memory_s}")
+        need(self.keyframe_every >= 1, f"--keyframe-every must be >= 1 frame, got {self.keyframe_every}")
         need(self.depth_frame in ("rectified", "raw"), f"--depth-frame must be rectified or raw, got {self.depth_frame!r}")
         need(self.rerun.split("=", 1)[0] in RERUN_MODES, f"--rerun must be save, spawn, connect[=URL] or off, got {self.rerun!r}")
         need(self.prefetch >= 1, f"--prefetch must be >= 1, got {self.prefetch}")
@@ -157,4 +181,5 @@ class ReconstructSettings:
 
     def fingerprint(self) -> dict:
         """The settings that determine results (compared on resume)."""
-        return {k: v for k, v in self.to_dict().items() if k not in _RUN_CONTROL}
+        skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ())
+        return {k: v for k, v in self.to_dict().items() if k not in skip}

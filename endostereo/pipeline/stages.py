@@ -14,7 +14,8 @@ import numpy as np
 from endostereo.calibration.rectify import Rectification
 from endostereo.depth import DepthFilter, RawDepthResampler
 from endostereo.errors import InputError
-from endostereo.fusion import FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
+from endostereo.instruments import InstrumentMasks, grow
+from endostereo.fusion import FadingTsdfFusion, FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
 from endostereo.io.frames import FrameRange, SkippedFrame, StereoFrame
 from endostereo.io.poses import read_poses
 from endostereo.matching import Matcher, MatchResult
@@ -51,6 +52,7 @@ class _Decoded:
     timings_s: dict[str, float]
     saved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # replay: depth, confidence, occlusion
     record: dict | None = None
+    instrument: np.ndarray | None = None  # H x W bool, rectified left view
 
 
 @dataclass
@@ -71,12 +73,25 @@ class _PartialMesh:
     mesh: Mesh
 
 
+@dataclass
+class _Keyframe:
+    """Fusion -> writer (dynamic scenes): the surface at keyframe ``index``; mesh None when a
+    replayed keyframe's file from the earlier run is kept and no live sink wants it."""
+
+    index: int
+    time_s: float
+    mesh: Mesh | None
+    replayed: bool
+
+
 class Run:
     """One reconstruction: holds the stages' state; :meth:`execute` runs the threads."""
 
     def __init__(self, recording: Recording, out: Path, settings: ReconstructSettings, matcher: Matcher,
-                 sinks: list, done: dict[int, dict], wanted: list[int]) -> None:
+                 sinks: list, done: dict[int, dict], wanted: list[int],
+                 instruments: InstrumentMasks | None = None) -> None:
         self.rec = recording
+        self.instruments = instruments
         self.rect = recording.rectification
         self.out = out
         self.settings = settings
@@ -85,8 +100,12 @@ class Run:
         self.wanted = wanted
         self.filter = DepthFilter(settings.occlusion_threshold, settings.confidence_threshold, settings.depth_range_mm,
                                   settings.speckle_size)
-        self.fusion = TsdfFusion(FusionSettings(settings.voxel_size_mm, settings.truncation_mm,
-                                                settings.depth_range_mm[1], settings.mesh_min_weight), settings.device)
+        fusion_settings = FusionSettings(settings.voxel_size_mm, settings.truncation_mm, settings.depth_range_mm[1],
+                                         settings.mesh_min_weight)
+        self.fusion = (FadingTsdfFusion(fusion_settings, settings.memory_s, settings.device)
+                       if settings.scene == "dynamic" else TsdfFusion(fusion_settings, settings.device))
+        self.position = {index: p for p, index in enumerate(wanted)}  # keyframes count selected frames
+        self.keyframes: list[int] = []
         self.poses = make_poses(settings, self.rect, self.fusion, recording.source.fps)
         resampler = RawDepthResampler(recording.calibration, self.rect) if settings.depth_frame == "raw" else None
         self.files = FilesSink(out, self.rect.raw_from_rect, resampler)
@@ -123,7 +142,15 @@ class Run:
                     timings = {"decode": t_decode, "rectify": time.perf_counter() - t1}
                     record = self.done_before.get(item.index)
                     saved = self.files.read_frame(item.index) if record is not None else None
-                    item = _Decoded(item, left_rect, right_rect, timings, saved, record)
+                    instrument = None
+                    if record is not None:
+                        instrument = self.files.read_instrument(item.index)
+                    elif self.instruments is not None:
+                        # Here, ahead of the matcher: the segmenter's ~0.1 s overlaps the match.
+                        t2 = time.perf_counter()
+                        instrument = self.instruments.rectified(item.index, left_rect)
+                        timings["instruments"] = time.perf_counter() - t2
+                    item = _Decoded(item, left_rect, right_rect, timings, saved, record, instrument)
                 if not put(q_in, item, self.flags, stop_on_halt=True):
                     return
         finally:
@@ -133,7 +160,8 @@ class Run:
     # fusion thread: pose + integration
     def _fuse(self, q_fuse: queue.Queue, q_write: queue.Queue) -> None:
         since_mesh = 0
-        every = self.settings.partial_mesh_every if self.live_sinks else 0
+        # Dynamic scenes send their keyframe meshes instead of partial ones.
+        every = self.settings.partial_mesh_every if self.live_sinks and self.settings.scene == "static" else 0
         while True:
             item = get(q_fuse, self.flags)
             if item is END:
@@ -143,7 +171,8 @@ class Run:
                     return
                 continue
             result = self._fuse_one(item)
-            if not put(q_write, result, self.flags):
+            keyframe = self._keyframe(result)
+            if not put(q_write, result, self.flags) or (keyframe is not None and not put(q_write, keyframe, self.flags)):
                 return
             since_mesh += 0 if result.replayed else 1
             if every and since_mesh >= every:
@@ -152,6 +181,22 @@ class Run:
                 if mesh is not None and not put(q_write, _PartialMesh(result.index, mesh), self.flags):
                     return
         put(q_write, END, self.flags)
+
+    def _keyframe(self, result: FrameResult) -> _Keyframe | None:
+        """Dynamic scenes, every ``keyframe_every``-th selected frame: the surface now, then the
+        faded blocks freed. Replayed keyframes are extracted again for the live sinks (the model
+        is rebuilt as it was, so the recording gets every keyframe); their files are kept."""
+        if self.settings.scene != "dynamic" or (self.position.get(result.index, 0) + 1) % self.settings.keyframe_every:
+            return None
+        t0 = time.perf_counter()
+        mesh = None
+        if not (result.replayed and not self.live_sinks and self.files.keyframe_path(result.index).is_file()):
+            mesh = self.fusion.extract_mesh()
+            if mesh is None:
+                return None
+        self.fusion.free_faded_blocks()
+        result.timings_s["keyframe"] = time.perf_counter() - t0
+        return _Keyframe(result.index, result.time_s, mesh, result.replayed)
 
     def _fuse_one(self, item: "_Decoded | _Matched") -> FrameResult:
         t0 = time.perf_counter()
@@ -169,14 +214,14 @@ class Run:
             keep, disparity = item.keep, item.match.disparity_px
             world_from_rect = self.poses.locate(decoded.frame.index, decoded.frame.time_s, depth, decoded.left_rect)
             replayed = False
-        self.fusion.integrate(depth, decoded.left_rect, self.rect.K, world_from_rect)
+        self.fusion.integrate(depth, decoded.left_rect, self.rect.K, world_from_rect, decoded.frame.time_s)
         timings = dict(decoded.timings_s)
         timings["fuse"] = time.perf_counter() - t0
         return FrameResult(
             index=decoded.frame.index, time_s=decoded.frame.time_s, left_rect=decoded.left_rect,
             right_rect=decoded.right_rect, disparity_px=disparity, occlusion_prob=occlusion,
             confidence=confidence, keep=keep, depth_mm=depth, K_rect=self.rect.K,
-            world_from_rect=world_from_rect, timings_s=timings, replayed=replayed,
+            world_from_rect=world_from_rect, timings_s=timings, replayed=replayed, instrument=decoded.instrument,
         )
 
     # writer thread: files, journal, progress; then hand the frame to the other sinks
@@ -188,6 +233,8 @@ class Run:
                     return
                 if isinstance(item, _PartialMesh):
                     self._forward("on_partial_mesh", item.index, item.mesh)
+                elif isinstance(item, _Keyframe):
+                    self._write_keyframe(item)
                 elif isinstance(item, SkippedFrame):
                     self._write_skipped(item)
                 else:
@@ -200,6 +247,16 @@ class Run:
         for worker in self.sink_workers:
             if not put(worker.queue, (method, args), self.flags):
                 raise Abort()
+
+    def _write_keyframe(self, item: _Keyframe) -> None:
+        if item.mesh is not None:
+            if not (item.replayed and self.files.keyframe_path(item.index).is_file()):
+                self.files.on_keyframe_mesh(item.index, item.time_s, item.mesh)
+            for worker in self.sink_workers:
+                if hasattr(worker.sink, "on_keyframe_mesh") and not put(
+                        worker.queue, ("on_keyframe_mesh", (item.index, item.time_s, item.mesh)), self.flags):
+                    raise Abort()
+        self.keyframes.append(item.index)
 
     def _write_skipped(self, item: SkippedFrame) -> None:
         log.warning("skipping frame %d: %s", item.index, item.reason)
@@ -251,7 +308,8 @@ class Run:
                 t1 = time.perf_counter()
                 match = self.matcher.match(item.left_rect, item.right_rect)
                 t2 = time.perf_counter()
-                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left)
+                exclude = None if item.instrument is None else grow(item.instrument, self.settings.instrument_margin_px)
+                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left, exclude)
                 item.timings_s["match"] = t2 - t1
                 item.timings_s["filter"] = time.perf_counter() - t2
                 item = _Matched(item, match, keep, depth)

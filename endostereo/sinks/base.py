@@ -20,5 +20,8 @@ class Sink(Protocol):
     def on_partial_mesh(self, index: int, mesh: Mesh) -> None:
         """Optionally called while fusing with the mesh so far (after frame ``index``)."""
 
+    # Optional: ``on_skipped(index, reason)``; and ``on_keyframe_mesh(index, time_s, mesh)``,
+    # called in dynamic scenes with the surface at each keyframe (instead of partial meshes).
+
     def on_finish(self, summary: RunSummary) -> None:
         """Called once at the end, also after an interruption (with what was done)."""

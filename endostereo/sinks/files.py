@@ -7,7 +7,9 @@ Layout of OUT (frame numbers are the recording's, 6 digits)::
     depth_raw/NNNNNN.exr    (--depth-frame raw) the same resampled to the raw left image
     confidence/NNNNNN.exr   float32 confidence in [0, 1], rectified left view
     occlusion/NNNNNN.png    8-bit occlusion probability x 255, rectified left view
+    instrument/NNNNNN.png   (instrument masks on) 255 where an instrument was masked out, rectified left view
     mesh.ply                fused mesh, mm, world = first frame's raw left camera
+    meshes/NNNNNN.ply       (--scene dynamic) the surface at each keyframe, same frame and units
     trajectory.txt          TUM poses of the raw left camera, mm
     report.json             settings, versions, frames done and skipped, seconds per stage
 """
@@ -31,6 +33,7 @@ FRAME_DIRS = ("depth", "depth_raw", "confidence", "occlusion")
 REPORT_NAME = "report.json"
 MESH_NAME = "mesh.ply"
 TRAJECTORY_NAME = "trajectory.txt"
+MESHES_DIR = "meshes"
 
 
 def frame_name(index: int) -> str:
@@ -68,7 +71,7 @@ class FilesSink:
         self.raw_resampler = raw_resampler
 
     def path(self, kind: str, index: int) -> Path:
-        suffix = ".png" if kind == "occlusion" else ".exr"
+        suffix = ".png" if kind in ("occlusion", "instrument") else ".exr"
         return self.out_dir / kind / f"{frame_name(index)}{suffix}"
 
     def on_start(self, meta: dict) -> None:
@@ -85,6 +88,8 @@ class FilesSink:
         _write_exr_atomic(self.path("confidence", i), result.confidence)
         occlusion = np.clip(np.rint(np.nan_to_num(result.occlusion_prob, nan=1.0) * 255.0), 0, 255).astype(np.uint8)
         write_rgb(self.path("occlusion", i), occlusion)
+        if result.instrument is not None:
+            write_rgb(self.path("instrument", i), np.asarray(result.instrument, bool).astype(np.uint8) * 255)
         if self.raw_resampler is not None:
             _write_exr_atomic(self.path("depth_raw", i), self.raw_resampler(result.depth_mm))
         # Depth last: its presence marks the frame's maps as complete.
@@ -92,6 +97,13 @@ class FilesSink:
 
     def on_partial_mesh(self, index: int, mesh: Mesh) -> None:
         """Partial meshes are for live viewers; the file is written once, at the end."""
+
+    def keyframe_path(self, index: int) -> Path:
+        return self.out_dir / MESHES_DIR / f"{frame_name(index)}.ply"
+
+    def on_keyframe_mesh(self, index: int, time_s: float, mesh: Mesh) -> None:
+        """A dynamic scene's surface at keyframe ``index`` (the world frame of mesh.ply), atomically."""
+        write_mesh_ply(mesh, self.keyframe_path(index))
 
     def on_finish(self, summary: RunSummary) -> None:
         if summary.mesh is not None:
@@ -113,3 +125,8 @@ class FilesSink:
         confidence = read_exr(self.path("confidence", index))
         occlusion = read_rgb(self.path("occlusion", index))[..., 0].astype(np.float32) / 255.0
         return depth, confidence, occlusion
+
+    def read_instrument(self, index: int) -> np.ndarray | None:
+        """The instrument mask of a frame written earlier (None when that run wrote none)."""
+        path = self.path("instrument", index)
+        return read_rgb(path)[..., 0] > 0 if path.is_file() else None

@@ -68,14 +68,41 @@ class Instrument:
         wobble = self.wobble_mm * np.sin(2 * np.pi * self.wobble_hz * time_s + self.wobble_phase)
         return self.target_mm + (1.0 - inserted) * self.retract_mm * back + wobble[0] * side1 + wobble[1] * side2
 
-    def mesh(self, time_s: float) -> Mesh:
-        """The instrument at ``time_s`` in the world frame."""
-        hinge = self.hinge_at(time_s)
+    def opening_at(self, time_s: float) -> float:
+        """Jaw opening angle (rad, both jaws together) at ``time_s``."""
+        return 0.5 * self.open_max_rad * (1.0 + np.sin(2 * np.pi * self.open_hz * time_s + self.open_phase))
+
+    def frame_at(self, hinge: np.ndarray, roll_rad: float | None = None) -> np.ndarray:
+        """3 x 3 local -> world rotation of the tool with its hinge at ``hinge`` (local +z points
+        back along the shaft to the trocar); ``roll_rad`` None: the tool's own roll."""
         back = _unit(self.fulcrum_mm - hinge)
         e1 = _unit(np.cross(back, [0.0, 1.0, 0.0]))
         e2 = np.cross(back, e1)
-        c, s = np.cos(self.roll_rad), np.sin(self.roll_rad)
-        frame = np.stack([c * e1 + s * e2, -s * e1 + c * e2, back], 1)  # local -> world rotation
+        roll = self.roll_rad if roll_rad is None else roll_rad
+        c, s = np.cos(roll), np.sin(roll)
+        return np.stack([c * e1 + s * e2, -s * e1 + c * e2, back], 1)
+
+    def _jaw_corners(self, sign: float) -> np.ndarray:
+        """8 x 3 local corners of one closed jaw (x fastest, then y, then z, as hexahedron wants);
+        it turns about the local x axis by ``sign * opening / 2``."""
+        # Local +z points back along the shaft, so the jaws reach towards -z; each jaw is a
+        # tapered block hinged at the origin, turned by half the opening angle.
+        r = self.radius_mm
+        half_w, thick, length = 0.75 * r, 0.55 * r, self.jaw_length_mm
+        corners = []
+        for z in (0.0, -length):
+            taper = 1.0 if z == 0.0 else 0.45
+            for y in (0.0, sign * thick * (1.0 if z == 0.0 else 0.6)):
+                corners += [[-half_w * taper, y, z], [half_w * taper, y, z]]
+        return np.asarray(corners)
+
+    def mesh(self, time_s: float) -> Mesh:
+        """The instrument at ``time_s`` in the world frame."""
+        return self.mesh_at(self.hinge_at(time_s), self.opening_at(time_s))
+
+    def mesh_at(self, hinge: np.ndarray, opening: float, roll_rad: float | None = None) -> Mesh:
+        """The instrument with its jaw hinge at ``hinge`` (3,), jaws ``opening`` rad apart."""
+        frame = self.frame_at(hinge, roll_rad)
         r = self.radius_mm
         clevis_mm = 1.2 * r
         shaft_mm = float(np.linalg.norm(self.fulcrum_mm - hinge)) + 60.0  # on past the trocar
@@ -83,20 +110,34 @@ class Instrument:
             cylinder(r, shaft_mm, SHAFT).transformed(np.eye(3), [0.0, 0.0, clevis_mm]),
             cylinder(0.8 * r, clevis_mm, METAL),
         ]
-        opening = 0.5 * self.open_max_rad * (1.0 + np.sin(2 * np.pi * self.open_hz * time_s + self.open_phase))
-        half_w, thick, length = 0.75 * r, 0.55 * r, self.jaw_length_mm
         for sign in (1.0, -1.0):
-            # Local +z points back along the shaft, so the jaws reach towards -z; each jaw is a
-            # tapered block hinged at the origin, turned by half the opening angle.
-            # Corners with x varying fastest, then y, then z, as hexahedron wants.
-            corners = []
-            for z in (0.0, -length):
-                taper = 1.0 if z == 0.0 else 0.45
-                for y in (0.0, sign * thick * (1.0 if z == 0.0 else 0.6)):
-                    corners += [[-half_w * taper, y, z], [half_w * taper, y, z]]
-            jaw = hexahedron(np.asarray(corners), METAL)
+            jaw = hexahedron(self._jaw_corners(sign), METAL)
             parts.append(jaw.transformed(_rot_x(sign * 0.5 * opening), np.zeros(3)))
         return Mesh.concatenate(parts).transformed(frame, hinge)
+
+    def contact_points(self, time_s: float) -> np.ndarray:
+        """Points on the instrument's front (jaws, clevis, first 30 mm of shaft) at ``time_s``."""
+        return self.contact_points_at(self.hinge_at(time_s), self.opening_at(time_s))
+
+    def contact_points_at(self, hinge: np.ndarray, opening: float, roll_rad: float | None = None) -> np.ndarray:
+        """K x 3 points (world, mm) filling the jaws (about 1 mm apart) and circling the clevis and
+        the front of the shaft, with the hinge at ``hinge``: where the tool can touch the tissue."""
+        n_len = int(np.ceil(self.jaw_length_mm)) + 1
+        a, b, c = np.meshgrid(np.linspace(0, 1, 3), np.linspace(0, 1, 3), np.linspace(0, 1, n_len), indexing="ij")
+        a, b, c = a.ravel()[:, None], b.ravel()[:, None], c.ravel()[:, None]
+        points = []
+        for sign in (1.0, -1.0):
+            k = self._jaw_corners(sign) @ _rot_x(sign * 0.5 * opening).T
+            # Trilinear blend of the corners (x fastest, then y, then z).
+            bottom = (1 - b) * ((1 - a) * k[0] + a * k[1]) + b * ((1 - a) * k[2] + a * k[3])
+            top = (1 - b) * ((1 - a) * k[4] + a * k[5]) + b * ((1 - a) * k[6] + a * k[7])
+            points.append((1 - c) * bottom + c * top)
+        r = self.radius_mm
+        phi = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        for z in np.arange(0.0, 1.2 * r + 30.0, 1.5):
+            radius = 0.8 * r if z < 1.2 * r else r
+            points.append(np.stack([radius * np.cos(phi), radius * np.sin(phi), np.full(12, z)], 1))
+        return np.concatenate(points) @ self.frame_at(hinge, roll_rad).T + hinge
 
 
 def _distance_to_segment(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

@@ -1,7 +1,9 @@
 """Ray casting against the scene with Open3D's ``RaycastingScene``.
 
 The static tissue is put in one ray-casting scene, built once; the instruments, which move, in a
-small second one rebuilt per instant. A ray's hit is the nearer of the two.
+small second one rebuilt per instant. A ray's hit is the nearer of the two. Deforming tissue
+replaces the first scene per instant (:meth:`Caster.set_tissue`) and keeps its rest vertices, so
+each hit also reports the undeformed point it came from (the texture sticks to the tissue).
 """
 from __future__ import annotations
 
@@ -24,12 +26,16 @@ class Hits:
         points: (N, 3) float32 hit points (meaningless where ``hit`` is False).
         normals: (N, 3) float32 unit shading normals (interpolated or face), facing the ray origin.
         material: (N,) int16 material id, -1 where nothing was hit.
+        rest_points: (N, 3) float32 material coordinates of the hits: where the hit point was on
+            the undeformed tissue (the hit point itself on instruments); None when nothing
+            deforms (then they equal ``points``).
     """
 
     t: np.ndarray
     points: np.ndarray
     normals: np.ndarray
     material: np.ndarray
+    rest_points: np.ndarray | None = None
 
     @property
     def hit(self) -> np.ndarray:
@@ -39,8 +45,9 @@ class Hits:
 class _MeshScene:
     """One mesh in a RaycastingScene, with what shading needs to interpolate its normals."""
 
-    def __init__(self, mesh: Mesh, threads: int) -> None:
+    def __init__(self, mesh: Mesh, threads: int, rest_vertices: np.ndarray | None = None) -> None:
         self.mesh = mesh
+        self.rest_vertices = rest_vertices
         self.threads = threads
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3c.Tensor(mesh.vertices), o3c.Tensor(mesh.triangles.astype(np.uint32)))
@@ -62,6 +69,16 @@ class _MeshScene:
             + w2 * np.take(n, tri[:, 2], axis=0)
         return np.where(np.take(self.mesh.smooth, prim)[:, None], interp, result["primitive_normals"][rays])
 
+    def rest_points(self, result: dict[str, np.ndarray], rays: np.ndarray) -> np.ndarray:
+        """Rest positions of the hits ``rays``: the hit's barycentric blend of the rest vertices."""
+        prim = result["primitive_ids"][rays].astype(np.int64)
+        uv = result["primitive_uvs"][rays]
+        tri = np.take(self.mesh.triangles, prim, axis=0)
+        r = self.rest_vertices
+        w1, w2 = uv[:, :1], uv[:, 1:]
+        return ((1.0 - w1 - w2) * np.take(r, tri[:, 0], axis=0) + w1 * np.take(r, tri[:, 1], axis=0)
+                + w2 * np.take(r, tri[:, 2], axis=0)).astype(np.float32)
+
 
 def _rays(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     rays = np.empty((len(dirs), 6), np.float32)
@@ -81,7 +98,15 @@ class Caster:
 
     def __init__(self, tissue: Mesh, threads: int = 1) -> None:
         self.threads = threads
-        self._parts = [_MeshScene(tissue, threads)]
+        self._static = _MeshScene(tissue, threads)
+        self._parts = [self._static]
+
+    def set_tissue(self, mesh: Mesh | None, rest_vertices: np.ndarray | None = None) -> None:
+        """Replace the tissue by its deformed ``mesh``; ``rest_vertices`` (V x 3): the same vertices
+        undeformed (the texture's material coordinates). None: back to the tissue at rest (the
+        scene built at construction, hits exactly as for static tissue)."""
+        part = self._static if mesh is None else _MeshScene(mesh, self.threads, np.asarray(rest_vertices, np.float32))
+        self._parts = [part] + self._parts[1:]
 
     def set_instruments(self, mesh: Mesh | None) -> None:
         """Replace the moving geometry (None: no instruments)."""
@@ -107,11 +132,16 @@ class Caster:
             normals[won] = part.shading_normals(result, won)
             material[won] = np.take(part.mesh.material, result["primitive_ids"][won].astype(np.int64))
         points = (origin + dirs * np.where(hit, t, 0.0)[:, None]).astype(np.float32)
+        rest = None
+        if self._parts[0].rest_vertices is not None:
+            rest = points.copy()
+            won = np.flatnonzero(hit & (owner == 0))
+            rest[won] = self._parts[0].rest_points(results[0], won)
         # Two-sided shading: turn every normal towards the viewer.
         length = np.sqrt(np.einsum("ij,ij->i", normals, normals))
         facing = np.where(np.einsum("ij,ij->i", normals, dirs) > 0, -1.0, 1.0).astype(np.float32)
         normals *= (facing / np.maximum(length, 1e-12))[:, None]
-        return Hits(t, points, normals, material)
+        return Hits(t, points, normals, material, rest)
 
     def blocked(self, points: np.ndarray, target: np.ndarray) -> np.ndarray:
         """(N,) bool: the segment from each point to ``target`` (3,) crosses a surface.

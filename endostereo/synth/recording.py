@@ -32,6 +32,8 @@ from endostereo.synth.world import World, build_world
 LAYOUTS: tuple[str, ...] = ("separate", "top-bottom", "side-by-side", "images")
 VIDEO_NAMES = {"separate": ("left.mp4", "right.mp4"), "top-bottom": ("rgb.mp4",), "side-by-side": ("stereo.mp4",)}
 GROUND_TRUTH = "ground_truth"
+#: Largest breathing amplitude ``--deform`` accepts, mm (real breathing moves tissue 2-15 mm).
+MAX_DEFORM_MM = 20.0
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,10 @@ class SynthConfig:
         effects: photometric effects.
         codec: FourCC of the videos (OpenCV VideoWriter), e.g. "mp4v".
         threads: CPU threads for rendering.
+        deform_mm: breathing amplitude, mm: the most any tissue point moves by breathing (period
+            3-6 s from the seed); 0 = tissue at rest (unless instruments move and dent it).
+        instrument_motion: instruments go through enter / sweep / grasp / retract cycles and dent
+            the tissue they grasp; False: they hover and wobble.
     """
 
     size: tuple[int, int] = (320, 256)
@@ -62,6 +68,13 @@ class SynthConfig:
     effects: Effects = field(default_factory=Effects)
     codec: str = "mp4v"
     threads: int = 1
+    deform_mm: float = 0.0
+    instrument_motion: bool = False
+
+    @property
+    def tissue_moves(self) -> bool:
+        """Whether the tissue surface changes over time (per-frame meshes are written)."""
+        return self.deform_mm > 0 or self.instrument_motion
 
     def __post_init__(self) -> None:
         w, h = self.size
@@ -80,6 +93,9 @@ class SynthConfig:
         for name in ("instruments", "organs"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise InputError(f"--{name} must be >= 0")
+        if not 0 <= self.deform_mm <= MAX_DEFORM_MM:
+            raise InputError(f"--deform is the breathing amplitude in mm, 0 to {MAX_DEFORM_MM:g} "
+                             f"(real breathing: 2-15 mm), got {self.deform_mm:g}")
         e = self.effects
         if e.specular < 0 or e.noise < 0 or not 0 <= e.smoke <= 1 or e.blur_px < 0:
             raise InputError("effects out of range: specular, noise and blur must be >= 0, smoke in [0, 1]")
@@ -138,17 +154,19 @@ def _manifest(config: SynthConfig) -> dict:
             "seed": config.seed, "frames": config.frames, "size": f"{w}x{h}", "motion": config.motion,
             "instruments": config.instruments, "organs": config.organs, "codec": config.codec,
             "effects": asdict(config.effects),
+            "deform_mm": float(config.deform_mm), "instrument_motion": bool(config.instrument_motion),
         },
     }
 
 
-def _write_mesh(path: Path, world: World) -> None:
-    """The static tissue as PLY (world frame, mm) with its albedo as vertex colours (sRGB)."""
-    mesh: Mesh = world.scene.tissue
+def _write_mesh(path: Path, world: World, mesh: Mesh) -> None:
+    """The tissue ``mesh`` (world frame, mm) as PLY, with vertex normals and its albedo as vertex
+    colours (sRGB), the texture taken at the rest positions of the vertices."""
     material = np.zeros(len(mesh.vertices), np.int16)
     for k in range(3):
         material[mesh.triangles[:, k]] = mesh.material
-    verts = Hits(np.zeros(len(mesh.vertices), np.float32), mesh.vertices, mesh.normals, material)
+    rest = None if mesh is world.scene.tissue else world.scene.tissue.vertices
+    verts = Hits(np.zeros(len(mesh.vertices), np.float32), mesh.vertices, mesh.normals, material, rest)
     spacing = np.full(len(mesh.vertices), 1.0, np.float32)  # ~ vertex spacing: no sub-mm texture
     albedo = surface(verts, slice(None), world.scene.materials, world.scene.noise, spacing).albedo
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices.astype(np.float64)),
@@ -157,6 +175,17 @@ def _write_mesh(path: Path, world: World) -> None:
     legacy.vertex_colors = o3d.utility.Vector3dVector(np.clip(albedo, 0, 1).astype(np.float64) ** (1 / 2.2))
     if not o3d.io.write_triangle_mesh(str(path), legacy, write_ascii=False):
         raise OSError(f"cannot write {path}")
+
+
+def write_surface_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> None:
+    """A bare binary PLY: float32 vertex positions (mm) and triangles, nothing else (small)."""
+    vertices = np.ascontiguousarray(vertices, "<f4")
+    faces = np.empty(len(triangles), [("n", "u1"), ("v", "<i4", 3)])
+    faces["n"], faces["v"] = 3, triangles
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment endostereo synth, world frame, mm\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    path.write_bytes(header.encode("ascii") + vertices.tobytes() + faces.tobytes())
 
 
 def _write_poses(path: Path, poses: np.ndarray, times_s: np.ndarray) -> None:
@@ -213,9 +242,11 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise InputError(f"{out_dir} is not empty; choose a new folder or pass --overwrite (nothing was changed)")
     world = build_world(config.seed, config.size, config.motion, config.effects, config.instruments,
-                        config.organs, config.threads)
+                        config.organs, config.threads, config.deform_mm, config.instrument_motion)
     gt = out_dir / GROUND_TRUTH
-    for sub in ("disparity", "depth", "occlusion", "instrument", "depth_raw", "disparity_right", "occlusion_right"):
+    subs = ["disparity", "depth", "occlusion", "instrument", "depth_raw", "disparity_right", "occlusion_right"]
+    subs += ["mesh"] * config.tissue_moves + ["instruments"] * bool(world.scene.instruments)
+    for sub in subs:
         (gt / sub).mkdir(parents=True, exist_ok=True)
     writing.save(world.rig.calib, out_dir / formats.SCARED_NAME, format="scared")
     world.rig.rect.save(gt / "rectification.yaml")
@@ -228,6 +259,7 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
     renderer = world.renderer
     frames = _Frames(out_dir, config)
     ranges = []  # per frame: (min, max) disparity px, (min, max) depth mm
+    first_tissue = world.scene.tissue
     try:
         for i in tqdm(range(config.frames), desc="synth", unit="frame", disable=not progress):
             pose = poses[i]
@@ -247,10 +279,16 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
             write_rgb(gt / "occlusion" / f"{name}.png", truth.occlusion)
             write_rgb(gt / "occlusion_right" / f"{name}.png", truth.occlusion_right)
             write_rgb(gt / "instrument" / f"{name}.png", truth.instrument.astype(np.uint8) * 255)
+            if config.tissue_moves:
+                write_surface_ply(gt / "mesh" / f"{name}.ply", renderer.tissue.vertices, renderer.tissue.triangles)
+                first_tissue = renderer.tissue if i == 0 else first_tissue
+            tools = world.scene.instruments_mesh(times[i])
+            if tools is not None:
+                write_surface_ply(gt / "instruments" / f"{name}.ply", tools.vertices, tools.triangles)
     finally:
         frames.close()
     _write_poses(gt / "poses.txt", poses, times)
-    _write_mesh(gt / "mesh.ply", world)
+    _write_mesh(gt / "mesh.ply", world, first_tissue)
     lo, hi = np.min(ranges, axis=0), np.max(ranges, axis=0)
     return RecordingSummary(out_dir, world.rig.rect.baseline_mm, world.rig.rect.focal_px,
                             (float(lo[0]), float(hi[1])), (float(lo[2]), float(hi[3])))

@@ -50,7 +50,7 @@ class ViewHits:
 class StereoRenderer:
     """Renders the four views (see :meth:`StereoRig.views`) of ``scene`` seen by ``rig``.
 
-    Call :meth:`at` with the time (instruments move) before casting.
+    Call :meth:`at` with the time (instruments move, tissue may deform) before casting.
 
     Args:
         scene, rig: what is seen and what sees it.
@@ -67,10 +67,19 @@ class StereoRenderer:
         self.caster = Caster(scene.tissue, threads)
         self.power = _EXPOSURE * scene.typical_depth_mm ** 2
         self.time_s = 0.0
+        self.tissue = scene.tissue  # the tissue surface at ``time_s``
+        self._tissue_time_s: float | None = None
 
     def at(self, time_s: float) -> "StereoRenderer":
-        """Move the instruments to ``time_s``."""
+        """Move the instruments, and deform the tissue if it moves, to ``time_s``."""
         self.time_s = float(time_s)
+        if self.scene.tissue_motion is not None and self._tissue_time_s != self.time_s:
+            # Deforming tissue: its ray-casting scene is rebuilt per instant (static tissue keeps
+            # the one built once).
+            self.tissue = self.scene.tissue_at(self.time_s)
+            at_rest = self.tissue is self.scene.tissue
+            self.caster.set_tissue(None if at_rest else self.tissue, self.scene.tissue.vertices)
+            self._tissue_time_s = self.time_s
         self.caster.set_instruments(self.scene.instruments_mesh(self.time_s))
         return self
 

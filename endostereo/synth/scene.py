@@ -2,8 +2,9 @@
 instruments reaching in, all in the world frame (the first frame's raw left camera, mm; the
 camera looks along +z).
 
-The tissue is rigid and static, so ``mesh.ply`` is the exact surface for every frame; only the
-instruments (and the camera) move.
+By default the tissue is rigid and static, so ``mesh.ply`` is the exact surface for every frame;
+only the instruments (and the camera) move. A scene with a :class:`TissueMotion` (breathing,
+instruments pushing) has a tissue surface per instant, :meth:`Scene.tissue_at`.
 """
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from endostereo.synth.deformation import TissueMotion
+from endostereo.synth.instrument_motion import CycledInstrument
 from endostereo.synth.instruments import Instrument, sample_instrument
 from endostereo.synth.materials import ORGAN, PERITONEUM, MaterialTable, sample_materials
 from endostereo.synth.meshes import Mesh, grid_triangles, uv_sphere
@@ -101,18 +104,27 @@ class Scene:
     """Everything the renderer needs about the world.
 
     Attributes:
-        tissue: the static surface (wall + organs), world frame, mm.
+        tissue: the surface (wall + organs) at rest, world frame, mm.
         instruments: the instruments (their meshes depend on time).
         materials: material parameters.
         noise: the procedural texture source.
         typical_depth_mm: depth of the tissue at the centre of the first view (sets the exposure).
+        tissue_motion: how the tissue moves; None: it is static (``tissue`` at every instant).
     """
 
     tissue: Mesh
-    instruments: tuple[Instrument, ...]
+    instruments: tuple[Instrument | CycledInstrument, ...]
     materials: MaterialTable
     noise: NoiseField
     typical_depth_mm: float
+    tissue_motion: TissueMotion | None = None
+
+    def tissue_at(self, time_s: float) -> Mesh:
+        """The tissue surface at ``time_s`` (its vertices move; triangles and materials stay)."""
+        if self.tissue_motion is None:
+            return self.tissue
+        contacts = [inst.contact_points(time_s) for inst in self.instruments]
+        return self.tissue_motion.mesh_at(time_s, np.concatenate(contacts) if contacts else np.zeros((0, 3)))
 
     def instruments_mesh(self, time_s: float) -> Mesh | None:
         """All instruments at ``time_s`` as one mesh (None when the scene has none)."""

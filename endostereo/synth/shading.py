@@ -49,8 +49,14 @@ def _select(hits: Hits, idx: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray
 
 def surface(hits: Hits, idx: np.ndarray | slice, materials: MaterialTable, noise: NoiseField,
             footprint_mm: np.ndarray) -> Surface:
-    """Texture at hits ``idx`` (indices of hit rays, or a slice) seen with ``footprint_mm`` per pixel."""
+    """Texture at hits ``idx`` (indices of hit rays, or a slice) seen with ``footprint_mm`` per pixel.
+
+    The texture is looked up at the hits' material coordinates (``hits.rest_points`` where the
+    tissue deforms), so it moves with the surface.
+    """
     p, n, m = _select(hits, idx)
+    if hits.rest_points is not None:
+        p = hits.rest_points[idx]
     large = noise.sample(p, _LARGE_MM, 0)
     mid = noise.sample(p, _MID_MM, 1)
     fine = noise.sample(p, _FINE_MM, 2)

@@ -6,10 +6,12 @@ on the seed and i.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from endostereo.synth.deformation import sample_tissue_motion
+from endostereo.synth.instrument_motion import cycle_instrument
 from endostereo.synth.motion import camera_poses
 from endostereo.synth.render import StereoRenderer, ViewHits
 from endostereo.synth.rig import StereoRig, sample_rig
@@ -17,8 +19,9 @@ from endostereo.synth.scene import Scene, sample_scene
 from endostereo.synth.sensor import Effects
 from endostereo.synth.truth import StereoTruth, stereo_truth
 
-#: Streams of SeedSequence(seed).spawn(...), by purpose.
-_RIG, _SCENE, _MOTION, _SENSOR = range(4)
+#: Streams of SeedSequence(seed).spawn(...), by purpose. Spawned children depend only on their
+#: index, so adding streams at the end leaves the scenes of the first four unchanged.
+_RIG, _SCENE, _MOTION, _SENSOR, _DEFORM, _INSTRUMENT_MOTION = range(6)
 
 
 def half_fov(rig: StereoRig) -> np.ndarray:
@@ -56,7 +59,7 @@ class World:
 
 def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld",
                 effects: Effects = Effects(), instruments: int | None = None, organs: int | None = None,
-                threads: int = 1) -> World:
+                threads: int = 1, deform_mm: float = 0.0, instrument_motion: bool = False) -> World:
     """Draw a rig and a scene for ``seed`` and set up their renderer.
 
     Args:
@@ -67,11 +70,24 @@ def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion
         effects: photometric effects.
         instruments, organs: counts; None draws them (see :func:`sample_scene`).
         threads: CPU threads for rendering.
+        deform_mm: breathing amplitude, mm (0: no breathing); see :mod:`endostereo.synth.deformation`.
+        instrument_motion: instruments work through enter / sweep / grasp / retract cycles (see
+            :mod:`endostereo.synth.instrument_motion`) instead of hovering. Either option makes
+            the tissue deformable (instruments dent it where they touch).
     """
     seed = (int(seed),) if np.isscalar(seed) else tuple(int(s) for s in seed)
-    streams = np.random.SeedSequence(list(seed)).spawn(4)
+    streams = np.random.SeedSequence(list(seed)).spawn(6)
     rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size)
     cells = int(np.clip(image_size[0] * 0.5, 120, 320))
     scene = sample_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig), instruments=instruments,
                          organs=organs, cells=cells)
+    if instrument_motion and scene.instruments:
+        rng = np.random.default_rng(streams[_INSTRUMENT_MOTION])
+        fov = half_fov(rig)
+        tools = tuple(cycle_instrument(rng, tool, scene.tissue, fov, 0.0 if k == 0 else float(rng.uniform(0.2, 1.0)))
+                      for k, tool in enumerate(scene.instruments))
+        scene = replace(scene, instruments=tools)
+    if deform_mm > 0 or instrument_motion:
+        motion_rng = np.random.default_rng(streams[_DEFORM])
+        scene = replace(scene, tissue_motion=sample_tissue_motion(motion_rng, scene.tissue, deform_mm))
     return World(seed, rig, scene, StereoRenderer(scene, rig, effects, threads), motion)

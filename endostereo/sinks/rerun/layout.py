@@ -22,7 +22,9 @@ HINTS = "review"
 TRUTH = "truth"
 TRUTH_MESH = "world/truth/mesh"
 #: Maps drawn in the left camera's image plane that only make sense in 2-D views.
-LEFT_MAPS = ("dropped", "disparity", "depth", "occlusion", "confidence")
+LEFT_MAPS = ("dropped", "instrument", "disparity", "depth", "occlusion", "confidence")
+#: Title of the left image view: the image with what was dropped and where instruments were masked.
+LEFT_VIEW_TITLE = "left (red: dropped, blue: instrument)"
 
 
 def prefix_root(prefix: str) -> str:
@@ -77,7 +79,7 @@ def run_layout(prefix: str = "", scene_depth_mm: float | None = None, disparity_
     p = prefix_root(prefix)
     left, right = f"{p}/{LEFT}", f"{p}/{RIGHT}"
     images = rrb.Grid(
-        _image_view("left (red: dropped)", left, "image", "dropped"),
+        _image_view(LEFT_VIEW_TITLE, left, "image", "dropped", "instrument"),
         _image_view("right", right, "image"),
         _image_view(_disparity_title(disparity_max_px), left, "disparity"),
         _image_view("depth (mm)", left, "depth"),
@@ -125,7 +127,7 @@ def compare_blueprint(prefixes: list[str], labels: list[str],
         columns.append(rrb.Vertical(
             scene_view(prefix, name=f"{label}: 3-D scene (mm)", scene_depth_mm=hint.get("scene_depth_mm")),
             rrb.Grid(
-                _image_view(f"{label}: left (red: dropped)", left, "image", "dropped"),
+                _image_view(f"{label}: {LEFT_VIEW_TITLE}", left, "image", "dropped", "instrument"),
                 _image_view(f"{label}: depth (mm)", left, "depth"),
                 _image_view(f"{label}: {_disparity_title(hint.get('disparity_max_px'))}", left, "disparity"),
                 _image_view(f"{label}: confidence", left, "confidence"),
@@ -149,10 +151,12 @@ def truth_blueprint(scene_depth_mm: float | None, disparity_max_px: float | None
         _image_view("true depth (mm)", f"/{LEFT}", f"{TRUTH}/depth"),
         _image_view(f"|depth error| (mm, 0-{error_max_mm:g})", f"/{LEFT}", f"{TRUTH}/error"),
         _image_view("drop outcome (hover: class)", f"/{LEFT}", "image", f"{TRUTH}/outcome"),
+        _image_view("instrument masks vs truth (hover: class)", f"/{LEFT}", "image", f"{TRUTH}/instruments"),
     )
     series = (
         rrb.TimeSeriesView(name="depth error of kept pixels (mm)", origin=f"/{STATS}/{TRUTH}/error_mm"),
         rrb.TimeSeriesView(name="drop decisions (share)", origin=f"/{STATS}/{TRUTH}/drops"),
+        rrb.TimeSeriesView(name="instrument mask IoU", origin=f"/{STATS}/{TRUTH}/instrument_iou"),
     )
     return _with_panels(run_layout("", scene_depth_mm, disparity_max_px, images, series,
                                    hidden=(PARTIAL_MESH, TRUTH_MESH)))

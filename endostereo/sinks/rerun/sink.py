@@ -28,6 +28,7 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_SPAWN_PORT = 9876
 
 _DROPPED_COLOR = (255, 30, 30, 255)
+_INSTRUMENT_COLOR = (40, 120, 255, 255)
 _TRAJECTORY_COLOR = (255, 200, 0)
 _PARTIAL_MESH_COLOR = (120, 170, 255)
 
@@ -93,6 +94,8 @@ class RerunSink:
         self._logged_K: np.ndarray | None = None
         self._centres: list[np.ndarray] = []
         self._last_index: int | None = None
+        self._last_time_s = 0.0
+        self._dynamic = False
 
     @property
     def enabled(self) -> bool:
@@ -108,6 +111,8 @@ class RerunSink:
         rng = meta.get("depth_range_mm")
         self._depth_bounds_mm = None if rng is None else (float(rng[0]), float(rng[1]))
         self._disparity_bound_px = None if meta.get("max_disparity_px") is None else float(meta["max_disparity_px"])
+        # A dynamic scene's mesh changes with time: keyframe meshes on the timeline, not one static mesh.
+        self._dynamic = (meta.get("settings") or {}).get("scene") == "dynamic"
         self._rec = self._open_stream()
         name = meta.get("name") or (self.path.parent.name if self.path is not None else None)
         if name:
@@ -132,12 +137,20 @@ class RerunSink:
             rec.log(f"{STATS}/seconds/{rr.escape_entity_path_part(stage)}", rr.Scalars(float(seconds)))
         rec.log(f"{STATS}/kept_fraction", rr.Scalars(result.kept_fraction))
         self._last_index = result.index
+        self._last_time_s = float(result.time_s)
 
     def on_partial_mesh(self, index: int, mesh: Mesh) -> None:
         if self._rec is None:
             return
         self._rec.set_time("frame", sequence=int(index))
         self._rec.log(PARTIAL_MESH, mesh3d(mesh, _PARTIAL_MESH_COLOR))
+
+    def on_keyframe_mesh(self, index: int, time_s: float, mesh: Mesh) -> None:
+        """A dynamic scene's surface at a keyframe: the fused mesh entity at that frame's time."""
+        if self._rec is None:
+            return
+        self._set_time(index, time_s)
+        self._rec.log(MESH, mesh3d(mesh))
 
     def on_skipped(self, index: int, reason: str) -> None:
         """A frame the pipeline could not process: a warning on the timeline at that frame."""
@@ -150,8 +163,13 @@ class RerunSink:
         if self._rec is None:
             return
         if summary.mesh is not None and len(summary.mesh.vertices):
-            # Static: the fused surface is the reference every frame's points are judged against.
-            self._rec.log(MESH, mesh3d(summary.mesh), static=True)
+            if self._dynamic and self._last_index is not None:
+                # The model at the last frame, after the last keyframe's (static data would hide those).
+                self._set_time(self._last_index, self._last_time_s)
+                self._rec.log(MESH, mesh3d(summary.mesh))
+            else:
+                # Static: the fused surface is the reference every frame's points are judged against.
+                self._rec.log(MESH, mesh3d(summary.mesh), static=True)
         self._rec.log(f"{RUN}/report", json_text(summary.report), static=True)
         self.close()
 
@@ -202,6 +220,8 @@ class RerunSink:
         rec.log(WORLD, rr.ViewCoordinates.RDF, static=True)
         rec.log(f"{LEFT}/dropped", rr.AnnotationContext([(0, "kept", (0, 0, 0, 0)), (1, "dropped", _DROPPED_COLOR)]),
                 static=True)
+        rec.log(f"{LEFT}/instrument", rr.AnnotationContext([(0, "tissue", (0, 0, 0, 0)),
+                                                           (1, "instrument", _INSTRUMENT_COLOR)]), static=True)
         if self._baseline_mm is not None:
             # The rectified right camera sits at +baseline along the rectified left x axis.
             rec.log(RIGHT, rr.Transform3D(translation=[self._baseline_mm, 0.0, 0.0]), static=True)
@@ -236,6 +256,10 @@ class RerunSink:
             rec.log(f"{cam}/image", jpeg(downsample(np.asarray(image)[..., :3], f, smooth=True), self.jpeg_quality))
         dropped = (~np.asarray(result.keep, dtype=bool)).astype(np.uint8)
         rec.log(f"{LEFT}/dropped", rr.SegmentationImage(downsample(dropped, f), opacity=0.45))
+        if result.instrument is not None:
+            # Drawn over "dropped": a masked instrument is dropped too, and its own colour says why.
+            instrument = np.asarray(result.instrument, dtype=bool).astype(np.uint8)
+            rec.log(f"{LEFT}/instrument", rr.SegmentationImage(downsample(instrument, f), opacity=0.5))
         disparity = colorize(downsample(result.disparity_px, f), self._disparity_max_px)
         rec.log(f"{LEFT}/disparity", jpeg(disparity, self.jpeg_quality))
         rec.log(f"{LEFT}/depth", depth_image(downsample(result.depth_mm, f), self._depth_range_mm))

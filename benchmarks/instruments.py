@@ -1,0 +1,160 @@
+"""Instrument masks on held-out synthetic recordings: segmenter IoU and speed, and how much of the
+fused tissue mesh lies where an instrument was, with masking and without.
+
+    python3 benchmarks/instruments.py [--seeds 900 901 902] [--size 640x512] [--frames 12]
+                                      [--matcher sgbm|sttr] [--instrument-motion] [--out DIR]
+                                      [--segmenter default|FILE] [--margins 4]
+
+For every seed, ``endostereo synth`` writes a recording (2 instruments; the seeds are single
+integers, which the segmenter's training worlds, (seed, scene) pairs, never are), then:
+
+* IoU: the segmenter's mask of every rectified left frame, decoded from the recording's video as
+  ``reconstruct`` decodes it, against the true instrument mask (ground_truth/instrument/);
+  ``fps`` is the segmenter alone (resize in, network, resize out) on those frames;
+* phantom: ``reconstruct`` with ``--instrument-masks off`` and ``auto`` (and each ``--margins``),
+  true poses; the share of the mesh's area whose triangles lie within 1 mm of any instrument
+  surface of any frame (ground_truth/instruments/NNNNNN.ply, the world frame of mesh.ply); the
+  ``truth`` row is the same share for the true tissue surface (tissue an instrument touches),
+  the floor any reconstruction has;
+* acc med / p90 and compl: the mesh against the true tissue surface, as benchmarks/matchers.py.
+
+Times depend on what else the machine runs.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from endostereo.instruments.segmenter import InstrumentSegmenter
+from endostereo.io.frames import StereoFrame
+from endostereo.io.ply import read_mesh_ply
+from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
+from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.pipeline.recording import open_recording
+from endostereo.results import Mesh
+from endostereo.synth.recording import SynthConfig, write_recording
+
+NEAR_INSTRUMENT_MM = 1.0
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
+    union = np.logical_or(predicted, truth).sum()
+    return 1.0 if union == 0 else float(np.logical_and(predicted, truth).sum() / union)
+
+
+def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
+    """Per-frame IoU and seconds per frame of the segmenter on the recording's decoded frames."""
+    recording = open_recording(case)
+    scores, seconds = [], []
+    for item in recording.source.frames():
+        if not isinstance(item, StereoFrame):
+            continue
+        left = recording.rectification.rectify_left(item.left)
+        t0 = time.perf_counter()
+        mask = segmenter.segment(left)
+        seconds.append(time.perf_counter() - t0)
+        truth = cv2.imread(str(case / "ground_truth" / "instrument" / f"{item.index:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        scores.append(iou(mask, truth))
+    return {"iou": float(np.mean(scores)), "iou_min": float(np.min(scores)), "s_per_frame": float(np.median(seconds))}
+
+
+def instrument_scene(case: Path) -> o3d.t.geometry.RaycastingScene:
+    """Every frame's instrument surface in one distance query scene (world frame, mm)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    for path in sorted((case / "ground_truth" / "instruments").glob("*.ply")):
+        mesh = o3d.t.io.read_triangle_mesh(str(path))
+        if mesh.triangle.indices.shape[0]:
+            scene.add_triangles(mesh.vertex.positions.to(o3d.core.float32), mesh.triangle.indices.to(o3d.core.uint32))
+    return scene
+
+
+def near_instrument_share(mesh: Mesh, scene: o3d.t.geometry.RaycastingScene) -> float:
+    """Share of ``mesh``'s area whose triangle centres lie within 1 mm of an instrument surface."""
+    if len(mesh.triangles) == 0:
+        return float("nan")
+    v = mesh.vertices.astype(np.float64)[mesh.triangles]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    centres = o3d.core.Tensor(v.mean(axis=1).astype(np.float32))
+    near = scene.compute_distance(centres).numpy() <= NEAR_INSTRUMENT_MM
+    return float(area[near].sum() / max(area.sum(), 1e-12))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[900, 901, 902])
+    ap.add_argument("--size", type=_size, default=(640, 512))
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--instruments", type=int, default=2)
+    ap.add_argument("--instrument-motion", action="store_true", help="instruments enter, sweep, grasp and retract")
+    ap.add_argument("--matcher", default="sgbm", choices=("sgbm", "sttr"))
+    ap.add_argument("--segmenter", default="default")
+    ap.add_argument("--margins", type=int, nargs="+", default=[4], help="--instrument-margin values to run")
+    ap.add_argument("--no-reconstruct", action="store_true", help="segmenter scores only")
+    ap.add_argument("--out", type=Path, default=None, help="keep recordings and runs here")
+    args = ap.parse_args()
+    root = args.out or Path(tempfile.mkdtemp(prefix="endostereo-instruments-"))
+    segmenter = InstrumentSegmenter.load(args.segmenter)
+    extra = {"instrument_motion": True} if args.instrument_motion else {}
+    rows, seg_rows = [], []
+    for seed in args.seeds:
+        case = root / f"seed{seed}"
+        if not (case / "endostereo.yaml").is_file():
+            write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed,
+                                              instruments=args.instruments, **extra), progress=False)
+        scores = segmenter_scores(case, segmenter)
+        seg_rows.append((seed, scores))
+        print(f"seed {seed}: IoU {scores['iou']:.3f} (min {scores['iou_min']:.3f}), "
+              f"{1.0 / scores['s_per_frame']:.1f} frames/s", flush=True)
+        if args.no_reconstruct:
+            continue
+        truth = read_mesh_ply(case / "ground_truth" / "mesh.ply")
+        scene = instrument_scene(case)
+        reference = synthetic_reference_points(case, list(range(args.frames)))
+        rows.append((seed, "truth", near_instrument_share(truth, scene), None))
+        for label, masks, margin in [("off", "off", 0)] + [(f"auto, margin {m}", "auto", m) for m in args.margins]:
+            out = case / f"run-{args.matcher}-{masks}-{margin}"
+            settings = ReconstructSettings.load(case, matcher=args.matcher, instrument_masks=masks,
+                                                instrument_segmenter=args.segmenter, instrument_margin_px=margin,
+                                                rerun="off", progress=False, overwrite=True)
+            reconstruct(case, out, settings)
+            mesh = read_mesh_ply(out / "mesh.ply")
+            metrics = surface_metrics(mesh, truth, reference)
+            rows.append((seed, label, near_instrument_share(mesh, scene), metrics))
+            print(f"  {label}: near instrument {100 * rows[-1][2]:.2f} %, acc {metrics.accuracy_median_mm:.2f}/"
+                  f"{metrics.accuracy_p90_mm:.2f} mm, compl {metrics.completeness:.3f}", flush=True)
+    print(f"\nsegmenter {args.segmenter}, {args.size[0]}x{args.size[1]}, {args.frames} frames, "
+          f"instrument motion {'on' if args.instrument_motion else 'off'}")
+    print("| seed | IoU mean | IoU min | frames/s |\n|---|---|---|---|")
+    for seed, s in seg_rows:
+        print(f"| {seed} | {s['iou']:.3f} | {s['iou_min']:.3f} | {1.0 / s['s_per_frame']:.1f} |")
+    print(f"| all | {np.mean([s['iou'] for _, s in seg_rows]):.3f} | {min(s['iou_min'] for _, s in seg_rows):.3f} | "
+          f"{1.0 / np.median([s['s_per_frame'] for _, s in seg_rows]):.1f} |")
+    if rows:
+        print(f"\nmatcher {args.matcher}: share of mesh area within {NEAR_INSTRUMENT_MM:g} mm of an instrument")
+        print("| seed | masks | near instrument | acc med (mm) | acc p90 (mm) | compl |\n|---|---|---|---|---|---|")
+        for seed, label, share, m in rows:
+            tail = "| - | - | - |" if m is None else \
+                f"| {m.accuracy_median_mm:.2f} | {m.accuracy_p90_mm:.2f} | {m.completeness:.3f} |"
+            print(f"| {seed} | {label} | {100 * share:.2f} % {tail}")
+        for label in dict.fromkeys(r[1] for r in rows):
+            sel = [r for r in rows if r[1] == label]
+            accs = [r[3] for r in sel if r[3] is not None]
+            tail = "| - | - | - |" if not accs else (f"| {np.mean([m.accuracy_median_mm for m in accs]):.2f} | "
+                                                    f"{np.mean([m.accuracy_p90_mm for m in accs]):.2f} | "
+                                                    f"{np.mean([m.completeness for m in accs]):.3f} |")
+            print(f"| mean | {label} | {100 * np.mean([r[2] for r in sel]):.2f} % {tail}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Instrument masks a user brings: a folder with one mask image per raw left frame.
+
+The EndoVis convention: a mask has the size of the raw frame, its file name ends in the frame's
+number (``000012.png``, ``frame012.png``, ``12.png`` are all frame 12, counted from 0 as
+endostereo counts frames), and any non-zero value is instrument (binary, part or type labels and
+colour masks alike).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endostereo.calibration.rectify import Rectification
+from endostereo.errors import InputError
+
+MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
+_NUMBER = re.compile(r"(\d+)$")
+
+
+class MaskFolder:
+    """The masks of a folder, by frame index.
+
+    Args:
+        folder: the folder.
+    Raises:
+        InputError: the folder does not exist, holds no mask image, or two files name one frame.
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError(f"--instrument-masks {self.folder}: no such folder (give auto, off or a folder "
+                             "of one mask image per raw left frame)")
+        self.files: dict[int, Path] = {}
+        for path in sorted(self.folder.iterdir()):
+            match = _NUMBER.search(path.stem)
+            if path.suffix.lower() not in MASK_SUFFIXES or match is None:
+                continue
+            index = int(match.group(1))
+            if index in self.files:
+                raise InputError(f"{path} and {self.files[index]} are both the mask of frame {index}")
+            self.files[index] = path
+        if not self.files:
+            raise InputError(f"{self.folder}: no mask images (expected files such as 000000.png whose name ends "
+                             f"in the frame number; suffixes {', '.join(MASK_SUFFIXES)})")
+
+    def check_covers(self, indices: list[int]) -> None:
+        """Raise InputError naming the frames among ``indices`` that have no mask."""
+        missing = [i for i in indices if i not in self.files]
+        if missing:
+            shown = ", ".join(str(i) for i in missing[:5]) + (" ..." if len(missing) > 5 else "")
+            raise InputError(f"{self.folder}: no instrument mask for {len(missing)} of the {len(indices)} frames "
+                             f"selected (frames {shown}); every frame needs one, or choose --instrument-masks auto")
+
+    def read_raw(self, index: int, image_size: tuple[int, int]) -> np.ndarray:
+        """H x W bool mask of frame ``index`` in the raw left image of ``image_size`` (width, height)."""
+        path = self.files.get(index)
+        if path is None:
+            raise InputError(f"{self.folder}: no instrument mask for frame {index}")
+        mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if mask is None:
+            raise InputError(f"{path}: not a readable image")
+        if mask.shape[1] != image_size[0] or mask.shape[0] != image_size[1]:
+            raise InputError(f"{path} is {mask.shape[1]}x{mask.shape[0]} px but the raw frames are "
+                             f"{image_size[0]}x{image_size[1]} px; masks must match the raw left frames")
+        return (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
+
+    def read_rectified(self, index: int, rect: Rectification) -> np.ndarray:
+        """The mask of frame ``index`` rectified with the left frame (nearest neighbour)."""
+        raw = self.read_raw(index, rect.image_size).astype(np.uint8) * 255
+        return rect.rectify_left(raw, interpolation=cv2.INTER_NEAREST) > 0

@@ -1,0 +1,101 @@
+"""Instrument masks: folders of masks as users bring them, mask growth, the segmenter network and
+its checkpoints, and training that learns."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from endostereo.errors import InputError
+from endostereo.instruments import MaskFolder, grow
+from endostereo.instruments.network import InstrumentNet
+from endostereo.instruments.segmenter import InstrumentSegmenter, network_size, save_segmenter
+
+
+def _write(path, image) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), image)
+
+
+def test_mask_folder_reads_frame_numbers_as_endovis_names_them(tmp_path):
+    size = (40, 30)
+    masks = tmp_path / "masks"
+    binary = np.zeros((30, 40), np.uint8)
+    binary[5:10, 5:15] = 255
+    labels = np.zeros((30, 40), np.uint8)
+    labels[20:25, 0:4] = 3  # a part label: any non-zero value is instrument
+    colour = np.zeros((30, 40, 3), np.uint8)
+    colour[0:2, 30:40, 1] = 200  # a colour mask
+    _write(masks / "000000.png", binary)
+    _write(masks / "frame001.png", labels)
+    _write(masks / "2.png", colour)
+    (masks / "notes.txt.bak").write_text("000004")  # not an image suffix: ignored
+    folder = MaskFolder(masks)
+    assert sorted(folder.files) == [0, 1, 2]
+    assert folder.read_raw(0, size).sum() == 50
+    assert folder.read_raw(1, size).sum() == 20
+    assert folder.read_raw(2, size).sum() == 20
+    folder.check_covers([0, 1, 2])
+
+
+def test_mask_folder_errors_name_the_file_and_the_fix(tmp_path):
+    with pytest.raises(InputError, match="no such folder"):
+        MaskFolder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no mask images"):
+        MaskFolder(tmp_path / "empty")
+    masks = tmp_path / "masks"
+    _write(masks / "000003.png", np.zeros((30, 40), np.uint8))
+    _write(masks / "frame3.png", np.zeros((30, 40), np.uint8))
+    with pytest.raises(InputError, match="both the mask of frame 3"):
+        MaskFolder(masks)
+    (masks / "frame3.png").unlink()
+    folder = MaskFolder(masks)
+    with pytest.raises(InputError, match=r"no instrument mask for 2 of the 3 frames selected \(frames 0, 1\)"):
+        folder.check_covers([0, 1, 3])
+    with pytest.raises(InputError, match=r"000003.png is 40x30 px but the raw frames are 64x48 px"):
+        folder.read_raw(3, (64, 48))
+
+
+def test_grow_adds_a_disc_of_the_margin():
+    mask = np.zeros((41, 41), bool)
+    mask[20, 20] = True
+    for radius in (1, 3, 6):
+        grown = grow(mask, radius)
+        ys, xs = np.nonzero(grown)
+        assert np.abs(ys - 20).max() == radius and np.abs(xs - 20).max() == radius
+        assert np.pi * (radius - 0.5) ** 2 < grown.sum() < np.pi * (radius + 0.5) ** 2 + 4
+    assert np.array_equal(grow(mask, 0), mask) and grow(mask, 0) is not mask
+
+
+def test_network_keeps_any_frame_size():
+    net = InstrumentNet().eval()
+    with torch.inference_mode():
+        out = net(torch.rand(2, 3, 101, 133))
+    assert out.shape == (2, 1, 101, 133)
+    assert network_size((640, 512)) == (320, 256) and network_size((1280, 1024)) == (320, 256)
+    assert network_size((1920, 1080)) == (320, 180)
+
+
+def test_segmenter_checkpoint_round_trip_and_errors(tmp_path):
+    net = InstrumentNet()
+    path = save_segmenter(net, tmp_path / "w.pt", {"validation": {"iou": 0.5}})
+    seg = InstrumentSegmenter.load(path)
+    image = (np.random.default_rng(0).random((96, 120, 3)) * 255).astype(np.uint8)
+    with torch.inference_mode():
+        x = torch.from_numpy(cv2.resize(image, (320, 256))).permute(2, 0, 1)[None].float() / 255.0
+        expected = torch.sigmoid(net.eval()(x))[0, 0].numpy()
+    prob = seg.probability(image)
+    assert prob.shape == (96, 120)
+    # The segmenter resizes in and out: its probabilities are the network's, resampled.
+    assert abs(float(prob.mean()) - float(expected.mean())) < 0.02
+    assert seg.describe()["validation"] == {"iou": 0.5}
+    with pytest.raises(InputError, match="no instrument segmenter weights"):
+        InstrumentSegmenter.load(tmp_path / "nothing.pt")
+    torch.save({"model": {}}, tmp_path / "sttr.pt")
+    with pytest.raises(InputError, match="STTR weights go to --model"):
+        InstrumentSegmenter.load(tmp_path / "sttr.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="not a readable"):
+        InstrumentSegmenter.load(tmp_path / "junk.pt")

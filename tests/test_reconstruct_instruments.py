@@ -1,0 +1,101 @@
+"""``reconstruct --instrument-masks``: masks from a folder and from the shipped segmenter reach
+OUT/instrument/, never the depth maps or the mesh, and the Rerun recording as a segmentation layer."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import rerun as rr
+
+from endostereo.cli import main
+from endostereo.io.exr import read_exr
+from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.synth.recording import SynthConfig, write_recording
+from tests.test_rerun_sink import frame_values
+
+FRAMES = 3
+SIZE = (320, 256)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory) -> Path:
+    """Two instruments in view, a still camera."""
+    folder = tmp_path_factory.mktemp("instruments") / "case"
+    write_recording(folder, SynthConfig(size=SIZE, frames=FRAMES, seed=41, motion="static", instruments=2),
+                    progress=False)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def box_masks(case) -> Path:
+    """A user's mask folder: a 60 x 40 px box in every raw left frame, EndoVis-style names."""
+    folder = case / "my_masks"
+    folder.mkdir()
+    mask = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    mask[100:140, 120:180] = 1  # label values, not 255: any non-zero value is instrument
+    for i in range(FRAMES):
+        assert cv2.imwrite(str(folder / f"frame{i:03d}.png"), mask)
+    return folder
+
+
+def _run(case: Path, name: str, **settings) -> Path:
+    out = case / name
+    reconstruct(case, out, ReconstructSettings.load(case, matcher="sgbm", progress=False, **settings))
+    return out
+
+
+def test_folder_masks_are_rectified_written_and_never_fused(case, box_masks):
+    out = _run(case, "run-folder", instrument_masks=str(box_masks), instrument_margin_px=2)
+    plain = _run(case, "run-off", instrument_masks="off")
+    report = json.loads((out / "report.json").read_text())
+    assert report["instruments"]["source"] == "folder" and report["instruments"]["masks"] == FRAMES
+    assert report["outputs"]["instrument"] == "instrument/NNNNNN.png"
+    assert "instrument" not in json.loads((plain / "report.json").read_text())["outputs"]
+    assert not (plain / "instrument").exists()
+    for i in range(FRAMES):
+        mask = cv2.imread(str(out / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        # Rectification moves and bends the box a little, it does not resize it much.
+        assert 0.8 * 2400 < mask.sum() < 1.2 * 2400
+        ys, xs = np.nonzero(mask)
+        assert abs(xs.mean() - 150) < 12 and abs(ys.mean() - 120) < 12
+        depth = read_exr(out / "depth" / f"{i:06d}.exr")
+        assert not np.isfinite(depth[mask]).any()
+        # Without masks SGBM matches most of the box: the masks, not the matcher, emptied it.
+        assert np.isfinite(read_exr(plain / "depth" / f"{i:06d}.exr")[mask]).mean() > 0.5
+
+
+def test_folder_masks_that_do_not_fit_fail_before_any_frame(case, tmp_path):
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    assert cv2.imwrite(str(masks / "000000.png"), np.zeros((10, 10), np.uint8))
+    code = main(["reconstruct", str(case), "--out", str(tmp_path / "out"), "--matcher", "sgbm", "--quiet",
+                 "--instrument-masks", str(masks)])
+    assert code == 2 and not (tmp_path / "out" / "depth").exists()
+    for i in (1, 2):
+        assert cv2.imwrite(str(masks / f"{i:06d}.png"), np.zeros((10, 10), np.uint8))
+    code = main(["reconstruct", str(case), "--out", str(tmp_path / "out"), "--matcher", "sgbm", "--quiet",
+                 "--instrument-masks", str(masks)])
+    assert code == 2 and not (tmp_path / "out" / "depth").exists()
+
+
+def test_auto_masks_find_the_instruments_and_reach_rerun(case):
+    out = _run(case, "run-auto")
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["instrument_masks"] == "auto" and report["instruments"]["source"] == "auto"
+    assert "instruments" in report["timing"]["stages"]
+    scores = []
+    for i in range(FRAMES):
+        mask = cv2.imread(str(out / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        truth = cv2.imread(str(case / "ground_truth" / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        assert truth.mean() > 0.02  # the instruments are in view
+        scores.append(np.logical_and(mask, truth).sum() / np.logical_or(mask, truth).sum())
+        assert not np.isfinite(read_exr(out / "depth" / f"{i:06d}.exr")[mask]).any()
+    assert np.mean(scores) > 0.8, scores
+    store = rr.chunk.RrdReader(out / "recording.rrd").store()
+    entity = "/world/camera/left/instrument"
+    assert frame_values(store, entity) == list(range(FRAMES))
+    archetypes = {a.rsplit(".", 1)[-1] for a in store.schema().archetypes()}
+    assert "SegmentationImage" in archetypes and "AnnotationContext" in archetypes
