@@ -4,7 +4,9 @@
 Reads a case written by ``endostereo synth`` (its ``ground_truth/``) and a run of
 ``endostereo reconstruct`` on it (``depth/NNNNNN.exr`` and ``recording.rrd``) and writes one
 recording: the whole run, plus per frame the true depth, the depth error of every kept pixel
-and the outcome of every drop decision, plus the true surface. Prints a per-frame table.
+and the outcome of every drop decision, plus the true surface (``ground_truth/mesh.ply``, static;
+for moving tissue ``ground_truth/mesh/NNNNNN.ply`` at each frame, on the timeline). Prints a
+per-frame table.
 
 Drop outcomes (``ground_truth/occlusion``: 0 visible, 128 outside the right view, 255 occluded):
 kept and visible (fine, not drawn), dropped but visible (yellow: lost), kept but not visible in
@@ -47,6 +49,8 @@ INSTRUMENT_CLASSES = [
     (2, "instrument left unmasked", (255, 30, 30, 255)),
     (3, "tissue masked", (255, 220, 0, 255)),
 ]
+#: The true surface's colour (grey, apart from the run's mesh).
+TRUTH_MESH_COLOR = (160, 160, 170)
 _INDEX = re.compile(r"^(\d{6})\.exr$")
 
 
@@ -146,9 +150,11 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
     first_true_depth = None
     with RecordingWriter(out, name=f"{case_dir.name}: run vs ground truth") as writer:
         writer.copy_run(recording)
-        mesh = _read_mesh(truth_dir / "mesh.ply") if (truth_dir / "mesh.ply").is_file() else None
+        # Moving tissue has its true surface per frame in mesh/; mesh.ply is then only frame 0's.
+        moving = (truth_dir / "mesh").is_dir()
+        mesh = _read_mesh(truth_dir / "mesh.ply") if (truth_dir / "mesh.ply").is_file() and not moving else None
         if mesh is not None:
-            writer.log_mesh(TRUTH_MESH, mesh, color=(160, 160, 170))
+            writer.log_mesh(TRUTH_MESH, mesh, color=TRUTH_MESH_COLOR)
         for i in frames:
             name = f"{i:06d}"
             estimate = read_exr(run_dir / "depth" / f"{name}.exr")
@@ -161,6 +167,9 @@ def review_truth(case_dir: Path, run_dir: Path, out: Path, error_max_mm: float =
             per_frame[i] = judged.stats()
             first_true_depth = true_depth if first_true_depth is None else first_true_depth
             writer.set_frame(i, times.get(i))
+            frame_mesh = truth_dir / "mesh" / f"{name}.ply"
+            if moving and frame_mesh.is_file() and (surface := _read_mesh(frame_mesh)) is not None:
+                writer.log_mesh(TRUTH_MESH, surface, color=TRUTH_MESH_COLOR, static=False)
             writer.log_depth(f"{LEFT}/{TRUTH}/depth", downsample(judged.true_depth_mm, factor), depth_range)
             writer.log_colormap(f"{LEFT}/{TRUTH}/error", downsample(judged.error_mm, factor), error_max_mm)
             writer.log_classes(f"{LEFT}/{TRUTH}/outcome", downsample(judged.outcome, factor), OUTCOME_CLASSES)

@@ -22,7 +22,10 @@ reconstructed with the true camera poses (ground_truth/poses.txt, so only the fu
 * fuse ms, keyframe ms: fusion thread time per frame (integration + fading; keyframe meshes
   spread over all frames); blocks: voxel blocks in use at the end (16^3 voxels, 80 kB each).
 
-Quick: ``--size 320x256 --frames 20 --matcher sgbm``.
+Quick: ``--size 320x256 --frames 20 --matcher sgbm``. ``--instrument-masks off`` shows what
+masking saves each mode. ``--picture PNG`` draws, for the first seed's breathing case, static
+``mesh.ply`` beside the dynamic keyframe mesh of the last keyframe, both seen from that frame's
+camera a little from the side and coloured by their distance to that frame's true surface.
 """
 from __future__ import annotations
 
@@ -44,6 +47,8 @@ from endostereo.results import Mesh
 from endostereo.synth.recording import SynthConfig, write_recording
 
 PHANTOM_MM = 5.0
+#: Colour scale of the picture: distance to the true surface, mm (green 0 .. red at this).
+PICTURE_ERROR_MM = 5.0
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -113,6 +118,67 @@ def run(case: Path, out: Path, matcher: str, threshold_mm: float, **overrides) -
     }
 
 
+def mesh_view(mesh: Mesh, truth: Mesh, K: np.ndarray, world_from_cam: np.ndarray,
+              size: tuple[int, int]) -> np.ndarray:
+    """H x W x 3 uint8 RGB: ``mesh`` ray-cast from a camera (K, pose), shaded by its normals and
+    coloured by each hit's distance to ``truth`` (green 0 mm .. red ``PICTURE_ERROR_MM``)."""
+    import open3d as o3d
+
+    w, h = size
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    v, u = np.mgrid[0:h, 0:w]
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1).reshape(-1, 3)
+    dirs = dirs @ world_from_cam[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(world_from_cam[:3, 3], dirs.shape), dirs], 1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy()
+    ok = np.isfinite(t)
+    normals = hit["primitive_normals"].numpy()
+    shade = np.abs(np.einsum("ij,ij->i", normals, dirs / np.linalg.norm(dirs, axis=1, keepdims=True)))
+    error = np.zeros(len(t))
+    points = rays[ok, :3] + rays[ok, 3:] * t[ok, None]
+    error[ok] = distances_to_surface(points, truth)
+    s = np.clip(error / PICTURE_ERROR_MM, 0, 1)
+    colour = np.stack([s, 1 - s, 0.15 * np.ones_like(s)], 1) * (0.35 + 0.65 * shade)[:, None]
+    image = np.full((len(t), 3), 0.12)
+    image[ok] = colour[ok]
+    return (np.clip(image, 0, 1) * 255).astype(np.uint8).reshape(h, w, 3)
+
+
+def picture(case: Path, static_out: Path, dynamic_out: Path, path: Path) -> None:
+    """Static mesh.ply beside the last dynamic keyframe mesh, at that keyframe (see the docstring)."""
+    import json
+
+    report = json.loads((dynamic_out / "report.json").read_text())
+    frame = report["mesh"]["keyframes"]["frames"][-1]
+    rect = yaml.safe_load((case / "ground_truth" / "rectification.yaml").read_text())
+    K = np.asarray(rect["P1"], float)[:3, :3]
+    w, h = rect["image_size"] if "image_size" in rect else (int(2 * K[0, 2]), int(2 * K[1, 2]))
+    truth = read_mesh_ply(case / "ground_truth" / "mesh" / f"{frame:06d}.ply")
+    pose = read_poses(case / "ground_truth" / "poses.txt").pose(frame, 0.0, 1e9)
+    # From the side: turn 20 degrees about the camera's y axis around a point 70 mm ahead.
+    turn = cv2.Rodrigues(np.array([0.0, np.deg2rad(20.0), 0.0]))[0]
+    pivot = np.array([0.0, 0.0, 70.0])
+    side = np.eye(4)
+    side[:3, :3] = turn
+    side[:3, 3] = pivot - turn @ pivot
+    view = pose @ side
+    panels = []
+    for label, mesh_path in (("static", static_out / "mesh.ply"),
+                             ("dynamic", dynamic_out / "meshes" / f"{frame:06d}.ply")):
+        image = mesh_view(read_mesh_ply(mesh_path), truth, K, view, (int(w), int(h)))
+        cv2.putText(image, f"{label}, frame {frame}", (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
+        panels.append(image)
+    legend = f"colour: distance to the true surface of frame {frame}, green 0 - red {PICTURE_ERROR_MM:g} mm"
+    strip = np.full((36, 2 * int(w), 3), 20, np.uint8)
+    cv2.putText(strip, legend, (12, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (230, 230, 230), 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.vstack([np.hstack(panels), strip]), cv2.COLOR_RGB2BGR))
+    print(f"wrote {path}")
+
+
 def aggregate(scores: list[dict]) -> dict:
     return {"med": float(np.median([s["med"] for s in scores])), "p90": float(np.median([s["p90"] for s in scores])),
             "compl": float(np.mean([s["compl"] for s in scores])),
@@ -132,6 +198,8 @@ def main() -> None:
     parser.add_argument("--deform", type=float, default=3.0, help="breathing amplitude of the moving cases, mm")
     parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
+    parser.add_argument("--instrument-masks", default="auto", help="auto (default) or off")
+    parser.add_argument("--picture", type=Path, default=None, help="write the static / dynamic picture here (PNG)")
     args = parser.parse_args()
 
     variants = [("static", {"scene": "static"})] + [
@@ -148,15 +216,19 @@ def main() -> None:
                                                       deform_mm=deform, instrument_motion=True), progress=False)
                 for k, (label, overrides) in enumerate(variants):
                     result = run(case, root / f"{case.name}_run{k}", args.matcher, args.threshold,
-                                 keyframe_every=args.keyframe_every, **overrides)
+                                 keyframe_every=args.keyframe_every, instrument_masks=args.instrument_masks, **overrides)
                     rows.setdefault((kind, label), []).append(result)
                     s = aggregate(result["scores"])
                     print(f"seed {seed} {kind:>9} {label:>16}: acc med {s['med']:.2f} p90 {s['p90']:.2f} mm, "
                           f"compl {s['compl']:.3f}, phantom {s['phantom']:.3f}", flush=True)
+                if args.picture is not None and seed == args.seeds[0] and deform > 0:
+                    dynamic = next(k for k, (_, o) in enumerate(variants) if o["scene"] == "dynamic")
+                    picture(case, root / f"{case.name}_run0", root / f"{case.name}_run{dynamic}", args.picture)
 
     w, h = args.size
     print(f"\nstatic vs dynamic fusion; seeds {' '.join(map(str, args.seeds))}, {w}x{h}, {args.frames} frames, "
-          f"motion {args.motion}, --instrument-motion, matcher {args.matcher}, keyframes every "
+          f"motion {args.motion}, --instrument-motion, matcher {args.matcher}, instrument masks "
+          f"{args.instrument_masks}, keyframes every "
           f"{args.keyframe_every}; completeness within {args.threshold:g} mm, phantom: > {PHANTOM_MM:g} mm")
     header = ("scene", "fusion", "acc med mm", "acc p90 mm", "compl", "phantom", "kf acc p90", "kf compl",
               "fuse ms", "keyframe ms", "blocks")

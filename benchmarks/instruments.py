@@ -2,7 +2,8 @@
 fused tissue mesh lies where an instrument was, with masking and without.
 
     python3 benchmarks/instruments.py [--seeds 900 901 902] [--size 640x512] [--frames 12]
-                                      [--matcher sgbm|sttr] [--instrument-motion] [--out DIR]
+                                      [--matcher sgbm|sttr] [--instrument-motion] [--deform MM] [--fps F]
+                                      [--out DIR]
                                       [--segmenter default|FILE] [--margins 4]
 
 For every seed, ``endostereo synth`` writes a recording (2 instruments; the seeds are single
@@ -54,9 +55,12 @@ def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
 
 
 def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
-    """Per-frame IoU and seconds per frame of the segmenter on the recording's decoded frames."""
+    """IoU pooled over the frames (summed intersections over summed unions), the mean and least
+    per-frame IoU over frames that show an instrument, the share of pixels called instrument in
+    frames that show none, and seconds per frame, on the recording's decoded frames."""
     recording = open_recording(case)
-    scores, seconds = [], []
+    scores, seconds, empty = [], [], []
+    inter = union = 0
     for item in recording.source.frames():
         if not isinstance(item, StereoFrame):
             continue
@@ -65,8 +69,16 @@ def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
         mask = segmenter.segment(left)
         seconds.append(time.perf_counter() - t0)
         truth = cv2.imread(str(case / "ground_truth" / "instrument" / f"{item.index:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-        scores.append(iou(mask, truth))
-    return {"iou": float(np.mean(scores)), "iou_min": float(np.min(scores)), "s_per_frame": float(np.median(seconds))}
+        inter += int(np.count_nonzero(mask & truth))
+        union += int(np.count_nonzero(mask | truth))
+        if truth.any():
+            scores.append(iou(mask, truth))
+        else:
+            empty.append(float(mask.mean()))
+    return {"iou": inter / max(union, 1), "iou_mean": float(np.mean(scores)) if scores else float("nan"),
+            "iou_min": float(np.min(scores)) if scores else float("nan"),
+            "false_share": float(np.mean(empty)) if empty else float("nan"), "empty_frames": len(empty),
+            "s_per_frame": float(np.median(seconds))}
 
 
 def instrument_scene(case: Path) -> o3d.t.geometry.RaycastingScene:
@@ -97,6 +109,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--instruments", type=int, default=2)
     ap.add_argument("--instrument-motion", action="store_true", help="instruments enter, sweep, grasp and retract")
+    ap.add_argument("--deform", type=float, default=0.0, help="breathing amplitude, mm")
+    ap.add_argument("--fps", type=float, default=25.0,
+                    help="frame rate; a lower one spreads the frames over more of the instruments' cycle")
     ap.add_argument("--matcher", default="sgbm", choices=("sgbm", "sttr"))
     ap.add_argument("--segmenter", default="default")
     ap.add_argument("--margins", type=int, nargs="+", default=[4], help="--instrument-margin values to run")
@@ -105,17 +120,17 @@ def main() -> None:
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="endostereo-instruments-"))
     segmenter = InstrumentSegmenter.load(args.segmenter)
-    extra = {"instrument_motion": True} if args.instrument_motion else {}
+    extra = {"instrument_motion": args.instrument_motion, "deform_mm": args.deform}
     rows, seg_rows = [], []
     for seed in args.seeds:
         case = root / f"seed{seed}"
         if not (case / "endostereo.yaml").is_file():
-            write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed,
+            write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, fps=args.fps,
                                               instruments=args.instruments, **extra), progress=False)
         scores = segmenter_scores(case, segmenter)
         seg_rows.append((seed, scores))
-        print(f"seed {seed}: IoU {scores['iou']:.3f} (min {scores['iou_min']:.3f}), "
-              f"{1.0 / scores['s_per_frame']:.1f} frames/s", flush=True)
+        print(f"seed {seed}: IoU {scores['iou']:.3f} (per frame mean {scores['iou_mean']:.3f}, min "
+              f"{scores['iou_min']:.3f}), {1.0 / scores['s_per_frame']:.1f} frames/s", flush=True)
         if args.no_reconstruct:
             continue
         truth = read_mesh_ply(case / "ground_truth" / "mesh.ply")
@@ -134,11 +149,15 @@ def main() -> None:
             print(f"  {label}: near instrument {100 * rows[-1][2]:.2f} %, acc {metrics.accuracy_median_mm:.2f}/"
                   f"{metrics.accuracy_p90_mm:.2f} mm, compl {metrics.completeness:.3f}", flush=True)
     print(f"\nsegmenter {args.segmenter}, {args.size[0]}x{args.size[1]}, {args.frames} frames, "
-          f"instrument motion {'on' if args.instrument_motion else 'off'}")
-    print("| seed | IoU mean | IoU min | frames/s |\n|---|---|---|---|")
+          f"instrument motion {'on' if args.instrument_motion else 'off'}, deform {args.deform:g} mm")
+    print("| seed | IoU (pooled) | per-frame mean | per-frame min | frames without instruments: share called "
+          "instrument | frames/s |\n|---|---|---|---|---|---|")
     for seed, s in seg_rows:
-        print(f"| {seed} | {s['iou']:.3f} | {s['iou_min']:.3f} | {1.0 / s['s_per_frame']:.1f} |")
-    print(f"| all | {np.mean([s['iou'] for _, s in seg_rows]):.3f} | {min(s['iou_min'] for _, s in seg_rows):.3f} | "
+        empty = f"{100 * s['false_share']:.2f} % ({s['empty_frames']})" if s["empty_frames"] else "-"
+        print(f"| {seed} | {s['iou']:.3f} | {s['iou_mean']:.3f} | {s['iou_min']:.3f} | {empty} | "
+              f"{1.0 / s['s_per_frame']:.1f} |")
+    print(f"| mean | {np.mean([s['iou'] for _, s in seg_rows]):.3f} | {np.nanmean([s['iou_mean'] for _, s in seg_rows]):.3f} | "
+          f"{np.nanmin([s['iou_min'] for _, s in seg_rows]):.3f} | | "
           f"{1.0 / np.median([s['s_per_frame'] for _, s in seg_rows]):.1f} |")
     if rows:
         print(f"\nmatcher {args.matcher}: share of mesh area within {NEAR_INSTRUMENT_MM:g} mm of an instrument")

@@ -4,6 +4,7 @@ Rerun recording, --resume)."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,26 @@ def test_faded_blocks_are_freed_and_start_again_unobserved():
     assert weights_of_active_blocks(fusion).max() <= 1.0 + 1e-6
 
 
+def test_frames_without_depth_fade_the_volume_but_do_not_raise_the_threshold():
+    """Frames with no finite depth (an instrument covering the view, a dropped frame) add no
+    observation: a plane seen for 0.2 s, then 8 empty frames (0.32 s, less than the memory), is
+    still extracted, and its weights faded by the elapsed time all the same."""
+    memory_s = 0.5
+    fusion = FadingTsdfFusion(FusionSettings(), memory_s=memory_s, device="cpu")
+    seen, empty = 5, 8
+    for i in range(seen):
+        assert fusion.integrate(plane(60.0), GREY, K, np.eye(4), time_s=i / FPS)
+    for i in range(seen, seen + empty):
+        assert not fusion.integrate(plane(np.nan), GREY, K, np.eye(4), time_s=i / FPS)
+    # A voxel seen in the 5 frames: sum of 2^(-age / memory) over their ages at the last frame.
+    ages_s = (seen + empty - 1 - np.arange(seen)) / FPS
+    expected = float(np.sum(0.5 ** (ages_s / memory_s)))
+    assert weights_of_active_blocks(fusion).max() == pytest.approx(expected, rel=1e-4)
+    z_mm = fusion.extract_mesh().vertices[:, 2]
+    assert len(z_mm) > 0.5 * W * H / 4
+    assert np.percentile(np.abs(z_mm - 60.0), 99) < 0.3
+
+
 def test_memory_must_be_positive():
     with pytest.raises(InputError, match="--memory-s"):
         FadingTsdfFusion(memory_s=0.0, device="cpu")
@@ -217,6 +238,19 @@ def test_static_fingerprint_leaves_the_dynamic_settings_out():
     static = ReconstructSettings(memory_s=2.0).fingerprint()
     assert "scene" not in static and "memory_s" not in static and "keyframe_every" not in static
     assert ReconstructSettings(scene="dynamic").fingerprint()["memory_s"] == 0.5
+
+
+def test_dynamic_settings_in_a_static_run_are_warned_about_not_refused(caplog):
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings(memory_s=2.0, keyframe_every=3).validate()  # static: runs, with a warning
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1
+    assert "--memory-s 2" in warned[0] and "--keyframe-every 3" in warned[0] and "--scene dynamic" in warned[0]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings(scene="dynamic", memory_s=2.0, keyframe_every=3).validate()
+        ReconstructSettings().validate()
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
 
 
 def test_bad_scene_settings_are_refused(case, tmp_path, capsys):

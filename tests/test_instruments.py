@@ -27,16 +27,22 @@ def test_mask_folder_reads_frame_numbers_as_endovis_names_them(tmp_path):
     labels[20:25, 0:4] = 3  # a part label: any non-zero value is instrument
     colour = np.zeros((30, 40, 3), np.uint8)
     colour[0:2, 30:40, 1] = 200  # a colour mask
+    rgba = np.zeros((30, 40, 4), np.uint8)
+    rgba[..., 3] = 255  # opaque everywhere: alpha is not instrument
+    rgba[10:12, 0:5, 2] = 255
     _write(masks / "000000.png", binary)
     _write(masks / "frame001.png", labels)
     _write(masks / "2.png", colour)
+    _write(masks / "img_3.png", rgba)
+    _write(masks / "4.jpg", binary)  # lossy: not a mask format, ignored
     (masks / "notes.txt.bak").write_text("000004")  # not an image suffix: ignored
     folder = MaskFolder(masks)
-    assert sorted(folder.files) == [0, 1, 2]
+    assert sorted(folder.files) == [0, 1, 2, 3]
     assert folder.read_raw(0, size).sum() == 50
     assert folder.read_raw(1, size).sum() == 20
     assert folder.read_raw(2, size).sum() == 20
-    folder.check_covers([0, 1, 2])
+    assert folder.read_raw(3, size).sum() == 10
+    folder.check_covers([0, 1, 2, 3])
 
 
 def test_mask_folder_errors_name_the_file_and_the_fix(tmp_path):
@@ -99,3 +105,33 @@ def test_segmenter_checkpoint_round_trip_and_errors(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="not a readable"):
         InstrumentSegmenter.load(tmp_path / "junk.pt")
+
+
+def test_training_learns_instruments_from_rendered_frames(tmp_path):
+    from endostereo.train.instruments import SegmenterTraining, render_frames, train_segmenter, validation_iou
+
+    frames = render_frames(11, 2, 4, (320, 256), progress=False)
+    assert frames.images.shape == (8, 256, 320, 3) and 0.01 < frames.masks.mean() < 0.6
+    torch.manual_seed(0)
+    before = validation_iou(InstrumentNet(), frames)
+    config = SegmenterTraining(crop=(160, 128), steps=60, batch_size=4, lr=3e-3)
+    result = train_segmenter(tmp_path / "w.pt", config, frames=frames, val=frames, progress=False)
+    # Fitting its own frames: an untrained net scores about what a constant guess does.
+    assert result["best_iou"] > max(0.5, before + 0.2), (before, result)
+    seg = InstrumentSegmenter.load(tmp_path / "w.pt")
+    assert seg.describe()["validation"]["iou"] == pytest.approx(result["best_iou"], abs=1e-4)
+
+
+def test_training_settings_are_checked_before_any_rendering(tmp_path):
+    from endostereo.train.instruments import SegmenterTraining, train_segmenter
+
+    with pytest.raises(InputError, match="--steps must be at least 1"):
+        SegmenterTraining(steps=0)
+    with pytest.raises(InputError, match="--size must be 320 px wide"):
+        SegmenterTraining(size=(640, 512))
+    with pytest.raises(InputError, match="--crop 400x192 is larger"):
+        SegmenterTraining(crop=(400, 192))
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(InputError, match="cannot write there"):
+        train_segmenter(blocker / "w.pt", SegmenterTraining(), progress=False)

@@ -9,9 +9,11 @@ import cv2
 import numpy as np
 import pytest
 import rerun as rr
+import yaml
 
 from endostereo.cli import main
 from endostereo.io.exr import read_exr
+from endostereo.io.ply import read_mesh_ply
 from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
 from tests.test_rerun_sink import frame_values
@@ -63,8 +65,22 @@ def test_folder_masks_are_rectified_written_and_never_fused(case, box_masks):
         assert abs(xs.mean() - 150) < 12 and abs(ys.mean() - 120) < 12
         depth = read_exr(out / "depth" / f"{i:06d}.exr")
         assert not np.isfinite(depth[mask]).any()
+        # The margin goes too: 2 px around the mask, measured with OpenCV's distance transform.
+        distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5)
+        assert not np.isfinite(depth[(distance > 0) & (distance <= 1.9)]).any()
         # Without masks SGBM matches most of the box: the masks, not the matcher, emptied it.
         assert np.isfinite(read_exr(plain / "depth" / f"{i:06d}.exr")[mask]).mean() > 0.5
+    # Nothing of the mesh lies in front of the box: project the mesh into the first camera.
+    rect = yaml.safe_load((out / "rectification.yaml").read_text())
+    K, R1 = np.asarray(rect["P1"], float)[:3, :3], np.asarray(rect["R1"], float)
+    box = cv2.imread(str(out / "instrument" / "000000.png"), cv2.IMREAD_GRAYSCALE) > 0
+    inside = {}
+    for name, run in (("masked", out), ("plain", plain)):
+        vertices = read_mesh_ply(run / "mesh.ply").vertices.astype(float) @ R1.T  # raw left -> rectified left
+        u, v = (vertices @ K.T)[:, :2].T / vertices[:, 2]
+        ok = (u >= 0) & (v >= 0) & (u < SIZE[0] - 0.5) & (v < SIZE[1] - 0.5)
+        inside[name] = int(box[np.rint(v[ok]).astype(int), np.rint(u[ok]).astype(int)].sum())
+    assert inside["plain"] > 200 and inside["masked"] < 0.05 * inside["plain"], inside
 
 
 def test_folder_masks_that_do_not_fit_fail_before_any_frame(case, tmp_path):
@@ -99,3 +115,38 @@ def test_auto_masks_find_the_instruments_and_reach_rerun(case):
     assert frame_values(store, entity) == list(range(FRAMES))
     archetypes = {a.rsplit(".", 1)[-1] for a in store.schema().archetypes()}
     assert "SegmentationImage" in archetypes and "AnnotationContext" in archetypes
+
+
+def test_resume_reads_the_masks_back(case, box_masks):
+    out = case / "run-resume"
+    settings = dict(instrument_masks=str(box_masks), rerun="save")
+    _run(case, out.name, end=2, **settings)
+    first = cv2.imread(str(out / "instrument" / "000001.png"), cv2.IMREAD_GRAYSCALE)
+    _run(case, out.name, resume=True, **settings)
+    assert np.array_equal(cv2.imread(str(out / "instrument" / "000001.png"), cv2.IMREAD_GRAYSCALE), first)
+    store = rr.chunk.RrdReader(out / "recording.rrd").store()
+    # Replayed frames (0, 1) are logged again with their masks read back, frame 2 is new.
+    assert frame_values(store, "/world/camera/left/instrument") == list(range(FRAMES))
+
+
+def test_runs_from_before_instrument_masks_resume_with_masks_off(case):
+    out = _run(case, "run-old", end=2, instrument_masks="off")
+    report = json.loads((out / "report.json").read_text())
+    del report["settings_fingerprint"]["instrument_masks"]  # what a run of an earlier version wrote
+    report["status"] = "interrupted"
+    (out / "report.json").write_text(json.dumps(report))
+    with pytest.raises(Exception, match=r"instrument_masks: 'off' -> 'auto'.*pass --instrument-masks off"):
+        _run(case, out.name, resume=True)
+    summary = reconstruct(case, out, ReconstructSettings.load(case, matcher="sgbm", progress=False, resume=True,
+                                                               instrument_masks="off"))
+    assert summary.report["status"] == "complete" and summary.report["frames"]["done_before"] == 2
+
+
+def test_manifest_off_means_no_masks(case, tmp_path):
+    (case / "endostereo.yaml").rename(tmp_path / "kept.yaml")
+    try:
+        manifest = yaml.safe_load((tmp_path / "kept.yaml").read_text())
+        (case / "endostereo.yaml").write_text(yaml.safe_dump(manifest) + "reconstruct:\n  instrument_masks: off\n")
+        assert ReconstructSettings.load(case).instrument_masks == "off"
+    finally:
+        (tmp_path / "kept.yaml").replace(case / "endostereo.yaml")

@@ -111,6 +111,36 @@ def test_synthetic_truth_scores_instrument_masks(tmp_path):
     assert frame_values(store, "/stats/truth/instrument_iou") == list(range(FRAMES))
 
 
+def _plane_ply(path: Path, z_mm: float) -> None:
+    """A 40 x 40 mm square at depth ``z_mm`` (two triangles), as Open3D writes PLY."""
+    corners = np.array([[-20, -20, z_mm], [20, -20, z_mm], [20, 20, z_mm], [-20, 20, z_mm]], np.float64)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(corners),
+                                     o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]])))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert o3d.io.write_triangle_mesh(str(path), mesh)
+
+
+def test_synthetic_truth_shows_a_moving_true_surface_on_the_timeline(tmp_path):
+    # Moving tissue: ground_truth/mesh/NNNNNN.ply per frame (here frames 0 and 2, two planes).
+    case, run = _synthetic_case(tmp_path)
+    _plane_ply(case / "ground_truth" / "mesh" / "000000.ply", 60.0)
+    _plane_ply(case / "ground_truth" / "mesh" / "000002.ply", 75.0)
+    done = run_app("synthetic_truth.py", case)
+    assert done.returncode == 0, done.stderr
+    store = rr.chunk.RrdReader(run / "truth.rrd").store()
+    assert frame_values(store, "/world/truth/mesh") == [0, 2]
+    chunks = [c for c in store.stream().to_chunks() if c.entity_path == "/world/truth/mesh"]
+    # No static truth mesh (frame 0's mesh.ply would hide the timeline's).
+    assert all("frame" in c.timeline_names for c in chunks)
+    z_by_frame = {}
+    for c in chunks:
+        batch = c.to_record_batch()
+        for frame, positions in zip(batch.column("frame").to_pylist(),
+                                    batch.column("Mesh3D:vertex_positions").to_pylist()):
+            z_by_frame[frame] = sorted({round(p[2], 3) for p in positions})
+    assert z_by_frame == {0: [60.0], 2: [75.0]}
+
+
 def test_synthetic_truth_names_what_is_missing(tmp_path):
     record_run(tmp_path / "run" / "recording.rrd", 1, size=(160, 128))
     done = run_app("synthetic_truth.py", tmp_path, "--run", tmp_path / "run")

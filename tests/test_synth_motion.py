@@ -68,7 +68,10 @@ def test_frame_0_of_a_breathing_recording_is_the_still_scene(tmp_path):
         assert (still / sub).read_bytes() == (moving / sub).read_bytes(), sub
     assert not np.array_equal(_depth(still, 2), _depth(moving, 2))
     manifest = yaml.safe_load((moving / "endostereo.yaml").read_text())["synthetic"]
-    assert manifest["deform_mm"] == 3.0 and manifest["instrument_motion"] is False
+    assert manifest["deform_mm"] == 3.0 and "instrument_motion" not in manifest
+    # A still recording's manifest names no moving-scene option (as before they existed).
+    still_manifest = yaml.safe_load((still / "endostereo.yaml").read_text())["synthetic"]
+    assert "deform_mm" not in still_manifest and "instrument_motion" not in still_manifest
 
 
 def test_breathing_moves_the_tissue_by_the_amplitude_and_comes_back_within_a_period(tmp_path):

@@ -66,10 +66,10 @@ class FadingTsdfFusion(TsdfFusion):
         return 0.5 ** (max(0.0, float(dt_s)) / self.memory_s)
 
     def integrate(self, depth_mm: np.ndarray, color_rgb: np.ndarray, K: np.ndarray,
-                  world_from_cam: np.ndarray, time_s: float | None = None) -> None:
+                  world_from_cam: np.ndarray, time_s: float | None = None) -> bool:
         """Fade what is in the volume by the time since the previous frame, then integrate this
         one (see :meth:`TsdfFusion.integrate`; ``time_s``: the frame's time, s; None counts as
-        one frame at 25 fps after the previous one)."""
+        one frame at 25 fps after the previous one). Returns whether the frame was integrated."""
         if time_s is None:
             time_s = 0.0 if self._last_time_s is None else self._last_time_s + 0.04
         if self._last_time_s is not None:
@@ -77,8 +77,12 @@ class FadingTsdfFusion(TsdfFusion):
             self.scale_weights(factor)
             self.steady_weight *= factor
         self._last_time_s = float(time_s)
-        super().integrate(depth_mm, color_rgb, K, world_from_cam)
-        self.steady_weight += 1.0
+        integrated = super().integrate(depth_mm, color_rgb, K, world_from_cam)
+        # A frame without depth (all masked by instruments, or dropped) adds no observation: the
+        # steady weight only fades with the voxels', so the threshold does not outgrow them.
+        if integrated:
+            self.steady_weight += 1.0
+        return integrated
 
     def min_weight(self) -> float:
         """The extraction threshold: ``--mesh-min-weight`` when given, else

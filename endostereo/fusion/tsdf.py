@@ -117,7 +117,7 @@ class TsdfFusion:
         return float(self.settings.truncation_mm / self.settings.voxel_size_mm)
 
     def integrate(self, depth_mm: np.ndarray, color_rgb: np.ndarray, K: np.ndarray,
-                  world_from_cam: np.ndarray, time_s: float | None = None) -> None:
+                  world_from_cam: np.ndarray, time_s: float | None = None) -> bool:
         """Integrate one frame.
 
         Args:
@@ -126,11 +126,14 @@ class TsdfFusion:
             K: 3 x 3 intrinsics of that camera, px.
             world_from_cam: 4 x 4 pose of that camera, mm.
             time_s: the frame's time, s (a rigid scene does not need it; fading fusion does).
+        Returns:
+            True when the frame was integrated; False when it had no finite depth (fully masked
+            or dropped) and the volume is unchanged.
         """
         depth = np.nan_to_num(np.asarray(depth_mm, dtype=np.float32), nan=0.0)  # 0 = no data for Open3D
         if not np.any(depth > 0):
             self.frames_integrated += 1
-            return
+            return False
         depth_img = o3d.t.geometry.Image(o3c.Tensor(depth)).to(self.device)
         color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(color_rgb, dtype=np.float32) / 255.0)).to(self.device)
         intr, extr = _intrinsic(K), _extrinsic(world_from_cam)
@@ -142,6 +145,7 @@ class TsdfFusion:
         self._last_blocks = blocks
         self._last_valid_fraction = float(np.mean(depth > 0))
         self.frames_integrated += 1
+        return True
 
     def render(self, K: np.ndarray, world_from_cam: np.ndarray, size: tuple[int, int],
                depth_range_mm: tuple[float, float]) -> tuple[np.ndarray, np.ndarray] | None:

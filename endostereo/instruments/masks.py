@@ -3,7 +3,8 @@
 The EndoVis convention: a mask has the size of the raw frame, its file name ends in the frame's
 number (``000012.png``, ``frame012.png``, ``12.png`` are all frame 12, counted from 0 as
 endostereo counts frames), and any non-zero value is instrument (binary, part or type labels and
-colour masks alike).
+colour masks alike; an alpha channel is ignored). Scene-segmentation labels that also mark organs
+(EndoVis 2018 scenes) must be reduced to the instrument classes first.
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ import numpy as np
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
 
-MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
+#: Lossless formats only: JPEG noise around a mask's edges would read as instrument.
+MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
 _NUMBER = re.compile(r"(\d+)$")
 
 
@@ -66,7 +68,10 @@ class MaskFolder:
         if mask.shape[1] != image_size[0] or mask.shape[0] != image_size[1]:
             raise InputError(f"{path} is {mask.shape[1]}x{mask.shape[0]} px but the raw frames are "
                              f"{image_size[0]}x{image_size[1]} px; masks must match the raw left frames")
-        return (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
+        channels = mask.reshape(mask.shape[0], mask.shape[1], -1)
+        if channels.shape[2] == 4:  # BGRA: the alpha channel says nothing about instruments
+            channels = channels[:, :, :3]
+        return (channels != 0).any(axis=2)
 
     def read_rectified(self, index: int, rect: Rectification) -> np.ndarray:
         """The mask of frame ``index`` rectified with the left frame (nearest neighbour)."""

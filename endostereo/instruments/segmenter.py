@@ -51,12 +51,15 @@ class InstrumentSegmenter:
         net: the network (eval mode is set here).
         threshold: probability above which a pixel is an instrument.
         device: torch device.
+        border_only: keep only regions that reach the image border (see :meth:`segment`).
     """
 
-    def __init__(self, net: InstrumentNet, threshold: float = 0.5, device: str = "cpu", meta: dict | None = None) -> None:
+    def __init__(self, net: InstrumentNet, threshold: float = 0.5, device: str = "cpu", meta: dict | None = None,
+                 border_only: bool = True) -> None:
         self.device = torch.device(device)
         self.net = net.eval().to(self.device, memory_format=torch.channels_last)
         self.threshold = float(threshold)
+        self.border_only = bool(border_only)
         self.meta = meta or {}
 
     @classmethod
@@ -78,7 +81,7 @@ class InstrumentSegmenter:
         return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})})
 
     def describe(self) -> dict:
-        return {"weights": self.meta.get("weights"), "threshold": self.threshold,
+        return {"weights": self.meta.get("weights"), "threshold": self.threshold, "border_only": self.border_only,
                 **{k: self.meta[k] for k in ("trained", "validation") if k in self.meta}}
 
     @torch.inference_mode()
@@ -98,5 +101,15 @@ class InstrumentSegmenter:
         return (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
 
     def segment(self, image_rgb: np.ndarray) -> np.ndarray:
-        """H x W bool instrument mask of an H x W x 3 uint8 RGB frame."""
-        return self.probability(image_rgb) > self.threshold
+        """H x W bool instrument mask of an H x W x 3 uint8 RGB frame.
+
+        With ``border_only`` only regions that reach the image border are kept: a laparoscopic
+        instrument enters through a trocar outside the view, so its shaft crosses the border,
+        while a pale or glossy patch of tissue the network mistakes for metal lies anywhere.
+        """
+        mask = self.probability(image_rgb) > self.threshold
+        if not self.border_only or not mask.any():
+            return mask
+        count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+        edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+        return np.isin(labels, np.unique(edge[edge > 0]))

@@ -11,7 +11,7 @@ import yaml
 
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
-from endostereo.pipeline.settings import ReconstructSettings
+from endostereo.pipeline.settings import FINGERPRINT_BEFORE_SETTING, ReconstructSettings
 from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
@@ -74,7 +74,7 @@ def clear_outputs(out: Path) -> None:
     """Remove what a previous run wrote (only endostereo's own names, never other files)."""
     for name in _OUTPUT_FILES:
         (out / name).unlink(missing_ok=True)
-    for kind in ("depth", "depth_raw", "confidence", "occlusion"):
+    for kind in ("depth", "depth_raw", "confidence", "occlusion", "instrument"):
         folder = out / kind
         if folder.is_dir():
             for p in folder.iterdir():
@@ -111,10 +111,16 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
     before = report.get("settings_fingerprint")
     if before is not None:
         now = json.loads(json.dumps(settings.fingerprint()))
+        before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before}, **before}
         changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
         if changed:
-            detail = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in changed)
-            raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}); "
+            # A setting one side leaves out (it did not matter there) had its default value.
+            shown = lambda fp, k: fp.get(k, getattr(ReconstructSettings, k, None))  # noqa: E731
+            detail = ", ".join(f"{k}: {shown(before, k)!r} -> {shown(now, k)!r}" for k in changed)
+            hint = ""
+            if "instrument_masks" in changed and before["instrument_masks"] == "off":
+                hint = " (the previous run did not mask instruments: pass --instrument-masks off to continue it)"
+            raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}){hint}; "
                              "use the same settings, or --overwrite")
     saved = out / RECTIFICATION_NAME
     if saved.is_file():

@@ -22,7 +22,7 @@ from endostereo.io.frames import FrameRange, SkippedFrame
 from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import Matcher, SgbmMatcher, SttrMatcher
+from endostereo.matching import Matcher, SgbmMatcher, SttrMatcher, torch_device
 from endostereo.pipeline.journal import (
     JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
 )
@@ -145,11 +145,13 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
                 and report.get("frames", {}).get("selected") == len(wanted):
             log.info("%s is already complete", out)
             return _finished_summary(out, report)
-    done = {i: r for i, r in previous_run(out, settings, rect).items() if i in set(wanted)}
+    # Everything that can refuse the input comes before previous_run, which --overwrite lets
+    # delete the earlier run: a bad weights file or mask folder must not cost the user that run.
     matcher = build_matcher(settings, rect)
-    instruments = InstrumentMasks.from_setting(settings.instrument_masks, rect, wanted,
-                                               "cpu" if settings.device == "auto" else settings.device,
-                                               settings.instrument_segmenter)
+    instruments = InstrumentMasks.from_setting(
+        settings.instrument_masks, rect, wanted,
+        torch_device(settings.device) if settings.instrument_masks == "auto" else "cpu", settings.instrument_segmenter)
+    done = {i: r for i, r in previous_run(out, settings, rect).items() if i in set(wanted)}
 
     out.mkdir(parents=True, exist_ok=True)
     rect.save(out / RECTIFICATION_NAME)

@@ -3,6 +3,7 @@ manifest."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -15,12 +16,19 @@ from endostereo.io.frames import FrameRange
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import Manifest
 
+log = logging.getLogger("endostereo.pipeline")
+
 MATCHERS = ("sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
 SCENES = ("static", "dynamic")
 #: Settings of the dynamic scene only: a static run's fingerprint leaves them (and ``scene``)
 #: out, so runs made before scenes existed can still be resumed.
 _DYNAMIC_ONLY = ("scene", "memory_s", "keyframe_every")
+#: Settings that only matter while instruments are masked (``_SEGMENTER_ONLY``: by the segmenter).
+_MASKING_ONLY = ("instrument_margin_px",)
+_SEGMENTER_ONLY = ("instrument_segmenter",)
+#: What runs made before a setting existed did, for comparing their fingerprints on --resume.
+FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off"}
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)
@@ -110,6 +118,10 @@ class ReconstructSettings:
 
     def __post_init__(self) -> None:
         self.depth_range_mm = tuple(float(v) for v in self.depth_range_mm)  # type: ignore[assignment]
+        # YAML reads a bare off / on in endostereo.yaml as a boolean.
+        if isinstance(self.instrument_masks, bool):
+            self.instrument_masks = "auto" if self.instrument_masks else "off"
+        self.instrument_masks = str(self.instrument_masks)
 
     @classmethod
     def load(cls, video_dir: str | Path, **overrides: Any) -> "ReconstructSettings":
@@ -167,6 +179,14 @@ class ReconstructSettings:
         need(self.partial_mesh_every >= 0, f"--mesh-every must be >= 0, got {self.partial_mesh_every}")
         need(not (self.resume and self.overwrite), "--resume and --overwrite exclude each other")
         FrameRange(self.start, self.end, self.every)
+        if self.scene == "static":
+            # Not an error (a manifest may keep them for other runs), but say they do nothing here.
+            unused = [f"{flag} {value:g}" for flag, value, default in (
+                ("--memory-s", self.memory_s, DEFAULT_MEMORY_S),
+                ("--keyframe-every", self.keyframe_every, DEFAULT_KEYFRAME_EVERY)) if value != default]
+            if unused:
+                log.warning("%s: for --scene dynamic only; this static run ignores %s (add --scene dynamic "
+                            "to use %s)", " and ".join(unused), *(("them",) * 2 if len(unused) > 1 else ("it",) * 2))
 
     @property
     def confidence_threshold(self) -> float:
@@ -181,5 +201,7 @@ class ReconstructSettings:
 
     def fingerprint(self) -> dict:
         """The settings that determine results (compared on resume)."""
-        skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ())
+        skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ()) \
+            + (_MASKING_ONLY if self.instrument_masks == "off" else ()) \
+            + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ())
         return {k: v for k, v in self.to_dict().items() if k not in skip}

@@ -143,10 +143,10 @@ class Run:
                     record = self.done_before.get(item.index)
                     saved = self.files.read_frame(item.index) if record is not None else None
                     instrument = None
-                    if record is not None:
+                    if record is not None and self.instruments is not None:
                         instrument = self.files.read_instrument(item.index)
                     elif self.instruments is not None:
-                        # Here, ahead of the matcher: the segmenter's ~0.1 s overlaps the match.
+                        # On the reader thread, ahead of the matcher, as rectification is.
                         t2 = time.perf_counter()
                         instrument = self.instruments.rectified(item.index, left_rect)
                         timings["instruments"] = time.perf_counter() - t2

@@ -144,18 +144,23 @@ def _manifest(config: SynthConfig) -> dict:
     else:
         files.update(video=VIDEO_NAMES[config.layout][0])
     w, h = config.size
+    synthetic = {
+        "generator": "endostereo synth",
+        "seed": config.seed, "frames": config.frames, "size": f"{w}x{h}", "motion": config.motion,
+        "instruments": config.instruments, "organs": config.organs, "codec": config.codec,
+        "effects": asdict(config.effects),
+    }
+    # The moving-scene keys only when used, so a still recording's manifest stays as it was for a seed.
+    if config.deform_mm > 0:
+        synthetic["deform_mm"] = float(config.deform_mm)
+    if config.instrument_motion:
+        synthetic["instrument_motion"] = True
     return {
         **files,
         "calibration": formats.SCARED_NAME,
         "fps": float(config.fps),
         "ground_truth": GROUND_TRUTH,
-        "synthetic": {
-            "generator": "endostereo synth",
-            "seed": config.seed, "frames": config.frames, "size": f"{w}x{h}", "motion": config.motion,
-            "instruments": config.instruments, "organs": config.organs, "codec": config.codec,
-            "effects": asdict(config.effects),
-            "deform_mm": float(config.deform_mm), "instrument_motion": bool(config.instrument_motion),
-        },
+        "synthetic": synthetic,
     }
 
 

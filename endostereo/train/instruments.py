@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from endostereo.errors import InputError
 from endostereo.instruments.network import InstrumentNet
 from endostereo.instruments.segmenter import NETWORK_WIDTH_PX, save_segmenter
 from endostereo.synth.materials import INSTRUMENT_MATERIALS
@@ -167,6 +168,21 @@ class SegmenterTraining:
     batch_size: int = 8
     lr: float = 3e-3
 
+    def __post_init__(self) -> None:
+        for name in ("scenes", "per_scene", "val_scenes", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        for name in ("moving_scenes", "val_moving_scenes"):
+            if getattr(self, name) < 0:
+                raise InputError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if self.size[0] != NETWORK_WIDTH_PX:
+            raise InputError(f"--size must be {NETWORK_WIDTH_PX} px wide, the width the segmenter resizes every "
+                             f"frame to, got {self.size[0]}x{self.size[1]}")
+        if self.crop[0] > self.size[0] or self.crop[1] > self.size[1]:
+            raise InputError(f"--crop {self.crop[0]}x{self.crop[1]} is larger than --size {self.size[0]}x{self.size[1]}")
+        if not self.lr > 0:
+            raise InputError(f"--lr must be positive, got {self.lr}")
+
 
 def validation_iou(net: InstrumentNet, frames: FrameSet) -> float:
     """IoU pooled over the frames (intersections over unions, summed): a frame without
@@ -194,6 +210,14 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
     Returns:
         {"best_iou", "best_step", "steps", "seconds", "out"}.
     """
+    out = Path(out)
+    try:  # an unwritable --out fails now, not after the rendering
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.with_name(f".{out.name}.probe")
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write there ({exc})") from exc
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     if frames is None:

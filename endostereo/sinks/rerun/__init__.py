@@ -20,7 +20,9 @@ Scene tree (all lengths in mm; the world frame is the first frame's raw left cam
     world/points                   Points3D, kept pixels of the frame, coloured, decimated
     world/trajectory               LineStrips3D, camera centres up to the frame
     world/fusion/mesh              Mesh3D, partial meshes while fusing (hidden in the layout)
-    world/mesh                     Mesh3D, the fused mesh (static: visible at every time)
+    world/mesh                     Mesh3D, the fused mesh: static scenes log it once as static data
+                                   (visible at every time); dynamic scenes log it on the timeline at
+                                   each keyframe and, the model after the last frame, at the last frame
     stats/seconds/<stage>          Scalars, seconds per pipeline stage
     stats/kept_fraction            Scalars, share of pixels kept
     run/settings, run/report       TextDocument (static)

@@ -87,9 +87,12 @@ class RecordingWriter:
     def log_scalar(self, entity: str, value: float) -> None:
         self._rec.log(entity, rr.Scalars(float(value)))
 
-    def log_mesh(self, entity: str, mesh: Mesh, color: tuple[int, int, int] | None = None) -> None:
-        """A mesh (world frame, mm), static: visible at every time."""
-        self._rec.log(entity, mesh3d(mesh, color), static=True)
+    def log_mesh(self, entity: str, mesh: Mesh, color: tuple[int, int, int] | None = None,
+                 static: bool = True) -> None:
+        """A mesh (world frame, mm): static (visible at every time), or with ``static=False`` at
+        the frame of the last :meth:`set_frame` (a surface that moves; never mix both on one entity:
+        static data hides the timeline's)."""
+        self._rec.log(entity, mesh3d(mesh, color), static=static)
 
     def send_layout(self, layout: rrb.Blueprint) -> None:
         self._rec.send_blueprint(layout)
