@@ -48,7 +48,7 @@ from endostereo.synth.recording import SynthConfig, write_recording
 
 PHANTOM_MM = 5.0
 #: Colour scale of the picture: distance to the true surface, mm (green 0 .. red at this).
-PICTURE_ERROR_MM = 5.0
+PICTURE_ERROR_MM = 2.5
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -93,9 +93,11 @@ def judge(mesh: Mesh, case: Path, frame: int, threshold_mm: float) -> dict:
             "compl": float(np.mean(comp <= threshold_mm)), "phantom": float(np.mean(acc > PHANTOM_MM))}
 
 
-def run(case: Path, out: Path, matcher: str, threshold_mm: float, **overrides) -> dict:
+def run(case: Path, out: Path, matcher: str, threshold_mm: float, reuse: bool = False, **overrides) -> dict:
+    # reuse: a finished run with the same settings in ``out`` is read, not run again (--resume).
+    control = {"resume": True} if reuse else {"overwrite": True}
     settings = ReconstructSettings.load(case, matcher=matcher, poses=str(case / "ground_truth" / "poses.txt"),
-                                        rerun="off", progress=False, overwrite=True, **overrides)
+                                        rerun="off", progress=False, **control, **overrides)
     summary = reconstruct(case, out, settings)
     report = summary.report
     frames = summary.frames_done
@@ -155,7 +157,7 @@ def picture(case: Path, static_out: Path, dynamic_out: Path, path: Path) -> None
     frame = report["mesh"]["keyframes"]["frames"][-1]
     rect = yaml.safe_load((case / "ground_truth" / "rectification.yaml").read_text())
     K = np.asarray(rect["P1"], float)[:3, :3]
-    w, h = rect["image_size"] if "image_size" in rect else (int(2 * K[0, 2]), int(2 * K[1, 2]))
+    w, h = rect["image_size"]["width"], rect["image_size"]["height"]
     truth = read_mesh_ply(case / "ground_truth" / "mesh" / f"{frame:06d}.ply")
     pose = read_poses(case / "ground_truth" / "poses.txt").pose(frame, 0.0, 1e9)
     # From the side: turn 20 degrees about the camera's y axis around a point 70 mm ahead.
@@ -200,6 +202,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
     parser.add_argument("--instrument-masks", default="auto", help="auto (default) or off")
     parser.add_argument("--picture", type=Path, default=None, help="write the static / dynamic picture here (PNG)")
+    parser.add_argument("--reuse", action="store_true", help="with --out: read finished runs instead of redoing them")
     args = parser.parse_args()
 
     variants = [("static", {"scene": "static"})] + [
@@ -215,7 +218,7 @@ def main() -> None:
                     write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, motion=args.motion,
                                                       deform_mm=deform, instrument_motion=True), progress=False)
                 for k, (label, overrides) in enumerate(variants):
-                    result = run(case, root / f"{case.name}_run{k}", args.matcher, args.threshold,
+                    result = run(case, root / f"{case.name}_run{k}_{args.instrument_masks}", args.matcher, args.threshold, args.reuse,
                                  keyframe_every=args.keyframe_every, instrument_masks=args.instrument_masks, **overrides)
                     rows.setdefault((kind, label), []).append(result)
                     s = aggregate(result["scores"])
@@ -223,7 +226,8 @@ def main() -> None:
                           f"compl {s['compl']:.3f}, phantom {s['phantom']:.3f}", flush=True)
                 if args.picture is not None and seed == args.seeds[0] and deform > 0:
                     dynamic = next(k for k, (_, o) in enumerate(variants) if o["scene"] == "dynamic")
-                    picture(case, root / f"{case.name}_run0", root / f"{case.name}_run{dynamic}", args.picture)
+                    runs = [root / f"{case.name}_run{k}_{args.instrument_masks}" for k in (0, dynamic)]
+                    picture(case, *runs, args.picture)
 
     w, h = args.size
     print(f"\nstatic vs dynamic fusion; seeds {' '.join(map(str, args.seeds))}, {w}x{h}, {args.frames} frames, "

@@ -17,7 +17,8 @@ integers, which the segmenter's training worlds, (seed, scene) pairs, never are)
   surface of any frame (ground_truth/instruments/NNNNNN.ply, the world frame of mesh.ply); the
   ``truth`` row is the same share for the true tissue surface (tissue an instrument touches),
   the floor any reconstruction has;
-* acc med / p90 and compl: the mesh against the true tissue surface, as benchmarks/matchers.py.
+* acc med / p90 and compl: the mesh against the true tissue surface, as benchmarks/matchers.py
+  (completeness over the tissue the cameras saw, instrument pixels left out).
 
 Times depend on what else the machine runs.
 """
@@ -115,6 +116,8 @@ def main() -> None:
     ap.add_argument("--matcher", default="sgbm", choices=("sgbm", "sttr"))
     ap.add_argument("--segmenter", default="default")
     ap.add_argument("--margins", type=int, nargs="+", default=[4], help="--instrument-margin values to run")
+    ap.add_argument("--masks", nargs="+", default=["off", "auto"], choices=("off", "auto"), help="runs to make")
+    ap.add_argument("--reuse", action="store_true", help="with --out: read finished runs instead of redoing them")
     ap.add_argument("--no-reconstruct", action="store_true", help="segmenter scores only")
     ap.add_argument("--out", type=Path, default=None, help="keep recordings and runs here")
     args = ap.parse_args()
@@ -135,13 +138,17 @@ def main() -> None:
             continue
         truth = read_mesh_ply(case / "ground_truth" / "mesh.ply")
         scene = instrument_scene(case)
-        reference = synthetic_reference_points(case, list(range(args.frames)))
+        reference = synthetic_reference_points(case, list(range(args.frames)), tissue_only=True)
         rows.append((seed, "truth", near_instrument_share(truth, scene), None))
-        for label, masks, margin in [("off", "off", 0)] + [(f"auto, margin {m}", "auto", m) for m in args.margins]:
+        variants = [("off", "off", 0)] * ("off" in args.masks) + \
+            [(f"auto, margin {m}", "auto", m) for m in args.margins] * ("auto" in args.masks)
+        for label, masks, margin in variants:
             out = case / f"run-{args.matcher}-{masks}-{margin}"
+            control = {"resume": True} if args.reuse else {"overwrite": True}
             settings = ReconstructSettings.load(case, matcher=args.matcher, instrument_masks=masks,
                                                 instrument_segmenter=args.segmenter, instrument_margin_px=margin,
-                                                rerun="off", progress=False, overwrite=True)
+                                                poses=str(case / "ground_truth" / "poses.txt"),
+                                                rerun="off", progress=False, **control)
             reconstruct(case, out, settings)
             mesh = read_mesh_ply(out / "mesh.ply")
             metrics = surface_metrics(mesh, truth, reference)

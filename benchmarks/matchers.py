@@ -80,7 +80,7 @@ def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: f
     summary = reconstruct(case, out, settings)
     frames = summary.frames_done
     metrics = surface_metrics(read_mesh_ply(out / "mesh.ply"), read_mesh_ply(case / "ground_truth" / "mesh.ply"),
-                              synthetic_reference_points(case, frames), threshold_mm)
+                              synthetic_reference_points(case, frames, tissue_only=True), threshold_mm)
     timing = summary.report["timing"]
     return {**metrics.to_dict(), **pixel_scores(case, out, frames), "fps": timing["frames_per_s"],
             "matcher_fps": timing["matcher_frames_per_s"]}

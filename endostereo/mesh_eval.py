@@ -74,10 +74,12 @@ def surface_metrics(reconstruction: Mesh, truth: Mesh, reference_points_mm: np.n
     )
 
 
-def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: int = 5) -> np.ndarray:
+def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: int = 5,
+                               tissue_only: bool = False) -> np.ndarray:
     """Reference points of a synthetic recording (``endostereo synth``): its ground-truth depth
     at the pixels both views see, back-projected into the world (frame 0's raw left camera) with
-    the true poses; every ``step``-th point. N x 3, mm."""
+    the true poses; every ``step``-th point. N x 3, mm. ``tissue_only`` leaves out the pixels
+    that show an instrument (``ground_truth/instrument``): the reference of a tissue mesh."""
     gt = Path(case_dir) / "ground_truth"
     rect = yaml.safe_load((gt / "rectification.yaml").read_text(encoding="utf-8"))
     K = np.asarray(rect["P1"], dtype=np.float64)[:3, :3]
@@ -88,7 +90,10 @@ def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: in
     for i in frames:
         depth = read_exr(gt / "depth" / f"{i:06d}.exr")
         occlusion = cv2.imread(str(gt / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
-        cam = backproject(np.where(occlusion == 0, depth, np.nan), K).astype(np.float64)  # 0 = visible
+        seen = occlusion == 0  # 0 = visible in both views
+        if tissue_only:
+            seen &= cv2.imread(str(gt / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) == 0
+        cam = backproject(np.where(seen, depth, np.nan), K).astype(np.float64)
         world_from_rect = poses.pose(i, 0.0, 1e9) @ raw_from_rect
         points.append(cam @ world_from_rect[:3, :3].T + world_from_rect[:3, 3])
     return np.concatenate(points)[::step].astype(np.float32) if points else np.zeros((0, 3), np.float32)

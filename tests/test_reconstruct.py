@@ -43,7 +43,10 @@ def static_case(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def static_run(static_case) -> Path:
     out = static_case / "endostereo"
-    code = main(["reconstruct", str(static_case), "--matcher", "sgbm", "--depth-frame", "raw", "--quiet"])
+    # No instruments in the scene: masks off, so the bounds below judge matching, filtering and
+    # fusion alone (the segmenter has its own tests and benchmark).
+    code = main(["reconstruct", str(static_case), "--matcher", "sgbm", "--depth-frame", "raw", "--quiet",
+                 "--instrument-masks", "off"])
     assert code == 0
     return out
 

@@ -8,7 +8,7 @@ from endostereo.cli._args import size_wxh
 
 EPILOG = """\
 examples:
-  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (~25 min on 2 cores)
+  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (about 40 min on 2 cores)
   endostereo train-instruments --out quick.pt --scenes 40 --steps 300     # a quick check
   endostereo reconstruct case/ --instrument-segmenter runs/instruments.pt
 
@@ -34,7 +34,7 @@ def register(subparsers) -> None:
     p.add_argument("--val-moving-scenes", type=int, default=12, help="held-out moving scenes, 4 frames each (default 12)")
     p.add_argument("--size", type=size_wxh, default=(320, 256), metavar="WxH", help="render size (default 320x256)")
     p.add_argument("--crop", type=size_wxh, default=(256, 192), metavar="WxH", help="training crop (default 256x192)")
-    p.add_argument("--steps", type=int, default=2000, help="optimisation steps (default 2000)")
+    p.add_argument("--steps", type=int, default=4000, help="optimisation steps (default 4000)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-3, help="AdamW learning rate, cosine decay (default 3e-3)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -70,9 +70,10 @@ def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, i
 # -- augmentation ---------------------------------------------------------------------------------
 def _geometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray,
                size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Random scale (0.7-1.5), crop or pad back to ``size``, flips."""
+    """Random scale (0.7-2.5: up to the close-ups of a shaft passing near the scope), crop or pad
+    back to ``size``, flips."""
     w, h = size
-    scale = float(np.exp(rng.uniform(np.log(0.7), np.log(1.5))))
+    scale = float(np.exp(rng.uniform(np.log(0.7), np.log(2.5))))
     sw, sh = max(8, int(round(image.shape[1] * scale))), max(8, int(round(image.shape[0] * scale)))
     image = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     mask = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
@@ -164,7 +165,7 @@ class SegmenterTraining:
     val_moving_scenes: int = 12
     size: tuple[int, int] = (320, 256)
     crop: tuple[int, int] = (256, 192)
-    steps: int = 2000
+    steps: int = 4000
     batch_size: int = 8
     lr: float = 3e-3
 
