@@ -172,8 +172,11 @@ def test_a_crash_keeps_what_was_written_and_resume_gives_the_same_result(synth_c
     assert again.frames_done == [0, 1, 2, 3, 4] and len(again.mesh.vertices) > 0
 
 
+# The child gets Python's own Ctrl-C handler whatever the test process inherited: a process
+# started with SIGINT ignored (as earlier tests in a session can leave it) would never see it.
 SLOW_MATCHER_CLI = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from endostereo.matching import SgbmMatcher
 import endostereo.pipeline.runner as runner
 class Slow(SgbmMatcher):
