@@ -30,11 +30,13 @@ camera a little from the side and coloured by their distance to that frame's tru
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
+import open3d as o3d
 import yaml
 
 from endostereo.depth import backproject
@@ -124,8 +126,6 @@ def mesh_view(mesh: Mesh, truth: Mesh, K: np.ndarray, world_from_cam: np.ndarray
               size: tuple[int, int]) -> np.ndarray:
     """H x W x 3 uint8 RGB: ``mesh`` ray-cast from a camera (K, pose), shaded by its normals and
     coloured by each hit's distance to ``truth`` (green 0 mm .. red ``PICTURE_ERROR_MM``)."""
-    import open3d as o3d
-
     w, h = size
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
@@ -151,8 +151,6 @@ def mesh_view(mesh: Mesh, truth: Mesh, K: np.ndarray, world_from_cam: np.ndarray
 
 def picture(case: Path, static_out: Path, dynamic_out: Path, path: Path) -> None:
     """Static mesh.ply beside the last dynamic keyframe mesh, at that keyframe (see the docstring)."""
-    import json
-
     report = json.loads((dynamic_out / "report.json").read_text())
     frame = report["mesh"]["keyframes"]["frames"][-1]
     rect = yaml.safe_load((case / "ground_truth" / "rectification.yaml").read_text())

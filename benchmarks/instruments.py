@@ -41,6 +41,7 @@ from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.pipeline.recording import open_recording
 from endostereo.results import Mesh
 from endostereo.synth.recording import SynthConfig, write_recording
+from endostereo.train.instruments import iou
 
 NEAR_INSTRUMENT_MM = 1.0
 
@@ -48,11 +49,6 @@ NEAR_INSTRUMENT_MM = 1.0
 def _size(text: str) -> tuple[int, int]:
     w, h = (int(v) for v in text.lower().split("x"))
     return w, h
-
-
-def iou(predicted: np.ndarray, truth: np.ndarray) -> float:
-    union = np.logical_or(predicted, truth).sum()
-    return 1.0 if union == 0 else float(np.logical_and(predicted, truth).sum() / union)
 
 
 def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:

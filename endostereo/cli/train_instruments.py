@@ -8,7 +8,7 @@ from endostereo.cli._args import size_wxh
 
 EPILOG = """\
 examples:
-  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (about 40 min on 2 cores)
+  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (about 40 min on one CPU core)
   endostereo train-instruments --out quick.pt --scenes 40 --steps 300     # a quick check
   endostereo reconstruct case/ --instrument-segmenter runs/instruments.pt
 

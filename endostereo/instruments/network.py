@@ -5,7 +5,7 @@ and out) and returns one logit per input pixel. Instruments are large, smooth-ed
 objects against red tissue, so colour and a receptive field of about a quarter of the image carry
 the decision, and edges need no finer grid than half the input's: the first layer already strides
 by 2, the decoder stops there and the logits are interpolated up. Five levels of 16-64 channels
-cost about 0.1 GFLOP per 320 x 256 input.
+cost 0.74 GFLOP (0.37 G multiply-adds, torch's ``FlopCounterMode``) per 320 x 256 input.
 """
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from torch import nn
 
 #: Channels per level, from half the input resolution down to 1/32.
 CHANNELS: tuple[int, ...] = (16, 24, 32, 48, 64)
+#: Added to each image's standard deviation (RGB in [0, 1]) so a flat image does not blow up.
+NORMALISATION_EPS = 1e-3
 
 
 def _block(c_in: int, c_out: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -42,17 +44,16 @@ class InstrumentNet(nn.Module):
         self.context = nn.Sequential(_block(c[-1], c[-1], dilation=2), _block(c[-1], c[-1], dilation=4))
         self.up = nn.ModuleList(_block(c[i + 1] + c[i], c[i]) for i in reversed(range(len(c) - 1)))
         self.head = nn.Conv2d(c[0], 1, 1)
-        # The per-image normalisation below: the decision should not hang on exposure or white balance.
-        self.register_buffer("eps", torch.tensor(1e-3), persistent=False)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         h, w = image.shape[-2:]
         multiple = 2 ** len(self.channels)
         pad_h, pad_w = (-h) % multiple, (-w) % multiple
         x = F.pad(image, (0, pad_w, 0, pad_h), mode="replicate") if pad_h or pad_w else image
+        # Per-image normalisation: the decision should not hang on exposure or white balance.
         mean = x.mean(dim=(2, 3), keepdim=True)
         std = x.std(dim=(2, 3), keepdim=True)
-        x = (x - mean) / (std + self.eps)
+        x = (x - mean) / (std + NORMALISATION_EPS)
         skips = [self.stem(x)]
         for down in self.down:
             skips.append(down(skips[-1]))

@@ -53,6 +53,7 @@ class _Decoded:
     saved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # replay: depth, confidence, occlusion
     record: dict | None = None
     instrument: np.ndarray | None = None  # H x W bool, rectified left view
+    exclude: np.ndarray | None = None  # the instrument grown by the margin: what the filter drops
 
 
 @dataclass
@@ -142,15 +143,16 @@ class Run:
                     timings = {"decode": t_decode, "rectify": time.perf_counter() - t1}
                     record = self.done_before.get(item.index)
                     saved = self.files.read_frame(item.index) if record is not None else None
-                    instrument = None
+                    instrument = exclude = None
                     if record is not None and self.instruments is not None:
                         instrument = self.files.read_instrument(item.index)
                     elif self.instruments is not None:
                         # On the reader thread, ahead of the matcher, as rectification is.
                         t2 = time.perf_counter()
                         instrument = self.instruments.rectified(item.index, left_rect)
+                        exclude = grow(instrument, self.settings.instrument_margin_px)
                         timings["instruments"] = time.perf_counter() - t2
-                    item = _Decoded(item, left_rect, right_rect, timings, saved, record, instrument)
+                    item = _Decoded(item, left_rect, right_rect, timings, saved, record, instrument, exclude)
                 if not put(q_in, item, self.flags, stop_on_halt=True):
                     return
         finally:
@@ -308,8 +310,7 @@ class Run:
                 t1 = time.perf_counter()
                 match = self.matcher.match(item.left_rect, item.right_rect)
                 t2 = time.perf_counter()
-                exclude = None if item.instrument is None else grow(item.instrument, self.settings.instrument_margin_px)
-                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left, exclude)
+                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left, item.exclude)
                 item.timings_s["match"] = t2 - t1
                 item.timings_s["filter"] = time.perf_counter() - t2
                 item = _Matched(item, match, keep, depth)
