@@ -4,8 +4,8 @@
 
 The published code (github.com/mli0603/stereo-transformer, Apache-2.0) is not part of endostereo;
 this driver imports it from the folder given, builds its default configuration with random
-weights, feeds it normalised random images the way its evaluation loop samples rows and columns
-for a stride, and prints one JSON line: seconds per frame (median of the timed runs after one
+weights, feeds it the pair `endostereo bench sttr` times (normalised, with rows and columns
+sampled for the stride as its evaluation loop does), and prints one JSON line: seconds per frame (median of the timed runs after one
 warm-up) and the process's peak resident set size. `benchmarks/sttr_vs_published.py` runs it
 beside `endostereo bench sttr`.
 
@@ -47,6 +47,10 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=3)
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--train", action="store_true",
+                        help="time a training step (forward, the published criterion, backward) instead of inference")
+    parser.add_argument("--batch", type=int, default=2, help="training batch (with --train)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
     args = parser.parse_args()
 
     _import_torchvision(args.torchvision_src)
@@ -63,24 +67,98 @@ def main() -> None:
     config = types.SimpleNamespace(channel_dim=128, position_encoding="sine1d_rel", num_attn_layers=6, nheads=8,
                                    regression_head="ot", context_adjustment_layer="cal", cal_num_blocks=8,
                                    cal_feat_dim=16, cal_expansion_ratio=4)
-    model = STTR(config).eval()
-    left, right = torch.randn(1, 3, height, width), torch.randn(1, 3, height, width)
+    model = STTR(config)
+    if args.train:
+        _time_training_step(model, args, width, height)
+        return
+    device = torch.device(args.device)
+    model.to(device).eval()
+    # The pair `endostereo bench sttr` times (a random image and its shifted copy), normalised as
+    # the published evaluation does.
+    from endostereo.benchmarking import random_stereo_pair
+    from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
+
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    left, right = ((torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255 - mean) / std
+                   for img in random_stereo_pair((width, height)))
     offset = args.stride // 2
     cols = torch.arange(offset, width, args.stride)[None]
     rows = torch.arange(offset, height, args.stride)[None]
-    inputs = NestedTensor(left, right, sampled_cols=cols, sampled_rows=rows)
+    inputs = NestedTensor(left.to(device), right.to(device), sampled_cols=cols.to(device), sampled_rows=rows.to(device))
 
     times = []
     with torch.inference_mode():
         model(inputs)
         for _ in range(args.runs):
+            _sync(device)
             start = time.perf_counter()
             model(inputs)
+            _sync(device)
             times.append(time.perf_counter() - start)
     print(json.dumps({
         "implementation": "published", "size": [width, height], "stride": args.stride,
         "threads": torch.get_num_threads(), "seconds_per_frame": statistics.median(times),
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "runs": args.runs,
+        "device": args.device, **_gpu_peak(device),
+    }))
+
+
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _gpu_peak(device) -> dict:
+    import torch
+
+    return {"peak_gpu_gb": torch.cuda.max_memory_allocated(device) / 1e9} if device.type == "cuda" else {}
+
+
+def _time_training_step(model, args, width: int, height: int) -> None:
+    """The published training step as its ``forward_pass`` runs it (gradient checkpointing in its
+    transformer, its criterion with the default loss weights), on the batch endostereo's own
+    training-step benchmark uses (``endostereo.benchmarking.synthetic_training_batch``)."""
+    import torch
+    from module.loss import Criterion
+    from utilities.misc import NestedTensor
+
+    from endostereo.benchmarking import synthetic_training_batch
+
+    device = torch.device(args.device)
+    model.to(device).train()
+    criterion = Criterion(3, -1, {"rr": 1.0, "l1_raw": 1.0, "l1": 1.0, "occ_be": 1.0})
+    data = {k: v.to(device) for k, v in synthetic_training_batch((width, height), args.batch).items()}
+    offset = args.stride // 2
+    cols = torch.arange(offset, width, args.stride, device=device)[None]
+    rows = torch.arange(offset, height, args.stride, device=device)[None]
+
+    def step() -> float:
+        _sync(device)
+        start = time.perf_counter()
+        model.zero_grad(set_to_none=True)
+        # One sample at a time, gradients accumulating: the published transformer splits the left
+        # and right features at H instead of N x H (module/transformer.py), so a batch of more
+        # than one image fails there. The work of a batch of B is B such passes.
+        for i in range(args.batch):
+            sample = {k: v[i:i + 1] for k, v in data.items()}
+            inputs = NestedTensor(sample["left"], sample["right"], sampled_cols=cols, sampled_rows=rows,
+                                  disp=sample["disp"], occ_mask=sample["occ_mask"],
+                                  occ_mask_right=sample["occ_mask_right"])
+            losses = criterion(inputs, model(inputs))
+            (losses["aggregated"] / args.batch).backward()
+        _sync(device)
+        return time.perf_counter() - start
+
+    step()
+    times = [step() for _ in range(args.runs)]
+    print(json.dumps({
+        "implementation": "published", "what": "training step", "size": [width, height], "batch": args.batch,
+        "stride": args.stride, "threads": torch.get_num_threads(), "seconds_per_step": statistics.median(times),
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "runs": args.runs,
+        "device": args.device, **_gpu_peak(device),
     }))
 
 

@@ -12,7 +12,7 @@ import torch
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
 from endostereo.sttr.attention import RelativeMultiheadAttention, banded_relative
-from endostereo.sttr.context_adjustment import cat_channels_last
+from endostereo.sttr.context_adjustment import cat_channels
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.predict import bfloat16_is_fast
 from endostereo.sttr.regression import optimal_transport, windowed_disparity
@@ -227,11 +227,16 @@ def test_keep_freed_memory_is_idempotent():
         assert first is True
 
 
-def test_cat_channels_last_equals_cat():
+def test_cat_channels_equals_cat_channels_last_at_inference_nchw_with_a_gradient():
     torch.manual_seed(1)
     a, b = torch.randn(2, 1, 9, 11), torch.randn(2, 5, 9, 11).contiguous(memory_format=torch.channels_last)
-    out = cat_channels_last([a, b])
+    with torch.no_grad():
+        out = cat_channels([a, b])
     assert torch.equal(out, torch.cat([a, b], dim=1)) and out.is_contiguous(memory_format=torch.channels_last)
+    out = cat_channels([a, b.requires_grad_()])
+    assert torch.equal(out, torch.cat([a, b], dim=1)) and out.is_contiguous()
+    out.sum().backward()
+    assert torch.equal(b.grad, torch.ones_like(b))
 
 
 def test_double_conv_consume_equals_forward_and_takes_the_input():

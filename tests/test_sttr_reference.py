@@ -47,8 +47,8 @@ def test_raw_attention_matches_published(name):
     chunks = []
     forward = model.transformer.forward
 
-    def spy(*args):
-        chunks.append(forward(*args))
+    def spy(*args, **kwargs):
+        chunks.append(forward(*args, **kwargs))
         return chunks[-1]
 
     model.transformer.forward = spy

@@ -63,6 +63,72 @@ def banded_relative(x: Tensor, table: Tensor, block: int | None = None, out: Ten
     return out
 
 
+def _banded_relative_grad(grad: Tensor, x: Tensor, table: Tensor, block: int) -> tuple[Tensor, Tensor]:
+    """Gradients of :func:`banded_relative` for ``grad`` = d loss / d out (heads x B x W x W).
+
+    Per block the band of ``grad`` is written back into the block's (W + block - 1)-column
+    product and the two products are differentiated as products: no W x W x d tensor, and no
+    scatter into the whole storage as autograd's generic strided-view gradient would do.
+    """
+    h, b, w, d = x.shape
+    grad = grad.to(x.dtype)
+    grad_x = torch.empty(h, b, w, d, dtype=x.dtype, device=x.device)
+    grad_table = torch.zeros_like(table)
+    for p0 in range(0, w, block):
+        p1 = min(p0 + block, w)
+        n = p1 - p0
+        lo, hi = w - p1, 2 * w - 1 - p0
+        d_scores = grad.new_zeros(h, b, n, hi - lo)
+        d_scores.as_strided((h, b, n, w), (d_scores.stride(0), d_scores.stride(1), hi - lo - 1, 1), n - 1).copy_(
+            grad[:, :, p0:p1])
+        d_scores = d_scores.view(h, b * n, hi - lo)
+        grad_x[:, :, p0:p1] = torch.bmm(d_scores, table[:, lo:hi].to(x.dtype)).view(h, b, n, d)
+        grad_table[:, lo:hi] += torch.bmm(d_scores.transpose(1, 2), x[:, :, p0:p1].reshape(h, b * n, d)).to(table.dtype)
+    return grad_x, grad_table
+
+
+def _block_for(x: Tensor) -> int:
+    return RELATIVE_BLOCK if x.dtype == torch.float32 else x.shape[2]
+
+
+def relative_bias(q: Tensor, k: Tensor, k_r: Tensor, q_r_flipped: Tensor) -> Tensor:
+    """The value of :class:`RelativeBias` without recording a gradient (no autograd overhead:
+    at inference it runs about a thousand times per frame)."""
+    h, b, w, _ = q.shape
+    block = _block_for(q)
+    bias = q.new_empty(h, b, w, w)
+    # Writing the key-indexed term straight into the transposed buffer costs one pass; a
+    # separate band copy and transpose cost two (and reading transposed is slower still).
+    banded_relative(k, q_r_flipped, block=block, out=bias.transpose(-1, -2))
+    banded_relative(q, k_r, block=block, out=bias, accumulate=True)
+    return bias
+
+
+class RelativeBias(torch.autograd.Function):
+    """``bias[h, b, i, j] = q[h, b, i] . k_r[h, W-1-i+j] + k[h, b, j] . q_r_flipped[h, W-1-j+i]``,
+    the two relative terms of one attention, with a gradient of its own.
+
+    Forward is the in-place band writing of :func:`banded_relative`. Autograd's own gradient of
+    those strided writes zero-fills and scatters whole buffers per block (a third of a training
+    step at 512 x 128); this backward is one band copy and two products per block.
+    """
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, k_r: Tensor, q_r_flipped: Tensor) -> Tensor:
+        """q, k: heads x B x W x d (any strides); k_r, q_r_flipped: heads x (2W-1) x d.
+        Returns heads x B x W x W."""
+        ctx.block = _block_for(q)
+        ctx.save_for_backward(q, k, k_r, q_r_flipped)
+        return relative_bias(q, k, k_r, q_r_flipped)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, ...]:
+        q, k, k_r, q_r_flipped = ctx.saved_tensors
+        grad_q, grad_k_r = _banded_relative_grad(grad, q, k_r, ctx.block)
+        grad_k, grad_q_r = _banded_relative_grad(grad.transpose(-1, -2).contiguous(), k, q_r_flipped, ctx.block)
+        return grad_q, grad_k, grad_k_r, grad_q_r
+
+
 @dataclass(frozen=True)
 class RelativeProjections:
     """The relative encodings projected by one attention module's query and key weights.
@@ -132,13 +198,9 @@ class RelativeMultiheadAttention(nn.Module):
         ``q_r(i - j) . k_j``, with the table reversed, in row W-1+i-j, the same band indexed by
         key j first, so it is computed for the keys and transposed.
         """
-        q_t, k_t = q.transpose(0, 1), k.transpose(0, 1)  # heads x B x W x head_dim
-        h, b, w, _ = q_t.shape
-        bias = q.new_empty(h, b, w, w)
-        # Writing the key-indexed term straight into the transposed buffer costs one pass; a
-        # separate band copy and transpose cost two (and reading transposed is slower still).
-        banded_relative(k_t, rel.q_r_flipped, out=bias.transpose(-1, -2))
-        banded_relative(q_t, rel.k_r, out=bias, accumulate=True)
+        # heads x B x W x head_dim views
+        terms = (q.transpose(0, 1), k.transpose(0, 1), rel.k_r, rel.q_r_flipped)
+        bias = RelativeBias.apply(*terms) if torch.is_grad_enabled() else relative_bias(*terms)
         return bias.transpose(0, 1)
 
     @staticmethod
@@ -151,8 +213,11 @@ class RelativeMultiheadAttention(nn.Module):
         logits = q @ k.transpose(-1, -2)
         if rel is not None:
             merged = lambda t: t.transpose(0, 1).reshape(1, t.shape[1], -1)  # noqa: E731 - heads x L x d -> 1 x L x E
-            banded_relative(k[None], merged(rel.q_r_flipped), out=logits[None].transpose(-1, -2), accumulate=True)
-            banded_relative(q[None], merged(rel.k_r), out=logits[None], accumulate=True)
+            if torch.is_grad_enabled():
+                logits = logits + RelativeBias.apply(q[None], k[None], merged(rel.k_r), merged(rel.q_r_flipped))[0]
+            else:
+                banded_relative(k[None], merged(rel.q_r_flipped), out=logits[None].transpose(-1, -2), accumulate=True)
+                banded_relative(q[None], merged(rel.k_r), out=logits[None], accumulate=True)
         if causal:
             w = q.shape[1]
             logits.masked_fill_(torch.ones(w, w, dtype=torch.bool, device=q.device).triu(1), float("-inf"))

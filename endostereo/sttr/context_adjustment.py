@@ -6,6 +6,7 @@ import torch
 from torch import Tensor, nn
 
 from endostereo.sttr.norm import WeightNormConv2d
+from endostereo.sttr.runtime import activation_format
 
 
 class ResBlock(nn.Module):
@@ -20,17 +21,18 @@ class ResBlock(nn.Module):
         )
 
     def forward(self, x: Tensor, disp: Tensor) -> Tensor:
-        return x + self.module(cat_channels_last([disp, x]))
+        return x + self.module(cat_channels([disp, x]))
 
 
-def cat_channels_last(tensors: list[Tensor]) -> Tensor:
-    """``torch.cat(tensors, dim=1)`` in channels-last memory. ``torch.cat`` of a 1-channel map
-    with others returns NCHW, where the full-resolution convolutions here run over 2x slower
-    (a whole context adjustment layer at 640 x 512: docs/benchmarks.md)."""
+def cat_channels(tensors: list[Tensor]) -> Tensor:
+    """``torch.cat(tensors, dim=1)`` in channels-last memory (NCHW while a gradient is recorded:
+    :func:`activation_format`). ``torch.cat`` of a 1-channel map with others returns NCHW, where
+    the full-resolution forward convolutions here run over 2x slower (a whole context adjustment
+    layer at 640 x 512: docs/benchmarks.md)."""
     n, _, h, w = tensors[0].shape
     first = tensors[0]
     out = torch.empty(n, sum(t.shape[1] for t in tensors), h, w, dtype=first.dtype, device=first.device,
-                      memory_format=torch.channels_last)
+                      memory_format=activation_format())
     c = 0
     for t in tensors:
         out[:, c:c + t.shape[1]] = t
@@ -66,9 +68,9 @@ class ContextAdjustmentLayer(nn.Module):
         """disp, occ: N x 1 x H x W normalised raw disparity and occlusion (in [-1, 1]);
         image: N x 3 x H x W normalised left image. Returns (disparity, occlusion probability),
         each N x 1 x H x W, the disparity still normalised."""
-        feat = self.in_conv(cat_channels_last([disp, image]))
+        feat = self.in_conv(cat_channels([disp, image]))
         for layer in self.layers:
             feat = layer(feat, disp)
         disp_final = disp + self.out_conv(feat)
-        occ_final = self.occ_head(cat_channels_last([occ, image]))
+        occ_final = self.occ_head(cat_channels([occ, image]))
         return disp_final, occ_final

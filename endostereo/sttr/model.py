@@ -5,7 +5,9 @@ alternating self-/cross-attention along epipolar lines -> optimal transport -> w
 winner-take-all raw disparity and occlusion -> up-sampling and context adjustment.
 
 The transformer and regression run on chunks of image rows (every row is an independent
-sequence), so peak memory is bounded by ``row_budget_mb`` instead of growing with H x W x W.
+sequence), so peak memory at inference is bounded by ``row_budget_mb`` instead of growing with
+H x W x W (in training autograd keeps every chunk's tensors; the chunks then only keep each
+attention in cache).
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from endostereo.sttr.feature_extractor import SppBackbone, Tokenizer
 from endostereo.sttr.norm import BatchStatNorm2d
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.regression import dustbin_softmax, optimal_transport, sample_line, windowed_disparity
-from endostereo.sttr.runtime import keep_freed_memory
+from endostereo.sttr.runtime import activation_format, keep_freed_memory
 from endostereo.sttr.transformer import Transformer
 
 #: Smallest input side: the 16 x 16 pyramid pooling at 1/8 resolution needs 128 px.
@@ -150,9 +152,9 @@ class STTR(nn.Module):
         stride = self._check_inputs(left, right, stride)
         n, _, h, w = left.shape
         rows, cols = (idx.to(left.device) for idx in self.sampled_indices(h, w, stride))
-        # Channels-last activations let oneDNN pick its fastest convolutions (about 1.8x in float32
-        # and 3.5x in bfloat16 for the full-resolution layers on the development machine).
-        images = torch.cat([left, right], dim=0).contiguous(memory_format=torch.channels_last)
+        # Channels-last activations let oneDNN pick its fastest forward convolutions; with a
+        # gradient to record, NCHW (whose backward is faster).
+        images = torch.cat([left, right], dim=0).contiguous(memory_format=activation_format())
         tokens = self.tokenizer(self.backbone(images), images)
         del images
         if self.config.variant != "light":
@@ -181,11 +183,14 @@ class STTR(nn.Module):
             target_lines = sampled(x - disp) / scale
 
         rel = self.transformer.project_positions(pos_table)
-        chunk = len(left_lines) if self.training else self.rows_per_chunk(ws, row_budget_mb)
+        # Chunks of a few rows in training too: the forward pass is a quarter faster when each
+        # chunk's attention stays in cache, and autograd keeps the same tensors either way.
+        chunk = self.rows_per_chunk(ws, row_budget_mb)
+        recompute = self.transformer.checkpoints(len(left_lines), ws, left.device)
         disp_low, occ_low, mass, gt, dust_l, dust_r = [], [], [], [], [], []
         for start in range(0, len(left_lines), chunk):
             sl = slice(start, start + chunk)
-            raw = self.transformer(left_lines[sl], right_lines[sl], rel)
+            raw = self.transformer(left_lines[sl], right_lines[sl], rel, recompute=recompute)
             # Optimal transport and the window regression always run in float32: in bfloat16
             # the Sinkhorn potentials and the argmax lose too much.
             with torch.autocast(device_type=raw.device.type, enabled=False):
@@ -206,7 +211,7 @@ class STTR(nn.Module):
         disp_low_res = torch.cat(disp_low).view(n, hs, ws) * scale
         occ_raw = torch.cat(occ_low).view(n, hs, ws)
         disparity, occlusion = self.regression_head.refine(disp_low_res, occ_raw,
-                                                           left.contiguous(memory_format=torch.channels_last))
+                                                           left.contiguous(memory_format=activation_format()))
         disparity, occlusion = disparity.float(), occlusion.float()
         confidence = F.interpolate(torch.cat(mass).view(n, 1, hs, ws), size=(h, w), mode="nearest")[:, 0]
         out: dict[str, Any] = {

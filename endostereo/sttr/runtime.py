@@ -18,6 +18,8 @@ import ctypes
 import ctypes.util
 import sys
 
+import torch
+
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _M_ARENA_MAX = -8
@@ -44,3 +46,15 @@ def keep_freed_memory(mmap_threshold_bytes: int = 96 << 20, trim_threshold_bytes
           and mallopt(_M_ARENA_MAX, 1) == 1)
     _applied = ok
     return ok
+
+
+def activation_format() -> torch.memory_format:
+    """Memory layout for the convolutions' activations: channels-last when no gradient is
+    being recorded, NCHW when one is.
+
+    oneDNN's forward convolutions are fastest on channels-last input (about 1.8x in float32 and
+    3.5x in bfloat16 for the full-resolution layers), but PyTorch's CPU backward of a
+    channels-last convolution is not: a 131 -> 128 channel 3 x 3 convolution on 4 x 128 x 512
+    took 0.47 s forward and 3.2 s backward in channels-last, 0.63 s and 1.5 s in NCHW
+    (AMD EPYC, 2 threads; docs/benchmarks.md, "Training step time")."""
+    return torch.contiguous_format if torch.is_grad_enabled() else torch.channels_last

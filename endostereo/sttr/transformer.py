@@ -6,11 +6,38 @@ the same rows and returns the raw attention of the last cross-attention layer.
 """
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from endostereo.sttr.attention import RelativeMultiheadAttention, RelativeProjections
+
+#: With ``gradient_checkpointing="auto"``, recompute the attention layers in the backward pass
+#: only when the attention maps they would keep exceed this share of the device's memory.
+#: Recomputing costs about a fifth of a training step (published configuration, 512 x 128 crops,
+#: batch 2: 18.8 s with it, 15.8 s without, peak 4.7 against 7.6 GB; docs/benchmarks.md).
+AUTO_CHECKPOINT_MEMORY_SHARE = 0.25
+
+
+def device_memory_bytes(device: torch.device) -> int:
+    """Memory ``device`` offers: the GPU's free memory, or for the CPU this machine's physical
+    memory capped by the container's limit (cgroup v2 ``memory.max`` or v1 ``limit_in_bytes``)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = 8 << 30
+    for limit_file in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = open(limit_file).read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return total
 
 
 class SelfAttentionLayer(nn.Module):
@@ -61,7 +88,26 @@ class Transformer(nn.Module):
         self.self_attn_layers = nn.ModuleList(SelfAttentionLayer(dim, heads) for _ in range(num_layers))
         self.cross_attn_layers = nn.ModuleList(CrossAttentionLayer(dim, heads) for _ in range(num_layers))
         self.norm = nn.LayerNorm(dim)
-        self.gradient_checkpointing = False
+        #: True, False, or "auto": by the memory the kept attention maps need (:meth:`checkpoints`).
+        self.gradient_checkpointing: bool | str = False
+        self.heads = heads
+
+    def kept_attention_bytes(self, rows: int, width: int, itemsize: int = 4) -> int:
+        """Estimated memory the attention maps of all layers keep for the backward pass when
+        ``rows`` left lines (and as many right lines) of ``width`` positions are trained without
+        checkpointing: two heads x W x W maps per attention over both images' lines per layer
+        (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated)."""
+        per_map = self.heads * width * width * itemsize
+        return 2 * 2 * per_map * 2 * rows * len(self.self_attn_layers)
+
+    def checkpoints(self, rows: int, width: int, device: torch.device) -> bool:
+        """Whether this forward pass recomputes its layers in backward (only while training)."""
+        if not self.training or self.gradient_checkpointing is False:
+            return False
+        if self.gradient_checkpointing == "auto":
+            kept = self.kept_attention_bytes(rows, width)
+            return kept > AUTO_CHECKPOINT_MEMORY_SHARE * device_memory_bytes(device)
+        return bool(self.gradient_checkpointing)
 
     def project_positions(self, pos_table: Tensor | None) -> list[tuple[RelativeProjections | None, ...]]:
         """Per layer, the (self, cross) projections of the encoding table; once per forward."""
@@ -70,13 +116,16 @@ class Transformer(nn.Module):
         return [(s.self_attn.project_positions(pos_table), c.cross_attn.project_positions(pos_table))
                 for s, c in zip(self.self_attn_layers, self.cross_attn_layers)]
 
-    def forward(self, left: Tensor, right: Tensor, rel: list[tuple[RelativeProjections | None, ...]]) -> Tensor:
+    def forward(self, left: Tensor, right: Tensor, rel: list[tuple[RelativeProjections | None, ...]],
+                recompute: bool | None = None) -> Tensor:
         """left, right: B x W x C features of the same B lines; rel from
-        :meth:`project_positions`. Returns B x W x W raw attention (dim 1 left, dim 2 right)."""
+        :meth:`project_positions`; ``recompute``: checkpoint the layers (None: decide by
+        :meth:`checkpoints` for these B lines; a caller running a frame in chunks decides for
+        all its lines). Returns B x W x W raw attention (dim 1 left, dim 2 right)."""
         rows = left.shape[0]
         feat = torch.cat([left, right], dim=0)
         last_index = len(self.self_attn_layers) - 1
-        use_checkpoint = self.gradient_checkpointing and self.training
+        use_checkpoint = self.checkpoints(rows, left.shape[1], left.device) if recompute is None else recompute
         for idx, (self_layer, cross_layer) in enumerate(zip(self.self_attn_layers, self.cross_attn_layers)):
             rel_self, rel_cross = rel[idx]
             last = idx == last_index

@@ -241,7 +241,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
             left, right = pairs[i]
             rows, cols = _crop_at(rng, left.shape[:2], cfg.crop)
             student.train()
-            student.transformer.gradient_checkpointing = True
+            student.transformer.gradient_checkpointing = "auto"
             terms = step_loss(student, start, left[rows, cols], right[rows, cols], crop_labels(label_of(i), rows, cols), cfg)
             if not torch.isfinite(terms["loss"]):
                 bad_in_a_row += 1

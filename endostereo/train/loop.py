@@ -3,7 +3,8 @@
 Loss = relative response + smooth L1 (raw and final disparity) + binary entropy (occlusion), all
 weights 1; AdamW (weight decay 1e-4) with learning rate 1e-4 for the feature extractor and the
 transformer and 2e-4 for the regression head (context adjustment layer and dustbin); gradient
-checkpointing per attention layer; bfloat16 autocast where the device has bfloat16 matrix units
+checkpointing per attention layer where the attention maps would otherwise fill more than a
+quarter of the device's memory; bfloat16 autocast where the device has bfloat16 matrix units
 (AMX CPUs, CUDA; float16 also on CUDA) and float32 elsewhere; gradient clipping; asymmetric
 augmentation; random crops; attention stride 3.
 
@@ -113,7 +114,7 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
         model.regression_head.cal.train()
     else:
         model.train()
-        model.transformer.gradient_checkpointing = True
+        model.transformer.gradient_checkpointing = "auto"
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
