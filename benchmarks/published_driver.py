@@ -76,16 +76,13 @@ def main() -> None:
     # The pair `endostereo bench sttr` times (a random image and its shifted copy), normalised as
     # the published evaluation does.
     from endostereo.benchmarking import random_stereo_pair
-    from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
+    from endostereo.sttr.predict import normalise
 
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    left, right = ((torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255 - mean) / std
-                   for img in random_stereo_pair((width, height)))
+    left, right = (normalise(img, device) for img in random_stereo_pair((width, height)))
     offset = args.stride // 2
     cols = torch.arange(offset, width, args.stride)[None]
     rows = torch.arange(offset, height, args.stride)[None]
-    inputs = NestedTensor(left.to(device), right.to(device), sampled_cols=cols.to(device), sampled_rows=rows.to(device))
+    inputs = NestedTensor(left, right, sampled_cols=cols.to(device), sampled_rows=rows.to(device))
 
     times = []
     with torch.inference_mode():

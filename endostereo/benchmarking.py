@@ -11,7 +11,7 @@ import torch
 import endostereo.sttr as sttr
 from endostereo.sttr.losses import sttr_losses
 from endostereo.sttr.model import DEFAULT_ROW_BUDGET_MB
-from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD
+from endostereo.sttr.predict import normalise
 
 
 @dataclass(frozen=True)
@@ -40,11 +40,11 @@ def peak_gpu_gb(device: str) -> float:
     return torch.cuda.max_memory_allocated(device) / 1e9 if device.startswith("cuda") else 0.0
 
 
-def random_stereo_pair(size: tuple[int, int], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """H x W x 3 uint8 random image and its copy shifted 8 px left (the right view), size (W, H)."""
+def random_stereo_pair(size: tuple[int, int], seed: int = 0, shift_px: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """H x W x 3 uint8 random image and its copy shifted ``shift_px`` left (the right view), size (W, H)."""
     w, h = size
     left = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
-    return left, np.roll(left, -8, axis=1)
+    return left, np.roll(left, -shift_px, axis=1)
 
 
 def bench_sttr(size: tuple[int, int] = (640, 512), stride: int = 3, mode: str = "exact", runs: int = 1,
@@ -99,24 +99,22 @@ class SttrTrainStepResult:
 
 def synthetic_training_batch(size: tuple[int, int], batch: int, disparity_px: int = 16, seed: int = 0
                              ) -> dict[str, torch.Tensor]:
-    """A labelled batch for timing: random-texture left images, right images shifted by
-    ``disparity_px``, constant ground truth and the occlusion masks that shift implies.
+    """A labelled batch for timing: :func:`random_stereo_pair` pairs shifted by ``disparity_px``,
+    constant ground truth and the occlusion masks that shift implies.
 
-    Returns ``left``/``right`` (B x 3 x H x W, normalised), ``disp`` (B x H x W px; 0 where
-    occluded), ``occ_mask`` and ``occ_mask_right`` (B x H x W bool)."""
+    Returns ``left``/``right`` (B x 3 x H x W, normalised as ``predict`` does), ``disp``
+    (B x H x W px; 0 where occluded), ``occ_mask`` and ``occ_mask_right`` (B x H x W bool)."""
     w, h = size
-    gen = torch.Generator().manual_seed(seed)
-    left = torch.rand(batch, 3, h, w, generator=gen)
-    right = torch.roll(left, -disparity_px, dims=3)
+    cpu = torch.device("cpu")
+    pairs = [random_stereo_pair(size, seed + i, disparity_px) for i in range(batch)]
+    left = torch.cat([normalise(pair[0], cpu) for pair in pairs])
+    right = torch.cat([normalise(pair[1], cpu) for pair in pairs])
     x = torch.arange(w).expand(batch, h, w)
     occ = x < disparity_px               # left pixels whose match lies left of the right image
     occ_right = x >= w - disparity_px    # right pixels no left pixel sees
     disp = torch.full((batch, h, w), float(disparity_px))
     disp[occ] = 0.0
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return {"left": (left - mean) / std, "right": (right - mean) / std, "disp": disp,
-            "occ_mask": occ, "occ_mask_right": occ_right}
+    return {"left": left, "right": right, "disp": disp, "occ_mask": occ, "occ_mask_right": occ_right}
 
 
 def bench_sttr_train_step(size: tuple[int, int] = (512, 128), batch: int = 2, stride: int = 3, runs: int = 3,

@@ -97,8 +97,9 @@ class Transformer(nn.Module):
         ``rows`` left lines (and as many right lines) of ``width`` positions are trained without
         checkpointing: two heads x W x W maps per attention over both images' lines per layer
         (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated)."""
-        per_map = self.heads * width * width * itemsize
-        return 2 * 2 * per_map * 2 * rows * len(self.self_attn_layers)
+        per_line_map = self.heads * width * width * itemsize
+        maps_per_attention, attentions_per_layer, images = 2, 2, 2
+        return maps_per_attention * attentions_per_layer * images * rows * per_line_map * len(self.self_attn_layers)
 
     def checkpoints(self, rows: int, width: int, device: torch.device) -> bool:
         """Whether this forward pass recomputes its layers in backward (only while training)."""
