@@ -13,6 +13,8 @@ have_lib 'libusb-1.0.so.0' || apt_pkgs+=(libusb-1.0-0)
 have_lib 'libGL.so.1'      || apt_pkgs+=(libgl1)
 have_lib 'libgomp.so.1'    || apt_pkgs+=(libgomp1)
 have_lib 'libEGL.so.1'     || apt_pkgs+=(libegl1)
+# A C compiler builds STTR's fused CPU attention at first use (without one it runs on torch's operators, slower).
+command -v cc >/dev/null || command -v gcc >/dev/null || apt_pkgs+=(gcc)
 if [ "${ENDOSTEREO_WITH_BROWSER:-0}" = 1 ] && ! command -v chromium >/dev/null; then
   apt_pkgs+=(chromium)
 fi

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from endostereo.sttr import fused_attention
+
 
 #: Query positions per block of :func:`banded_relative` in float32: each block needs W + BLOCK - 1
 #: table rows instead of 2W - 1, at the cost of one matrix product per block (transformer at
@@ -139,21 +141,33 @@ class RelativeProjections:
             (distance m-W+1), already scaled by head_dim ** -0.5: the order the position-data
             term reads it in.
         k_r_flipped, q_r: the same two in the other order, for :meth:`reversed`.
+        k_r_t, q_r_t, k_r_flipped_t, q_r_flipped_t: ``k_r`` and ``q_r`` (and their flips)
+            channel-major for the fused CPU kernel (:mod:`endostereo.sttr.fused_attention`),
+            or None where it does not run.
     """
 
     k_r: Tensor
     q_r_flipped: Tensor
     k_r_flipped: Tensor
     q_r: Tensor
+    k_r_t: Tensor | None = None
+    q_r_t: Tensor | None = None
+    k_r_flipped_t: Tensor | None = None
+    q_r_flipped_t: Tensor | None = None
 
     @staticmethod
     def of(k_r: Tensor, q_r: Tensor) -> "RelativeProjections":
         """From the projections of the table rows in table order (flips made once, here)."""
-        return RelativeProjections(k_r, q_r.flip(1), k_r.flip(1), q_r)
+        k_r_flipped, q_r_flipped = k_r.flip(1), q_r.flip(1)
+        if not fused_attention.usable(k_r, k_r.shape[-1]):
+            return RelativeProjections(k_r, q_r_flipped, k_r_flipped, q_r)
+        t = fused_attention.channel_major_table
+        return RelativeProjections(k_r, q_r_flipped, k_r_flipped, q_r, t(k_r), t(q_r), t(k_r_flipped), t(q_r_flipped))
 
     def reversed(self) -> "RelativeProjections":
         """The projections of the reversed table: distances measured the other way round."""
-        return RelativeProjections(self.k_r_flipped, self.q_r, self.k_r, self.q_r_flipped)
+        return RelativeProjections(self.k_r_flipped, self.q_r, self.k_r, self.q_r_flipped,
+                                   self.k_r_flipped_t, self.q_r_flipped_t, self.k_r_t, self.q_r_t)
 
 
 class RelativeMultiheadAttention(nn.Module):
@@ -245,6 +259,18 @@ class RelativeMultiheadAttention(nn.Module):
             B x W x E attended values, or B x W x W raw attention when ``logits_only``.
         """
         e = self.embed_dim
+        if rel is not None and rel.k_r_t is not None and not (causal or logits_only) \
+                and fused_attention.usable(query, self.head_dim):
+            # Inference on the CPU: one product for the projections the input shares, and the
+            # relative terms never leave the kernel's registers.
+            if key is None:
+                q_all, k_all, v_all = F.linear(query, self.in_proj_weight, self.in_proj_bias).split(e, -1)
+            else:
+                q_all = F.linear(query, self.in_proj_weight[:e], self.in_proj_bias[:e])
+                k_all, v_all = F.linear(key, self.in_proj_weight[e:], self.in_proj_bias[e:]).split(e, -1)
+            out = fused_attention.relative_attention(q_all, k_all, v_all, rel.k_r_t, rel.q_r_t, self.num_heads,
+                                                     scale=self.scaling)
+            return self.out_proj(out)
         w_q, w_k, w_v = self.in_proj_weight.split(e)
         b_q, b_k, b_v = self.in_proj_bias.split(e)
         source = query if key is None else key
@@ -252,6 +278,7 @@ class RelativeMultiheadAttention(nn.Module):
         k_all = F.linear(source, w_k, b_k)
         if logits_only:
             return self._summed_logits(q_all, k_all, rel, causal)
+        v_all = F.linear(source, w_v, b_v)
         q, k = self._heads(q_all), self._heads(k_all)
         bias = None
         if rel is not None:
@@ -261,7 +288,7 @@ class RelativeMultiheadAttention(nn.Module):
             forbidden = torch.ones(w, w, dtype=torch.bool, device=query.device).triu(1)
             mask = torch.zeros(w, w, dtype=q.dtype, device=query.device).masked_fill(forbidden, float("-inf"))
             bias = mask if bias is None else bias + mask
-        v = self._heads(F.linear(source, w_v, b_v))
+        v = self._heads(v_all)
         if bias is not None:
             bias = bias.to(q.dtype)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=1.0)

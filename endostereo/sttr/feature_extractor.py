@@ -15,7 +15,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from endostereo.sttr.folded_upsampling import folded_upsample_conv
 from endostereo.sttr.norm import BatchStatNorm2d
+from endostereo.sttr.runtime import activation_format
 
 #: Channels of the backbone outputs at 1/4, 1/8 and 1/16 resolution.
 BACKBONE_CHANNELS = (64, 128, 128)
@@ -185,6 +187,36 @@ class DoubleConv(nn.Module):
         return relu2(norm2(z))
 
 
+#: Output rows per strip of :func:`conv3x3_in_place`.
+IN_PLACE_STRIP_ROWS = 64
+
+
+def conv3x3_in_place(conv: nn.Conv2d, x: Tensor, strip_rows: int = IN_PLACE_STRIP_ROWS) -> Tensor:
+    """``conv(x)`` for a bias-free 3 x 3 convolution with stride 1 and padding 1 and as many
+    output as input channels, written over ``x`` strip by strip (inference): the output needs
+    no second map of x's size, only a strip's worth.
+
+    Each strip of output rows [a, b) reads input rows a-1 ... b; row b-1 is kept before the
+    strip is written, because the next strip still reads it.
+    """
+    if conv.kernel_size != (3, 3) or conv.stride != (1, 1) or conv.padding != (1, 1) or conv.bias is not None \
+            or conv.in_channels != conv.out_channels or conv.groups != 1:
+        raise ValueError(f"conv3x3_in_place needs a bias-free 3 x 3, stride 1, padding 1 convolution "
+                         f"with equal channels, got {conv}")
+    n, c, h, w = x.shape
+    fmt = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+    zero_row = x.new_zeros(n, c, 1, w).contiguous(memory_format=fmt)
+    above = zero_row
+    for a in range(0, h, strip_rows):
+        b = min(a + strip_rows, h)
+        below = x[:, :, b:b + 1] if b < h else zero_row
+        strip = torch.cat([above, x[:, :, a:b], below], dim=2).contiguous(memory_format=fmt)
+        out = F.conv2d(strip, conv.weight, padding=(0, 1))
+        above = x[:, :, b - 1:b].clone(memory_format=fmt)
+        x[:, :, a:b] = out
+    return x
+
+
 class Tokenizer(nn.Module):
     """Expanding path from 1/16 back to full resolution (STTR) or 1/4 (STTR-light).
 
@@ -228,6 +260,27 @@ class Tokenizer(nn.Module):
         out = out[:, -self.new_channels:]
         if images is None:
             raise ValueError("the full-resolution tokenizer needs the input images")
+        if not torch.is_grad_enabled():
+            return self._full_resolution_folded(out, images)
         full = [self.up[2](out, images)]
         del out
         return self.dense_block[2].consume(full)
+
+    def _full_resolution_folded(self, out: Tensor, images: Tensor) -> Tensor:
+        """The 4x step and the double convolution with the last transposed convolution folded
+        into the first convolution (:mod:`endostereo.sttr.folded_upsampling`): the same values
+        at inference, without the full-resolution transposed convolution."""
+        conv_t1, norm, conv_t2 = self.up[2].convTrans
+        conv1, norm1, _, conv2, norm2, _ = self.dense_block[2].double_conv
+        if conv1.bias is not None:
+            raise ValueError("the folded full-resolution step expects the published bias-free first convolution")
+        x = norm(conv_t1(out))
+        del out
+        y = folded_upsample_conv(x, images, conv_t2.weight, conv_t2.bias, conv1.weight,
+                                 memory_format=activation_format())
+        del x
+        # One full-resolution map alive from here on: normalisation and the second convolution
+        # write over it.
+        y = norm1.forward_(y).relu_()
+        y = conv3x3_in_place(conv2, y)
+        return norm2.forward_(y).relu_()

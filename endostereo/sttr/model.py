@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from endostereo.sttr.config import SttrConfig
+from endostereo.sttr import fused_attention
 from endostereo.sttr.context_adjustment import ContextAdjustmentLayer
 from endostereo.sttr.feature_extractor import SppBackbone, Tokenizer
 from endostereo.sttr.norm import BatchStatNorm2d
@@ -158,7 +159,10 @@ class STTR(nn.Module):
         tokens = self.tokenizer(self.backbone(images), images)
         del images
         if self.config.variant != "light":
-            tokens = tokens.index_select(2, rows).index_select(3, cols)
+            # A strided view (the sampled rows and columns are every stride-th from stride // 2):
+            # the one copy is the reshape into lines below, of a ninth of the map at stride 3.
+            first = stride // 2
+            tokens = tokens[:, :, first::stride, first::stride]
         hs, ws = tokens.shape[-2:]
         # Full-resolution px per sampled position: STTR-light uses exactly 4 even when the
         # 1/4-resolution size was rounded up; STTR the width ratio.
@@ -185,7 +189,8 @@ class STTR(nn.Module):
         rel = self.transformer.project_positions(pos_table)
         # Chunks of a few rows in training too: the forward pass is a quarter faster when each
         # chunk's attention stays in cache, and autograd keeps the same tensors either way.
-        chunk = self.rows_per_chunk(ws, row_budget_mb)
+        fused = pos_table is not None and fused_attention.usable(lines, self.config.channel_dim // self.config.nheads)
+        chunk = self.rows_per_chunk(ws, row_budget_mb, fused=fused)
         recompute = self.transformer.checkpoints(len(left_lines), ws, left.device)
         disp_low, occ_low, mass, gt, dust_l, dust_r = [], [], [], [], [], []
         for start in range(0, len(left_lines), chunk):
@@ -230,13 +235,17 @@ class STTR(nn.Module):
             out["gt_response_occ_right"] = torch.cat(dust_r)
         return out
 
-    def rows_per_chunk(self, width: int, budget_mb: float) -> int:
+    def rows_per_chunk(self, width: int, budget_mb: float, fused: bool = False) -> int:
         """How many image rows fit the attention memory budget.
 
-        Per row (left and right lines): the logits and both relative-score tensors of one
-        attention (heads x W x (2W-1) each, float32), the softmax, and the optimal-transport
-        temporaries ((W+1)^2, a few copies).
+        Per row (left and right lines), float32: the optimal-transport temporaries ((W+1)^2, a
+        few copies) and, on torch's operators, the logits and both relative-score tensors of one
+        attention (heads x W x (2W-1) each) and the softmax; with the fused CPU kernel
+        (``fused``) no heads x W x W map exists, only the projections (W x 4C per line). Fewer,
+        larger chunks then pay: 640 x 512, stride 3, 3 rows per chunk 7.8 - 8.4 s, 6 - 50 rows
+        7.0 - 7.8 s (docs/benchmarks.md).
         """
-        heads = self.config.nheads
-        per_row = 4 * (2 * heads * width * (5 * width) + 6 * (width + 1) ** 2)
+        heads, channels = self.config.nheads, self.config.channel_dim
+        attention = 2 * width * 4 * channels if fused else 2 * heads * width * (5 * width)
+        per_row = 4 * (attention + 6 * (width + 1) ** 2)
         return max(1, int(budget_mb * 2**20 // per_row))

@@ -28,6 +28,20 @@ class BatchStatNorm2d(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         return F.batch_norm(x, None, None, self.weight, self.bias, training=True, momentum=0.0, eps=self.eps)
 
+    def forward_(self, x: Tensor) -> Tensor:
+        """The same, written over ``x`` (inference only). For the full-resolution maps this is a
+        quarter of the time (no fresh 336 MB to fault in at 640 x 512) and one map less in
+        memory; the values are identical (tested against :meth:`forward`)."""
+        if torch.is_grad_enabled() and x.requires_grad:
+            raise RuntimeError("forward_ overwrites its input: use forward while recording a gradient")
+        dense = x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)
+        if x.dtype != self.weight.dtype or not dense:  # autocast's mixed dtypes; strided views
+            return x.copy_(self.forward(x))
+        stats = x.new_empty(2, self.num_features)
+        torch.ops.aten.native_batch_norm.out(x, self.weight, self.bias, None, None, True, 0.0, self.eps,
+                                             out=x, save_mean=stats[0], save_invstd=stats[1])
+        return x
+
     def extra_repr(self) -> str:
         return f"{self.num_features}, eps={self.eps}"
 

@@ -1,0 +1,185 @@
+/* Attention along epipolar lines with STTR's relative position terms, fused in one pass.
+ *
+ * For one line b and head h, with query i, key j and table row m = W - 1 - i + j:
+ *
+ *     logit[i, j] = sum_c q[i, c] * (k[j, c] + k_r[m, c]) + k[j, c] * q_r[m, c]
+ *     out[i, :]   = softmax_j(logit[i, :]) @ v
+ *
+ * (paper Eq. 1; q arrives scaled, q_r too). With the key features and both tables stored
+ * channel-major, every term is a contiguous run over j, so one loop over the channels builds a
+ * row of logits in registers: no heads x W x W bias is written, read back and added the way
+ * torch's operators need it, and the row stays in L1 for the softmax and the value product.
+ *
+ * Plain C with GCC vector extensions and OpenMP, compiled for AVX2 + FMA at first use
+ * (endostereo/sttr/fused_attention.py); no libc: buffers come from the caller.
+ */
+
+typedef long long i64;
+typedef float v8 __attribute__((vector_size(32)));
+typedef float v8u __attribute__((vector_size(32), aligned(4)));
+typedef int v8i __attribute__((vector_size(32)));
+
+#define QB 4 /* queries per block: the key run is loaded once for all of them */
+
+static inline v8 splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
+static inline v8 loadu(const float *p) { return *(const v8u *)p; }
+static inline void storeu(float *p, v8 x) { *(v8u *)p = x; }
+/* mask ? a : b, lane by lane (C has no vector ?:) */
+static inline v8 select(v8i mask, v8 a, v8 b) { return (v8)((mask & (v8i)a) | (~mask & (v8i)b)); }
+
+/* exp(x) for x <= 0 (softmax arguments), relative error below 2e-7: x = n ln2 + r with
+ * |r| <= ln2 / 2, a degree-6 polynomial for exp(r), 2^n put into the exponent bits. */
+static inline v8 exp_nonpositive(v8 x) {
+    const v8 lo = splat(-87.0f);
+    x = select(x < lo, lo, x);
+    v8 n = x * splat(1.44269504088896341f);
+    n = __builtin_convertvector(__builtin_convertvector(n + select(n < splat(0.0f), splat(-0.5f), splat(0.5f)), v8i), v8);
+    v8 r = x - n * splat(0.693359375f) - n * splat(-2.12194440e-4f);
+    v8 p = splat(1.9875691500e-4f);
+    p = p * r + splat(1.3981999507e-3f);
+    p = p * r + splat(8.3334519073e-3f);
+    p = p * r + splat(4.1665795894e-2f);
+    p = p * r + splat(1.6666665459e-1f);
+    p = p * r + splat(5.0000001201e-1f);
+    p = p * r * r + r + splat(1.0f);
+    v8i bits = (__builtin_convertvector(n, v8i) + 127) << 23;
+    v8 scale;
+    __builtin_memcpy(&scale, &bits, sizeof(scale));
+    return p * scale;
+}
+
+static inline float hmax(v8 x) {
+    float m = x[0];
+    for (int t = 1; t < 8; t++) m = x[t] > m ? x[t] : m;
+    return m;
+}
+
+static inline float hsum(v8 x) {
+    return ((x[0] + x[4]) + (x[1] + x[5])) + ((x[2] + x[6]) + (x[3] + x[7]));
+}
+
+/* Work items [item_begin, item_end) of heads x lines, item = head * lines + line: consecutive items
+ * read the same head's two tables, which stay in cache.
+ *
+ *   q, k, v: lines x W positions of E channels (E = heads * d; head h owns channels h*d ...
+ *       h*d+d-1), position rows qs (q) and ks (k, v) floats apart: q, k and v may be column
+ *       blocks of one projection. q is multiplied by scale.
+ *   out: lines x W x E, row-major.
+ *   k_r_t, q_r_t: heads x d x T channel-major tables (2W - 1 rows, zero up to T >= 2W + 14:
+ *       vector loads of the last key block read past row 2W - 2; those logits are masked).
+ *   scratch: d * Wp + W * d + QB * Wp floats, Wp = W rounded up to 16.
+ */
+static void attend(const float *q, const float *k, const float *v, const float *k_r_t,
+                   const float *q_r_t, float *out, i64 W, i64 E, i64 heads, i64 lines, i64 T,
+                   i64 qs, i64 ks, float scale, i64 item_begin, i64 item_end, float *scratch) {
+    const i64 d = E / heads;
+    const i64 Wp = (W + 15) & ~(i64)15;
+    float *kt = scratch;             /* d x Wp: this line's keys of this head, channel-major */
+    float *vh = kt + d * Wp;         /* W x d: its values, contiguous (the rows of v are ks apart) */
+    float *rows = vh + W * d;        /* QB x Wp logits, then unnormalised probabilities */
+    const float neg_inf = -__builtin_inff();
+
+    for (i64 item = item_begin; item < item_end; item++) {
+        const i64 h = item / lines, line = item % lines;
+        const float *qh = q + line * W * qs + h * d;
+        const float *kh = k + line * W * ks + h * d;
+        const float *vl = v + line * W * ks + h * d;
+        float *oh = out + line * W * E + h * d;
+        for (i64 c = 0; c < d; c++) {
+            for (i64 j = 0; j < W; j++) kt[c * Wp + j] = kh[j * ks + c];
+            for (i64 j = W; j < Wp; j++) kt[c * Wp + j] = 0.0f;
+        }
+        for (i64 j = 0; j < W; j++)
+            for (i64 c = 0; c < d; c++) vh[j * d + c] = vl[j * ks + c];
+
+        /* Blocks of QB consecutive queries: their table runs start one row apart, so the four
+         * share the cache lines they read, and each key run serves all four. */
+        for (i64 i0 = 0; i0 < W; i0 += QB) {
+            const int nq = W - i0 < QB ? (int)(W - i0) : QB;
+            i64 qi[QB];
+            for (int t = 0; t < QB; t++) qi[t] = i0 + (t < nq ? t : nq - 1);
+            const float *krq[QB], *qrq[QB];
+            for (int t = 0; t < QB; t++) {
+                krq[t] = k_r_t + h * d * T + (W - 1 - qi[t]);
+                qrq[t] = q_r_t + h * d * T + (W - 1 - qi[t]);
+            }
+            v8 mx[QB];
+            for (int t = 0; t < QB; t++) mx[t] = splat(neg_inf);
+            const v8i lane = {0, 1, 2, 3, 4, 5, 6, 7};
+            for (i64 j = 0; j < Wp; j += 16) {
+                v8 a[QB], b[QB]; /* logits at keys j ... j+7 and j+8 ... j+15 */
+                for (int t = 0; t < QB; t++) a[t] = b[t] = splat(0.0f);
+                for (i64 c = 0; c < d; c++) {
+                    const v8 k0 = loadu(kt + c * Wp + j), k1 = loadu(kt + c * Wp + j + 8);
+                    for (int t = 0; t < QB; t++) {
+                        /* query i reads table rows W - 1 - i + j ...: contiguous in j */
+                        const float *kr = krq[t] + c * T + j, *qr = qrq[t] + c * T + j;
+                        const v8 qq = splat(qh[qi[t] * qs + c] * scale);
+                        a[t] += qq * (k0 + loadu(kr)) + k0 * loadu(qr);
+                        b[t] += qq * (k1 + loadu(kr + 8)) + k1 * loadu(qr + 8);
+                    }
+                }
+                /* keys past W (vector padding) get -inf: probability 0 */
+                const v8i valid_a = (lane + (int)j) < (int)W, valid_b = (lane + (int)(j + 8)) < (int)W;
+                for (int t = 0; t < QB; t++) {
+                    a[t] = select(valid_a, a[t], splat(neg_inf));
+                    b[t] = select(valid_b, b[t], splat(neg_inf));
+                    mx[t] = select(a[t] > mx[t], a[t], mx[t]);
+                    mx[t] = select(b[t] > mx[t], b[t], mx[t]);
+                    storeu(rows + t * Wp + j, a[t]);
+                    storeu(rows + t * Wp + j + 8, b[t]);
+                }
+            }
+            float inv[QB];
+            for (int t = 0; t < QB; t++) {
+                float *row = rows + t * Wp;
+                const v8 m = splat(hmax(mx[t]));
+                v8 s = splat(0.0f);
+                for (i64 j = 0; j < Wp; j += 8) {
+                    const v8 x = loadu(row + j);
+                    const v8 e = select(x == splat(neg_inf), splat(0.0f), exp_nonpositive(x - m));
+                    storeu(row + j, e);
+                    s += e;
+                }
+                inv[t] = 1.0f / hsum(s);
+            }
+            /* out[i, c0 ... c0+7] = sum_j p[i, j] v[j, c0 ... c0+7] for the QB queries at once:
+             * each value run is loaded once for all of them, and the 2 QB sums are independent. */
+            for (i64 c0 = 0; c0 < d; c0 += 8) {
+                v8 a[QB], b[QB];
+                for (int t = 0; t < QB; t++) a[t] = b[t] = splat(0.0f);
+                i64 j = 0;
+                for (; j + 1 < W; j += 2) {
+                    const v8 v0 = loadu(vh + j * d + c0), v1 = loadu(vh + (j + 1) * d + c0);
+                    for (int t = 0; t < QB; t++) {
+                        a[t] += splat(rows[t * Wp + j]) * v0;
+                        b[t] += splat(rows[t * Wp + j + 1]) * v1;
+                    }
+                }
+                if (j < W) {
+                    const v8 v0 = loadu(vh + j * d + c0);
+                    for (int t = 0; t < QB; t++) a[t] += splat(rows[t * Wp + j]) * v0;
+                }
+                for (int t = 0; t < nq; t++) storeu(oh + qi[t] * E + c0, (a[t] + b[t]) * splat(inv[t]));
+            }
+        }
+    }
+}
+
+int omp_get_thread_num(void);
+int omp_get_num_threads(void);
+
+/* All lines x heads items, split over the calling process's OpenMP threads (torch's own pool:
+ * the library links the libgomp torch loaded, so no second set of threads competes for the
+ * cores). scratch: threads x scratch_floats, threads >= torch.get_num_threads(). */
+void relative_attention(const float *q, const float *k, const float *v, const float *k_r_t,
+                        const float *q_r_t, float *out, i64 W, i64 E, i64 heads, i64 T,
+                        i64 qs, i64 ks, float scale, i64 items, i64 threads, float *scratch,
+                        i64 scratch_floats) {
+#pragma omp parallel num_threads(threads)
+    {
+        const i64 t = omp_get_thread_num(), n = omp_get_num_threads();
+        attend(q, k, v, k_r_t, q_r_t, out, W, E, heads, items / heads, T, qs, ks, scale, items * t / n, items * (t + 1) / n,
+               scratch + t * scratch_floats);
+    }
+}

@@ -1,0 +1,212 @@
+"""STTR's attention with its relative position terms in one compiled CPU pass (inference).
+
+torch's operators need the two relative terms of every attention as a heads x W x W bias: two
+table products, their bands copied into one buffer and read back by the fused softmax. The
+kernel in ``fused_attention.c`` builds each row of logits from the keys and both tables in
+registers instead, so the bias never reaches memory, and needs no W x W maps at all, so the
+transformer runs on larger chunks of rows (640 x 512, stride 3, AMD EPYC with AVX2: 10.6 - 10.9 s
+-> 7.1 s per frame; docs/benchmarks.md, "What made it faster").
+
+The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
+(well under a second) and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``). It runs on
+torch's own OpenMP threads: the library links the libgomp torch loaded. Where no compiler is
+found, the CPU lacks AVX2/FMA, torch uses another OpenMP runtime, or
+``ENDOSTEREO_FUSED_ATTENTION=0`` is set, attention runs on torch's operators with the same
+results (within float32 rounding).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("fused_attention.c")
+CFLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno")
+#: Queries per block of the kernel (``QB`` in the C source); its scratch holds that many rows.
+QUERY_BLOCK = 4
+DISABLE_ENV = "ENDOSTEREO_FUSED_ATTENTION"
+COMPILE_TIMEOUT_S = 120
+
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+_switched_on: ContextVar[bool] = ContextVar("endostereo_fused_attention", default=True)
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("ENDOSTEREO_CACHE") or Path.home() / ".cache" / "endostereo")
+
+
+def _cpu_has_avx2_fma() -> bool:
+    try:
+        flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "avx2" in flags and "fma" in flags
+
+
+def loaded_libgomp() -> Path | None:
+    """The GNU OpenMP runtime torch loaded (the copy in torch's own directory where another
+    package loaded one too), or None where torch runs on another runtime."""
+    try:
+        found = {Path(line.split()[-1]) for line in open("/proc/self/maps") if "/libgomp" in line and ".so" in line}
+    except OSError:
+        return None
+    torch_dir = Path(torch.__file__).resolve().parent
+    ours = sorted(p for p in found if torch_dir in p.resolve().parents or torch_dir.parent / "torch.libs" in p.parents)
+    return (ours or sorted(found) or [None])[0]
+
+
+def _compile(target: Path, libgomp: Path) -> None:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if compiler is None:
+        raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=target.parent, suffix=".so", delete=False) as tmp:
+        partial = Path(tmp.name)
+    try:
+        # Linked to torch's own libgomp: its parallel regions run on torch's threads.
+        cmd = [compiler, *CFLAGS, "-o", str(partial), str(SOURCE), str(libgomp)]
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+        if run.returncode != 0:
+            raise RuntimeError(f"{compiler} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
+        partial.replace(target)  # atomic: a concurrent process sees the whole library or none
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def library():
+    """The compiled kernel (ctypes function), building it on first use; None where it cannot
+    run here (the reason is logged once)."""
+    with _lock:
+        if "fn" in _state:
+            return _state["fn"]
+        fn = None
+        try:
+            if os.environ.get(DISABLE_ENV, "1") == "0":
+                raise RuntimeError(f"{DISABLE_ENV}=0")
+            if not _cpu_has_avx2_fma():
+                raise RuntimeError("this CPU lacks AVX2/FMA")
+            libgomp = loaded_libgomp()
+            if libgomp is None:
+                raise RuntimeError("torch does not run on GNU OpenMP here")
+            key = SOURCE.read_bytes() + " ".join(CFLAGS).encode() + str(libgomp.resolve()).encode()
+            target = cache_dir() / f"fused_attention-{hashlib.sha256(key).hexdigest()[:16]}.so"
+            if not target.exists():
+                _compile(target, libgomp)
+            fn = ctypes.CDLL(str(target)).relative_attention
+            fn.restype = None
+            i64, ptr = ctypes.c_longlong, ctypes.c_void_p
+            fn.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
+        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
+            log.info("STTR attention runs on torch operators: %s", exc)
+            fn = None
+        _state["fn"] = fn
+        return fn
+
+
+def available() -> bool:
+    return library() is not None
+
+
+def channel_major_table(table: Tensor) -> Tensor:
+    """heads x (2W-1) x d projected encodings -> the kernel's layout, heads x d x T channel-major,
+    zero-padded to T = 2W + 16 rounded up to 8 (the last key vectors read past row 2W - 2)."""
+    heads, rows, d = table.shape
+    width = (rows + 1) // 2
+    return F.pad(table.transpose(1, 2), (0, table_length(width) - rows)).contiguous()
+
+
+def table_length(width: int) -> int:
+    return (2 * width + 16 + 7) // 8 * 8
+
+
+def usable(q: Tensor, head_dim: int) -> bool:
+    """Whether the kernel can compute this attention: float32 on the CPU (no reduced-precision
+    autocast), no gradient wanted, a head dimension that is a multiple of 8."""
+    return (q.device.type == "cpu" and q.dtype == torch.float32 and head_dim % 8 == 0
+            and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu")
+            and _switched_on.get(True) and available())
+
+
+@contextmanager
+def enabled(on: bool) -> Iterator[None]:
+    """Run the code inside on the kernel (``on``, where it is available) or on torch's operators
+    (comparisons, benchmarks); for a whole process set ``ENDOSTEREO_FUSED_ATTENTION=0``. The
+    switch is a context variable: threads started inside begin with the default (on)."""
+    token = _switched_on.set(on)
+    try:
+        yield
+    finally:
+        _switched_on.reset(token)
+
+
+def _rows(x: Tensor) -> Tensor:
+    """``x`` (B x W x C) with unit channel stride and lines of W rows back to back: a column
+    block of a projection's output qualifies as it is; anything else is copied to row-major
+    (not ``contiguous()``, which may leave any stride on a dimension of size 1)."""
+    if x.stride(-1) == 1 and x.stride(0) == x.shape[1] * x.stride(1):
+        return x
+    return torch.empty(x.shape, dtype=x.dtype).copy_(x)
+
+
+def relative_attention(q: Tensor, k: Tensor, v: Tensor, k_r_t: Tensor, q_r_t: Tensor, heads: int,
+                       scale: float = 1.0) -> Tensor:
+    """softmax(scale q k^T + relative terms) v per head, the attended values before ``out_proj``.
+
+    Args:
+        q: B x W x E queries, k, v: B x W x E keys and values (column blocks of one projection's
+            output, e.g. ``qkv.split(E, -1)``, are read in place).
+        k_r_t: the key projections of the encoding table in the kernel's layout
+            (:func:`channel_major_table` of ``RelativeProjections.k_r``).
+        q_r_t: the same of the scaled query projections ``RelativeProjections.q_r``.
+        heads: number of heads; d = E / heads must be a multiple of 8.
+        scale: factor on q (head_dim ** -0.5 for unscaled queries).
+
+    Returns:
+        B x W x E float32.
+    """
+    fn = library()
+    if fn is None:
+        raise RuntimeError("the fused attention kernel is not available on this machine")
+    b, w, e = q.shape
+    d = e // heads
+    if d * heads != e or d % 8:
+        raise ValueError(f"head dimension must be a multiple of 8, got {e} channels over {heads} heads")
+    expected = (heads, d, table_length(w))
+    if tuple(k_r_t.shape) != expected or tuple(q_r_t.shape) != expected:
+        raise ValueError(f"tables must be {expected} (channel_major_table of {2 * w - 1} rows), got "
+                         f"{tuple(k_r_t.shape)} and {tuple(q_r_t.shape)}")
+    tensors = (q, k, v, k_r_t, q_r_t)
+    if k.shape != q.shape or v.shape != q.shape:
+        raise ValueError(f"q, k and v must be B x W x E alike, got {tuple(q.shape)}, {tuple(k.shape)}, {tuple(v.shape)}")
+    if not all(t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors):
+        raise ValueError("the kernel takes float32 CPU tensors, got "
+                         + ", ".join(f"{t.dtype} on {t.device}" for t in tensors))
+    q, k, v = _rows(q), _rows(k), _rows(v)
+    if v.stride() != k.stride():
+        k, v = k.contiguous(), v.contiguous()
+    k_r_t, q_r_t = k_r_t.contiguous(), q_r_t.contiguous()
+    out = torch.empty(b, w, e, dtype=torch.float32)
+    threads = max(1, torch.get_num_threads())
+    wp = (w + 15) // 16 * 16
+    per_thread = d * wp + w * d + QUERY_BLOCK * wp
+    scratch = torch.empty(threads, per_thread, dtype=torch.float32)
+    fn(q.data_ptr(), k.data_ptr(), v.data_ptr(), k_r_t.data_ptr(), q_r_t.data_ptr(), out.data_ptr(),
+       w, e, heads, k_r_t.shape[-1], q.stride(1), k.stride(1), scale, b * heads, threads,
+       scratch.data_ptr(), per_thread)
+    return out

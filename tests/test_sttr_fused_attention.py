@@ -1,0 +1,205 @@
+"""The compiled CPU attention kernel against torch's operators and the explicit formula."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import endostereo.sttr as sttr
+from endostereo.benchmarking import random_stereo_pair
+from endostereo.sttr import fused_attention
+from endostereo.sttr.attention import RelativeMultiheadAttention
+from endostereo.sttr.position_encoding import relative_sine_table
+
+
+def _cpu_flags() -> set[str]:
+    line = next((row for row in open("/proc/cpuinfo") if row.startswith("flags")), "")
+    return set(line.split()[2:])
+
+
+CAN_BUILD = {"avx2", "fma"} <= _cpu_flags() and shutil.which("cc") is not None
+
+
+def test_kernel_builds_where_a_compiler_and_avx2_exist():
+    # Every machine endostereo is developed and tested on has both; the kernel must then run.
+    if not CAN_BUILD:
+        pytest.skip("no C compiler or no AVX2/FMA here: attention runs on torch operators")
+    assert fused_attention.available()
+
+
+needs_kernel = pytest.mark.skipif(not CAN_BUILD, reason="no C compiler or no AVX2/FMA")
+
+
+def _explicit_attention(q, k, v, k_r, q_r, heads):
+    """softmax_j(q_i.k_j + q_i.k_r[W-1-i+j] + k_j.q_r[W-1-i+j]) v_j per head in float64, with the
+    W x W table of encodings gathered for every (i, j)."""
+    b, w, e = q.shape
+    d = e // heads
+    split = lambda t: t.double().view(b, w, heads, d).transpose(1, 2)  # noqa: E731
+    q, k, v = split(q), split(k), split(v)
+    i, j = torch.arange(w)[:, None], torch.arange(w)[None]
+    kr, qr = k_r.double()[:, w - 1 - i + j], q_r.double()[:, w - 1 - i + j]  # heads x W x W x d
+    logits = (q @ k.transpose(-1, -2) + torch.einsum("bhid,hijd->bhij", q, kr)
+              + torch.einsum("bhjd,hijd->bhij", k, qr))
+    return (logits.softmax(-1) @ v).transpose(1, 2).reshape(b, w, e)
+
+
+@needs_kernel
+@pytest.mark.parametrize(("width", "heads", "head_dim"), [(1, 2, 8), (5, 8, 16), (8, 2, 8), (16, 2, 8), (17, 4, 16),
+                                                          (70, 2, 32), (131, 8, 16)])
+def test_kernel_equals_the_explicit_attention(width, heads, head_dim):
+    # Widths below, at and between the kernel's 8-wide vectors, 4-query blocks and 8 table shifts.
+    torch.manual_seed(width)
+    b, e = 3, heads * head_dim
+    q = torch.randn(b, width, e) * head_dim ** -0.5
+    k, v = torch.randn(b, width, e), torch.randn(b, width, e)
+    k_r, q_r = torch.randn(heads, 2 * width - 1, head_dim), torch.randn(heads, 2 * width - 1, head_dim) * 0.3
+    with torch.no_grad():
+        out = fused_attention.relative_attention(q, k, v, fused_attention.channel_major_table(k_r),
+                                                 fused_attention.channel_major_table(q_r), heads)
+    expected = _explicit_attention(q, k, v, k_r, q_r, heads)
+    assert out.dtype == torch.float32 and out.shape == (b, width, e)
+    assert (out.double() - expected).abs().max() < 2e-5
+
+
+@needs_kernel
+@pytest.mark.parametrize("width", [9, 64])
+def test_attention_module_gives_the_same_values_with_and_without_the_kernel(width):
+    # Self- and cross-attention, with the relative projections in both directions, as the
+    # transformer calls them; the reference is torch's operators (banded products and SDPA).
+    torch.manual_seed(0)
+    attn = RelativeMultiheadAttention(32, 4).eval()
+    left, right = torch.randn(6, width, 32), torch.randn(6, width, 32)
+    table = relative_sine_table(width, 32, scale=3.0)
+    results = []
+    for enabled in (True, False):
+        with torch.no_grad(), fused_attention.enabled(enabled):
+            rel = attn.project_positions(table)
+            assert (rel.k_r_t is not None) == enabled
+            results.append((attn(left, rel=rel), attn(right, left, rel=rel.reversed())))
+    for fused, plain in zip(*results):
+        assert (fused - plain).abs().max() < 1e-5
+
+
+@needs_kernel
+def test_kernel_stays_out_of_autograd_and_reduced_precision():
+    attn = RelativeMultiheadAttention(16, 2)
+    table = relative_sine_table(10, 16)
+    assert attn.project_positions(table).k_r_t is None  # gradient enabled: no kernel tables
+    with torch.no_grad():
+        rel = attn.project_positions(table)
+    assert rel.k_r_t is not None
+    # With the kernel's tables at hand, a recorded gradient still takes torch's operators...
+    x = torch.randn(2, 10, 16, requires_grad=True)
+    attn(x, rel=rel).sum().backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all()
+    # ... and so does bfloat16 autocast (the kernel is float32 only).
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert attn(x.detach(), rel=rel).dtype == torch.bfloat16
+    assert not fused_attention.usable(torch.zeros(1, dtype=torch.bfloat16), 8)
+
+
+def test_heads_whose_dimension_the_kernel_cannot_take_run_on_torch_operators():
+    # 8 channels over 2 heads: head dimension 4, not a multiple of the kernel's vectors.
+    torch.manual_seed(2)
+    attn = RelativeMultiheadAttention(8, 2).eval()
+    x = torch.randn(3, 11, 8)
+    with torch.no_grad():
+        rel = attn.project_positions(relative_sine_table(11, 8))
+        assert rel.k_r_t is None
+        out = attn(x, rel=rel)
+        e = 8
+        w_q, w_k, w_v = attn.in_proj_weight.split(e)
+        b_q, b_k, b_v = attn.in_proj_bias.split(e)
+        expected = _explicit_attention(F.linear(x, w_q, b_q) * attn.scaling, F.linear(x, w_k, b_k),
+                                       F.linear(x, w_v, b_v), rel.k_r, rel.q_r, 2)
+        expected = attn.out_proj(expected.float())
+    assert (out - expected).abs().max() < 1e-5
+
+
+def test_channel_major_table_layout():
+    table = torch.arange(2 * 7 * 8, dtype=torch.float32).view(2, 7, 8)  # heads x (2W-1) x d, W = 4
+    out = fused_attention.channel_major_table(table)
+    assert out.shape == (2, 8, 24) and out.is_contiguous()  # T = 2W + 16 rounded up to 8
+    assert torch.equal(out[:, :, :7], table.transpose(1, 2))
+    assert not out[:, :, 7:].any()
+
+
+@needs_kernel
+def test_kernel_reads_strided_and_size_one_inputs_correctly():
+    # Column blocks of one projection (as the attention passes them) and a width of 1, where
+    # torch leaves any stride on the size-1 dimension.
+    torch.manual_seed(4)
+    for width in (1, 12):
+        qkv = torch.randn(2, width, 3 * 16)
+        q, k, v = qkv.split(16, -1)
+        k_r, q_r = torch.randn(2, 2 * width - 1, 8), torch.randn(2, 2 * width - 1, 8)
+        odd = torch.randn(2, width, 16).as_strided((2, width, 16), (16 * width, 5 if width == 1 else 16, 1))
+        with torch.no_grad():
+            out = fused_attention.relative_attention(odd, k, v, fused_attention.channel_major_table(k_r),
+                                                     fused_attention.channel_major_table(q_r), 2, scale=0.5)
+        expected = _explicit_attention(odd * 0.5, k, v, k_r, q_r, 2)
+        assert (out.double() - expected).abs().max() < 2e-5
+
+
+@needs_kernel
+def test_kernel_rejects_what_it_cannot_compute():
+    q = torch.randn(1, 4, 12)
+    tables = fused_attention.channel_major_table(torch.randn(3, 7, 4))  # d = 4
+    with pytest.raises(ValueError, match="multiple of 8"):
+        fused_attention.relative_attention(q, q, q, tables, tables, heads=3)
+    q = torch.randn(1, 4, 16)
+    wrong = fused_attention.channel_major_table(torch.randn(2, 9, 8))  # a table for W = 5
+    with pytest.raises(ValueError, match="channel_major_table of 7 rows"):
+        fused_attention.relative_attention(q, q, q, wrong, wrong, heads=2)
+    tables = fused_attention.channel_major_table(torch.randn(2, 7, 8))
+    with pytest.raises(ValueError, match="float32 CPU tensors"):
+        fused_attention.relative_attention(q, q, q, tables.bfloat16(), tables, heads=2)
+
+
+@needs_kernel
+def test_network_output_is_the_same_with_the_kernel_or_torch_operators():
+    torch.manual_seed(0)
+    net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).eval()
+    left, right = random_stereo_pair((160, 128), seed=1, shift_px=6)
+    preds = []
+    for enabled in (True, False):
+        with fused_attention.enabled(enabled):
+            preds.append(sttr.predict(net, left, right, stride=2))
+    assert abs(preds[0].disparity_px - preds[1].disparity_px).max() < 1e-3
+    assert abs(preds[0].occlusion_prob - preds[1].occlusion_prob).max() < 1e-4
+
+
+@needs_kernel
+def test_kernel_is_compiled_into_the_cache_and_can_be_switched_off(tmp_path):
+    code = ("from endostereo.sttr import fused_attention as f; import sys; "
+            "print(f.available(), sorted(p.name for p in f.cache_dir().glob('*.so')))")
+    env = {**os.environ, "ENDOSTEREO_CACHE": str(tmp_path)}
+    built = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert built.stdout.startswith("True") and "fused_attention-" in built.stdout
+    off = subprocess.run([sys.executable, "-c", code], env={**env, fused_attention.DISABLE_ENV: "0"},
+                         capture_output=True, text=True, check=True)
+    assert off.stdout.startswith("False")
+
+
+def test_torch_path_matches_sdpa_reference_without_kernel():
+    # The operators the kernel replaces, on their own: the fallback stays exact.
+    torch.manual_seed(1)
+    attn = RelativeMultiheadAttention(16, 2).eval()
+    x = torch.randn(2, 12, 16)
+    with torch.no_grad(), fused_attention.enabled(False):
+        rel = attn.project_positions(relative_sine_table(12, 16))
+        out = attn(x, rel=rel)
+        e = 16
+        w_q, w_k, w_v = attn.in_proj_weight.split(e)
+        b_q, b_k, b_v = attn.in_proj_bias.split(e)
+        q = F.linear(x, w_q, b_q) * attn.scaling
+        expected = _explicit_attention(q, F.linear(x, w_k, b_k), F.linear(x, w_v, b_v),
+                                       rel.k_r, rel.q_r, 2)
+        expected = attn.out_proj(expected.float())
+    assert (out - expected).abs().max() < 1e-5
