@@ -75,7 +75,7 @@ def main() -> None:
     model.to(device).eval()
     # The pair `endostereo bench sttr` times (a random image and its shifted copy), normalised as
     # the published evaluation does.
-    from endostereo.benchmarking import random_stereo_pair
+    from endostereo.benchmarking import peak_gpu_gb, random_stereo_pair, synchronize
     from endostereo.sttr.predict import normalise
 
     left, right = (normalise(img, device) for img in random_stereo_pair((width, height)))
@@ -88,30 +88,17 @@ def main() -> None:
     with torch.inference_mode():
         model(inputs)
         for _ in range(args.runs):
-            _sync(device)
+            synchronize(device)
             start = time.perf_counter()
             model(inputs)
-            _sync(device)
+            synchronize(device)
             times.append(time.perf_counter() - start)
     print(json.dumps({
         "implementation": "published", "size": [width, height], "stride": args.stride,
         "threads": torch.get_num_threads(), "seconds_per_frame": statistics.median(times),
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "runs": args.runs,
-        "device": args.device, **_gpu_peak(device),
+        "device": args.device, "peak_gpu_gb": peak_gpu_gb(args.device),
     }))
-
-
-def _sync(device) -> None:
-    import torch
-
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
-def _gpu_peak(device) -> dict:
-    import torch
-
-    return {"peak_gpu_gb": torch.cuda.max_memory_allocated(device) / 1e9} if device.type == "cuda" else {}
 
 
 def _time_training_step(model, args, width: int, height: int) -> None:
@@ -122,7 +109,7 @@ def _time_training_step(model, args, width: int, height: int) -> None:
     from module.loss import Criterion
     from utilities.misc import NestedTensor
 
-    from endostereo.benchmarking import synthetic_training_batch
+    from endostereo.benchmarking import peak_gpu_gb, synchronize, synthetic_training_batch
 
     device = torch.device(args.device)
     model.to(device).train()
@@ -133,7 +120,7 @@ def _time_training_step(model, args, width: int, height: int) -> None:
     rows = torch.arange(offset, height, args.stride, device=device)[None]
 
     def step() -> float:
-        _sync(device)
+        synchronize(device)
         start = time.perf_counter()
         model.zero_grad(set_to_none=True)
         # One sample at a time, gradients accumulating: the published transformer splits the left
@@ -146,7 +133,7 @@ def _time_training_step(model, args, width: int, height: int) -> None:
                                   occ_mask_right=sample["occ_mask_right"])
             losses = criterion(inputs, model(inputs))
             (losses["aggregated"] / args.batch).backward()
-        _sync(device)
+        synchronize(device)
         return time.perf_counter() - start
 
     step()
@@ -155,7 +142,7 @@ def _time_training_step(model, args, width: int, height: int) -> None:
         "implementation": "published", "what": "training step", "size": [width, height], "batch": args.batch,
         "stride": args.stride, "threads": torch.get_num_threads(), "seconds_per_step": statistics.median(times),
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, "runs": args.runs,
-        "device": args.device, **_gpu_peak(device),
+        "device": args.device, "peak_gpu_gb": peak_gpu_gb(args.device),
     }))
 
 

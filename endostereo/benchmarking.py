@@ -40,6 +40,13 @@ def peak_gpu_gb(device: str) -> float:
     return torch.cuda.max_memory_allocated(device) / 1e9 if device.startswith("cuda") else 0.0
 
 
+def synchronize(device: str | torch.device) -> None:
+    """Wait for the device's queued work (CUDA runs asynchronously; a no-op on the CPU), so a
+    clock read afterwards times it."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def random_stereo_pair(size: tuple[int, int], seed: int = 0, shift_px: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """H x W x 3 uint8 random image and its copy shifted ``shift_px`` left (the right view), size (W, H)."""
     w, h = size
@@ -68,12 +75,10 @@ def bench_sttr(size: tuple[int, int] = (640, 512), stride: int = 3, mode: str = 
     sttr.predict(net, left, right, stride=stride, mode=mode, row_budget_mb=row_budget_mb)  # warm-up
     times = []
     for _ in range(max(1, runs)):
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
+        synchronize(device)
         t0 = time.perf_counter()
         sttr.predict(net, left, right, stride=stride, mode=mode, row_budget_mb=row_budget_mb)
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
+        synchronize(device)
         times.append(time.perf_counter() - t0)
     return SttrBenchResult((w, h), stride, mode, device, torch.get_num_threads(), float(np.median(times)),
                            peak_rss_gb(), len(times), peak_gpu_gb(device))
@@ -147,8 +152,7 @@ def bench_sttr_train_step(size: tuple[int, int] = (512, 128), batch: int = 2, st
         torch.cuda.reset_peak_memory_stats(device)
 
     def step() -> float:
-        if dev_type == "cuda":
-            torch.cuda.synchronize()
+        synchronize(device)
         t0 = time.perf_counter()
         with torch.autocast(dev_type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = net(data["left"], data["right"], stride=stride, disp=data["disp"], occ_mask=data["occ_mask"],
@@ -157,8 +161,7 @@ def bench_sttr_train_step(size: tuple[int, int] = (512, 128), batch: int = 2, st
         losses = sttr_losses(out, data["disp"], data["occ_mask"])
         net.zero_grad(set_to_none=True)
         losses["aggregated"].backward()
-        if dev_type == "cuda":
-            torch.cuda.synchronize()
+        synchronize(device)
         return time.perf_counter() - t0
 
     step()  # warm-up

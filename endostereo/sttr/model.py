@@ -18,7 +18,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from endostereo.sttr.config import SttrConfig
-from endostereo.sttr import fused_attention
 from endostereo.sttr.context_adjustment import ContextAdjustmentLayer
 from endostereo.sttr.feature_extractor import SppBackbone, Tokenizer
 from endostereo.sttr.norm import BatchStatNorm2d
@@ -103,8 +102,11 @@ class STTR(nn.Module):
 
         STTR: ``s//2, s//2 + s, ...``; STTR-light: ``0, 4, 8, ...`` (its 1/4-resolution features).
         """
-        start = 0 if self.config.variant == "light" else stride // 2
+        start = self._first_sample(stride)
         return torch.arange(start, height, stride), torch.arange(start, width, stride)
+
+    def _first_sample(self, stride: int) -> int:
+        return 0 if self.config.variant == "light" else stride // 2
 
     def _check_inputs(self, left: Tensor, right: Tensor, stride: int) -> int:
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
@@ -159,9 +161,9 @@ class STTR(nn.Module):
         tokens = self.tokenizer(self.backbone(images), images)
         del images
         if self.config.variant != "light":
-            # A strided view (the sampled rows and columns are every stride-th from stride // 2):
-            # the one copy is the reshape into lines below, of a ninth of the map at stride 3.
-            first = stride // 2
+            # The sampled rows and columns as a strided view: the one copy is the reshape into
+            # lines below, of a ninth of the map at stride 3.
+            first = self._first_sample(stride)
             tokens = tokens[:, :, first::stride, first::stride]
         hs, ws = tokens.shape[-2:]
         # Full-resolution px per sampled position: STTR-light uses exactly 4 even when the
@@ -189,7 +191,8 @@ class STTR(nn.Module):
         rel = self.transformer.project_positions(pos_table)
         # Chunks of a few rows in training too: the forward pass is a quarter faster when each
         # chunk's attention stays in cache, and autograd keeps the same tensors either way.
-        fused = pos_table is not None and fused_attention.usable(lines, self.config.channel_dim // self.config.nheads)
+        # The projections carry the kernel's tables exactly where the fused kernel will run.
+        fused = rel[0][0] is not None and rel[0][0].k_r_t is not None
         chunk = self.rows_per_chunk(ws, row_budget_mb, fused=fused)
         recompute = self.transformer.checkpoints(len(left_lines), ws, left.device)
         disp_low, occ_low, mass, gt, dust_l, dust_r = [], [], [], [], [], []
