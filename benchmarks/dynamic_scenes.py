@@ -1,7 +1,7 @@
 """Static against dynamic fusion (``reconstruct --scene``) on synthetic recordings of moving scenes.
 
     python3 benchmarks/dynamic_scenes.py [--seeds 0 1] [--size 640x512] [--frames 40]
-                                         [--matcher sttr|sgbm] [--memory 0.25 0.5 1 2]
+                                         [--matcher sttr+sgbm|sttr|sgbm] [--memory 0.25 0.5 1 2]
                                          [--keyframe-every 5] [--motion handheld] [--out DIR]
 
 For every seed, ``endostereo synth`` makes two recordings: breathing tissue with working
@@ -44,7 +44,7 @@ from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
 from endostereo.io.poses import read_poses
 from endostereo.mesh_eval import distances_to_surface
-from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.results import Mesh
 from endostereo.synth.recording import SynthConfig, write_recording
 
@@ -191,7 +191,8 @@ def main() -> None:
     parser.add_argument("--size", type=_size, default=(640, 512), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--motion", default="handheld", help="camera motion (poses come from ground truth)")
-    parser.add_argument("--matcher", default=ReconstructSettings.matcher, help="sttr (default) or sgbm")
+    parser.add_argument("--matcher", default=ReconstructSettings.matcher, choices=MATCHERS,
+                        help="sttr+sgbm (default), sttr or sgbm")
     parser.add_argument("--memory", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0],
                         help="dynamic half-lives to measure, s")
     parser.add_argument("--keyframe-every", type=int, default=5)

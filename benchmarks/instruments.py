@@ -2,7 +2,7 @@
 fused tissue mesh lies where an instrument was, with masking and without.
 
     python3 benchmarks/instruments.py [--seeds 900 901 902] [--size 640x512] [--frames 12]
-                                      [--matcher sgbm|sttr] [--instrument-motion] [--deform MM] [--fps F]
+                                      [--matcher sgbm|sttr|sttr+sgbm] [--instrument-motion] [--deform MM] [--fps F]
                                       [--out DIR]
                                       [--segmenter default|FILE] [--margins 4]
 
@@ -37,7 +37,7 @@ from endostereo.instruments.segmenter import InstrumentSegmenter
 from endostereo.io.frames import StereoFrame
 from endostereo.io.ply import read_mesh_ply
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
-from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.pipeline.recording import open_recording
 from endostereo.results import Mesh
 from endostereo.synth.recording import SynthConfig, write_recording
@@ -109,7 +109,7 @@ def main() -> None:
     ap.add_argument("--deform", type=float, default=0.0, help="breathing amplitude, mm")
     ap.add_argument("--fps", type=float, default=25.0,
                     help="frame rate; a lower one spreads the frames over more of the instruments' cycle")
-    ap.add_argument("--matcher", default="sgbm", choices=("sgbm", "sttr"))
+    ap.add_argument("--matcher", default="sgbm", choices=MATCHERS)
     ap.add_argument("--segmenter", default="default")
     ap.add_argument("--margins", type=int, nargs="+", default=[4], help="--instrument-margin values to run")
     ap.add_argument("--masks", nargs="+", default=["off", "auto"], choices=("off", "auto"), help="runs to make")

@@ -1,4 +1,4 @@
-"""STTR against SGBM through the same pipeline and fusion, on synthetic recordings with ground truth.
+"""The matchers (STTR checked by SGBM, STTR, SGBM) through the same pipeline and fusion, on synthetic recordings with ground truth.
 
     python3 benchmarks/matchers.py [--cases 3] [--size 320x256] [--frames 6] [--model default|FILE]
                                    [--ideal] [--motion handheld] [--instruments 0] [--out DIR]
@@ -15,9 +15,14 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 * depth err: median |depth - true depth| of the kept pixels, mm;
 * fps: frames per second of the whole pipeline, and of the matcher alone.
 
-``--variant`` replaces the two default rows (``sttr`` and ``sgbm``, each with the default
-settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
+``--variant`` replaces the three default rows (``sttr+sgbm``, ``sttr`` and ``sgbm``, each with
+the default settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
 sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such.
+
+``--reuse-matches`` keeps every STTR and SGBM output in OUT/matches (keyed by the matcher, its
+weights and the pair's pixels), so rows that differ only after matching (``agreement_px``,
+``max_roughness_px``, the filters, fusion) do not run the network again; use it with ``--out``
+(the fps columns then time the saved files, not the matchers).
 
 STTR rows need trained weights (``--model``; the shipped ``default`` once it exists); without them
 the table says so and shows SGBM alone. Timings depend on what else the machine runs.
@@ -25,6 +30,8 @@ the table says so and shows SGBM alone. Timings depend on what else the machine 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import tempfile
 from pathlib import Path
 
@@ -34,8 +41,11 @@ import numpy as np
 from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
+from endostereo.matching import Matcher, MatchResult, SttrMatcher
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
-from endostereo.pipeline import ReconstructSettings, reconstruct
+from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
+from endostereo.pipeline.recording import open_recording
+from endostereo.pipeline.runner import build_matcher
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 
@@ -74,10 +84,46 @@ def _variant(text: str) -> tuple[str, dict]:
     return text, overrides
 
 
-def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float) -> dict:
+class SavedMatches:
+    """``inner``'s outputs, each computed once and kept in ``folder``, keyed by the matcher's
+    description, for STTR its weights file (path, size, modification time), and the pair's pixels."""
+
+    def __init__(self, inner: Matcher, folder: Path, weights: str) -> None:
+        self.inner, self.folder, self.name = inner, folder, inner.name
+        described = inner.describe() if hasattr(inner, "describe") else {"name": inner.name}
+        if isinstance(inner, SttrMatcher):
+            path = Path(weights)
+            described["weights"] = [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]
+        self.key = json.dumps(described, sort_keys=True, default=str)
+
+    def describe(self) -> dict:
+        return self.inner.describe() if hasattr(self.inner, "describe") else {"name": self.name}
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
+        path = self.folder / f"{self.name}-{digest[:20]}.npz"
+        if path.is_file():
+            with np.load(path) as saved:
+                return MatchResult(saved["disparity_px"], saved["occlusion_prob"], saved["confidence"])
+        result = self.inner.match(left_rect, right_rect)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(".partial.npz")
+        np.savez(partial, disparity_px=result.disparity_px, occlusion_prob=result.occlusion_prob,
+                 confidence=result.confidence)
+        partial.replace(path)
+        return result
+
+
+def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float,
+             matches: Path | None = None) -> dict:
     settings = ReconstructSettings.load(case, **{"model": model, **overrides}, poses=str(case / "ground_truth" / "poses.txt"),
                                         rerun="off", progress=False, overwrite=True)
-    summary = reconstruct(case, out, settings)
+    matcher = None
+    if matches is not None:
+        settings.validate()
+        rect = open_recording(case, settings.layout, settings.calibration, settings.fps, settings.alpha).rectification
+        matcher = build_matcher(settings, rect, wrap=lambda inner: SavedMatches(inner, matches, settings.model))
+    summary = reconstruct(case, out, settings, matcher=matcher)
     frames = summary.frames_done
     metrics = surface_metrics(read_mesh_ply(out / "mesh.ply"), read_mesh_ply(case / "ground_truth" / "mesh.ply"),
                               synthetic_reference_points(case, frames, tissue_only=True), threshold_mm)
@@ -97,10 +143,12 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
     parser.add_argument("--instruments", type=int, default=0, help="instruments in each case (their pixels are no tissue)")
     parser.add_argument("--variant", action="append", type=_variant, default=None,
-                        help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: sttr and sgbm)")
+                        help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: every matcher)")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
+    parser.add_argument("--reuse-matches", action="store_true",
+                        help="keep STTR's and SGBM's outputs in OUT/matches and reuse them across rows and runs")
     args = parser.parse_args()
-    variants = args.variant or [_variant("sttr"), _variant("sgbm")]
+    variants = args.variant or [_variant(m) for m in MATCHERS]
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
@@ -114,12 +162,13 @@ def main() -> None:
             for k, (label, overrides) in enumerate(variants):
                 try:
                     rows.append((f"case{seed}", label, run_case(case, root / f"case{seed}_run{k}", overrides,
-                                                                args.model, args.threshold)))
+                                                                args.model, args.threshold,
+                                                                root / "matches" if args.reuse_matches else None)))
                 except InputError as exc:
                     notes.append(f"{label} on case{seed}: {exc}")
 
         w, h = args.size
-        print(f"\nSTTR vs SGBM, same fusion; {args.cases} synthetic cases {w}x{h}, {args.frames} frames, "
+        print(f"\nMatchers through the same fusion; {args.cases} synthetic cases {w}x{h}, {args.frames} frames, "
               f"motion {args.motion}, {args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
         header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm", "fps", "matcher fps")
         print(" | ".join(f"{c:>12}" for c in header))

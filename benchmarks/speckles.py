@@ -13,10 +13,12 @@ Runs STTR (stride 3, exact) once per sample, then applies ``DepthFilter`` with e
 * on the SCARED keyframe as ``endostereo reconstruct`` sees it (the raw pair rectified with its
   calibration, the default depth range): the kept share and the number of regions of kept pixels
   by size (4-neighbours joined within 1 px of disparity) - the speckles a fused mesh would carry -
-  beside endostereo's SGBM through the same filter.
+  beside endostereo's SGBM and the two combined (``sttr+sgbm``, reconstruct's default matcher)
+  through the same filter.
 
 ``--picture`` writes the SCARED depth maps side by side: STTR before and after the speckle step
-(default size), and SGBM through the same filter; one colour scale, white where dropped.
+(default size), STTR checked by SGBM and SGBM, through the default filters; one colour scale,
+white where dropped.
 ``--cache DIR`` keeps the network's outputs between runs (they take minutes on a CPU).
 Not a speed benchmark; it measures what the filter does, which is why it lives here.
 """
@@ -31,8 +33,9 @@ import numpy as np
 from endostereo.depth import (
     DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX, DEFAULT_SPECKLE_RANGE_PX, DepthFilter, disparity_range_px,
 )
-from endostereo.matching import MatchResult, SgbmMatcher, SttrMatcher
+from endostereo.matching import ConsensusMatcher, MatchResult, SgbmMatcher, SttrMatcher
 from endostereo.pipeline.recording import open_recording
+from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE
 from endostereo.train.datasets import FolderStereoDataset
 from endostereo.train.evaluate import THRESHOLD_PX, scored_pixels
 
@@ -129,36 +132,46 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     labels = " | ".join(f"regions {a}-{b} px" for a, b in REGION_BINS)
     # No ground truth here: SGBM's kept matches stand in for it (share off by more than 3 px).
     reference, _ = DepthFilter().apply(sgbm, rect, valid)
-    off = np.abs(sttr.disparity_px - sgbm.disparity_px) > THRESHOLD_PX
     print(f"\n| SCARED d1 kf1 ({left.shape[1]}x{left.shape[0]}) | min confidence | speckle px/Mpx | kept % | {labels} "
           "| kept off SGBM % | removed off SGBM % |")
     print("|---|---|---|---|" + "---|" * (len(REGION_BINS) + 2))
-    for label, match in (("STTR", sttr), ("SGBM", sgbm)):
-        for conf in confidences if label == "STTR" else confidences[:1]:
+    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm)
+    rows = (("STTR", sttr, confidences), ("STTR+SGBM", consensus, [DEFAULT_MIN_CONFIDENCE["sttr+sgbm"]]),
+            ("SGBM", sgbm, confidences[:1]))
+    for label, match, row_confidences in rows:
+        for conf in row_confidences:
             before, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=0).apply(match, rect, valid)
             for size in sizes:
                 keep, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=size).apply(match, rect, valid)
                 counts = " | ".join(str(c) for c in regions_by_size(match.disparity_px, keep))
                 kept, removed = keep & reference, before & ~keep & reference
-                agreement = (f"{100 * off[kept].mean():.1f} | {100 * off[removed].mean():.1f}"
-                             if label == "STTR" and removed.any() else ("- | -" if label == "SGBM" else f"{100 * off[kept].mean():.1f} | -"))
+                if label == "SGBM":
+                    agreement = "- | -"
+                else:
+                    disagrees = np.abs(match.disparity_px - sgbm.disparity_px) > THRESHOLD_PX
+                    agreement = (f"{100 * disagrees[kept].mean():.1f} | "
+                                 + (f"{100 * disagrees[removed].mean():.1f}" if removed.any() else "-"))
                 print(f"| {label} | {conf:g} | {size:g} | {100 * keep.mean():.1f} | {counts} | {agreement} |")
     if picture is not None:
         panels = []
         _, before = DepthFilter(speckle_px_per_mpx=0).apply(sttr, rect, valid)
         near, far = np.nanpercentile(before, [1, 99])  # one colour scale for both panels
-        for label, match, size in (("STTR, occlusion filter only", sttr, 0),
-                                   (f"STTR, speckles <= {DEFAULT_SPECKLE_PX_PER_MPX:g} px/Mpx dropped", sttr,
-                                    DEFAULT_SPECKLE_PX_PER_MPX),
-                                   ("SGBM (endostereo), same filter", sgbm, DEFAULT_SPECKLE_PX_PER_MPX)):
-            keep, depth = DepthFilter(speckle_px_per_mpx=size).apply(match, rect, valid)
+        sttr_conf, sgbm_conf = DEFAULT_MIN_CONFIDENCE["sttr"], DEFAULT_MIN_CONFIDENCE["sgbm"]
+        for label, match, size, conf in (
+                ("STTR, occlusion filter only", sttr, 0, 0.0),
+                ("STTR, default filters", sttr, DEFAULT_SPECKLE_PX_PER_MPX, sttr_conf),
+                ("STTR + SGBM (default matcher)", consensus, DEFAULT_SPECKLE_PX_PER_MPX, sttr_conf),
+                ("SGBM, default filters", sgbm, DEFAULT_SPECKLE_PX_PER_MPX, sgbm_conf)):
+            keep, depth = DepthFilter(min_confidence=conf, speckle_px_per_mpx=size).apply(match, rect, valid)
             scaled = np.clip((depth - near) / max(far - near, 1e-6), 0, 1)
             colour = cv2.applyColorMap(np.nan_to_num(255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
             colour[~keep] = 255
             cv2.putText(colour, label, (20, 50), cv2.FONT_HERSHEY_SIMPLEX, 1.3, (0, 0, 0), 3, cv2.LINE_AA)
             panels.append(colour)
         gap = np.full((panels[0].shape[0], 16, 3), 255, np.uint8)
-        both = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
+        top = np.concatenate([panels[0], gap, panels[1]], axis=1)
+        bottom = np.concatenate([panels[2], gap, panels[3]], axis=1)
+        both = np.concatenate([top, np.full((16, top.shape[1], 3), 255, np.uint8), bottom], axis=0)
         scale = 1600 / both.shape[1]
         cv2.imwrite(str(picture), cv2.resize(both, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA))
         print(f"\nwrote {picture}")

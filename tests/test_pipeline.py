@@ -134,6 +134,10 @@ def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
     assert code == 2 and "--resume" in capsys.readouterr().err
     with pytest.raises(InputError, match=r"settings differ .*voxel_size_mm: 0.5 -> 1.0"):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, voxel_size_mm=1.0))
+    # A run of another matcher (e.g. the default of an earlier version) says how to continue it.
+    with pytest.raises(InputError, match=r"differ from the previous run \(confidence_threshold: 0.0 -> 0.2, matcher: 'sgbm' -> 'sttr\+sgbm'\) "
+                                         r"\(the previous run matched with sgbm: pass --matcher sgbm to continue"):
+        reconstruct(synth_case, reference, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 
 # -- interruption and resume --------------------------------------------------------------

@@ -163,7 +163,7 @@ def test_poses_from_a_file(orbit_case, tmp_path):
 
 
 def test_sttr_through_the_pipeline_with_a_checkpoint(tmp_path):
-    """Plumbing only: a tiny random STTR, saved and given as --model FILE."""
+    """Plumbing only: a tiny random STTR, saved and given as --model FILE (with SGBM, the default)."""
     from endostereo import sttr
 
     case = synth_case(tmp_path / "case", size=(160, 128), frames=2, seed=5, motion="static", layout="images")
@@ -172,10 +172,12 @@ def test_sttr_through_the_pipeline_with_a_checkpoint(tmp_path):
                         "cal_feat_dim": 8, "cal_expansion_ratio": 2})
     weights = sttr.save(model, tmp_path / "tiny.pt")
     code = main(["reconstruct", str(case), "--out", str(tmp_path / "out"), "--model", str(weights),
-                 "--rerun", "off", "--quiet", "--stride", "2", "--occlusion-threshold", "1.0"])
+                 "--rerun", "off", "--quiet", "--stride", "2", "--occlusion-threshold", "1.0", "--agreement", "1.5"])
     assert code == 0
     report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert report["matcher"]["name"] == "sttr" and report["matcher"]["stride"] == 2
+    # The default matcher: the checkpoint's STTR checked by SGBM, with the flags given.
+    assert report["matcher"]["name"] == "sttr+sgbm" and report["matcher"]["agreement_px"] == 1.5
+    assert report["matcher"]["sttr"]["stride"] == 2 and report["matcher"]["sgbm"]["name"] == "sgbm"
     assert report["frames"]["done"] == 2
     assert read_exr(tmp_path / "out" / "confidence" / "000001.exr").shape == (128, 160)
 

@@ -102,6 +102,26 @@ def test_adaptation_lowers_its_loss_and_its_held_out_score():
     assert float(after) < float(before)
 
 
+@pytest.mark.parametrize("train, frozen, learning", [("matching", ("backbone", "tokenizer"), ("transformer", "regression_head")),
+                                                    ("head", ("backbone", "tokenizer", "transformer"), ("regression_head",))])
+def test_adaptation_changes_only_the_parts_it_is_told_to(train, frozen, learning):
+    left, right, _ = _pair()
+    torch.manual_seed(0)
+    model = sttr.build(TINY)
+    cfg = AdaptConfig(minutes=0, max_steps=8, crop=(160, 128), lr=1e-3, score_every=4, max_disparity_px=64, train=train)
+    result = adapt(model, [(left, right)], cfg, progress=False)
+    assert result.improved  # else the start comes back and nothing below could fail
+    assert result.to_dict()["config"]["train"] == train
+    for name in frozen:
+        start, after = getattr(model, name).state_dict(), getattr(result.model, name).state_dict()
+        assert all(torch.equal(v, start[k]) for k, v in after.items()), name
+    for name in learning:
+        start, after = getattr(model, name).state_dict(), getattr(result.model, name).state_dict()
+        assert any(not torch.equal(v, start[k]) for k, v in after.items()), name
+    with pytest.raises(InputError, match="parts to adapt"):
+        AdaptConfig(train="backbone")
+
+
 def test_the_guard_never_returns_weights_worse_than_the_start():
     left, right, _ = _pair()
     model = sttr.load("default")
@@ -153,6 +173,7 @@ def test_reconstruct_adapts_first_and_resume_reuses_the_weights(small_case, tmp_
     weights = out / "adapted_sttr.pt"
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "complete" and report["settings"]["model"] == str(weights)
+    assert report["matcher"]["name"] == "sttr+sgbm"  # the default matcher runs the adapted network
     stamp = weights.stat().st_mtime_ns
     assert main(args + ["--resume"]) == 0
     assert weights.stat().st_mtime_ns == stamp

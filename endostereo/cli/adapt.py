@@ -31,6 +31,9 @@ def add_adapt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--adapt-steps", type=int, default=None, metavar="N", help="also stop after N steps")
     p.add_argument("--adapt-crop", default="384x192", metavar="WxH", help="training crop size (default 384x192)")
     p.add_argument("--adapt-lr", type=float, default=1e-5, metavar="LR", help="learning rate (default 1e-5)")
+    p.add_argument("--adapt-train", choices=("all", "matching", "head"), default="all",
+                   help="parts that learn: all (default), matching (transformer and regression head; the "
+                        "feature extractor frozen) or head (the regression head alone)")
 
 
 def config_from_args(args: argparse.Namespace, minutes: float, stride: int = 3, **extra):
@@ -41,7 +44,8 @@ def config_from_args(args: argparse.Namespace, minutes: float, stride: int = 3, 
         crop = tuple(int(v) for v in args.adapt_crop.lower().split("x"))
     except ValueError:
         raise InputError(f"--adapt-crop must be WxH, e.g. 384x192, got {args.adapt_crop!r}") from None
-    return AdaptConfig(minutes=minutes, max_steps=args.adapt_steps, crop=crop, lr=args.adapt_lr, stride=stride, **extra)
+    return AdaptConfig(minutes=minutes, max_steps=args.adapt_steps, crop=crop, lr=args.adapt_lr, stride=stride,
+                       train=args.adapt_train, **extra)
 
 
 def register(subparsers) -> None:

@@ -27,12 +27,14 @@ scored pixels that kept a disparity). Datasets with an occlusion mask only repor
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="score STTR or SGBM on a dataset with ground truth",
+    p = subparsers.add_parser("evaluate", help="score STTR, SGBM or both on a dataset with ground truth",
                               description="Score a matcher with the paper's metrics.", epilog=EPILOG,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("path", metavar="PATH", help="dataset folder")
     p.add_argument("--dataset", required=True, choices=("middlebury", "sceneflow", "kitti", "scared", "generic"))
-    p.add_argument("--matcher", choices=("sttr", "sgbm"), default="sttr")
+    p.add_argument("--matcher", choices=("sttr", "sgbm", "sttr+sgbm"), default="sttr",
+                   help="sttr (default: the network alone), sgbm, or sttr+sgbm (STTR cross-checked by SGBM, "
+                        "reconstruct's default; its dropped pixels count as errors here)")
     p.add_argument("--model", default="default", help="STTR weights: default (shipped) or a checkpoint file")
     p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
     p.add_argument("--mode", choices=("exact", "fast"), default="exact")
@@ -46,26 +48,29 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from endostereo.errors import InputError
-    from endostereo.matching import SgbmMatcher, SttrMatcher
+    from endostereo.matching import ConsensusMatcher, SgbmMatcher, SttrMatcher
     from endostereo.train.datasets import FolderStereoDataset
     from endostereo.train.evaluate import evaluate
 
     data = FolderStereoDataset(args.path, args.dataset)
     extra: dict = {}
+    sgbm = SgbmMatcher(num_disparities=-(-args.max_disparity // 16) * 16, block_size=5)
+    with_sgbm = (lambda sttr: ConsensusMatcher(sttr, sgbm)) if args.matcher == "sttr+sgbm" else (lambda sttr: sttr)
     if args.matcher == "sgbm":
         if args.adapt is not None:
             raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
-        matcher = SgbmMatcher(num_disparities=-(-args.max_disparity // 16) * 16, block_size=5)
+        matcher = sgbm
     else:
-        matcher = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode)
+        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode)
+        matcher = with_sgbm(sttr)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
 
         samples = [data[i] for i in range(len(data))]
         extra["before"] = evaluate(matcher, samples).total
         cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
-        result = adapt(matcher.model, [(s.left, s.right) for s in samples], cfg)
-        matcher = SttrMatcher(result.model, stride=args.stride, mode=args.mode)
+        result = adapt(sttr.model, [(s.left, s.right) for s in samples], cfg)
+        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode))
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": matcher.describe() if hasattr(matcher, "describe") else args.matcher,

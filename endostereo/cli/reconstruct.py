@@ -14,6 +14,7 @@ from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import LAYOUTS
 from endostereo.errors import InputError
+from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX
 from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
 from endostereo.sinks.progress import log_above_progress_bars
 
@@ -28,8 +29,9 @@ VIDEO_DIR holds one recording and its calibration:
   endostereo.yaml (layout, files, calibration, fps, start/end/every, poses, reconstruct: {...}).
 
 examples:
-  endostereo reconstruct case/                          # STTR, static camera, outputs in case/endostereo/
-  endostereo reconstruct case/ --matcher sgbm           # classical matcher, no weights needed
+  endostereo reconstruct case/                          # STTR checked by SGBM, static camera, outputs in case/endostereo/
+  endostereo reconstruct case/ --matcher sttr           # STTR alone: the densest depth, less accurate
+  endostereo reconstruct case/ --matcher sgbm           # classical matcher alone, no weights needed
   endostereo reconstruct case/ --poses estimate         # moving scope: frame-to-model tracking
   endostereo reconstruct case/ --poses poses.txt        # known poses (4x4 per frame or TUM)
   endostereo reconstruct case/ --start 100 --end 400 --every 2 --depth-frame raw
@@ -68,7 +70,7 @@ def register(subparsers) -> None:
         "reconstruct",
         help="depth maps and a fused mesh from a stereo recording",
         description=(
-            "Rectify every frame, run the stereo matcher (STTR by default, or SGBM), drop pixels that "
+            "Rectify every frame, run the stereo matcher (by default STTR, with SGBM as a cross-check), drop pixels that "
             "are occluded, unconfident or outside the depth range, convert disparity to metric depth "
             "(mm), and fuse a TSDF mesh (Open3D VoxelBlockGrid). Decoding and fusion run on threads "
             "beside the matcher; every finished frame is journaled so --resume loses nothing."
@@ -92,8 +94,17 @@ def register(subparsers) -> None:
                    help=f"rectification free scaling: 0 only valid pixels, 1 all pixels, -1 OpenCV's default (default {DEFAULT_ALPHA:g})")
 
     g = p.add_argument_group("matching")
-    g.add_argument("--matcher", choices=MATCHERS, default=S, help="stereo matcher (default sttr)")
+    g.add_argument("--matcher", choices=MATCHERS, default=S, help="stereo matcher: sttr+sgbm (default: STTR cross-checked by SGBM, the most accurate "
+                        "mesh), sttr (densest) or sgbm (fastest)")
     g.add_argument("--model", default=S, metavar="default|FILE", help="STTR weights (default: the shipped ones)")
+    g.add_argument("--agreement", dest="agreement_px", type=float, default=S, metavar="PX",
+                   help=f"sttr+sgbm: where both answer and agree within PX their mean is kept; where they "
+                        f"disagree, SGBM's answer if STTR's disparity is rough there, else none "
+                        f"(default {DEFAULT_AGREEMENT_PX:g})")
+    g.add_argument("--max-roughness", dest="max_roughness_px", type=float, default=S, metavar="PX",
+                   help=f"sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies "
+                        f"within PX (RMS) of a plane; only smooth STTR pixels fill SGBM's holes "
+                        f"(default {DEFAULT_MAX_ROUGHNESS_PX:g})")
     g.add_argument("--stride", type=int, default=S, help="STTR attention stride; larger is faster and coarser (default 3)")
     g.add_argument("--mode", choices=("exact", "fast"), default=S,
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
@@ -168,7 +179,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict:
     """The settings the user gave as flags (``ReconstructSettings`` field names); flags left out
     fall back to VIDEO_DIR's endostereo.yaml, then the defaults."""
     skip = {"video_dir", "out", "quiet", "func", "command", "adapt", "adapt_steps", "adapt_crop", "adapt_lr",
-            *_batch.DESTS}
+            "adapt_train", *_batch.DESTS}
     given = {k: v for k, v in vars(args).items() if k not in skip}
     if "depth_range" in given:
         given["depth_range_mm"] = tuple(given.pop("depth_range"))
@@ -192,7 +203,7 @@ def _adapted(args: argparse.Namespace, settings: ReconstructSettings) -> Reconst
     from endostereo.pipeline.journal import has_previous_run, read_report
     from endostereo.train.adapt import adapt_recording
 
-    if settings.matcher != "sttr":
+    if not settings.uses_sttr:
         raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
     settings.validate()
     out = Path(args.out) if args.out else Path(args.video_dir) / DEFAULT_OUT_NAME

@@ -11,7 +11,7 @@ import yaml
 
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
-from endostereo.pipeline.settings import FINGERPRINT_BEFORE_SETTING, ReconstructSettings
+from endostereo.pipeline.settings import FINGERPRINT_BEFORE_SETTING, MATCHERS, ReconstructSettings
 from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
@@ -112,14 +112,18 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
     if before is not None:
         now = json.loads(json.dumps(settings.fingerprint()))
         before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before}, **before}
-        changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+        # A setting one side leaves out (it did not matter there) had its default value.
+        shown = lambda fp, k: fp.get(k, getattr(ReconstructSettings, k, None))  # noqa: E731
+        changed = sorted(k for k in set(before) | set(now) if shown(before, k) != shown(now, k))
         if changed:
-            # A setting one side leaves out (it did not matter there) had its default value.
-            shown = lambda fp, k: fp.get(k, getattr(ReconstructSettings, k, None))  # noqa: E731
             detail = ", ".join(f"{k}: {shown(before, k)!r} -> {shown(now, k)!r}" for k in changed)
-            hint = ""
+            hints = []
             if "instrument_masks" in changed and before["instrument_masks"] == "off":
-                hint = " (the previous run did not mask instruments: pass --instrument-masks off to continue it)"
+                hints.append("the previous run did not mask instruments: pass --instrument-masks off to continue it")
+            if "matcher" in changed and before.get("matcher") in MATCHERS:
+                hints.append(f"the previous run matched with {before['matcher']}: pass --matcher {before['matcher']} "
+                             "to continue it")
+            hint = f" ({'; '.join(hints)})" if hints else ""
             raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}){hint}; "
                              "use the same settings, or --overwrite")
     saved = out / RECTIFICATION_NAME

@@ -8,7 +8,7 @@ import logging
 import platform
 import time
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from tqdm import tqdm
@@ -22,7 +22,7 @@ from endostereo.io.frames import FrameRange, SkippedFrame
 from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import Matcher, SgbmMatcher, SttrMatcher, torch_device
+from endostereo.matching import ConsensusMatcher, Matcher, SgbmMatcher, SttrMatcher, torch_device
 from endostereo.pipeline.journal import (
     JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
 )
@@ -39,12 +39,21 @@ log = logging.getLogger("endostereo.pipeline")
 DEFAULT_OUT_NAME = "endostereo"
 
 
-def build_matcher(settings: ReconstructSettings, rect: Rectification) -> Matcher:
-    """The matcher the settings name; STTR weights are loaded here (fails early when missing)."""
+def build_matcher(settings: ReconstructSettings, rect: Rectification,
+                  wrap: Callable[[Matcher], Matcher] | None = None) -> Matcher:
+    """The matcher the settings name; STTR weights are loaded here (fails early when missing).
+
+    ``wrap``, when given, is applied to STTR and SGBM before they are combined (a benchmark
+    caches their outputs through it)."""
+    wrap = wrap or (lambda matcher: matcher)
+    sgbm = wrap(SgbmMatcher.for_disparity_range(*disparity_range_px(rect, settings.depth_range_mm),
+                                                image_width=rect.image_size[0]))
     if settings.matcher == "sgbm":
-        return SgbmMatcher.for_disparity_range(*disparity_range_px(rect, settings.depth_range_mm),
-                                               image_width=rect.image_size[0])
-    return SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device)
+        return sgbm
+    sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device))
+    if settings.matcher == "sttr":
+        return sttr
+    return ConsensusMatcher(sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px)
 
 
 def _versions() -> dict:
@@ -110,7 +119,8 @@ def _finished_summary(out: Path, report: dict) -> RunSummary:
 
 
 def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
-                settings: ReconstructSettings | None = None, sinks: Iterable | None = None) -> RunSummary:
+                settings: ReconstructSettings | None = None, sinks: Iterable | None = None,
+                matcher: Matcher | None = None) -> RunSummary:
     """Reconstruct one recording: per-frame depth maps, a fused mesh, report.json (see
     docs/reconstruct.md for every output).
 
@@ -119,6 +129,8 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         out_dir: where outputs go (default ``video_dir/endostereo``).
         settings: the options (default: :meth:`ReconstructSettings.load` of ``video_dir``).
         sinks: extra sinks (beside files, the progress bar and Rerun, which the settings choose).
+        matcher: a matcher to run instead of the one the settings name (anything with ``name``
+            and ``match``, see :class:`endostereo.matching.Matcher`); the report describes it.
     Returns:
         The summary; ``summary.report["status"]`` is "complete" after a full run.
     Raises:
@@ -147,7 +159,7 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
             return _finished_summary(out, report)
     # Everything that can refuse the input comes before previous_run, which --overwrite lets
     # delete the earlier run: a bad weights file or mask folder must not cost the user that run.
-    matcher = build_matcher(settings, rect)
+    matcher = matcher if matcher is not None else build_matcher(settings, rect)
     instruments = InstrumentMasks.from_setting(
         settings.instrument_masks, rect, wanted,
         torch_device(settings.device) if settings.instrument_masks == "auto" else "cpu", settings.instrument_segmenter)

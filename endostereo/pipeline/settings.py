@@ -12,13 +12,15 @@ from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.errors import InputError
 from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
+from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX
 from endostereo.io.frames import FrameRange
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import Manifest
 
 log = logging.getLogger("endostereo.pipeline")
 
-MATCHERS = ("sttr", "sgbm")
+#: The default first: STTR cross-checked by SGBM (endostereo.matching.consensus), then each alone.
+MATCHERS = ("sttr+sgbm", "sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
 SCENES = ("static", "dynamic")
 #: Settings of the dynamic scene only: a static run's fingerprint leaves them (and ``scene``)
@@ -27,6 +29,8 @@ _DYNAMIC_ONLY = ("scene", "memory_s", "keyframe_every")
 #: Settings that only matter while instruments are masked (``_SEGMENTER_ONLY``: by the segmenter).
 _MASKING_ONLY = ("instrument_margin_px",)
 _SEGMENTER_ONLY = ("instrument_segmenter",)
+#: Settings of the STTR + SGBM consensus only (runs of the other matchers leave them out).
+_CONSENSUS_ONLY = ("agreement_px", "max_roughness_px")
 #: What runs made before a setting existed did, for comparing their fingerprints on --resume.
 FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off"}
 #: Settings that do not change results: a run may be resumed with other values.
@@ -39,8 +43,9 @@ _RUN_CONTROL = ("resume", "overwrite", "strict", "end", "prefetch", "progress", 
 #: The confidence below which a matcher's pixels are dropped unless --min-confidence says otherwise.
 #: STTR's (its matching mass) at 0.2 drops wrong matches that survive the occlusion and speckle
 #: tests at almost no cost in completeness; SGBM's (a ZNCC) at any threshold dropped far more
-#: right pixels than wrong ones (docs/reconstruct.md, "Decisions").
-DEFAULT_MIN_CONFIDENCE = {"sttr": 0.2, "sgbm": 0.0}
+#: right pixels than wrong ones (docs/reconstruct.md, "Decisions"). The consensus's confidence is
+#: STTR's, so it shares STTR's threshold.
+DEFAULT_MIN_CONFIDENCE = {"sttr+sgbm": 0.2, "sttr": 0.2, "sgbm": 0.0}
 
 
 @dataclass
@@ -50,8 +55,10 @@ class ReconstructSettings:
     Ingest (None: from ``endostereo.yaml``, else detected / the default):
         layout, calibration (file), fps; start, end (exclusive), every; alpha (rectification).
     Matching:
-        matcher ("sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
-        ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda").
+        matcher ("sttr+sgbm" | "sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
+        ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda");
+        for "sttr+sgbm": agreement_px (largest difference of agreeing disparities) and
+        max_roughness_px (where only STTR answers, its largest plane-fit residual kept).
     Filtering and depth:
         occlusion_threshold (drop above), min_confidence (drop below; None: the matcher's
         :data:`DEFAULT_MIN_CONFIDENCE`), depth_range_mm (near, far),
@@ -82,11 +89,13 @@ class ReconstructSettings:
     every: int = 1
     alpha: float = DEFAULT_ALPHA
 
-    matcher: str = "sttr"
+    matcher: str = "sttr+sgbm"
     model: str = "default"
     stride: int = 3
     mode: str = "exact"
     device: str = "auto"
+    agreement_px: float = DEFAULT_AGREEMENT_PX
+    max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX
 
     occlusion_threshold: float = 0.5
     min_confidence: float | None = None
@@ -159,6 +168,8 @@ class ReconstructSettings:
         need(self.matcher in MATCHERS, f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         need(self.mode in ("exact", "fast"), f"--mode must be exact or fast, got {self.mode!r}")
         need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
+        need(self.agreement_px > 0, f"--agreement must be a positive number of px, got {self.agreement_px}")
+        need(self.max_roughness_px >= 0, f"--max-roughness must be >= 0 px, got {self.max_roughness_px}")
         need(0.0 <= self.occlusion_threshold <= 1.0, f"--occlusion-threshold must lie in [0, 1], got {self.occlusion_threshold}")
         need(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
              f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
@@ -179,6 +190,10 @@ class ReconstructSettings:
         need(self.partial_mesh_every >= 0, f"--mesh-every must be >= 0, got {self.partial_mesh_every}")
         need(not (self.resume and self.overwrite), "--resume and --overwrite exclude each other")
         FrameRange(self.start, self.end, self.every)
+        if self.matcher != "sttr+sgbm" and (self.agreement_px, self.max_roughness_px) != (
+                DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX):
+            log.warning("--agreement and --max-roughness are for --matcher sttr+sgbm; --matcher %s ignores them",
+                        self.matcher)
         if self.scene == "static":
             # Not an error (a manifest may keep them for other runs), but say they do nothing here.
             unused = [f"{flag} {value:g}" for flag, value, default in (
@@ -187,6 +202,11 @@ class ReconstructSettings:
             if unused:
                 log.warning("%s: for --scene dynamic only; this static run ignores %s (add --scene dynamic "
                             "to use %s)", " and ".join(unused), *(("them",) * 2 if len(unused) > 1 else ("it",) * 2))
+
+    @property
+    def uses_sttr(self) -> bool:
+        """Whether the matcher runs the STTR network (weights, stride, mode, adaptation)."""
+        return "sttr" in self.matcher.split("+")
 
     @property
     def confidence_threshold(self) -> float:
@@ -203,5 +223,6 @@ class ReconstructSettings:
         """The settings that determine results (compared on resume)."""
         skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ()) \
             + (_MASKING_ONLY if self.instrument_masks == "off" else ()) \
-            + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ())
+            + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ()) \
+            + (_CONSENSUS_ONLY if self.matcher != "sttr+sgbm" else ())
         return {k: v for k, v in self.to_dict().items() if k not in skip}

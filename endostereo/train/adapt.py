@@ -41,6 +41,8 @@ from endostereo.train.selfsup import Labels, classical_labels, photometric_error
 
 #: A held-out pixel counts as wrong when the network is further than this from its label, px.
 HELD_OUT_THRESHOLD_PX = 3.0
+#: Which parts of the network adaptation may change (AdaptConfig.train).
+ADAPT_PARTS = ("all", "matching", "head")
 #: Crops in a row whose loss is not finite after which adaptation stops (with the best so far).
 MAX_NON_FINITE_STEPS = 3
 
@@ -63,6 +65,9 @@ class AdaptConfig:
         score_crop: (width, height) of the held-out crops, px (clipped to the images).
         max_disparity_px: the largest disparity SGBM searches for labels, px.
         seed: crops and pair order.
+        train: which parts learn (:data:`ADAPT_PARTS`): "all"; "matching" (the transformer and
+            the regression head; the feature extractor is frozen, so no gradient flows through
+            its full-resolution convolutions); "head" (the regression head alone).
     """
 
     minutes: float = 5.0
@@ -79,6 +84,7 @@ class AdaptConfig:
     score_crop: tuple[int, int] = (640, 384)
     max_disparity_px: float = 192.0
     seed: int = 0
+    train: str = "all"
 
     def __post_init__(self) -> None:
         if self.minutes <= 0 and self.max_steps is None:
@@ -87,6 +93,8 @@ class AdaptConfig:
             raise InputError(f"max_steps must be >= 1, got {self.max_steps}")
         if min(self.crop) < 128:
             raise InputError(f"crops must be at least 128 x 128 px (STTR's minimum), got {self.crop[0]} x {self.crop[1]}")
+        if self.train not in ADAPT_PARTS:
+            raise InputError(f"the parts to adapt must be one of {', '.join(ADAPT_PARTS)}, got {self.train!r}")
         if self.lr <= 0 or self.score_every < 1 or self.held_out_every < 2 or self.max_held_out < 1:
             raise InputError("lr must be positive, score_every >= 1, held_out_every >= 2 and max_held_out >= 1")
 
@@ -107,6 +115,7 @@ class AdaptResult:
     interrupted: bool = False
     diverged: bool = False
     history: list[dict] = field(default_factory=list)
+    config: dict = field(default_factory=dict)
 
     @property
     def improved(self) -> bool:
@@ -117,7 +126,7 @@ class AdaptResult:
                 "held_out_score_after": self.score_after, "best_step": self.best_step, "improved": self.improved,
                 "train_pairs": self.train_pairs, "held_out_pairs": self.held_out_pairs,
                 "label_density": round(self.label_density, 4), "interrupted": self.interrupted, "diverged": self.diverged,
-                "history": self.history}
+                "config": self.config, "history": self.history}
 
 
 def split_pairs(count: int, every: int, most: int | None = None) -> tuple[list[int], list[int]]:
@@ -153,11 +162,18 @@ def held_out_score(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], labe
     return 100.0 * wrong / max(total, 1)
 
 
-def _param_groups(model: STTR, lr: float) -> list[dict]:
+def _param_groups(model: STTR, lr: float, train: str = "all") -> list[dict]:
+    """The optimiser's groups for the parts that learn; the other parameters are frozen (no
+    gradient is computed for them, nor through the layers before the first part that learns)."""
     head = list(model.regression_head.parameters())
+    learning = {"all": [model], "matching": [model.transformer, model.regression_head],
+                "head": [model.regression_head]}[train]
+    learning_ids = {id(p) for part in learning for p in part.parameters()}
+    for p in model.parameters():
+        p.requires_grad_(id(p) in learning_ids)
     head_ids = {id(p) for p in head}
-    return [{"params": [p for p in model.parameters() if id(p) not in head_ids], "lr": lr},
-            {"params": head, "lr": 2 * lr}]
+    trunk = [p for p in model.parameters() if id(p) in learning_ids and id(p) not in head_ids]
+    return [*([{"params": trunk, "lr": lr}] if trunk else []), {"params": head, "lr": 2 * lr}]
 
 
 def _crop_at(rng: np.random.Generator | None, size: tuple[int, int], crop: tuple[int, int]) -> tuple[slice, slice]:
@@ -229,7 +245,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
     held_labels = [label_of(i) for i in held_idx]
     before = held_out_score(start, held_pairs, held_labels, cfg.stride, cfg.score_crop)
     best_score, best_step, best_state = before, 0, None
-    optim = torch.optim.AdamW(_param_groups(student, cfg.lr), weight_decay=1e-4)
+    optim = torch.optim.AdamW(_param_groups(student, cfg.lr, cfg.train), weight_decay=1e-4)
     rng = np.random.default_rng(cfg.seed)
     history: list[dict] = [{"step": 0, "held_out_score": round(before, 3), "seconds": 0.0}]
     bar = tqdm(total=cfg.max_steps, desc="adapt", unit="step", disable=not progress)
@@ -278,7 +294,8 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
     best.eval()
     train_density = float(np.mean([labels[i].density for i in train_idx if i in labels] or [0.0]))
     return AdaptResult(best, step, time.monotonic() - t0, before, best_score, best_step, len(train_idx),
-                       len(held_idx), train_density, interrupted, diverged, history)
+                       len(held_idx), train_density, interrupted, diverged, history,
+                       {"train": cfg.train, "lr": cfg.lr, "crop": list(cfg.crop), "stride": cfg.stride})
 
 
 # -- a recording --------------------------------------------------------------------------

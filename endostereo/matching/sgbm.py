@@ -1,45 +1,12 @@
-"""Stereo matchers behind one protocol, so the pipeline, evaluation and benchmarks never care which.
-
-A matcher takes a rectified pair (H x W x 3 uint8 RGB) and returns, for the rectified left view,
-disparity in px, an occlusion probability and a confidence, all H x W float32.
-"""
+"""Semi-global block matching (OpenCV) with a left-right check for occlusion and a ZNCC confidence."""
 from __future__ import annotations
-
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
-from endostereo.errors import InputError
+from endostereo.matching.result import MatchResult
 
 
-@dataclass(frozen=True)
-class MatchResult:
-    """Per-pixel output of a matcher for the rectified left view.
-
-    Attributes:
-        disparity_px: H x W float32, x_left - x_right in px (NaN where the matcher has no answer).
-        occlusion_prob: H x W float32 in [0, 1], probability the pixel is not visible in the right view.
-        confidence: H x W float32 in [0, 1], how sure the matcher is of the disparity.
-    """
-
-    disparity_px: np.ndarray
-    occlusion_prob: np.ndarray
-    confidence: np.ndarray
-
-
-@runtime_checkable
-class Matcher(Protocol):
-    """Anything with a ``name`` and ``match(left_rect, right_rect) -> MatchResult``."""
-
-    name: str
-
-    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        ...
-
-
-# -- SGBM ---------------------------------------------------------------------------------
 def _sgbm_disparity(matcher: "cv2.StereoSGBM", left: np.ndarray, right: np.ndarray) -> np.ndarray:
     """H x W float32 disparity of ``left`` against ``right`` (px), NaN where SGBM has none."""
     # SGBM leaves the first minDisparity + numDisparities columns without a value; padding
@@ -184,58 +151,3 @@ class SgbmMatcher:
         zncc = _local_zncc(grey_left, warped, self.confidence_window, eps=4.0)
         confidence = np.where(np.isfinite(disp_left) & inside, np.clip(zncc, 0.0, 1.0), 0.0).astype(np.float32)
         return MatchResult(disparity_px=disp_left, occlusion_prob=occlusion, confidence=confidence)
-
-
-# -- STTR ---------------------------------------------------------------------------------
-def torch_device(name: str = "auto") -> str:
-    """Torch device for the network: "auto" (CUDA when available), "cpu" or "cuda[:N]"."""
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda: torch sees no CUDA GPU; use --device cpu")
-    return name
-
-
-class SttrMatcher:
-    """STTR (Li et al., ICCV 2021): disparity with an occlusion probability and a confidence
-    (the optimal-transport matching mass around the chosen disparity).
-
-    Args:
-        model: an STTR module (see :func:`endostereo.sttr.load` / :func:`endostereo.sttr.build`).
-        stride: attention stride (larger: faster, coarser); STTR-light ignores it.
-        mode: "exact" (float32) or "fast" (bfloat16 matrix products).
-    """
-
-    name = "sttr"
-
-    def __init__(self, model, stride: int = 3, mode: str = "exact") -> None:
-        if mode not in ("exact", "fast"):
-            raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
-        self.model = model.eval()
-        self.stride = int(stride)
-        self.mode = mode
-
-    @classmethod
-    def load(cls, source: str = "default", stride: int = 3, mode: str = "exact", device: str = "auto") -> "SttrMatcher":
-        """Load weights (``"default"``: the ones shipped with endostereo, or a checkpoint file).
-
-        Raises:
-            InputError: no shipped weights, or the file is missing or not an STTR checkpoint.
-        """
-        from endostereo import sttr
-
-        return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode)
-
-    def describe(self) -> dict:
-        config = getattr(self.model, "config", None)
-        return {"name": self.name, "stride": self.stride, "mode": self.mode,
-                "config": config.to_dict() if config is not None else None,
-                "device": str(next(self.model.parameters()).device)}
-
-    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        from endostereo import sttr
-
-        pred = sttr.predict(self.model, left_rect, right_rect, stride=self.stride, mode=self.mode)
-        return MatchResult(disparity_px=pred.disparity_px, occlusion_prob=pred.occlusion_prob, confidence=pred.confidence)

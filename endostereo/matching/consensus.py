@@ -1,0 +1,141 @@
+"""STTR cross-checked by SGBM: the default matcher of ``endostereo reconstruct``.
+
+The shipped STTR weights keep almost every pixel but are less precise than SGBM, which is precise
+where it answers and silent on a third of the tissue (docs/benchmarks.md, "Matchers"). Two
+matchers that work so differently rarely make the same mistake, and STTR's wrong matches gather
+where its disparity is rough (depth edges, islands, noise), so per pixel:
+
+* both answer and agree within ``agreement_px``: their mean (their sub-pixel errors are largely
+  independent, and the mean fused a more accurate mesh than either value);
+* both answer and disagree: SGBM's disparity where STTR's is rough around the pixel, else nothing
+  (two matchers, each confident, in conflict);
+* SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
+  beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
+  STTR's disparity where it is smooth, else nothing.
+
+Smooth means that the disparity in the ``roughness_window`` around the pixel lies within
+``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`). The occlusion probability
+and the confidence are STTR's (its occlusion output is the better one: SCARED IoU 0.922 against
+SGBM's 0.774), so the depth filter treats them as it treats STTR's.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from endostereo.matching.result import Matcher, MatchResult
+
+#: Two disparities agree when they differ by at most this, px.
+DEFAULT_AGREEMENT_PX = 2.0
+#: Where SGBM has no answer, STTR's pixel is kept when its neighbourhood's disparity lies within
+#: this RMS distance of a plane, px (chosen on synthetic recordings, docs/reconstruct.md).
+DEFAULT_MAX_ROUGHNESS_PX = 0.2
+#: Side of the neighbourhood of that plane fit, px.
+DEFAULT_ROUGHNESS_WINDOW = 5
+#: A plane fit needs at least this many finite disparities in the window.
+_MIN_FIT_PIXELS = 6
+
+
+def plane_fit_residual_px(disparity_px: np.ndarray, window: int = DEFAULT_ROUGHNESS_WINDOW) -> np.ndarray:
+    """RMS residual of the least-squares plane through the disparity around every pixel.
+
+    A slanted or gently curved surface has a small residual whatever its slope; a depth edge, an
+    island of wrong matches or noise has a large one, which is why this (not the spread of the
+    disparity) measures roughness.
+
+    Args:
+        disparity_px: H x W float disparity, px; NaN pixels are left out of the fits.
+        window: odd side of the square neighbourhood, px (at least 3).
+    Returns:
+        H x W float32, px; NaN where fewer than 6 finite disparities (or only collinear ones) lie
+        in the window.
+    """
+    if disparity_px.ndim != 2:
+        raise ValueError(f"disparity must be H x W, got shape {disparity_px.shape}")
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be odd and at least 3, got {window}")
+    finite = np.isfinite(disparity_px)
+    m = finite.astype(np.float64)
+    d = np.where(finite, disparity_px, 0.0).astype(np.float64)
+    r = window // 2
+    u = np.tile(np.arange(-r, r + 1, dtype=np.float64), (window, 1))  # column offset in the window
+    v = u.T
+
+    def window_sum(image: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        # filter2D correlates: out(x) = sum over the window of weight(o) * image(x + o).
+        return cv2.filter2D(image, cv2.CV_64F, weight, borderType=cv2.BORDER_CONSTANT)
+
+    ones = np.ones((window, window))
+    s, su, sv = window_sum(m, ones), window_sum(m, u), window_sum(m, v)
+    suu, suv, svv = window_sum(m, u * u), window_sum(m, u * v), window_sum(m, v * v)
+    sd, sdu, sdv, sdd = window_sum(d, ones), window_sum(d, u), window_sum(d, v), window_sum(d * d, ones)
+    # Normal equations [[s, su, sv], [su, suu, suv], [sv, suv, svv]] @ (a, b, c) = (sd, sdu, sdv),
+    # solved by Cramer's rule for every pixel at once.
+    det = s * (suu * svv - suv * suv) - su * (su * svv - suv * sv) + sv * (su * suv - suu * sv)
+    ok = (s >= _MIN_FIT_PIXELS) & (np.abs(det) > 1e-9 * np.maximum(s, 1.0) ** 3)
+    det = np.where(ok, det, 1.0)
+    a = (sd * (suu * svv - suv * suv) - su * (sdu * svv - suv * sdv) + sv * (sdu * suv - suu * sdv)) / det
+    b = (s * (sdu * svv - suv * sdv) - sd * (su * svv - suv * sv) + sv * (su * sdv - sdu * sv)) / det
+    c = (s * (suu * sdv - sdu * suv) - su * (su * sdv - sdu * sv) + sd * (su * suv - suu * sv)) / det
+    # Sum of squared residuals of the fit: sum d^2 - theta . (sum d, sum d u, sum d v).
+    ssr = sdd - (a * sd + b * sdu + c * sdv)
+    rms = np.sqrt(np.maximum(ssr, 0.0) / np.maximum(s, 1.0))
+    return np.where(ok, rms, np.nan).astype(np.float32)
+
+
+class ConsensusMatcher:
+    """STTR and SGBM on the same pair, combined as the module docstring says.
+
+    Args:
+        sttr: the STTR matcher (gives the occlusion probability and the confidence).
+        sgbm: the SGBM matcher (where its occlusion probability exceeds 0.5 it has no trustworthy
+            answer).
+        agreement_px: largest difference of two disparities that agree, px.
+        max_roughness_px: STTR's disparity is smooth around a pixel when its plane-fit residual
+            is at most this, px.
+        roughness_window: side of that plane fit's neighbourhood, px (odd).
+    """
+
+    name = "sttr+sgbm"
+
+    def __init__(self, sttr: Matcher, sgbm: Matcher, agreement_px: float = DEFAULT_AGREEMENT_PX,
+                 max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
+                 roughness_window: int = DEFAULT_ROUGHNESS_WINDOW) -> None:
+        if agreement_px <= 0:
+            raise ValueError(f"agreement_px must be positive, got {agreement_px}")
+        if max_roughness_px < 0:
+            raise ValueError(f"max_roughness_px must be >= 0, got {max_roughness_px}")
+        if roughness_window < 3 or roughness_window % 2 == 0:
+            raise ValueError(f"roughness_window must be odd and at least 3, got {roughness_window}")
+        self.sttr, self.sgbm = sttr, sgbm
+        self.agreement_px = float(agreement_px)
+        self.max_roughness_px = float(max_roughness_px)
+        self.roughness_window = int(roughness_window)
+
+    def describe(self) -> dict:
+        def of(matcher: Matcher) -> dict:
+            return matcher.describe() if hasattr(matcher, "describe") else {"name": matcher.name}
+
+        return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
+                "roughness_window": self.roughness_window, "sttr": of(self.sttr), "sgbm": of(self.sgbm)}
+
+    def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
+        """The consensus of two results for the same pair (what :meth:`match` returns)."""
+        if sttr.disparity_px.shape != sgbm.disparity_px.shape:
+            raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
+        d_sttr, d_sgbm = sttr.disparity_px, sgbm.disparity_px
+        with np.errstate(invalid="ignore"):
+            sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
+            agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
+            smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
+        sttr_answers = np.isfinite(d_sttr)
+        sttr_alone = ~sgbm_answers & smooth & sttr_answers
+        sgbm_overrules = sgbm_answers & ~agree & (~smooth | ~sttr_answers)
+        disparity = np.full(d_sttr.shape, np.nan, dtype=np.float32)
+        disparity[agree] = 0.5 * (d_sttr[agree] + d_sgbm[agree])
+        disparity[sttr_alone] = d_sttr[sttr_alone]
+        disparity[sgbm_overrules] = d_sgbm[sgbm_overrules]
+        return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=sttr.confidence)
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect))

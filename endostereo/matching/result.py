@@ -1,0 +1,36 @@
+"""What every matcher returns, and the protocol the pipeline, evaluation and benchmarks use.
+
+A matcher takes a rectified pair (H x W x 3 uint8 RGB) and returns, for the rectified left view,
+disparity in px, an occlusion probability and a confidence, all H x W float32.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Per-pixel output of a matcher for the rectified left view.
+
+    Attributes:
+        disparity_px: H x W float32, x_left - x_right in px (NaN where the matcher has no answer).
+        occlusion_prob: H x W float32 in [0, 1], probability the pixel is not visible in the right view.
+        confidence: H x W float32 in [0, 1], how sure the matcher is of the disparity.
+    """
+
+    disparity_px: np.ndarray
+    occlusion_prob: np.ndarray
+    confidence: np.ndarray
+
+
+@runtime_checkable
+class Matcher(Protocol):
+    """Anything with a ``name`` and ``match(left_rect, right_rect) -> MatchResult``."""
+
+    name: str
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        ...

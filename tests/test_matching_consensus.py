@@ -1,0 +1,187 @@
+"""STTR cross-checked by SGBM: the plane-fit roughness and the rules that combine two matchers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endostereo.errors import InputError
+from endostereo.matching import ConsensusMatcher, Matcher, MatchResult, SgbmMatcher, plane_fit_residual_px
+from endostereo.pipeline import MATCHERS, ReconstructSettings
+
+from tests.test_matching import square_scene
+
+
+def _lstsq_rms(d: np.ndarray, y: int, x: int, r: int) -> float:
+    """The plane fit of one window, by numpy's least squares (finite pixels inside the image)."""
+    rows, cols = np.mgrid[y - r:y + r + 1, x - r:x + r + 1]
+    inside = (rows >= 0) & (rows < d.shape[0]) & (cols >= 0) & (cols < d.shape[1])
+    rows, cols = rows[inside], cols[inside]
+    values = d[rows, cols]
+    ok = np.isfinite(values)
+    if ok.sum() < 6:
+        return float("nan")  # too few for a fit the function trusts
+    a = np.stack([np.ones(ok.sum()), cols[ok], rows[ok]], axis=1).astype(np.float64)
+    coef, *_ = np.linalg.lstsq(a, values[ok].astype(np.float64), rcond=None)
+    return float(np.sqrt(np.mean((a @ coef - values[ok]) ** 2)))
+
+
+def test_plane_fit_residual_matches_least_squares_with_missing_pixels():
+    rng = np.random.default_rng(3)
+    d = (rng.normal(size=(40, 50)) + np.arange(50)[None, :] * 0.8).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] = np.nan
+    for window in (3, 5, 7):
+        rms = plane_fit_residual_px(d, window)
+        assert rms.shape == d.shape and rms.dtype == np.float32
+        for y, x in [(0, 0), (0, 25), (20, 20), (39, 49), (13, 1), (30, 44)]:
+            assert rms[y, x] == pytest.approx(_lstsq_rms(d, y, x, window // 2), abs=2e-4, nan_ok=True)
+
+
+def test_plane_fit_residual_is_zero_on_any_plane_and_large_at_a_step():
+    ys, xs = np.mgrid[0:30, 0:40].astype(np.float32)
+    slanted = 40.0 + 0.9 * xs - 0.35 * ys  # steeply slanted: the spread in a window is over 1 px
+    assert np.nanmax(plane_fit_residual_px(slanted)) < 1e-3
+    step = np.where(xs < 20, 10.0, 30.0).astype(np.float32)
+    rms = plane_fit_residual_px(step)
+    assert rms[:, 18:22].min() > 3.0  # windows across the edge (columns 19 | 20)
+    assert rms[:, :18].max() < 1e-4 and rms[:, 22:].max() < 1e-4
+
+
+def test_plane_fit_residual_needs_six_finite_pixels():
+    d = np.full((9, 9), np.nan, dtype=np.float32)
+    d[4, 2:7] = 5.0  # five pixels, all on one row
+    assert np.isnan(plane_fit_residual_px(d)).all()
+    d[3, 3] = 5.0  # six, no longer collinear
+    assert plane_fit_residual_px(d)[4, 4] == pytest.approx(0.0, abs=1e-5)
+    with pytest.raises(ValueError, match="odd"):
+        plane_fit_residual_px(d, 4)
+    with pytest.raises(ValueError, match="H x W"):
+        plane_fit_residual_px(d[None])
+
+
+def _result(disparity, occlusion=None, confidence=None) -> MatchResult:
+    d = np.asarray(disparity, dtype=np.float32)
+    return MatchResult(d, np.zeros_like(d) if occlusion is None else np.asarray(occlusion, np.float32),
+                       np.full_like(d, 0.7) if confidence is None else np.asarray(confidence, np.float32))
+
+
+def test_consensus_rules_pixel_by_pixel():
+    h, w = 16, 16
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    sttr_d = 20.0 + 0.5 * xs  # a slanted plane: smooth everywhere but where it is disturbed below
+    sttr_d[2, 12] += 4.0  # an island of one pixel
+    checker = np.where((xs + ys) % 2 == 0, 3.0, -3.0).astype(np.float32)
+    sttr_d[13:, :] += checker[13:, :]  # rough rows: noise of +-3 px
+    sgbm_d = 20.0 + 0.5 * xs + 1.5  # agrees with the plane (within 2 px) ...
+    sgbm_d[:, 0:3] = np.nan  # ... has no answer here
+    sgbm_d[5, 5] += 1.0  # disagrees (2.5 px) where STTR is smooth
+    sgbm_occ = np.zeros((h, w), np.float32)
+    sgbm_occ[8:10, 8:10] = 1.0  # left-right check failed: no answer either
+    sgbm_d[2, 8:14] = np.nan  # no answer around the island
+    sttr_occ = np.full((h, w), 0.1, np.float32)
+    sttr_conf = np.full((h, w), 0.6, np.float32)
+    out = ConsensusMatcher(None, None).combine(_result(sttr_d, sttr_occ, sttr_conf), _result(sgbm_d, sgbm_occ))
+    d = out.disparity_px
+
+    smooth_rows = slice(0, 11)  # windows of rows 11 and 12 reach the rough rows
+    agree = np.isfinite(sgbm_d) & (sgbm_occ == 0)
+    agree[5, 5] = False
+    agree[11:, :] = False
+    np.testing.assert_allclose(d[smooth_rows][agree[smooth_rows]], (sttr_d + 0.75)[smooth_rows][agree[smooth_rows]],
+                               atol=1e-5)
+    assert np.isnan(d[5, 5])  # both answer, 2.5 px apart, STTR smooth: a conflict, dropped
+    np.testing.assert_allclose(d[0:11, 0:3], sttr_d[0:11, 0:3], atol=1e-5)  # STTR alone, smooth
+    np.testing.assert_allclose(d[8:10, 8:10], sttr_d[8:10, 8:10], atol=1e-5)
+    # Next to the island STTR's neighbourhood is no plane, so without SGBM nothing is kept there.
+    assert np.isnan(d[2, 11:14]).all()
+    # Rough rows: where STTR is 3 px above the plane it agrees with SGBM (1.5 px): the mean; where
+    # it is 3 px below it disagrees: SGBM's answer; without SGBM (columns 0-2): nothing.
+    rough = (slice(13, 16), slice(3, 16))
+    up = checker[rough] > 0
+    np.testing.assert_allclose(d[rough][up], (0.5 * (sttr_d + sgbm_d))[rough][up], atol=1e-5)
+    np.testing.assert_allclose(d[rough][~up], sgbm_d[rough][~up], atol=1e-5)
+    assert np.isnan(d[13:, 0:3]).all()
+    assert out.occlusion_prob is sttr_occ and out.confidence is sttr_conf
+
+
+def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
+    sttr_d = np.full((8, 8), 10.0, np.float32)
+    sttr_d[4, 4] = np.nan
+    sgbm_d = np.full((8, 8), 14.0, np.float32)  # disagrees everywhere
+    d = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    assert d[4, 4] == 14.0 and np.isnan(np.delete(d.ravel(), 4 * 8 + 4)).all()
+
+
+def test_consensus_thresholds_are_what_decides():
+    sttr_d = np.full((8, 8), 10.0, np.float32)
+    sgbm_d = np.full((8, 8), 12.9, np.float32)
+    sgbm_d[:, :4] = np.nan
+    ys, xs = np.mgrid[0:8, 0:8]
+    sttr_noisy = sttr_d + np.where((xs + ys) % 2 == 0, 0.5, -0.5).astype(np.float32)  # no plane fits a checkerboard
+    strict = ConsensusMatcher(None, None).combine(_result(sttr_noisy), _result(sgbm_d)).disparity_px
+    loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0).combine(
+        _result(sttr_noisy), _result(sgbm_d)).disparity_px
+    # 2.4 - 3.4 px apart and STTR too rough for 0.2 px: SGBM's answer, and nothing where it has none.
+    assert np.isnan(strict[:, :4]).all() and (strict[:, 4:] == np.float32(12.9)).all()
+    np.testing.assert_allclose(loose[:, 4:], 0.5 * (sttr_noisy + sgbm_d)[:, 4:], atol=1e-5)  # they agree
+    np.testing.assert_allclose(loose[:, :4], sttr_noisy[:, :4], atol=1e-5)  # smooth enough for 2 px
+    with pytest.raises(ValueError, match="agreement"):
+        ConsensusMatcher(None, None, agreement_px=0)
+    with pytest.raises(ValueError, match="roughness_window"):
+        ConsensusMatcher(None, None, roughness_window=4)
+    with pytest.raises(ValueError, match="differ in shape"):
+        ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d[:4]))
+
+
+def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
+    """Real SGBM on the square scene, against a second matcher that is right on the wall and wrong
+    on the square (smooth, 5 px off): the consensus keeps the wall, drops the square's inside and
+    at the square's outline, where the second matcher's disparity is rough, takes SGBM's answer."""
+    left, right, truth, occluded = square_scene()
+    sgbm = SgbmMatcher(num_disparities=32, block_size=5)
+
+    class WrongOnTheSquare:
+        name = "other"
+
+        def match(self, left_rect, right_rect):
+            d = np.where(truth > 10, truth + 5.0, truth).astype(np.float32)
+            return MatchResult(d, occluded.astype(np.float32), np.ones_like(d))
+
+    consensus = ConsensusMatcher(WrongOnTheSquare(), sgbm)
+    assert isinstance(consensus, Matcher)
+    out = consensus.match(left, right)
+    alone = sgbm.match(left, right)
+    answered = np.isfinite(alone.disparity_px) & (alone.occlusion_prob < 0.5)
+    square = truth > 10
+    inside = np.zeros_like(square)
+    inside[23:73, 73:117] = True  # the square (rows 20-75, columns 70-119) less 3 px
+    wall = ~square & ~occluded & answered
+    assert np.isfinite(out.disparity_px[wall]).mean() > 0.97
+    assert np.median(np.abs(out.disparity_px - truth)[wall]) < 0.2
+    assert not np.isfinite(out.disparity_px[inside]).any()
+    outline = square & ~inside & answered & np.isfinite(out.disparity_px)
+    assert outline.sum() > 100
+    np.testing.assert_array_equal(out.disparity_px[outline], alone.disparity_px[outline])
+    assert np.array_equal(out.occlusion_prob, occluded.astype(np.float32))
+    assert consensus.describe()["sgbm"]["name"] == "sgbm" and consensus.describe()["sttr"] == {"name": "other"}
+
+
+def test_reconstruct_defaults_to_the_consensus_with_sttrs_confidence_threshold():
+    settings = ReconstructSettings()
+    assert MATCHERS[0] == settings.matcher == "sttr+sgbm"
+    assert settings.uses_sttr and ReconstructSettings(matcher="sttr").uses_sttr
+    assert not ReconstructSettings(matcher="sgbm").uses_sttr
+    assert settings.confidence_threshold == ReconstructSettings(matcher="sttr").confidence_threshold == 0.2
+
+
+def test_only_consensus_runs_fingerprint_its_settings():
+    """Runs of STTR or SGBM alone (all runs made before the consensus) stay resumable: their
+    fingerprints leave the consensus's settings out."""
+    for matcher in ("sttr", "sgbm"):
+        fingerprint = ReconstructSettings(matcher=matcher, agreement_px=5.0).fingerprint()
+        assert "agreement_px" not in fingerprint and "max_roughness_px" not in fingerprint
+    fingerprint = ReconstructSettings(agreement_px=5.0).fingerprint()
+    assert fingerprint["agreement_px"] == 5.0 and fingerprint["max_roughness_px"] == 0.2
+    with pytest.raises(InputError, match="--agreement"):
+        ReconstructSettings(agreement_px=0).validate()
+    with pytest.raises(InputError, match="--max-roughness"):
+        ReconstructSettings(max_roughness_px=-1).validate()
