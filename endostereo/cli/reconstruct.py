@@ -119,7 +119,7 @@ def register(subparsers) -> None:
     g.add_argument("--occlusion-threshold", type=float, default=S, metavar="P",
                    help="drop pixels whose occlusion probability exceeds P (default 0.5)")
     g.add_argument("--min-confidence", type=float, default=S, metavar="C",
-                   help="drop pixels whose confidence is below C (default 0.2 for STTR, 0 for SGBM)")
+                   help="drop pixels whose confidence is below C (default 0.2 for STTR and sttr+sgbm, 0 for SGBM)")
     g.add_argument("--speckle-size", type=float, default=S, metavar="N",
                    help="drop speckles: connected regions of at most N px per megapixel of the image whose "
                         "disparity breaks off from their surroundings by more than 1 px (default "

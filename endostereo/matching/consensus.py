@@ -7,8 +7,8 @@ where its disparity is rough (depth edges, islands, noise), so per pixel:
 
 * both answer and agree within ``agreement_px``: their mean (their sub-pixel errors are largely
   independent, and the mean fused a more accurate mesh than either value);
-* both answer and disagree: SGBM's disparity where STTR's is rough around the pixel, else nothing
-  (two matchers, each confident, in conflict);
+* both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
+  none), else nothing (two matchers, each confident, in conflict);
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
   STTR's disparity where it is smooth, else nothing.
@@ -27,8 +27,9 @@ from endostereo.matching.result import Matcher, MatchResult
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
-#: Where SGBM has no answer, STTR's pixel is kept when its neighbourhood's disparity lies within
-#: this RMS distance of a plane, px (chosen on synthetic recordings, docs/reconstruct.md).
+#: STTR's disparity is smooth around a pixel when its neighbourhood lies within this RMS distance
+#: of a plane, px: smooth pixels fill SGBM's holes, rough ones give way to SGBM where the two
+#: disagree (chosen on synthetic recordings, docs/reconstruct.md).
 DEFAULT_MAX_ROUGHNESS_PX = 0.2
 #: Side of the neighbourhood of that plane fit, px.
 DEFAULT_ROUGHNESS_WINDOW = 5
