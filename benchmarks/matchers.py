@@ -99,6 +99,9 @@ class SavedMatches:
     def describe(self) -> dict:
         return self.inner.describe() if hasattr(self.inner, "describe") else {"name": self.name}
 
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)  # e.g. SttrMatcher.scale_factor, which the consensus asks
+
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
         path = self.folder / f"{self.name}-{digest[:20]}.npz"

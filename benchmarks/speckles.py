@@ -35,7 +35,7 @@ from endostereo.depth import (
 )
 from endostereo.matching import ConsensusMatcher, MatchResult, SgbmMatcher, SttrMatcher
 from endostereo.pipeline.recording import open_recording
-from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE
+from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE, DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.train.datasets import FolderStereoDataset
 from endostereo.train.evaluate import THRESHOLD_PX, scored_pixels
 
@@ -125,7 +125,8 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     rect = recording.rectification
     left, right = rect.rectify(frame.left, frame.right)
     valid = rect.valid_left
-    sttr = _cached(cache, "scared_raw", lambda: matcher.match(left, right))
+    k = matcher.scale_factor(left.shape[1], left.shape[0])
+    sttr = _cached(cache, "scared_raw" + (f"_1of{k}" if k > 1 else ""), lambda: matcher.match(left, right))
     low, high = disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM)
     sgbm_matcher = SgbmMatcher.for_disparity_range(low, high, image_width=left.shape[1])
     sgbm = _cached(cache, "scared_raw_sgbm", lambda: sgbm_matcher.match(left, right))
@@ -189,7 +190,8 @@ def main() -> None:
     args = parser.parse_args()
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
-    matcher = SttrMatcher.load(args.model, stride=3, mode="exact")
+    # As reconstruct runs it: pairs wider than its default are matched at a whole fraction of their size.
+    matcher = SttrMatcher.load(args.model, stride=3, mode="exact", max_width_px=DEFAULT_STTR_MAX_WIDTH_PX)
     truth_rows(matcher, sizes, confidences, args.cache, args.range)
     scared_rows(matcher, sizes, confidences, args.cache, args.picture)
 

@@ -1,11 +1,12 @@
 """STTR cross-checked by SGBM: the plane-fit roughness and the rules that combine two matchers."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from endostereo.errors import InputError
-from endostereo.matching import ConsensusMatcher, Matcher, MatchResult, SgbmMatcher, plane_fit_residual_px
+from endostereo.matching import ConsensusMatcher, Matcher, MatchResult, SgbmMatcher, SttrMatcher, plane_fit_residual_px
 from endostereo.pipeline import MATCHERS, ReconstructSettings
 
 from tests.test_matching import square_scene
@@ -179,9 +180,45 @@ def test_only_consensus_runs_fingerprint_its_settings():
     for matcher in ("sttr", "sgbm"):
         fingerprint = ReconstructSettings(matcher=matcher, agreement_px=5.0).fingerprint()
         assert "agreement_px" not in fingerprint and "max_roughness_px" not in fingerprint
+    assert "sttr_max_width" not in ReconstructSettings(matcher="sgbm").fingerprint()
+    assert ReconstructSettings(matcher="sttr").fingerprint()["sttr_max_width"] == 1024
     fingerprint = ReconstructSettings(agreement_px=5.0).fingerprint()
     assert fingerprint["agreement_px"] == 5.0 and fingerprint["max_roughness_px"] == 0.2
     with pytest.raises(InputError, match="--agreement"):
         ReconstructSettings(agreement_px=0).validate()
     with pytest.raises(InputError, match="--max-roughness"):
         ReconstructSettings(max_roughness_px=-1).validate()
+
+
+def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
+    sttr_d = np.full((8, 8), 10.0, np.float32)
+    sgbm_d = np.full((8, 8), 11.0, np.float32)
+    full = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    half = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d), sttr_scale=2).disparity_px
+    np.testing.assert_allclose(full, 10.5, atol=1e-6)  # equal weights
+    np.testing.assert_allclose(half, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # inverse variances 1 : 4
+
+
+def test_sttr_matches_wide_pairs_at_a_whole_fraction_of_their_size():
+    from endostereo import sttr
+
+    model = sttr.load("default")
+    assert SttrMatcher(model, max_width_px=1024).scale_factor(1280) == 2
+    assert SttrMatcher(model, max_width_px=1024).scale_factor(1024) == 1
+    assert SttrMatcher(model, max_width_px=1000).scale_factor(2100) == 3
+    assert SttrMatcher(model).scale_factor(5000) == 1
+    assert SttrMatcher(model, max_width_px=100).scale_factor(1000, 300) == 2  # 128 px a side at least
+    with pytest.raises(ValueError, match="max_width_px"):
+        SttrMatcher(model, max_width_px=-1)
+    # A textured wall 24 px away in a 512 px wide pair: at half size STTR sees 12 px, and the
+    # disparity it reports at full size is 24 again.
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 255, (128, 300, 3)).astype(np.uint8)
+    wall = cv2.resize(noise, (600, 256), interpolation=cv2.INTER_LINEAR)
+    left, right = wall[:, 40:552].copy(), wall[:, 64:576].copy()
+    out = SttrMatcher(model, max_width_px=256).match(left, right)
+    assert out.disparity_px.shape == out.occlusion_prob.shape == out.confidence.shape == (256, 512)
+    inner = (slice(None), slice(48, -8))
+    visible = out.occlusion_prob[inner] < 0.5
+    assert visible.mean() > 0.8
+    assert abs(np.median(out.disparity_px[inner][visible]) - 24.0) < 1.5

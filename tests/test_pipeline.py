@@ -140,6 +140,22 @@ def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 
+def test_a_run_of_an_earlier_version_resumes_only_as_it_was_made(synth_case, reference, tmp_path):
+    """A report written before --sttr-max-width existed: an STTR run then matched at full size."""
+    import shutil
+
+    out = tmp_path / "earlier"
+    shutil.copytree(reference, out)
+    report = json.loads((out / "report.json").read_text())
+    fingerprint = report["settings_fingerprint"]
+    fingerprint["matcher"] = "sttr"
+    fingerprint["confidence_threshold"] = 0.2
+    fingerprint.pop("sttr_max_width", None)
+    (out / "report.json").write_text(json.dumps(report))
+    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024\) \(pass --sttr-max-width 0 to continue it\)"):
+        reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
+
+
 # -- interruption and resume --------------------------------------------------------------
 class FailAt:
     """A sink that raises ``error`` when frame ``index`` arrives."""

@@ -16,6 +16,7 @@ from endostereo.io.manifest import LAYOUTS
 from endostereo.errors import InputError
 from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX
 from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
+from endostereo.pipeline.settings import DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.sinks.progress import log_above_progress_bars
 
 #: Where ``--adapt`` writes its weights, in OUT.
@@ -106,6 +107,9 @@ def register(subparsers) -> None:
                         f"within PX (RMS) of a plane; only smooth STTR pixels fill SGBM's holes "
                         f"(default {DEFAULT_MAX_ROUGHNESS_PX:g})")
     g.add_argument("--stride", type=int, default=S, help="STTR attention stride; larger is faster and coarser (default 3)")
+    g.add_argument("--sttr-max-width", dest="sttr_max_width", type=int, default=S, metavar="PX",
+                   help="match wider pairs with STTR at 1/k of their size (the smallest whole k that brings them "
+                        f"within PX), its outputs resized back; 0: always at full size (default {DEFAULT_STTR_MAX_WIDTH_PX})")
     g.add_argument("--mode", choices=("exact", "fast"), default=S,
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,

@@ -120,8 +120,12 @@ class ConsensusMatcher:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "sttr": of(self.sttr), "sgbm": of(self.sgbm)}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
-        """The consensus of two results for the same pair (what :meth:`match` returns)."""
+    def combine(self, sttr: MatchResult, sgbm: MatchResult, sttr_scale: int = 1) -> MatchResult:
+        """The consensus of two results for the same pair (what :meth:`match` returns).
+
+        ``sttr_scale``: STTR matched the pair at 1/k of its size (:meth:`SttrMatcher.scale_factor`),
+        so its disparity errors are k times as large; where the two agree they are weighted by
+        their inverse variances, 1 : k^2 (the plain mean at k = 1)."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm = sttr.disparity_px, sgbm.disparity_px
@@ -133,10 +137,13 @@ class ConsensusMatcher:
         sttr_alone = ~sgbm_answers & smooth & sttr_answers
         sgbm_overrules = sgbm_answers & ~agree & (~smooth | ~sttr_answers)
         disparity = np.full(d_sttr.shape, np.nan, dtype=np.float32)
-        disparity[agree] = 0.5 * (d_sttr[agree] + d_sgbm[agree])
+        w_sttr = np.float32(1.0 / (1.0 + sttr_scale * sttr_scale))
+        disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         disparity[sttr_alone] = d_sttr[sttr_alone]
         disparity[sgbm_overrules] = d_sgbm[sgbm_overrules]
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=sttr.confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect))
+        h, w = left_rect.shape[:2]
+        scale = self.sttr.scale_factor(w, h) if hasattr(self.sttr, "scale_factor") else 1
+        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect), scale)

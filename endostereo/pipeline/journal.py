@@ -111,7 +111,12 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
     before = report.get("settings_fingerprint")
     if before is not None:
         now = json.loads(json.dumps(settings.fingerprint()))
-        before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before}, **before}
+        # What runs made before a setting existed did, where that setting mattered to that run
+        # (an SGBM run never had an STTR setting).
+        shape = {k: before[k] for k in ("matcher", "scene", "instrument_masks") if k in before}
+        mattered = set(ReconstructSettings(**shape).fingerprint())
+        before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before and k in mattered},
+                  **before}
         # A setting one side leaves out (it did not matter there) had its default value.
         shown = lambda fp, k: fp.get(k, getattr(ReconstructSettings, k, None))  # noqa: E731
         changed = sorted(k for k in set(before) | set(now) if shown(before, k) != shown(now, k))
@@ -120,6 +125,8 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
             hints = []
             if "instrument_masks" in changed and before["instrument_masks"] == "off":
                 hints.append("the previous run did not mask instruments: pass --instrument-masks off to continue it")
+            if "sttr_max_width" in changed:
+                hints.append(f"pass --sttr-max-width {before.get('sttr_max_width', 0)} to continue it")
             if "matcher" in changed and before.get("matcher") in MATCHERS:
                 hints.append(f"the previous run matched with {before['matcher']}: pass --matcher {before['matcher']} "
                              "to continue it")

@@ -50,7 +50,8 @@ def build_matcher(settings: ReconstructSettings, rect: Rectification,
                                                 image_width=rect.image_size[0]))
     if settings.matcher == "sgbm":
         return sgbm
-    sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device))
+    sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device,
+                                 max_width_px=settings.sttr_max_width))
     if settings.matcher == "sttr":
         return sttr
     return ConsensusMatcher(sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px)

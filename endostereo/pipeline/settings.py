@@ -19,6 +19,10 @@ from endostereo.io.manifest import Manifest
 
 log = logging.getLogger("endostereo.pipeline")
 
+#: STTR matches pairs wider than this at 1/k of their size (SttrMatcher.max_width_px): the shipped
+#: weights, trained on crops up to 512 px wide, lose most of a 1280 x 1024 recording at full size
+#: (docs/reconstruct.md, "Decisions").
+DEFAULT_STTR_MAX_WIDTH_PX = 1024
 #: The default first: STTR cross-checked by SGBM (endostereo.matching.consensus), then each alone.
 MATCHERS = ("sttr+sgbm", "sttr", "sgbm")
 RERUN_MODES = ("save", "spawn", "connect", "off")
@@ -31,8 +35,10 @@ _MASKING_ONLY = ("instrument_margin_px",)
 _SEGMENTER_ONLY = ("instrument_segmenter",)
 #: Settings of the STTR + SGBM consensus only (runs of the other matchers leave them out).
 _CONSENSUS_ONLY = ("agreement_px", "max_roughness_px")
+#: Settings of the runs that use STTR (SGBM runs leave them out).
+_STTR_ONLY = ("sttr_max_width",)
 #: What runs made before a setting existed did, for comparing their fingerprints on --resume.
-FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off"}
+FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off", "sttr_max_width": 0}
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)
@@ -56,7 +62,8 @@ class ReconstructSettings:
         layout, calibration (file), fps; start, end (exclusive), every; alpha (rectification).
     Matching:
         matcher ("sttr+sgbm" | "sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
-        ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda");
+        ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda"),
+        sttr_max_width (STTR matches wider pairs at 1/k of their size; 0: always full size);
         for "sttr+sgbm": agreement_px (largest difference of agreeing disparities) and
         max_roughness_px (where only STTR answers, its largest plane-fit residual kept).
     Filtering and depth:
@@ -94,6 +101,7 @@ class ReconstructSettings:
     stride: int = 3
     mode: str = "exact"
     device: str = "auto"
+    sttr_max_width: int = DEFAULT_STTR_MAX_WIDTH_PX
     agreement_px: float = DEFAULT_AGREEMENT_PX
     max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX
 
@@ -168,6 +176,7 @@ class ReconstructSettings:
         need(self.matcher in MATCHERS, f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         need(self.mode in ("exact", "fast"), f"--mode must be exact or fast, got {self.mode!r}")
         need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
+        need(self.sttr_max_width >= 0, f"--sttr-max-width must be >= 0 px, got {self.sttr_max_width}")
         need(self.agreement_px > 0, f"--agreement must be a positive number of px, got {self.agreement_px}")
         need(self.max_roughness_px >= 0, f"--max-roughness must be >= 0 px, got {self.max_roughness_px}")
         need(0.0 <= self.occlusion_threshold <= 1.0, f"--occlusion-threshold must lie in [0, 1], got {self.occlusion_threshold}")
@@ -224,5 +233,6 @@ class ReconstructSettings:
         skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ()) \
             + (_MASKING_ONLY if self.instrument_masks == "off" else ()) \
             + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ()) \
-            + (_CONSENSUS_ONLY if self.matcher != "sttr+sgbm" else ())
+            + (_CONSENSUS_ONLY if self.matcher != "sttr+sgbm" else ()) \
+            + (_STTR_ONLY if not self.uses_sttr else ())
         return {k: v for k, v in self.to_dict().items() if k not in skip}
