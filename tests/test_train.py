@@ -181,6 +181,18 @@ def test_evaluate_cli_writes_json(tmp_path):
     assert 0 < report["total"]["px3_error"] < 100 and report["total"]["scored_px"] > 100000
 
 
+def test_evaluate_matches_wide_pairs_at_a_fraction_of_their_size_when_asked(tmp_path):
+    from endostereo.cli import main
+
+    out = tmp_path / "half.json"
+    assert main(["evaluate", str(shared_path("data", "middlebury2014_motorcycle_quarter")), "--dataset", "middlebury",
+                 "--sttr-max-width", "400", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["matcher"]["max_width_px"] == 400
+    # At half size the disparities are still found: far from the 91 % of a matcher that fails.
+    assert report["total"]["px3_error"] < 40 and report["total"]["density"] > 90
+
+
 #: What the shipped weights must reach: a plain OpenCV SGBM's 3 px errors on the two samples with
 #: disparity ground truth, and an occlusion IoU of 0.9 on SCARED (docs/model-card.md).
 SHIPPED_BARS = {"middlebury2014_motorcycle_quarter": ("middlebury", "px3_error", 13.9),

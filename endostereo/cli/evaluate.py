@@ -38,6 +38,9 @@ def register(subparsers) -> None:
     p.add_argument("--model", default="default", help="STTR weights: default (shipped) or a checkpoint file")
     p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
     p.add_argument("--mode", choices=("exact", "fast"), default="exact")
+    p.add_argument("--sttr-max-width", type=int, default=0, metavar="PX",
+                   help="match pairs wider than PX with STTR at 1/k of their size, as reconstruct does "
+                        "(default 0: always at full size, as the paper scores)")
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
@@ -61,7 +64,7 @@ def run(args) -> int:
             raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
         matcher = sgbm
     else:
-        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode)
+        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width)
         matcher = with_sgbm(sttr)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
@@ -70,7 +73,7 @@ def run(args) -> int:
         extra["before"] = evaluate(matcher, samples).total
         cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
         result = adapt(sttr.model, [(s.left, s.right) for s in samples], cfg)
-        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode))
+        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width))
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": matcher.describe() if hasattr(matcher, "describe") else args.matcher,
