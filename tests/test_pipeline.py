@@ -136,7 +136,7 @@ def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, voxel_size_mm=1.0))
     # A run of another matcher (e.g. the default of an earlier version) says how to continue it.
     with pytest.raises(InputError, match=r"differ from the previous run \(confidence_threshold: 0.0 -> 0.2, matcher: 'sgbm' -> 'sttr\+sgbm'\) "
-                                         r"\(the previous run matched with sgbm: pass --matcher sgbm to continue"):
+                                         r"\(pass --matcher sgbm to continue the previous run\)"):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 
@@ -152,7 +152,7 @@ def test_a_run_of_an_earlier_version_resumes_only_as_it_was_made(synth_case, ref
     fingerprint["confidence_threshold"] = 0.2
     fingerprint.pop("sttr_max_width", None)
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024\) \(pass --sttr-max-width 0 to continue it\)"):
+    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024\) \(pass --sttr-max-width 0 to continue the previous run\)"):
         reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
 
 

@@ -69,6 +69,23 @@ def test_tokenizer_gives_the_same_features_at_inference_and_in_training():
     assert (folded - plain.detach()).abs().max() < 1e-4
 
 
+def test_tokenizer_builds_the_folded_kernels_once_per_state_of_the_weights():
+    torch.manual_seed(1)
+    net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 1})
+    images = torch.randn(2, 3, 130, 141)
+    features = [f.detach() for f in net.backbone(images)]
+    with torch.no_grad():
+        net.tokenizer(features, images)
+        first = net.tokenizer._folded_kernels
+        net.tokenizer(features, images)
+        assert net.tokenizer._folded_kernels is first  # reused
+        net.tokenizer.dense_block[2].double_conv[0].weight.mul_(1.5)  # as an optimiser step changes it
+        folded = net.tokenizer(features, images)
+        assert net.tokenizer._folded_kernels is not first
+    plain = net.tokenizer(features, images)  # the published path, with the changed weight
+    assert (folded - plain.detach()).abs().max() < 1e-4
+
+
 @pytest.mark.parametrize(("height", "strip_rows", "fmt"), [(5, 64, torch.channels_last), (65, 64, torch.channels_last),
                                                          (130, 64, torch.contiguous_format), (9, 2, torch.channels_last),
                                                          (7, 1, torch.channels_last)])

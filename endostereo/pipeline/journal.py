@@ -11,7 +11,7 @@ import yaml
 
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
-from endostereo.pipeline.settings import FINGERPRINT_BEFORE_SETTING, MATCHERS, ReconstructSettings
+from endostereo.pipeline.settings import CHANGED_DEFAULT_FLAGS, FINGERPRINT_BEFORE_SETTING, ReconstructSettings
 from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
@@ -122,15 +122,8 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
         changed = sorted(k for k in set(before) | set(now) if shown(before, k) != shown(now, k))
         if changed:
             detail = ", ".join(f"{k}: {shown(before, k)!r} -> {shown(now, k)!r}" for k in changed)
-            hints = []
-            if "instrument_masks" in changed and before["instrument_masks"] == "off":
-                hints.append("the previous run did not mask instruments: pass --instrument-masks off to continue it")
-            if "sttr_max_width" in changed:
-                hints.append(f"pass --sttr-max-width {before.get('sttr_max_width', 0)} to continue it")
-            if "matcher" in changed and before.get("matcher") in MATCHERS:
-                hints.append(f"the previous run matched with {before['matcher']}: pass --matcher {before['matcher']} "
-                             "to continue it")
-            hint = f" ({'; '.join(hints)})" if hints else ""
+            flags = [f"{CHANGED_DEFAULT_FLAGS[k]} {shown(before, k)}" for k in changed if k in CHANGED_DEFAULT_FLAGS]
+            hint = f" (pass {' '.join(flags)} to continue the previous run)" if flags else ""
             raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}){hint}; "
                              "use the same settings, or --overwrite")
     saved = out / RECTIFICATION_NAME

@@ -39,6 +39,10 @@ _CONSENSUS_ONLY = ("agreement_px", "max_roughness_px")
 _STTR_ONLY = ("sttr_max_width",)
 #: What runs made before a setting existed did, for comparing their fingerprints on --resume.
 FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off", "sttr_max_width": 0}
+#: Settings whose default changed since earlier versions, and their flags: a resume refused for
+#: one of them says which flag continues the previous run.
+CHANGED_DEFAULT_FLAGS = {"matcher": "--matcher", "instrument_masks": "--instrument-masks",
+                         "sttr_max_width": "--sttr-max-width"}
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)

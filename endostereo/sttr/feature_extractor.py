@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from endostereo.sttr.folded_upsampling import folded_upsample_conv
+from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels
 from endostereo.sttr.norm import BatchStatNorm2d
 from endostereo.sttr.runtime import activation_format
 
@@ -200,7 +200,8 @@ def conv3x3_in_place(conv: nn.Conv2d, x: Tensor, strip_rows: int = IN_PLACE_STRI
     strip is written, because the next strip still reads it.
     """
     if conv.kernel_size != (3, 3) or conv.stride != (1, 1) or conv.padding != (1, 1) or conv.bias is not None \
-            or conv.in_channels != conv.out_channels or conv.groups != 1:
+            or conv.in_channels != conv.out_channels or conv.groups != 1 or conv.dilation != (1, 1) \
+            or conv.padding_mode != "zeros":
         raise ValueError(f"conv3x3_in_place needs a bias-free 3 x 3, stride 1, padding 1 convolution "
                          f"with equal channels, got {conv}")
     n, c, h, w = x.shape
@@ -260,11 +261,24 @@ class Tokenizer(nn.Module):
         out = out[:, -self.new_channels:]
         if images is None:
             raise ValueError("the full-resolution tokenizer needs the input images")
-        if not torch.is_grad_enabled():
+        # PyTorch's CPU transposed convolution is the slow part the fold removes; on CUDA it was
+        # never measured, so the published computation runs there.
+        if not torch.is_grad_enabled() and images.device.type == "cpu":
             return self._full_resolution_folded(out, images)
         full = [self.up[2](out, images)]
         del out
         return self.dense_block[2].consume(full)
+
+    def _phase_kernels(self, conv_t: nn.ConvTranspose2d, conv: nn.Conv2d) -> dict:
+        """The fold's kernels (:func:`phase_kernels`), built once per state of the weights: an
+        optimiser step or ``load_state_dict`` changes a parameter's version or storage, and
+        then they are built again."""
+        stamp = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in (conv_t.weight, conv.weight))
+        cached = getattr(self, "_folded_kernels", None)
+        if cached is None or cached[0] != stamp:
+            cached = (stamp, phase_kernels(conv.weight[:, :conv_t.weight.shape[1]], conv_t.weight))
+            self._folded_kernels = cached
+        return cached[1]
 
     def _full_resolution_folded(self, out: Tensor, images: Tensor) -> Tensor:
         """The 4x step and the double convolution with the last transposed convolution folded
@@ -277,7 +291,7 @@ class Tokenizer(nn.Module):
         x = norm(conv_t1(out))
         del out
         y = folded_upsample_conv(x, images, conv_t2.weight, conv_t2.bias, conv1.weight,
-                                 memory_format=activation_format())
+                                 memory_format=activation_format(), kernels=self._phase_kernels(conv_t2, conv1))
         del x
         # One full-resolution map alive from here on: normalisation and the second convolution
         # write over it.

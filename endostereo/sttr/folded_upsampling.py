@@ -107,7 +107,8 @@ def _border_correction(ring: tuple[Tensor, ...], w_up: Tensor, height: int, widt
 
 
 def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_conv: Tensor,
-                         memory_format: torch.memory_format = torch.channels_last) -> Tensor:
+                         memory_format: torch.memory_format = torch.channels_last,
+                         kernels: dict[tuple[int, int], Tensor] | None = None) -> Tensor:
     """``conv2d(cat([centre_crop(conv_transpose2d(x, w_t, b_t, stride=2)), images]), w_conv, padding=1)``.
 
     Args:
@@ -116,6 +117,8 @@ def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_
         w_t, b_t: C x C x 3 x 3 and C, the transposed convolution (stride 2, no padding).
         w_conv: C1 x (C + 3) x 3 x 3, the convolution (padding 1, no bias): up-sampled channels
             first, then the image's.
+        kernels: ``phase_kernels(w_conv[:, :C], w_t)`` when the caller keeps them (they depend
+            on the weights only); None: built here.
 
     Returns:
         N x C1 x H x W in ``memory_format``.
@@ -131,7 +134,7 @@ def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_
     bias = torch.einsum("oc...,c->o", w_up, b_t)
     out = F.conv2d(images, w_img, bias, padding=1).contiguous(memory_format=memory_format)
     x_pad = F.pad(x, (1, 1, 1, 1))
-    for (py, px), kernel in phase_kernels(w_up, w_t).items():
+    for (py, px), kernel in (kernels if kernels is not None else phase_kernels(w_up, w_t)).items():
         # crop positions p = 2r + phase - top: the first has parity (phase - top) mod 2
         p0y, p0x = (py - top) % 2, (px - left) % 2
         r0y, r0x = (p0y + top - py) // 2, (p0x + left - px) // 2

@@ -4,8 +4,8 @@ torch's operators need the two relative terms of every attention as a heads x W 
 table products, their bands copied into one buffer and read back by the fused softmax. The
 kernel in ``fused_attention.c`` builds each row of logits from the keys and both tables in
 registers instead, so the bias never reaches memory, and needs no W x W maps at all, so the
-transformer runs on larger chunks of rows (640 x 512, stride 3, AMD EPYC with AVX2: 10.6 - 10.9 s
--> 7.1 s per frame; docs/benchmarks.md, "What made it faster").
+transformer runs on larger chunks of rows (640 x 512, stride 3, AMD EPYC with AVX2: 11.55 - 11.66 s
+-> 7.30 - 8.42 s per frame; docs/benchmarks.md, "What made it faster").
 
 The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
 (well under a second) and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``). It runs on
