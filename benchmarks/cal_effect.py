@@ -12,11 +12,11 @@ share the network's final occlusion flags, so only the disparity differs:
   which shows how much of the CAL's effect comes from what it reads in the image.
 
 With ``--breakdown``, also the 3 px error of final and raw disparity by how textured the left image
-is (standard deviation of the grey image over 7 x 7 px, grey levels) and by the distance to the
+is (standard deviation of the grey image over 7 x 7 px, grey levels), by the distance to the
 nearest depth edge of the ground truth (|gradient| of the disparity > 8 px per Sobel unit, or an
-occluded pixel), px; and, where the raw disparity is already within 1 px of the truth, how far the
-layer moves it (percentiles of |final - raw|, px) and its median signed error (final - truth, px):
-what the layer costs on pixels it cannot improve.
+occluded pixel), px, and by the true disparity, px; and, where the raw disparity is already within
+1 px of the truth, how far the layer moves it (percentiles of |final - raw|, px) and its median
+signed error (final - truth, px): what the layer costs on pixels it cannot improve.
 
 Not a speed benchmark; it measures where the error comes from, which is why it lives here.
 """
@@ -70,10 +70,12 @@ def cal_effect(model: sttr.STTR, sample, stride: int, mode: str) -> tuple[dict[s
 
 TEXTURE_BINS = ((0, 3), (3, 6), (6, 12), (12, 25), (25, 256))
 EDGE_BINS_PX = ((0, 2), (2, 5), (5, 10), (10, 20), (20, 10_000))
+DISPARITY_BINS_PX = ((0, 16), (16, 32), (32, 64), (64, 96), (96, 128), (128, 10_000))
 
 
 def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sample) -> list[tuple[str, int, float, float]]:
-    """(bin, scored pixels, final 3 px error %, raw 3 px error %) by texture and by edge distance."""
+    """(bin, scored pixels, final 3 px error %, raw 3 px error %) by texture, by edge distance and
+    by true disparity."""
     scored = scored_pixels(sample)
     bad = {name: (np.abs(np.where(flagged, 0.0, d) - sample.disp) > THRESHOLD_PX) for name, d in
            (("final", final_px), ("raw", raw_px))}
@@ -85,7 +87,8 @@ def breakdown(final_px: np.ndarray, raw_px: np.ndarray, flagged: np.ndarray, sam
     edges = ((gradient > 8) & (gt > 0)) | (sample.occ_mask & sample.valid)
     edge_px = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 3)
     rows = []
-    for label, values, bins in (("texture sd", texture, TEXTURE_BINS), ("edge distance px", edge_px, EDGE_BINS_PX)):
+    for label, values, bins in (("texture sd", texture, TEXTURE_BINS), ("edge distance px", edge_px, EDGE_BINS_PX),
+                                ("true disparity px", gt, DISPARITY_BINS_PX)):
         for lo, hi in bins:
             m = scored & (values >= lo) & (values < hi)
             if m.any():
@@ -107,7 +110,7 @@ def main() -> None:
     parser.add_argument("--stride", type=int, default=3)
     parser.add_argument("--mode", choices=("fast", "exact"), default="fast")
     parser.add_argument("--data", type=Path, default=SHARED, help=f"the shared samples (default {SHARED})")
-    parser.add_argument("--breakdown", action="store_true", help="also 3 px error by texture and by distance to depth edges")
+    parser.add_argument("--breakdown", action="store_true", help="also 3 px error by texture, by distance to depth edges and by true disparity")
     args = parser.parse_args()
     samples = [(kind, FolderStereoDataset(args.data / name, kind)[0]) for name, kind in SAMPLES]
     print(f"| model | sample | disparity | 3 px error % | EPE px |  (stride {args.stride}, {args.mode} mode)")

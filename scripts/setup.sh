@@ -31,8 +31,8 @@ if ! $PY -c 'import torch' 2>/dev/null; then
   echo "[setup] pip install torch==2.13.0"
   $PY -m pip install -q torch==2.13.0 || $PY -m pip install -q torch
 fi
-if ! $PY -c 'import endostereo, open3d, cv2, rerun, kornia, OpenEXR, yaml, tqdm, pytest, ray' 2>/dev/null \
+if ! $PY -c 'import endostereo, open3d, cv2, rerun, kornia, OpenEXR, yaml, tqdm, pytest, ray, skimage' 2>/dev/null \
    || [ "$($PY -c 'import endostereo, pathlib; print(pathlib.Path(endostereo.__file__).resolve().parent.parent)' 2>/dev/null)" != "$(pwd)" ]; then
-  echo "[setup] pip install -e .[test,batch]"
-  $PY -m pip install -q -e '.[test,batch]'
+  echo "[setup] pip install -e .[test,batch,train]"
+  $PY -m pip install -q -e '.[test,batch,train]'
 fi

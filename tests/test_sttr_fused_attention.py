@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 
@@ -22,7 +21,7 @@ def _cpu_flags() -> set[str]:
     return set(line.split()[2:])
 
 
-CAN_BUILD = {"avx2", "fma"} <= _cpu_flags() and shutil.which("cc") is not None
+CAN_BUILD = {"avx2", "fma"} <= _cpu_flags() and fused_attention.compiler() is not None
 
 
 def test_kernel_builds_where_a_compiler_and_avx2_exist():

@@ -103,14 +103,30 @@ def test_dead_leaves_cover_the_view_with_many_sharp_edged_leaves():
     assert not np.array_equal(tex, _dead_leaves(np.random.default_rng(5), 128, 192))
 
 
-def test_random_textures_stay_in_their_range_and_half_are_dead_leaves(monkeypatch):
+def test_random_textures_stay_in_their_range_and_mix_photos_dead_leaves_and_plain_colours(monkeypatch):
     import endostereo.synth.shapes as shapes
 
-    calls = []
-    real = shapes._dead_leaves
-    monkeypatch.setattr(shapes, "_dead_leaves", lambda rng, h, w: calls.append(1) or real(rng, h, w))
+    calls = {"photo": 0, "leaves": 0}
+
+    def counted(kind, real):
+        def texture(rng, h, w):
+            calls[kind] += 1
+            return real(rng, h, w)
+        return texture
+
+    monkeypatch.setattr(shapes, "photo_texture", counted("photo", shapes.photo_texture))
+    monkeypatch.setattr(shapes, "_dead_leaves", counted("leaves", shapes._dead_leaves))
     rng = np.random.default_rng(7)
-    for _ in range(60):
+    plain = 0
+    for _ in range(200):
+        before = dict(calls)
         tex = random_texture(rng, 48, 64)
         assert tex.min() >= 0.0 and tex.max() <= 1.75
-    assert 18 <= len(calls) <= 42  # DEAD_LEAVES_SHARE = 0.5 of 60 draws
+        # Plain: no detail once the shading ramp (a plane per channel) is taken out.
+        y, x = np.mgrid[0:48, 0:64]
+        design = np.stack([np.ones(48 * 64), x.ravel(), y.ravel()], axis=1)
+        residual = [np.linalg.lstsq(design, tex[..., c].ravel(), rcond=None)[1] for c in range(3)]
+        if calls == before:  # neither a photo nor dead leaves
+            plain += bool(np.sqrt(np.sum(residual) / (3 * 48 * 64)) < 0.01)
+    # Shares of 200 draws: PHOTO_SHARE 0.35, DEAD_LEAVES_SHARE 0.3, PLAIN_SHARE 0.1.
+    assert 50 <= calls["photo"] <= 90 and 40 <= calls["leaves"] <= 80 and 8 <= plain <= 35

@@ -210,3 +210,23 @@ def test_shipped_weights_beat_plain_sgbm_and_find_occlusions(sample):
     matcher = SttrMatcher.load("default", stride=3, mode="exact")
     value = evaluate(matcher, (data[i] for i in range(len(data))), progress=False).total[metric]
     assert (value < bar) if metric == "px3_error" else (value >= bar), (sample, metric, value)
+
+
+def test_shapes_without_scikit_image_stop_before_the_run_writes_anything(tmp_path, monkeypatch):
+    from importlib import metadata
+
+    import endostereo.synth.photos as photos
+
+    def missing(name):
+        raise metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(photos.metadata, "distribution", missing)
+    photos.load_photos.cache_clear()
+    try:
+        for data in ("mixed", "shapes"):
+            out = tmp_path / data
+            with pytest.raises(InputError, match=r"endostereo\[train\]"):
+                train(replace(_cfg(out, 2), data=data), progress=False)
+            assert not out.exists()
+    finally:
+        photos.load_photos.cache_clear()

@@ -17,7 +17,8 @@ examples:
 
 DATA is rendered on the fly and endless: 'mixed' (the default: three flying-shapes pairs to one
 laparoscopy pair), 'shapes' (textured slanted planes, many textures and depth edges, disparities up
-to 40 % of the crop width) or 'synthetic' (laparoscopy scenes only); or KIND:PATH with KIND one of
+to 40 % of the crop width; their textures include photographs from scikit-image, installed with
+pip install 'endostereo[train]') or 'synthetic' (laparoscopy scenes only); or KIND:PATH with KIND one of
 sceneflow, middlebury, kitti, scared, generic (the layouts: docs/sttr.md, "Datasets"). The run folder holds
 checkpoint_last.pt, log.csv (one line per step) and loss.png.
 """

@@ -19,7 +19,11 @@ typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4)));
 typedef int v8i __attribute__((vector_size(32)));
 
-#define QB 4 /* queries per block: the key run is loaded once for all of them */
+/* QB: queries per block (the key run is loaded once for all of them); fused_attention.py passes
+ * it (-DQB=QUERY_BLOCK) and sizes the scratch with the same number. */
+#ifndef QB
+#error "build with -DQB=N (fused_attention.py's QUERY_BLOCK)"
+#endif
 
 static inline v8 splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
 static inline v8 loadu(const float *p) { return *(const v8u *)p; }
@@ -92,8 +96,8 @@ static void attend(const float *q, const float *k, const float *v, const float *
         for (i64 j = 0; j < W; j++)
             for (i64 c = 0; c < d; c++) vh[j * d + c] = vl[j * ks + c];
 
-        /* Blocks of QB consecutive queries: their table runs start one row apart, so the four
-         * share the cache lines they read, and each key run serves all four. */
+        /* Blocks of QB consecutive queries: their table runs start one row apart, so the QB
+         * share the cache lines they read, and each key run serves all of them. */
         for (i64 i0 = 0; i0 < W; i0 += QB) {
             const int nq = W - i0 < QB ? (int)(W - i0) : QB;
             i64 qi[QB];

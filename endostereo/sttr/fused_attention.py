@@ -36,9 +36,11 @@ from torch import Tensor
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("fused_attention.c")
-CFLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno")
-#: Queries per block of the kernel (``QB`` in the C source); its scratch holds that many rows.
+#: Queries per block of the kernel (``QB`` in the C source, passed at build time); its scratch
+#: holds that many rows.
 QUERY_BLOCK = 4
+CFLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno",
+          f"-DQB={QUERY_BLOCK}")
 DISABLE_ENV = "ENDOSTEREO_FUSED_ATTENTION"
 COMPILE_TIMEOUT_S = 120
 
@@ -71,19 +73,24 @@ def loaded_libgomp() -> Path | None:
     return (ours or sorted(found) or [None])[0]
 
 
+def compiler() -> str | None:
+    """The C compiler the kernel is built with: $CC, else cc, gcc or clang on PATH; None if none."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+
+
 def _compile(target: Path, libgomp: Path) -> None:
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if compiler is None:
+    compiler_path = compiler()
+    if compiler_path is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=target.parent, suffix=".so", delete=False) as tmp:
         partial = Path(tmp.name)
     try:
         # Linked to torch's own libgomp: its parallel regions run on torch's threads.
-        cmd = [compiler, *CFLAGS, "-o", str(partial), str(SOURCE), str(libgomp)]
+        cmd = [compiler_path, *CFLAGS, "-o", str(partial), str(SOURCE), str(libgomp)]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if run.returncode != 0:
-            raise RuntimeError(f"{compiler} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
+            raise RuntimeError(f"{compiler_path} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
         partial.replace(target)  # atomic: a concurrent process sees the whole library or none
     finally:
         partial.unlink(missing_ok=True)

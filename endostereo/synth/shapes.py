@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 from torch.utils.data import Dataset
 
+from endostereo.synth.photos import photo_texture
+
 #: Disparities nearer than this to the visible surface count as the same surface, px.
 SAME_SURFACE_PX = 1.0
 
@@ -92,27 +94,41 @@ def _dead_leaves(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0.3 else img
 
 
+#: Share of textures that are natural photographs (:mod:`endostereo.synth.photos`): the structure
+#: of real scenes, which the procedural textures lack.
+PHOTO_SHARE = 0.35
 #: Share of textures that are dead leaves. Their sharp colour edges inside one surface teach the
 #: context adjustment layer that an image edge is not a depth edge; without them it copied real
 #: scenes' texture into the disparity (docs/model-card.md, "The context adjustment layer").
-DEAD_LEAVES_SHARE = 0.5
+DEAD_LEAVES_SHARE = 0.3
+#: Share of textures that are plain: one colour under the shading ramp with faint noise. Large
+#: untextured surfaces (FlyingThings3D's grey boxes, walls, instrument shafts) are where matching
+#: must come from the outline and the context; the procedural textures never had any.
+PLAIN_SHARE = 0.1
 
 
 def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A random texture, H x W x 3 float32: half of them dead leaves at a random contrast (in
-    [0, 1]), the others noise, gratings or blobs, mixed with noise, under a smooth shading ramp
+    """A random texture, H x W x 3 float32: photographs (:data:`PHOTO_SHARE`) and dead leaves
+    (:data:`DEAD_LEAVES_SHARE`) at a random contrast (in [0, 1]); plain colours
+    (:data:`PLAIN_SHARE`) and noise, gratings or blobs mixed with noise under a smooth shading ramp
     (in [0, 1.75]: the 8-bit conversion clips, so some surfaces saturate, as real ones do)."""
-    if rng.random() < DEAD_LEAVES_SHARE:
+    u = rng.random()
+    if u < PHOTO_SHARE + DEAD_LEAVES_SHARE:
         lo, hi = sorted(rng.uniform(0.0, 1.0, 2))
         hi = max(hi, lo + 0.5)
-        return np.clip(lo + (hi - lo) * _dead_leaves(rng, h, w), 0.0, 1.0)
+        tex = photo_texture(rng, h, w) if u < PHOTO_SHARE else _dead_leaves(rng, h, w)
+        return np.clip(lo + (hi - lo) * tex, 0.0, 1.0)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    ramp = 1.0 + rng.uniform(-0.4, 0.4) * (x / w - 0.5) + rng.uniform(-0.4, 0.4) * (y / h - 0.5)
+    if u < PHOTO_SHARE + DEAD_LEAVES_SHARE + PLAIN_SHARE:
+        colour = rng.uniform(0.1, 0.9, 3).astype(np.float32)
+        faint = float(rng.uniform(0.0, 0.03)) * (_noise(rng, h, w) - 0.5)
+        return (colour + faint) * ramp[..., None]
     kind = rng.integers(3)
     tex = (_noise, _gratings, _blobs)[kind](rng, h, w)
     if kind != 0:
         mix = float(rng.uniform(0.0, 0.5))
         tex = (1 - mix) * tex + mix * _noise(rng, h, w)
-    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
-    ramp = 1.0 + rng.uniform(-0.4, 0.4) * (x / w - 0.5) + rng.uniform(-0.4, 0.4) * (y / h - 0.5)
     lo, hi = sorted(rng.uniform(0.0, 1.0, 2))
     hi = max(hi, lo + 0.25)
     return (lo + (hi - lo) * tex) * ramp[..., None]

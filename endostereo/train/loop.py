@@ -36,6 +36,7 @@ from endostereo.sttr.losses import sttr_losses, sttr_metrics
 from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD, bfloat16_is_fast
 from endostereo.sttr.runtime import keep_freed_memory
 from endostereo.train.augment import AugmentConfig, augment_pair
+from endostereo.synth.photos import load_photos
 from endostereo.train.datasets import FromStep, training_dataset
 
 #: The default model's configuration: smaller than the published one, which trains better per
@@ -119,6 +120,8 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
+    if cfg.data in ("shapes", "mixed"):
+        load_photos()  # before anything is written: a missing scikit-image stops the run at once
     keep_freed_memory()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
