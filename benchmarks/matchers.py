@@ -46,6 +46,7 @@ from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.pipeline.recording import open_recording
 from endostereo.pipeline.runner import build_matcher
+from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 
@@ -90,14 +91,15 @@ class SavedMatches:
 
     def __init__(self, inner: Matcher, folder: Path, weights: str) -> None:
         self.inner, self.folder, self.name = inner, folder, inner.name
-        described = inner.describe() if hasattr(inner, "describe") else {"name": inner.name}
+        self.described = inner.describe() if hasattr(inner, "describe") else {"name": inner.name}
+        described = dict(self.described)
         if isinstance(inner, SttrMatcher):
-            path = Path(weights)
+            path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
             described["weights"] = [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]
         self.key = json.dumps(described, sort_keys=True, default=str)
 
     def describe(self) -> dict:
-        return self.inner.describe() if hasattr(self.inner, "describe") else {"name": self.name}
+        return self.described
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)  # e.g. SttrMatcher.scale_factor, which the consensus asks

@@ -136,10 +136,11 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     print(f"\n| SCARED d1 kf1 ({left.shape[1]}x{left.shape[0]}) | min confidence | speckle px/Mpx | kept % | {labels} "
           "| kept off SGBM % | removed off SGBM % |")
     print("|---|---|---|---|" + "---|" * (len(REGION_BINS) + 2))
-    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm)
+    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm, sttr_scale=k)  # weighted as reconstruct does
     rows = (("STTR", sttr, confidences), ("STTR+SGBM", consensus, [DEFAULT_MIN_CONFIDENCE["sttr+sgbm"]]),
             ("SGBM", sgbm, confidences[:1]))
     for label, match, row_confidences in rows:
+        disagrees = np.abs(match.disparity_px - sgbm.disparity_px) > THRESHOLD_PX
         for conf in row_confidences:
             before, _ = DepthFilter(min_confidence=conf, speckle_px_per_mpx=0).apply(match, rect, valid)
             for size in sizes:
@@ -149,7 +150,6 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
                 if label == "SGBM":
                     agreement = "- | -"
                 else:
-                    disagrees = np.abs(match.disparity_px - sgbm.disparity_px) > THRESHOLD_PX
                     agreement = (f"{100 * disagrees[kept].mean():.1f} | "
                                  + (f"{100 * disagrees[removed].mean():.1f}" if removed.any() else "-"))
                 print(f"| {label} | {conf:g} | {size:g} | {100 * keep.mean():.1f} | {counts} | {agreement} |")

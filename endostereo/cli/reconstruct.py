@@ -99,7 +99,8 @@ def register(subparsers) -> None:
                         "mesh), sttr (densest) or sgbm (fastest)")
     g.add_argument("--model", default=S, metavar="default|FILE", help="STTR weights (default: the shipped ones)")
     g.add_argument("--agreement", dest="agreement_px", type=float, default=S, metavar="PX",
-                   help=f"sttr+sgbm: where both answer and agree within PX their mean is kept; where they "
+                   help=f"sttr+sgbm: where both answer and agree within PX their mean is kept (weighted by "
+                        f"inverse variance where STTR ran at a fraction of the size); where they "
                         f"disagree, SGBM's answer if STTR's disparity is rough there, else none "
                         f"(default {DEFAULT_AGREEMENT_PX:g})")
     g.add_argument("--max-roughness", dest="max_roughness_px", type=float, default=S, metavar="PX",

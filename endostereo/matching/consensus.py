@@ -5,8 +5,9 @@ where it answers and silent on a third of the tissue (docs/benchmarks.md, "Match
 matchers that work so differently rarely make the same mistake, and STTR's wrong matches gather
 where its disparity is rough (depth edges, islands, noise), so per pixel:
 
-* both answer and agree within ``agreement_px``: their mean (their sub-pixel errors are largely
-  independent, and the mean fused a more accurate mesh than either value);
+* both answer and agree within ``agreement_px``: their mean, weighted by inverse variance where
+  STTR matched at a fraction of the size (their sub-pixel errors are largely independent, and the
+  mean fused a more accurate mesh than either value);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none), else nothing (two matchers, each confident, in conflict);
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band

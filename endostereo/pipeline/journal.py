@@ -11,7 +11,9 @@ import yaml
 
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
-from endostereo.pipeline.settings import CHANGED_DEFAULT_FLAGS, FINGERPRINT_BEFORE_SETTING, ReconstructSettings
+from endostereo.pipeline.settings import (
+    CHANGED_DEFAULT_FLAGS, FINGERPRINT_BEFORE_SETTING, FINGERPRINT_DECIDED_BY, ReconstructSettings,
+)
 from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
@@ -113,7 +115,7 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
         now = json.loads(json.dumps(settings.fingerprint()))
         # What runs made before a setting existed did, where that setting mattered to that run
         # (an SGBM run never had an STTR setting).
-        shape = {k: before[k] for k in ("matcher", "scene", "instrument_masks") if k in before}
+        shape = {k: before[k] for k in FINGERPRINT_DECIDED_BY if k in before}
         mattered = set(ReconstructSettings(**shape).fingerprint())
         before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before and k in mattered},
                   **before}

@@ -48,6 +48,8 @@ CHANGED_DEFAULT_FLAGS = {"matcher": "--matcher", "instrument_masks": "--instrume
 #: calibration's path may differ too.)
 _RUN_CONTROL = ("resume", "overwrite", "strict", "end", "prefetch", "progress", "rerun",
                 "partial_mesh_every", "device", "layout", "calibration")
+#: The settings that decide which others enter the fingerprint (see ``fingerprint``).
+FINGERPRINT_DECIDED_BY = ("matcher", "scene", "instrument_masks")
 
 
 #: The confidence below which a matcher's pixels are dropped unless --min-confidence says otherwise.
@@ -233,7 +235,8 @@ class ReconstructSettings:
         return data
 
     def fingerprint(self) -> dict:
-        """The settings that determine results (compared on resume)."""
+        """The settings that determine results (compared on resume); which ones depends on the
+        :data:`FINGERPRINT_DECIDED_BY` settings."""
         skip = _RUN_CONTROL + (_DYNAMIC_ONLY if self.scene == "static" else ()) \
             + (_MASKING_ONLY if self.instrument_masks == "off" else ()) \
             + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ()) \

@@ -79,8 +79,9 @@ def photo_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """A random view of a random photograph, H x W x 3 float32 in [0, 1].
 
     The photo is scaled (:data:`SCALE_RANGE`), rotated by any angle, maybe mirrored, and mirrored
-    at its borders where the view runs past them; its colours are remixed (channel gains, and a
-    tint for grey photos) so that no texture is the photo's own colours every time.
+    at its borders where the view runs past them; its colours are remixed (channels maybe
+    permuted, each scaled by its own gain, which also tints grey photos) so that no texture is the
+    photo's own colours every time.
     """
     photos = load_photos()
     photo = photos[int(rng.integers(len(photos)))]

@@ -35,7 +35,6 @@ from endostereo.io.exr import read_exr
 from endostereo.io.images import read_rgb
 from endostereo.io.pfm import read_pfm
 from endostereo.synth.dataset import SyntheticStereoDataset
-from endostereo.synth.photos import load_photos
 from endostereo.synth.shapes import ShapesStereoDataset
 from endostereo.train.augment import random_crop
 
@@ -305,8 +304,6 @@ def training_dataset(data: str, length: int, *, crop: tuple[int, int], render_si
         # Shapes cost nothing to render, so they are drawn at the crop size (a crop would waste them).
         shapes = lambda: ShapesStereoDataset(size=crop, seed=seed, length=n)  # noqa: E731
         laparoscopy = lambda m: SyntheticStereoDataset(size=render_size, seed=seed, length=m)  # noqa: E731
-        if data != "synthetic":
-            load_photos()  # here, not in a loader worker: a missing scikit-image is a clear error
         if data == "synthetic":
             base = laparoscopy(n)
         elif data == "shapes":

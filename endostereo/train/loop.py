@@ -121,7 +121,9 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
     if cfg.data in ("shapes", "mixed"):
-        load_photos()  # before anything is written: a missing scikit-image stops the run at once
+        # Before anything is written, and in this process before loader workers fork (they share
+        # the cached photos): a missing scikit-image stops the run at once.
+        load_photos()
     keep_freed_memory()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
