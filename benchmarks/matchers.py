@@ -41,11 +41,9 @@ import numpy as np
 from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import Matcher, MatchResult, SttrMatcher
+from endostereo.matching import Matcher, MatchResult, SttrMatcher, describe_matcher
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
-from endostereo.pipeline.recording import open_recording
-from endostereo.pipeline.runner import build_matcher
 from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
@@ -91,7 +89,7 @@ class SavedMatches:
 
     def __init__(self, inner: Matcher, folder: Path, weights: str) -> None:
         self.inner, self.folder, self.name = inner, folder, inner.name
-        self.described = inner.describe() if hasattr(inner, "describe") else {"name": inner.name}
+        self.described = describe_matcher(inner)
         described = dict(self.described)
         if isinstance(inner, SttrMatcher):
             path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
@@ -108,14 +106,9 @@ class SavedMatches:
         digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
         path = self.folder / f"{self.name}-{digest[:20]}.npz"
         if path.is_file():
-            with np.load(path) as saved:
-                return MatchResult(saved["disparity_px"], saved["occlusion_prob"], saved["confidence"])
+            return MatchResult.load(path)
         result = self.inner.match(left_rect, right_rect)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".partial.npz")
-        np.savez(partial, disparity_px=result.disparity_px, occlusion_prob=result.occlusion_prob,
-                 confidence=result.confidence)
-        partial.replace(path)
+        result.save(path)
         return result
 
 
@@ -123,12 +116,8 @@ def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: f
              matches: Path | None = None) -> dict:
     settings = ReconstructSettings.load(case, **{"model": model, **overrides}, poses=str(case / "ground_truth" / "poses.txt"),
                                         rerun="off", progress=False, overwrite=True)
-    matcher = None
-    if matches is not None:
-        settings.validate()
-        rect = open_recording(case, settings.layout, settings.calibration, settings.fps, settings.alpha).rectification
-        matcher = build_matcher(settings, rect, wrap=lambda inner: SavedMatches(inner, matches, settings.model))
-    summary = reconstruct(case, out, settings, matcher=matcher)
+    wrap = None if matches is None else (lambda inner: SavedMatches(inner, matches, settings.model))
+    summary = reconstruct(case, out, settings, wrap_matcher=wrap)
     frames = summary.frames_done
     metrics = surface_metrics(read_mesh_ply(out / "mesh.ply"), read_mesh_ply(case / "ground_truth" / "mesh.ply"),
                               synthetic_reference_points(case, frames, tissue_only=True), threshold_mm)

@@ -57,13 +57,10 @@ class _Identity:
 def _cached(cache: Path | None, name: str, compute) -> MatchResult:
     path = cache / f"{name}.npz" if cache else None
     if path is not None and path.exists():
-        z = np.load(path)
-        return MatchResult(z["disparity_px"], z["occlusion_prob"], z["confidence"])
+        return MatchResult.load(path)
     result = compute()
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, disparity_px=result.disparity_px, occlusion_prob=result.occlusion_prob,
-                 confidence=result.confidence)
+        result.save(path)
     return result
 
 

@@ -114,7 +114,8 @@ def test_training_learns_instruments_from_rendered_frames(tmp_path):
     assert frames.images.shape == (8, 256, 320, 3) and 0.01 < frames.masks.mean() < 0.6
     torch.manual_seed(0)
     before = validation_iou(InstrumentNet(), frames)
-    config = SegmenterTraining(crop=(160, 128), steps=60, batch_size=4, lr=3e-3)
+    # Enough for every CPU kind: 60 steps reached IoU 0.45 on an AVX-512 Xeon (over 0.5 on AVX2), 100 reach 0.69.
+    config = SegmenterTraining(crop=(160, 128), steps=100, batch_size=4, lr=3e-3)
     result = train_segmenter(tmp_path / "w.pt", config, frames=frames, val=frames, progress=False)
     # Fitting its own frames: an untrained net scores about what a constant guess does.
     assert result["best_iou"] > max(0.5, before + 0.2), (before, result)

@@ -94,6 +94,18 @@ def test_pfm_round_trip(tmp_path):
         read_pfm(tmp_path / "b.pfm")
 
 
+def test_match_result_saves_and_loads_whole(tmp_path):
+    rng = np.random.default_rng(1)
+    result = MatchResult(*(rng.random((4, 6), dtype=np.float32) for _ in range(3)))
+    path = tmp_path / "cache" / "pair.npz"
+    result.save(path)
+    loaded = MatchResult.load(path)
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        assert np.array_equal(getattr(loaded, name), getattr(result, name))
+        assert getattr(loaded, name).dtype == np.float32
+    assert sorted(p.name for p in path.parent.iterdir()) == ["pair.npz"]  # the partial file was renamed
+
+
 TINY_STTR = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 8,
              "cal_expansion_ratio": 2}
 

@@ -203,7 +203,7 @@ class Slow(SgbmMatcher):
     def match(self, left, right):
         time.sleep(0.5)
         return super().match(left, right)
-runner.build_matcher = lambda settings, rect: Slow(0, 48)
+runner.build_matcher = lambda settings, rect, wrap=None: Slow(0, 48)
 from endostereo.cli import main
 sys.exit(main(["reconstruct", sys.argv[1], "--out", sys.argv[2], "--matcher", "sgbm", "--rerun", "off", "--quiet"]))
 """
@@ -236,19 +236,15 @@ def test_ctrl_c_keeps_what_was_written(synth_case, tmp_path):
 SLOW_RUN = """
 import sys, time
 from endostereo.pipeline import ReconstructSettings, reconstruct
-import endostereo.pipeline.runner as runner
-build = runner.build_matcher
-def slow_matcher(settings, rect):
-    matcher = build(settings, rect)
+def slow(matcher):
     match = matcher.match
     def slow_match(left, right):
         time.sleep(0.5)
         return match(left, right)
     matcher.match = slow_match
     return matcher
-runner.build_matcher = slow_matcher
 s = ReconstructSettings.load(sys.argv[1], matcher="sgbm", rerun="off", progress=False)
-reconstruct(sys.argv[1], sys.argv[2], s)
+reconstruct(sys.argv[1], sys.argv[2], s, wrap_matcher=slow)
 """
 
 
@@ -317,13 +313,10 @@ class TimedSink(FailAt):
         self.log.append(("sink", threading.current_thread().name, t0, time.monotonic()))
 
 
-def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path, monkeypatch):
+def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path):
     log: list = []
-    import endostereo.pipeline.runner as runner
-
-    monkeypatch.setattr(runner, "build_matcher",
-                        lambda s, rect: TimedMatcher(log, min_disparity_px=0, num_disparities=48))
-    reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[TimedSink(log)])
+    reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[TimedSink(log)],
+                matcher=TimedMatcher(log, min_disparity_px=0, num_disparities=48))
     matches = [e for e in log if e[0] == "match"]
     sinks = [e for e in log if e[0] == "sink"]
     assert len(matches) == len(sinks) == 5

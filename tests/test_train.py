@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -63,6 +66,30 @@ def test_training_resumes_where_it_stopped_and_exports(tmp_path):
     model = sttr.load(path)
     assert model.config.channel_dim == 16
     assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()
+
+
+def test_ctrl_c_saves_the_step_in_progress_and_the_same_command_resumes(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "endostereo", "train", "--out", str(run), "--model-config", json.dumps(TINY),
+           "--data", "synthetic", "--batch-size", "1", "--crop", "160x128", "--render-size", "192x160",
+           "--save-every", "100000", "--precision", "fp32", "--workers", "1"]
+    # Its own process group, as a terminal's Ctrl-C reaches the loader's worker as well.
+    proc = subprocess.Popen(cmd + ["--steps", "100000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    log, deadline = run / "log.csv", time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline and (
+            not log.exists() or len(log.read_text().splitlines()) < 3):
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    steps = [int(r["step"]) for r in csv.DictReader(log.open())]
+    saved = torch.load(run / "checkpoint_last.pt", weights_only=False)["step"]
+    assert saved == steps[-1] >= 2  # no checkpoint was due before Ctrl-C: this one is the stop's
+    assert f"step {saved} saved" in err
+    resumed = subprocess.run(cmd + ["--steps", str(saved + 2)], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert [int(r["step"]) for r in csv.DictReader(log.open())] == list(range(1, saved + 3))
 
 
 def test_train_only_cal_changes_the_context_adjustment_layer_and_nothing_else(tmp_path):

@@ -14,7 +14,7 @@ from endostereo.cli import main
 from endostereo.errors import InputError
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.shapes import ShapesStereoDataset
-from endostereo.train.adapt import AdaptConfig, adapt, crop_labels, recording_pairs, split_pairs, step_loss
+from endostereo.train.adapt import ADAPT_PARTS, AdaptConfig, adapt, crop_labels, recording_pairs, split_pairs, step_loss
 from endostereo.train.selfsup import Labels, classical_labels, photometric_error, smoothness, warp_right_to_left
 from tests.conftest import shared_path
 
@@ -120,6 +120,12 @@ def test_adaptation_changes_only_the_parts_it_is_told_to(train, frozen, learning
         assert any(not torch.equal(v, start[k]) for k, v in after.items()), name
     with pytest.raises(InputError, match="parts to adapt"):
         AdaptConfig(train="backbone")
+
+
+def test_the_adapt_command_offers_every_part_adaptation_knows(capsys):
+    with pytest.raises(SystemExit):
+        main(["adapt", "--help"])
+    assert "--adapt-train {" + ",".join(ADAPT_PARTS) + "}" in capsys.readouterr().out
 
 
 def test_the_guard_never_returns_weights_worse_than_the_start():

@@ -51,7 +51,7 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from endostereo.errors import InputError
-    from endostereo.matching import ConsensusMatcher, SgbmMatcher, SttrMatcher
+    from endostereo.matching import ConsensusMatcher, SgbmMatcher, SttrMatcher, describe_matcher
     from endostereo.train.datasets import FolderStereoDataset
     from endostereo.train.evaluate import evaluate
 
@@ -76,7 +76,7 @@ def run(args) -> int:
         matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width))
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
-    text = json.dumps({"matcher": matcher.describe() if hasattr(matcher, "describe") else args.matcher,
+    text = json.dumps({"matcher": describe_matcher(matcher),
                        "dataset": args.dataset, **report.to_dict(), **extra}, indent=2)
     print(text)
     if args.json:

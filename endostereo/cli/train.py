@@ -20,7 +20,8 @@ laparoscopy pair), 'shapes' (textured slanted planes, many textures and depth ed
 to 40 % of the crop width; their textures include photographs from scikit-image, installed with
 pip install 'endostereo[train]') or 'synthetic' (laparoscopy scenes only); or KIND:PATH with KIND one of
 sceneflow, middlebury, kitti, scared, generic (the layouts: docs/sttr.md, "Datasets"). The run folder holds
-checkpoint_last.pt, log.csv (one line per step) and loss.png.
+checkpoint_last.pt, log.csv (one line per step) and loss.png. Ctrl-C finishes the step in progress
+and saves it (a second Ctrl-C stops at once); the same command resumes from there.
 """
 
 

@@ -9,9 +9,9 @@ disparity in px, an occlusion probability and a confidence, all H x W float32
 * :class:`ConsensusMatcher`: STTR cross-checked by SGBM, the default of ``reconstruct``.
 """
 from endostereo.matching.consensus import ConsensusMatcher, plane_fit_residual_px
-from endostereo.matching.result import Matcher, MatchResult
+from endostereo.matching.result import Matcher, MatchResult, describe_matcher
 from endostereo.matching.sgbm import SgbmMatcher
 from endostereo.matching.sttr import SttrMatcher, torch_device
 
-__all__ = ["ConsensusMatcher", "MatchResult", "Matcher", "SgbmMatcher", "SttrMatcher", "plane_fit_residual_px",
-           "torch_device"]
+__all__ = ["ConsensusMatcher", "MatchResult", "Matcher", "SgbmMatcher", "SttrMatcher", "describe_matcher",
+           "plane_fit_residual_px", "torch_device"]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from endostereo.matching.result import Matcher, MatchResult
+from endostereo.matching.result import Matcher, MatchResult, describe_matcher
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -115,11 +115,9 @@ class ConsensusMatcher:
         self.roughness_window = int(roughness_window)
 
     def describe(self) -> dict:
-        def of(matcher: Matcher) -> dict:
-            return matcher.describe() if hasattr(matcher, "describe") else {"name": matcher.name}
-
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
-                "roughness_window": self.roughness_window, "sttr": of(self.sttr), "sgbm": of(self.sgbm)}
+                "roughness_window": self.roughness_window, "sttr": describe_matcher(self.sttr),
+                "sgbm": describe_matcher(self.sgbm)}
 
     def combine(self, sttr: MatchResult, sgbm: MatchResult, sttr_scale: int = 1) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns).

@@ -6,6 +6,7 @@ disparity in px, an occlusion probability and a confidence, all H x W float32.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -25,6 +26,22 @@ class MatchResult:
     occlusion_prob: np.ndarray
     confidence: np.ndarray
 
+    def save(self, path: Path) -> None:
+        """Write the three maps to ``path`` (.npz), whole or not at all: a run stopped while
+        writing leaves no file that :meth:`load` would take for a finished one."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.stem + ".partial.npz")
+        np.savez(partial, disparity_px=self.disparity_px, occlusion_prob=self.occlusion_prob,
+                 confidence=self.confidence)
+        partial.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> "MatchResult":
+        """Read what :meth:`save` wrote."""
+        with np.load(path) as saved:
+            return cls(saved["disparity_px"], saved["occlusion_prob"], saved["confidence"])
+
 
 @runtime_checkable
 class Matcher(Protocol):
@@ -34,3 +51,9 @@ class Matcher(Protocol):
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         ...
+
+
+def describe_matcher(matcher: Matcher) -> dict:
+    """What a run records about its matcher: its ``describe()`` where it has one (settings, weights),
+    else its name."""
+    return matcher.describe() if hasattr(matcher, "describe") else {"name": matcher.name}

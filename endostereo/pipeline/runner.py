@@ -22,7 +22,7 @@ from endostereo.io.frames import FrameRange, SkippedFrame
 from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import ConsensusMatcher, Matcher, SgbmMatcher, SttrMatcher, torch_device
+from endostereo.matching import ConsensusMatcher, Matcher, SgbmMatcher, SttrMatcher, describe_matcher, torch_device
 from endostereo.pipeline.journal import (
     JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
 )
@@ -46,15 +46,18 @@ def build_matcher(settings: ReconstructSettings, rect: Rectification,
     ``wrap``, when given, is applied to STTR and SGBM before they are combined (a benchmark
     caches their outputs through it)."""
     wrap = wrap or (lambda matcher: matcher)
-    sgbm = wrap(SgbmMatcher.for_disparity_range(*disparity_range_px(rect, settings.depth_range_mm),
-                                                image_width=rect.image_size[0]))
+
+    def sgbm() -> Matcher:
+        return wrap(SgbmMatcher.for_disparity_range(*disparity_range_px(rect, settings.depth_range_mm),
+                                                    image_width=rect.image_size[0]))
+
     if settings.matcher == "sgbm":
-        return sgbm
+        return sgbm()
     sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device,
                                  max_width_px=settings.sttr_max_width))
     if settings.matcher == "sttr":
         return sttr
-    return ConsensusMatcher(sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px)
+    return ConsensusMatcher(sttr, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px)
 
 
 def _versions() -> dict:
@@ -121,7 +124,8 @@ def _finished_summary(out: Path, report: dict) -> RunSummary:
 
 def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
                 settings: ReconstructSettings | None = None, sinks: Iterable | None = None,
-                matcher: Matcher | None = None) -> RunSummary:
+                matcher: Matcher | None = None,
+                wrap_matcher: Callable[[Matcher], Matcher] | None = None) -> RunSummary:
     """Reconstruct one recording: per-frame depth maps, a fused mesh, report.json (see
     docs/reconstruct.md for every output).
 
@@ -132,6 +136,8 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         sinks: extra sinks (beside files, the progress bar and Rerun, which the settings choose).
         matcher: a matcher to run instead of the one the settings name (anything with ``name``
             and ``match``, see :class:`endostereo.matching.Matcher`); the report describes it.
+        wrap_matcher: applied to each matcher the settings name (STTR and SGBM, before the
+            consensus combines them), e.g. to cache their outputs; ignored with ``matcher``.
     Returns:
         The summary; ``summary.report["status"]`` is "complete" after a full run.
     Raises:
@@ -160,7 +166,7 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
             return _finished_summary(out, report)
     # Everything that can refuse the input comes before previous_run, which --overwrite lets
     # delete the earlier run: a bad weights file or mask folder must not cost the user that run.
-    matcher = matcher if matcher is not None else build_matcher(settings, rect)
+    matcher = matcher if matcher is not None else build_matcher(settings, rect, wrap=wrap_matcher)
     instruments = InstrumentMasks.from_setting(
         settings.instrument_masks, rect, wanted,
         torch_device(settings.device) if settings.instrument_masks == "auto" else "cpu", settings.instrument_segmenter)
@@ -187,7 +193,7 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         "rectification": {"file": RECTIFICATION_NAME, "alpha": rect.alpha, "focal_px": rect.focal_px,
                           "baseline_mm": rect.baseline_mm,
                           "disparity_range_px": list(disparity_range_px(rect, settings.depth_range_mm))},
-        "matcher": matcher.describe() if hasattr(matcher, "describe") else {"name": matcher.name},
+        "matcher": describe_matcher(matcher),
         "instruments": ({"masks": "off"} if instruments is None else
                         {"masks": settings.instrument_masks, "margin_px": settings.instrument_margin_px,
                          **instruments.describe()}),

@@ -41,8 +41,10 @@ from endostereo.train.selfsup import Labels, classical_labels, photometric_error
 
 #: A held-out pixel counts as wrong when the network is further than this from its label, px.
 HELD_OUT_THRESHOLD_PX = 3.0
-#: Which parts of the network adaptation may change (AdaptConfig.train).
-ADAPT_PARTS = ("all", "matching", "head")
+#: Which parts of the network adaptation may change (AdaptConfig.train): each name's submodules of
+#: STTR that learn, none named meaning the whole network.
+ADAPT_PARTS: dict[str, tuple[str, ...]] = {"all": (), "matching": ("transformer", "regression_head"),
+                                           "head": ("regression_head",)}
 #: Crops in a row whose loss is not finite after which adaptation stops (with the best so far).
 MAX_NON_FINITE_STEPS = 3
 
@@ -166,8 +168,7 @@ def _param_groups(model: STTR, lr: float, train: str = "all") -> list[dict]:
     """The optimiser's groups for the parts that learn; the other parameters are frozen (no
     gradient is computed for them, nor through the layers before the first part that learns)."""
     head = list(model.regression_head.parameters())
-    learning = {"all": [model], "matching": [model.transformer, model.regression_head],
-                "head": [model.regression_head]}[train]
+    learning = [getattr(model, name) for name in ADAPT_PARTS[train]] or [model]
     learning_ids = {id(p) for part in learning for p in part.parameters()}
     for p in model.parameters():
         p.requires_grad_(id(p) in learning_ids)

@@ -13,12 +13,16 @@ transformer and dustbin are frozen and only the context adjustment layer learns,
 entropy). A step costs about a quarter of a full one on a CPU (docs/model-card.md).
 
 A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state), ``log.csv``
-(one line per step) and ``loss.png``; rerunning with the same directory resumes.
+(one line per step) and ``loss.png``; rerunning with the same directory resumes. Ctrl-C finishes
+the step in progress and saves it before stopping (a second Ctrl-C stops at once).
 """
 from __future__ import annotations
 
 import csv
 import json
+import signal
+import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -118,8 +122,42 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
         model.transformer.gradient_checkpointing = "auto"
 
 
+class _StopRequest:
+    """Ctrl-C while training: the first lets the step in progress finish so that it can be saved
+    (the weights are only consistent between optimiser steps), a second stops at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        tqdm.write("endostereo train: stopping after this step to save it (Ctrl-C again to stop at once)",
+                   file=sys.stderr)
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _ignore_interrupts(worker_id: int) -> None:
+    # Ctrl-C reaches the loader's workers too (one process group); the main process decides when to stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``."""
+    """Train (or resume) and return the last step's losses. Writes into ``cfg.out_dir``.
+
+    Raises:
+        KeyboardInterrupt: after Ctrl-C, once the step in progress is saved (rerun to resume).
+    """
     if cfg.data in ("shapes", "mixed"):
         # Before anything is written, and in this process before loader workers fork (they share
         # the cached photos): a missing scikit-image stops the run at once.
@@ -165,7 +203,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     data = training_dataset(cfg.data, cfg.steps * cfg.batch_size, crop=cfg.augment.crop, render_size=cfg.render_size,
                             seed=cfg.seed, distinct_samples=cfg.distinct_samples)
     loader = DataLoader(data, batch_size=cfg.batch_size, sampler=FromStep(start * cfg.batch_size, len(data)),
-                        num_workers=cfg.workers, persistent_workers=False)
+                        num_workers=cfg.workers, persistent_workers=False,
+                        worker_init_fn=_ignore_interrupts if cfg.workers > 0 else None)
     amp_dtype = AUTOCAST_DTYPES[precision]
     scaler = torch.amp.GradScaler("cuda") if precision == "fp16" and device.type == "cuda" else None
     log_path = out / "log.csv"
@@ -173,7 +212,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     new_log = not log_path.exists()
     fields = ["step", "aggregated", "rr", "l1_raw", "l1", "occ_be", "epe", "px3_error", "iou", "seconds"]
     last: dict[str, Any] = {}
-    with log_path.open("a", newline="") as fh:
+    with log_path.open("a", newline="") as fh, _StopRequest() as stop:
         writer = csv.DictWriter(fh, fieldnames=fields)
         if new_log:
             writer.writeheader()
@@ -195,6 +234,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             step += 1
             if losses is None:
                 bar.update(1)
+                if stop.requested:
+                    _save(ckpt_path, model, optim, step, gen, last)
+                    break
                 continue
             optim.zero_grad(set_to_none=True)
             if scaler:
@@ -217,12 +259,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
             bar.update(1)
             out_of_time = deadline is not None and time.monotonic() >= deadline
-            if step % cfg.save_every == 0 or step >= cfg.steps or out_of_time:
+            if step % cfg.save_every == 0 or step >= cfg.steps or out_of_time or stop.requested:
                 _save(ckpt_path, model, optim, step, gen, last)
                 plot_losses(log_path, out / "loss.png")
-            if step >= cfg.steps or out_of_time:
+            if step >= cfg.steps or out_of_time or stop.requested:
                 break
         bar.close()
+    if stop.requested:
+        tqdm.write(f"endostereo train: step {step} saved to {ckpt_path}; the same command resumes from it",
+                   file=sys.stderr)
+        raise KeyboardInterrupt
     return last
 
 
