@@ -313,6 +313,13 @@ class TimedSink(FailAt):
         self.log.append(("sink", threading.current_thread().name, t0, time.monotonic()))
 
 
+def test_a_matcher_and_a_wrapper_for_the_settings_matchers_are_refused_together(synth_case, tmp_path):
+    with pytest.raises(InputError, match="not both"):
+        reconstruct(synth_case, tmp_path / "out", settings(synth_case), matcher=SgbmMatcher(0, 48),
+                    wrap_matcher=lambda m: m)
+    assert not (tmp_path / "out").exists()
+
+
 def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path):
     log: list = []
     reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[TimedSink(log)],

@@ -80,6 +80,7 @@ def test_ctrl_c_saves_the_step_in_progress_and_the_same_command_resumes(tmp_path
     while proc.poll() is None and time.monotonic() < deadline and (
             not log.exists() or len(log.read_text().splitlines()) < 3):
         time.sleep(0.1)
+    assert proc.poll() is None, proc.communicate()[1]  # still training, else its error is shown
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
@@ -87,7 +88,7 @@ def test_ctrl_c_saves_the_step_in_progress_and_the_same_command_resumes(tmp_path
     saved = torch.load(run / "checkpoint_last.pt", weights_only=False)["step"]
     assert saved == steps[-1] >= 2  # no checkpoint was due before Ctrl-C: this one is the stop's
     assert f"step {saved} saved" in err
-    resumed = subprocess.run(cmd + ["--steps", str(saved + 2)], capture_output=True, text=True)
+    resumed = subprocess.run(cmd + ["--steps", str(saved + 2)], capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert [int(r["step"]) for r in csv.DictReader(log.open())] == list(range(1, saved + 3))
 

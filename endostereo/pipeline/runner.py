@@ -137,7 +137,7 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         matcher: a matcher to run instead of the one the settings name (anything with ``name``
             and ``match``, see :class:`endostereo.matching.Matcher`); the report describes it.
         wrap_matcher: applied to each matcher the settings name (STTR and SGBM, before the
-            consensus combines them), e.g. to cache their outputs; ignored with ``matcher``.
+            consensus combines them), e.g. to cache their outputs; not with ``matcher`` (InputError).
     Returns:
         The summary; ``summary.report["status"]`` is "complete" after a full run.
     Raises:
@@ -145,6 +145,8 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         a corrupt frame with ``strict``; KeyboardInterrupt or any sink's error after the run has
         written all it could (report.json then says "interrupted" / "failed").
     """
+    if matcher is not None and wrap_matcher is not None:
+        raise InputError("reconstruct takes a matcher or a wrap_matcher for the settings' matchers, not both")
     video_dir = Path(video_dir)
     settings = settings if settings is not None else ReconstructSettings.load(video_dir)
     settings.validate()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import sys
 import threading
@@ -126,25 +127,29 @@ class _StopRequest:
     """Ctrl-C while training: the first lets the step in progress finish so that it can be saved
     (the weights are only consistent between optimiser steps), a second stops at once."""
 
+    NOTICE = b"\nendostereo train: stopping after this step to save it (Ctrl-C again to stop at once)\n"
+
     def __init__(self) -> None:
         self.requested = False
+        self._installed = False
         self._previous = None
 
     def __enter__(self) -> "_StopRequest":
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
         return self
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        tqdm.write("endostereo train: stopping after this step to save it (Ctrl-C again to stop at once)",
-                   file=sys.stderr)
+        os.write(2, self.NOTICE)  # not through sys.stderr: the handler may run inside one of its writes
 
     def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        if self._installed:
+            # None means a handler installed outside Python; the default is the closest to it.
+            signal.signal(signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler)
 
 
 def _ignore_interrupts(worker_id: int) -> None:
@@ -232,31 +237,26 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             losses = sttr_losses({k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v)
                                   for k, v in outputs.items()}, disp, occ)
             step += 1
-            if losses is None:
-                bar.update(1)
-                if stop.requested:
-                    _save(ckpt_path, model, optim, step, gen, last)
-                    break
-                continue
-            optim.zero_grad(set_to_none=True)
-            if scaler:
-                scaler.scale(losses["aggregated"]).backward()
-                scaler.unscale_(optim)
-            else:
-                losses["aggregated"].backward()
-            torch.nn.utils.clip_grad_norm_(trainable, cfg.clip_norm)
-            if scaler:
-                scaler.step(optim)
-                scaler.update()
-            else:
-                optim.step()
-            m = sttr_metrics(outputs["disparity"].detach().float(), outputs["occlusion"].detach().float(), disp, occ)
-            last = {k: float(v.detach()) for k, v in losses.items()}
-            last.update(epe=m["epe"], px3_error=100.0 * m["error_px"] / max(m["total_px"], 1), iou=m["iou"],
-                        seconds=time.perf_counter() - t0, step=step)
-            writer.writerow({k: last.get(k) for k in fields})
-            fh.flush()
-            bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
+            if losses is not None:  # None: a batch with nothing to learn from (no valid pixel)
+                optim.zero_grad(set_to_none=True)
+                if scaler:
+                    scaler.scale(losses["aggregated"]).backward()
+                    scaler.unscale_(optim)
+                else:
+                    losses["aggregated"].backward()
+                torch.nn.utils.clip_grad_norm_(trainable, cfg.clip_norm)
+                if scaler:
+                    scaler.step(optim)
+                    scaler.update()
+                else:
+                    optim.step()
+                m = sttr_metrics(outputs["disparity"].detach().float(), outputs["occlusion"].detach().float(), disp, occ)
+                last = {k: float(v.detach()) for k, v in losses.items()}
+                last.update(epe=m["epe"], px3_error=100.0 * m["error_px"] / max(m["total_px"], 1), iou=m["iou"],
+                            seconds=time.perf_counter() - t0, step=step)
+                writer.writerow({k: last.get(k) for k in fields})
+                fh.flush()
+                bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
             bar.update(1)
             out_of_time = deadline is not None and time.monotonic() >= deadline
             if step % cfg.save_every == 0 or step >= cfg.steps or out_of_time or stop.requested:
@@ -265,7 +265,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             if step >= cfg.steps or out_of_time or stop.requested:
                 break
         bar.close()
-    if stop.requested:
+    if stop.requested and step < cfg.steps:  # a Ctrl-C after the last step leaves a finished run
         tqdm.write(f"endostereo train: step {step} saved to {ckpt_path}; the same command resumes from it",
                    file=sys.stderr)
         raise KeyboardInterrupt
