@@ -184,7 +184,10 @@ def test_predict_checks_its_input():
 
 @pytest.mark.parametrize("capabilities, warnings_expected", [({"amx_bf16": True}, 0), ({"avx2": True}, 1)])
 def test_predict_returns_disparity_occlusion_confidence_in_both_modes(monkeypatch, capabilities, warnings_expected):
-    # 'fast' warns exactly where bfloat16 is emulated (no AMX-BF16 / AVX512-BF16 units).
+    # 'fast' warns that it is slower where bfloat16 is emulated (no AMX-BF16 / AVX512-BF16 units),
+    # and with bfloat16 units where exact mode has the fused float32 attention kernel.
+    from endostereo.sttr import fused_attention
+
     monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
     torch.manual_seed(3)
     model = sttr.build(SMALL).eval()
@@ -197,6 +200,8 @@ def test_predict_returns_disparity_occlusion_confidence_in_both_modes(monkeypatc
         fast = sttr.predict(model, left, right, stride=2, mode="fast")
     slow_warnings = [w for w in caught if "slower than 'exact'" in str(w.message)]
     assert len(slow_warnings) == warnings_expected
+    kernel_warnings = [w for w in caught if "fused float32 kernel" in str(w.message)]
+    assert len(kernel_warnings) == (1 - warnings_expected) * fused_attention.available()
     for p in (exact, fast):
         assert p.disparity_px.shape == (128, 160) and p.disparity_px.dtype == np.float32
         assert np.isfinite(p.disparity_px).all()
@@ -215,6 +220,21 @@ def _cpuinfo_flags() -> set[str]:
 def test_bfloat16_is_fast_agrees_with_the_cpu_flags():
     flags = _cpuinfo_flags()
     assert bfloat16_is_fast(torch.device("cpu")) == bool({"amx_bf16", "avx512_bf16"} & flags)
+
+
+def test_fast_mode_warns_on_a_cpu_where_exact_is_faster():
+    from endostereo.sttr import fused_attention
+    from endostereo.sttr.predict import precision_context
+
+    cpu = torch.device("cpu")
+    if bfloat16_is_fast(cpu) and not fused_attention.available():
+        pytest.skip("bfloat16 units and no fused kernel: the one CPU case where fast mode may pay")
+    reason = "no bfloat16 matrix units" if not bfloat16_is_fast(cpu) else "fused float32 kernel"
+    with pytest.warns(RuntimeWarning, match=reason):
+        precision_context("fast", cpu)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        precision_context("exact", cpu)
 
 
 def test_keep_freed_memory_is_idempotent():

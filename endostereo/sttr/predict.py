@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from endostereo.errors import InputError
+from endostereo.sttr import fused_attention
 from endostereo.sttr.model import DEFAULT_ROW_BUDGET_MB, MIN_SIZE_PX, STTR
 from endostereo.sttr.runtime import keep_freed_memory
 
@@ -78,13 +79,18 @@ def bfloat16_is_fast(device: torch.device) -> bool:
 def precision_context(mode: Mode, device: torch.device):
     """``exact``: float32 throughout. ``fast``: bfloat16 autocast for convolutions and matrix
     products (AMX on recent x86 CPUs, tensor cores on CUDA); the regression stays float32.
-    Fast mode warns where bfloat16 is emulated, since it is then slower than exact."""
+    Fast mode warns where it is slower than exact: where bfloat16 is emulated, and on CPUs where
+    exact mode's attention runs in the fused float32 kernel (:mod:`endostereo.sttr.fused_attention`;
+    with AMX too, 640 x 512: docs/benchmarks.md)."""
     if mode == "exact":
         return contextlib.nullcontext()
     if mode == "fast":
         if not bfloat16_is_fast(device):
             warnings.warn(f"{device.type} has no bfloat16 matrix units (AMX or AVX512-BF16 on CPUs): "
                           "mode 'fast' runs slower than 'exact' here", RuntimeWarning, stacklevel=2)
+        elif device.type == "cpu" and fused_attention.available():
+            warnings.warn("mode 'exact' runs attention in a fused float32 kernel on this CPU and is faster than "
+                          "'fast' here, bfloat16 units included; 'fast' is for CUDA", RuntimeWarning, stacklevel=2)
         return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
     raise InputError(f"mode must be 'exact' or 'fast', got {mode!r}")
 
