@@ -259,10 +259,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 bar.set_postfix(loss=f"{last['aggregated']:.3f}", epe=f"{last['epe']:.2f}")
             bar.update(1)
             out_of_time = deadline is not None and time.monotonic() >= deadline
-            if step % cfg.save_every == 0 or step >= cfg.steps or out_of_time or stop.requested:
+            last_step = step >= cfg.steps or out_of_time or stop.requested
+            if step % cfg.save_every == 0 or last_step:
                 _save(ckpt_path, model, optim, step, gen, last)
                 plot_losses(log_path, out / "loss.png")
-            if step >= cfg.steps or out_of_time or stop.requested:
+            if last_step:
                 break
         bar.close()
     if stop.requested and step < cfg.steps:  # a Ctrl-C after the last step leaves a finished run
