@@ -26,7 +26,7 @@ import sys, time, numpy as np, torch
 import endostereo.sttr as sttr, endostereo.sttr.runtime as runtime
 way, w, h, stride = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 if way == "direct_bare":
-    runtime._applied = True  # as if applied: keep glibc's defaults
+    runtime._applied_threshold = runtime.TRAINING_MMAP_THRESHOLD_BYTES  # as if applied: keep glibc's defaults
 torch.manual_seed(0)
 net = sttr.build({}).eval()
 if way == "predict":

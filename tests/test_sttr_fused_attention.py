@@ -93,14 +93,84 @@ def test_kernel_stays_out_of_autograd_and_reduced_precision():
     with torch.no_grad():
         rel = attn.project_positions(table)
     assert rel.k_r_t is not None
-    # With the kernel's tables at hand, a recorded gradient still takes torch's operators...
+    # bfloat16 autocast takes torch's operators, with or without a gradient (the kernel is float32 only).
     x = torch.randn(2, 10, 16, requires_grad=True)
-    attn(x, rel=rel).sum().backward()
-    assert x.grad is not None and torch.isfinite(x.grad).all()
-    # ... and so does bfloat16 autocast (the kernel is float32 only).
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         assert attn(x.detach(), rel=rel).dtype == torch.bfloat16
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not fused_attention.trainable(x, 8)
+        assert attn(x, rel=attn.project_positions(table)).dtype == torch.bfloat16
     assert not fused_attention.usable(torch.zeros(1, dtype=torch.bfloat16), 8)
+    assert not fused_attention.trainable(torch.zeros(1, dtype=torch.bfloat16), 8)
+    # Heads wider than the backward kernel's registers train on torch's operators.
+    assert fused_attention.trainable(x, fused_attention.MAX_TRAINING_HEAD_DIM)
+    assert not fused_attention.trainable(x, fused_attention.MAX_TRAINING_HEAD_DIM + 8)
+
+
+@needs_kernel
+@pytest.mark.parametrize(("width", "heads", "head_dim"), [(1, 2, 8), (5, 8, 16), (17, 4, 16), (70, 2, 32),
+                                                          (131, 8, 16), (40, 1, 64)])
+def test_kernel_gradients_equal_those_of_the_explicit_attention(width, heads, head_dim):
+    # Every input's gradient, the two tables' (summed over lines and threads) included, against
+    # autograd through the float64 formula.
+    torch.manual_seed(width)
+    b, e = 3, heads * head_dim
+    inputs = (torch.randn(b, width, e) * head_dim ** -0.5, torch.randn(b, width, e), torch.randn(b, width, e),
+              torch.randn(heads, 2 * width - 1, head_dim), torch.randn(heads, 2 * width - 1, head_dim) * 0.3)
+    inputs = [t.requires_grad_() for t in inputs]
+    grad_out = torch.randn(b, width, e)
+    out = fused_attention.RelativeAttention.apply(*inputs, heads)
+    grads = torch.autograd.grad(out, inputs, grad_out)
+    expected = torch.autograd.grad(_explicit_attention(*inputs, heads), inputs, grad_out.double())
+    for name, got, want in zip(("q", "k", "v", "k_r", "q_r"), grads, expected):
+        assert got.dtype == torch.float32 and got.shape == want.shape, name
+        assert (got.double() - want).abs().max() < 1e-5 * (1 + want.abs().max()), name
+
+
+@needs_kernel
+def test_training_attention_keeps_no_width_by_width_maps():
+    # What autograd keeps for the backward pass: with the kernel, nothing of size W x W (the
+    # reason a training step needs half the memory); on torch's operators, the bias and more.
+    torch.manual_seed(3)
+    attn = RelativeMultiheadAttention(32, 4).train()
+    width = 24
+    x = torch.randn(5, width, 32, requires_grad=True)
+    table = relative_sine_table(width, 32, scale=3.0)
+    for enabled in (True, False):
+        shapes = []
+
+        def keep(t):
+            shapes.append(tuple(t.shape))
+            return t
+
+        with fused_attention.enabled(enabled), torch.autograd.graph.saved_tensors_hooks(keep, lambda t: t):
+            attn(x, rel=attn.project_positions(table)).sum().backward()
+        square = [s for s in shapes if len(s) >= 2 and s[-2:] == (width, width)]
+        assert (not square) == enabled, shapes
+
+
+@needs_kernel
+def test_network_gradients_are_the_same_with_the_kernel_or_torch_operators():
+    # One training step's loss and every parameter's gradient, through the whole network.
+    from endostereo.benchmarking import synthetic_training_batch
+    from endostereo.sttr.losses import sttr_losses
+
+    data = synthetic_training_batch((160, 128), 1, disparity_px=6, seed=2)
+    results = []
+    for enabled in (True, False):
+        torch.manual_seed(0)
+        net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).train()
+        with fused_attention.enabled(enabled):
+            out = net(data["left"], data["right"], stride=2, disp=data["disp"], occ_mask=data["occ_mask"],
+                      occ_mask_right=data["occ_mask_right"])
+            loss = sttr_losses(out, data["disp"], data["occ_mask"])["aggregated"]
+            loss.backward()
+        results.append((loss.item(), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
+    (loss_fused, fused), (loss_plain, plain) = results
+    assert abs(loss_fused - loss_plain) < 1e-4 * (1 + abs(loss_plain))
+    assert fused.keys() == plain.keys() and any("attn" in n for n in fused)
+    for name in plain:
+        assert (fused[name] - plain[name]).abs().max() <= 1e-3 * (1e-3 + plain[name].abs().max()), name
 
 
 def test_heads_whose_dimension_the_kernel_cannot_take_run_on_torch_operators():

@@ -2,6 +2,8 @@
 window, stride sampling, checkpoints and input errors."""
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -247,6 +249,31 @@ def test_keep_freed_memory_is_idempotent():
         assert first is True
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's allocator settings")
+def test_training_keeps_freed_full_resolution_maps_in_the_process():
+    # A 200 MB tensor freed and allocated again: under the inference setting it comes back from
+    # the kernel as fresh pages (one fault per 4 KB page touched); once training has run, glibc
+    # hands the freed block back without a single fault.
+    code = """
+import resource, sys, torch
+from endostereo.sttr.runtime import keep_freed_memory
+assert keep_freed_memory(training=sys.argv[1] == 'training')
+def faults_of_reuse():
+    torch.ones(50 << 20)  # 200 MB, freed at once
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    torch.ones(50 << 20)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+faults_of_reuse()
+print(faults_of_reuse())
+"""
+    faults = {}
+    for setting in ("inference", "training"):
+        run = subprocess.run([sys.executable, "-c", code, setting], capture_output=True, text=True, check=True)
+        faults[setting] = int(run.stdout.split()[-1])
+    assert faults["inference"] >= 100  # 200 MB: 51,200 pages of 4 KB, or 100 huge pages of 2 MB
+    assert faults["training"] < faults["inference"] / 10
+
+
 def test_cat_channels_equals_cat_channels_last_at_inference_nchw_with_a_gradient():
     torch.manual_seed(1)
     a, b = torch.randn(2, 1, 9, 11), torch.randn(2, 5, 9, 11).contiguous(memory_format=torch.channels_last)
@@ -276,10 +303,16 @@ def test_a_direct_forward_applies_the_allocator_settings_once():
     import subprocess
     import sys
 
+    # A forward with a gradient recorded (training) raises the setting to the training one.
     code = ("import torch, endostereo.sttr as sttr, endostereo.sttr.runtime as rt\n"
             f"net = sttr.build({SMALL!r}).eval()\n"
-            "before = rt._applied\n"
-            "with torch.no_grad(): net(torch.randn(1, 3, 128, 160), torch.randn(1, 3, 128, 160), stride=2)\n"
-            "print(before, rt._applied)")
+            "x = torch.randn(1, 3, 128, 160)\n"
+            "seen = [rt.applied_mmap_threshold_bytes()]\n"
+            "with torch.no_grad(): net(x, x, stride=2)\n"
+            "seen.append(rt.applied_mmap_threshold_bytes())\n"
+            "net(x, x, stride=2)\n"
+            "seen.append(rt.applied_mmap_threshold_bytes())\n"
+            "print(*seen)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["False", "True"]
+    from endostereo.sttr.runtime import MMAP_THRESHOLD_BYTES, TRAINING_MMAP_THRESHOLD_BYTES
+    assert out == ["0", str(MMAP_THRESHOLD_BYTES), str(TRAINING_MMAP_THRESHOLD_BYTES)]

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import endostereo.sttr as sttr
+from endostereo.sttr import fused_attention
 from endostereo.benchmarking import bench_sttr_train_step, synthetic_training_batch
 from endostereo.sttr.attention import RELATIVE_BLOCK, RelativeBias, RelativeMultiheadAttention, relative_bias
 from endostereo.sttr.losses import sttr_losses
@@ -125,14 +126,23 @@ def test_auto_checkpointing_recomputes_only_what_would_not_fit(monkeypatch):
     net = sttr.build({}).train()  # the published configuration: 8 heads, 6 layers
     net.transformer.gradient_checkpointing = "auto"
     # 512 x 128 crops, batch 2, stride 3: 86 lines of 171 positions keep about 3.9 GB of maps.
+    # On torch's operators, 86 lines of 171 positions keep about 3.9 GB of W x W maps; on the
+    # fused kernel, which keeps none, about 1.4 GB.
     kept = net.transformer.kept_attention_bytes(86, 171)
     assert 3.5e9 < kept < 4.5e9
-    monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 24 << 30)
-    assert not net.transformer.checkpoints(86, 171, torch.device("cpu"))
-    monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 8 << 30)
-    assert net.transformer.checkpoints(86, 171, torch.device("cpu"))
+    assert 1.0e9 < net.transformer.kept_attention_bytes(86, 171, fused=True) < 2.0e9
+    cpu = torch.device("cpu")
+    with fused_attention.enabled(False):
+        monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 24 << 30)
+        assert not net.transformer.checkpoints(86, 171, cpu)
+        monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 8 << 30)
+        assert net.transformer.checkpoints(86, 171, cpu)
+    if fused_attention.available():
+        assert not net.transformer.checkpoints(86, 171, cpu)  # 8 GB hold what the kernel keeps
+        monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 4 << 30)
+        assert net.transformer.checkpoints(86, 171, cpu)
     net.eval()
-    assert not net.transformer.checkpoints(86, 171, torch.device("cpu"))
+    assert not net.transformer.checkpoints(86, 171, cpu)
 
 
 @pytest.mark.parametrize("checkpointing", [True, False])

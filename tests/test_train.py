@@ -23,6 +23,7 @@ from endostereo.train.datasets import (
     MIXED_LAPAROSCOPY_EVERY, FolderStereoDataset, StereoSample, occlusion_from_disparities, training_dataset,
 )
 from endostereo.train.evaluate import score
+from endostereo.sttr import fused_attention
 from endostereo.train.loop import TrainConfig, export, resolve_precision, train
 from tests.conftest import shared_path
 
@@ -124,11 +125,17 @@ def test_mixed_data_interleaves_shapes_and_laparoscopy_at_the_crop_size():
         training_dataset("flying", 8, crop=(160, 128))
 
 
-@pytest.mark.parametrize("capabilities, expected", [({"amx_bf16": True, "avx2": True}, "bf16"),
-                                                    ({"avx512_bf16": True}, "bf16"),
-                                                    ({"avx2": True, "avx512": True}, "fp32"), ({}, "fp32")])
-def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_in_hardware(monkeypatch, capabilities, expected):
+@pytest.mark.parametrize("capabilities, kernel, expected", [({"amx_bf16": True, "avx2": True}, False, "bf16"),
+                                                            ({"avx512_bf16": True}, False, "bf16"),
+                                                            ({"avx2": True, "avx512": True}, False, "fp32"),
+                                                            ({}, False, "fp32"),
+                                                            ({"amx_bf16": True, "avx2": True}, True, "fp32"),
+                                                            ({"avx2": True}, True, "fp32")])
+def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_and_no_fused_kernel_runs(
+        monkeypatch, capabilities, kernel, expected):
+    # The fused attention kernel trains in float32 only, faster than bfloat16 on torch's operators.
     monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
+    monkeypatch.setattr(fused_attention, "available", lambda: kernel)
     cpu = torch.device("cpu")
     assert resolve_precision("auto", cpu) == expected
     assert [resolve_precision(p, cpu) for p in ("bf16", "fp32")] == ["bf16", "fp32"]
@@ -140,6 +147,7 @@ def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_in_hardware(mon
 def test_a_run_records_the_precision_auto_resolved_to(tmp_path, monkeypatch, capabilities, expected):
     # config.json records what ran, not "auto", so a resume on other hardware is visible.
     monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: capabilities)
+    monkeypatch.setattr(fused_attention, "available", lambda: False)
     real_autocast, used = torch.autocast, []
 
     def autocast(device_type, dtype=None, enabled=True, **kwargs):

@@ -279,6 +279,11 @@ class RelativeMultiheadAttention(nn.Module):
         if logits_only:
             return self._summed_logits(q_all, k_all, rel, causal)
         v_all = F.linear(source, w_v, b_v)
+        if rel is not None and not causal and torch.is_grad_enabled() and fused_attention.trainable(query, self.head_dim):
+            # Training on the CPU: the kernel and its own backward keep q, k, v instead of the
+            # heads x W x W bias, logits and probabilities torch's operators would keep.
+            out = fused_attention.RelativeAttention.apply(q_all, k_all, v_all, rel.k_r, rel.q_r, self.num_heads)
+            return self.out_proj(out)
         q, k = self._heads(q_all), self._heads(k_all)
         bias = None
         if rel is not None:

@@ -1,4 +1,4 @@
-"""STTR's attention with its relative position terms in one compiled CPU pass (inference).
+"""STTR's attention with its relative position terms in one compiled CPU pass, and its backward.
 
 torch's operators need the two relative terms of every attention as a heads x W x W bias: two
 table products, their bands copied into one buffer and read back by the fused softmax. The
@@ -6,6 +6,12 @@ kernel in ``fused_attention.c`` builds each row of logits from the keys and both
 registers instead, so the bias never reaches memory, and needs no W x W maps at all, so the
 transformer runs on larger chunks of rows (640 x 512, stride 3, AMD EPYC with AVX2: 11.55 - 11.66 s
 -> 7.30 - 8.42 s per frame; docs/benchmarks.md, "What made it faster").
+
+In training, :class:`RelativeAttention` runs the same forward pass and a backward kernel that
+recomputes each line's logits from q, k and the tables, so autograd keeps no W x W bias, logits
+or probabilities (torch's operators keep all three for every attention) and no band is copied:
+512 x 128, batch 2, published configuration, 17.1 - 25.7 s -> 11.4 - 15.6 s per step and a peak
+of 8.6 - 8.8 -> 4.0 - 4.3 GB on the AMX machine (docs/benchmarks.md, "Training step time").
 
 The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
 (well under a second) and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``). It runs on
@@ -115,10 +121,15 @@ def library():
             target = cache_dir() / f"fused_attention-{hashlib.sha256(key).hexdigest()[:16]}.so"
             if not target.exists():
                 _compile(target, libgomp)
-            fn = ctypes.CDLL(str(target)).relative_attention
-            fn.restype = None
+            lib = ctypes.CDLL(str(target))
             i64, ptr = ctypes.c_longlong, ctypes.c_void_p
+            fn = lib.relative_attention
+            fn.restype = None
             fn.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
+            backward = lib.relative_attention_backward
+            backward.restype = None
+            backward.argtypes = [ptr] * 13 + [i64] * 8 + [ptr, i64]
+            _state["backward"] = backward
         except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
             log.info("STTR attention runs on torch operators: %s", exc)
             fn = None
@@ -142,11 +153,24 @@ def table_length(width: int) -> int:
     return (2 * width + 16 + 7) // 8 * 8
 
 
+#: Largest head dimension the backward kernel keeps in registers (the published 128 / 8 is 16).
+MAX_TRAINING_HEAD_DIM = 64
+
+
 def usable(q: Tensor, head_dim: int) -> bool:
     """Whether the kernel can compute this attention: float32 on the CPU (no reduced-precision
     autocast), no gradient wanted, a head dimension that is a multiple of 8."""
     return (q.device.type == "cpu" and q.dtype == torch.float32 and head_dim % 8 == 0
             and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu")
+            and _switched_on.get(True) and available())
+
+
+def trainable(q: Tensor, head_dim: int) -> bool:
+    """Whether :class:`RelativeAttention` (the kernel with its backward) can run this attention
+    while a gradient is recorded: float32 on the CPU, no autocast, a head dimension that is a
+    multiple of 8 up to :data:`MAX_TRAINING_HEAD_DIM`."""
+    return (q.device.type == "cpu" and q.dtype == torch.float32 and head_dim % 8 == 0
+            and head_dim <= MAX_TRAINING_HEAD_DIM and not torch.is_autocast_enabled("cpu")
             and _switched_on.get(True) and available())
 
 
@@ -209,11 +233,79 @@ def relative_attention(q: Tensor, k: Tensor, v: Tensor, k_r_t: Tensor, q_r_t: Te
         k, v = k.contiguous(), v.contiguous()
     k_r_t, q_r_t = k_r_t.contiguous(), q_r_t.contiguous()
     out = torch.empty(b, w, e, dtype=torch.float32)
-    threads = max(1, torch.get_num_threads())
     wp = (w + 15) // 16 * 16
     per_thread = d * wp + w * d + QUERY_BLOCK * wp
-    scratch = torch.empty(threads, per_thread, dtype=torch.float32)
+    threads, scratch = _threads_and_scratch(per_thread)
     fn(q.data_ptr(), k.data_ptr(), v.data_ptr(), k_r_t.data_ptr(), q_r_t.data_ptr(), out.data_ptr(),
        w, e, heads, k_r_t.shape[-1], q.stride(1), k.stride(1), scale, b * heads, threads,
        scratch.data_ptr(), per_thread)
     return out
+
+
+def _threads_and_scratch(per_thread: int) -> tuple[int, Tensor]:
+    """The kernels' thread count (torch's) and a scratch buffer of ``per_thread`` floats each."""
+    threads = max(1, torch.get_num_threads())
+    return threads, torch.empty(threads, per_thread, dtype=torch.float32)
+
+
+def relative_attention_backward(q: Tensor, k: Tensor, v: Tensor, k_r: Tensor, q_r: Tensor, grad_out: Tensor,
+                                heads: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of ``relative_attention(q, k, v, channel_major_table(k_r), channel_major_table(q_r),
+    heads, scale=1)`` for ``grad_out`` = d loss / d out (B x W x E).
+
+    The logits are recomputed from the inputs, so the forward pass keeps nothing of size W x W.
+
+    Args:
+        q, k, v: B x W x E float32 (q already scaled).
+        k_r, q_r: heads x (2W - 1) x d projected encodings in table order.
+    Returns:
+        (dq, dk, dv) B x W x E and (dk_r, dq_r) heads x (2W - 1) x d.
+    """
+    if library() is None:
+        raise RuntimeError("the fused attention kernel is not available on this machine")
+    b, w, e = q.shape
+    d = e // heads
+    if d * heads != e or d % 8 or d > MAX_TRAINING_HEAD_DIM:
+        raise ValueError(f"head dimension must be a multiple of 8 up to {MAX_TRAINING_HEAD_DIM}, "
+                         f"got {e} channels over {heads} heads")
+    if tuple(k_r.shape) != (heads, 2 * w - 1, d) or tuple(q_r.shape) != (heads, 2 * w - 1, d):
+        raise ValueError(f"tables must be {(heads, 2 * w - 1, d)}, got {tuple(k_r.shape)} and {tuple(q_r.shape)}")
+    q, k, v = _rows(q), _rows(k), _rows(v)
+    if v.stride() != k.stride():
+        k, v = k.contiguous(), v.contiguous()
+    k_r, q_r = k_r.detach().float().contiguous(), q_r.detach().float().contiguous()
+    k_r_t, q_r_t = channel_major_table(k_r), channel_major_table(q_r)
+    grad_out = grad_out.float().contiguous()
+    dq, dk, dv = (torch.empty(b, w, e, dtype=torch.float32) for _ in range(3))
+    wp = (w + 15) // 16 * 16
+    threads, scratch = _threads_and_scratch(2 * d * wp + 2 * w * wp + 2 * w * d)
+    dk_r = torch.zeros(threads, heads, 2 * w - 1, d, dtype=torch.float32)
+    dq_r = torch.zeros_like(dk_r)
+    _state["backward"](q.data_ptr(), k.data_ptr(), v.data_ptr(), grad_out.data_ptr(), k_r_t.data_ptr(),
+                       q_r_t.data_ptr(), k_r.data_ptr(), q_r.data_ptr(), dq.data_ptr(), dk.data_ptr(), dv.data_ptr(),
+                       dk_r.data_ptr(), dq_r.data_ptr(), w, e, heads, k_r_t.shape[-1], q.stride(1), k.stride(1),
+                       b * heads, threads, scratch.data_ptr(), scratch.shape[1])
+    return dq, dk, dv, dk_r.sum(0), dq_r.sum(0)
+
+
+class RelativeAttention(torch.autograd.Function):
+    """:func:`relative_attention` (scale 1) with the kernel's own backward: training on the CPU
+    keeps q, k, v and the two tables instead of the heads x W x W bias, logits and
+    probabilities of every attention, and runs no band copies.
+
+    ``apply(q, k, v, k_r, q_r, heads)``: q, k, v B x W x E (q scaled), k_r, q_r heads x (2W - 1)
+    x d in table order; returns B x W x E.
+    """
+
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, k_r: Tensor, q_r: Tensor, heads: int) -> Tensor:
+        ctx.heads = heads
+        ctx.save_for_backward(q, k, v, k_r, q_r)
+        return relative_attention(q, k, v, channel_major_table(k_r.detach()), channel_major_table(q_r.detach()),
+                                  heads, scale=1.0)
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        q, k, v, k_r, q_r = ctx.saved_tensors
+        dq, dk, dv, dk_r, dq_r = relative_attention_backward(q, k, v, k_r, q_r, grad_out, ctx.heads)
+        return dq, dk, dv, dk_r.to(k_r.dtype), dq_r.to(q_r.dtype), None

@@ -151,7 +151,7 @@ class STTR(nn.Module):
             ``sampled_cols``.
         """
         # The allocator settings STTR's speed needs hold for a direct call as for predict (once per process).
-        keep_freed_memory()
+        keep_freed_memory(training=torch.is_grad_enabled())
         stride = self._check_inputs(left, right, stride)
         n, _, h, w = left.shape
         rows, cols = (idx.to(left.device) for idx in self.sampled_indices(h, w, stride))
@@ -194,7 +194,7 @@ class STTR(nn.Module):
         # The projections carry the kernel's tables exactly where the fused kernel will run.
         fused = rel[0][0] is not None and rel[0][0].k_r_t is not None
         chunk = self.rows_per_chunk(ws, row_budget_mb, fused=fused)
-        recompute = self.transformer.checkpoints(len(left_lines), ws, left.device)
+        recompute = self.transformer.checkpoints(len(left_lines), ws, left.device, left_lines.dtype)
         disp_low, occ_low, mass, gt, dust_l, dust_r = [], [], [], [], [], []
         for start in range(0, len(left_lines), chunk):
             sl = slice(start, start + chunk)

@@ -1,4 +1,4 @@
-"""Process-level settings that make STTR inference fast on CPUs.
+"""Process-level settings that make STTR inference and training fast on CPUs.
 
 STTR allocates and frees tensors of tens of MB in every layer. glibc serves allocations above
 its mmap threshold (at most 32 MB by default) with fresh pages from the kernel and returns them
@@ -11,6 +11,8 @@ to run (one arena: 1.5 - 2.0 GB). The largest tensors (full-resolution feature m
 at 640 x 512 are 168 MB) still come from the kernel: there are few of them per frame, so their page
 faults cost little, and blocks that large left in the heap fragment it (peak at 640 x 512 with an
 mmap threshold of 1 GB: 1.52 - 1.77 GB; of 96 MB: 1.35 - 1.43 GB, the time within the noise).
+Training is the other way round: it frees and reallocates its full-resolution activations in every
+step, so there all blocks stay in the heap (:data:`TRAINING_MMAP_THRESHOLD_BYTES`).
 """
 from __future__ import annotations
 
@@ -23,16 +25,31 @@ import torch
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _M_ARENA_MAX = -8
-_applied = False
+#: mallopt takes a C int; glibc reads -1 as the largest size: the heap is never trimmed.
+_NEVER_TRIM = -1
+#: Inference: blocks below this come from the heap, the few full-resolution maps above it from the kernel.
+MMAP_THRESHOLD_BYTES = 96 << 20
+#: Training: every block comes from the heap. A training step allocates and frees its
+#: full-resolution activations and their gradients (134 MB each at 512 x 128, batch 2) every
+#: step; served by the kernel they cost 0.5 - 1.1 million page faults and 1.2 - 2.5 s of system
+#: time per step, kept in the heap under 0.07 million from the third step on (published
+#: configuration, 512 x 128, batch 2, AMX machine; docs/benchmarks.md, "Training step time"),
+#: for a peak about 0.6 GB higher.
+TRAINING_MMAP_THRESHOLD_BYTES = 1 << 30
+_applied_threshold = 0
 
 
-def keep_freed_memory(mmap_threshold_bytes: int = 96 << 20, trim_threshold_bytes: int = 1 << 31) -> bool:
-    """Ask glibc to serve allocations below ``mmap_threshold_bytes`` from its heap, to keep up
-    to ``trim_threshold_bytes`` of freed memory, and to give every thread the same heap.
-    Idempotent; returns False where glibc is not the allocator (macOS, Windows, musl), where
-    nothing changes."""
-    global _applied
-    if _applied:
+def keep_freed_memory(training: bool = False) -> bool:
+    """Ask glibc to serve allocations below :data:`MMAP_THRESHOLD_BYTES` (``training``:
+    :data:`TRAINING_MMAP_THRESHOLD_BYTES`) from its heap, never to return freed heap memory to
+    the kernel, and to give every thread the same heap.
+
+    Cheap after the first call; a training call after an inference one raises the threshold,
+    never the other way round (a process that trained keeps the training setting). Returns
+    False where glibc is not the allocator (macOS, Windows, musl), where nothing changes."""
+    global _applied_threshold
+    threshold = TRAINING_MMAP_THRESHOLD_BYTES if training else MMAP_THRESHOLD_BYTES
+    if _applied_threshold >= threshold:
         return True
     if not sys.platform.startswith("linux"):
         return False
@@ -41,11 +58,17 @@ def keep_freed_memory(mmap_threshold_bytes: int = 96 << 20, trim_threshold_bytes
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    ok = (mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
-          and mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
+    ok = (mallopt(_M_MMAP_THRESHOLD, int(threshold)) == 1
+          and mallopt(_M_TRIM_THRESHOLD, _NEVER_TRIM) == 1
           and mallopt(_M_ARENA_MAX, 1) == 1)
-    _applied = ok
+    if ok:
+        _applied_threshold = threshold
     return ok
+
+
+def applied_mmap_threshold_bytes() -> int:
+    """The mmap threshold :func:`keep_freed_memory` set in this process (0: not yet, or not glibc)."""
+    return _applied_threshold
 
 
 def activation_format() -> torch.memory_format:

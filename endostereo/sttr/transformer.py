@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from endostereo.sttr import fused_attention
 from endostereo.sttr.attention import RelativeMultiheadAttention, RelativeProjections
 
 #: With ``gradient_checkpointing="auto"``, recompute the attention layers in the backward pass
@@ -91,22 +92,28 @@ class Transformer(nn.Module):
         #: True, False, or "auto": by the memory the kept attention maps need (:meth:`checkpoints`).
         self.gradient_checkpointing: bool | str = False
         self.heads = heads
+        self.dim = dim
 
-    def kept_attention_bytes(self, rows: int, width: int, itemsize: int = 4) -> int:
-        """Estimated memory the attention maps of all layers keep for the backward pass when
-        ``rows`` left lines (and as many right lines) of ``width`` positions are trained without
-        checkpointing: two heads x W x W maps per attention over both images' lines per layer
-        (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated)."""
-        per_line_map = self.heads * width * width * itemsize
-        maps_per_attention, attentions_per_layer, images = 2, 2, 2
-        return maps_per_attention * attentions_per_layer * images * rows * per_line_map * len(self.self_attn_layers)
+    def kept_attention_bytes(self, rows: int, width: int, itemsize: int = 4, fused: bool = False) -> int:
+        """Estimated memory the attention layers keep for the backward pass when ``rows`` left
+        lines (and as many right lines) of ``width`` positions are trained without
+        checkpointing.
 
-    def checkpoints(self, rows: int, width: int, device: torch.device) -> bool:
+        On torch's operators, two heads x W x W maps per attention over both images' lines per
+        layer (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated). With the fused CPU
+        kernel (``fused``), which keeps no W x W map, about six W x C tensors per line and
+        attention: its q, k, v and output, the normalised input and the residual."""
+        attentions_per_layer, images = 2, 2
+        per_line = 6 * width * self.dim * itemsize if fused else 2 * self.heads * width * width * itemsize
+        return per_line * attentions_per_layer * images * rows * len(self.self_attn_layers)
+
+    def checkpoints(self, rows: int, width: int, device: torch.device, dtype: torch.dtype = torch.float32) -> bool:
         """Whether this forward pass recomputes its layers in backward (only while training)."""
         if not self.training or self.gradient_checkpointing is False:
             return False
         if self.gradient_checkpointing == "auto":
-            kept = self.kept_attention_bytes(rows, width)
+            fused = fused_attention.trainable(torch.empty(0, dtype=dtype, device=device), self.dim // self.heads)
+            kept = self.kept_attention_bytes(rows, width, fused=fused)
             return kept > AUTO_CHECKPOINT_MEMORY_SHARE * device_memory_bytes(device)
         return bool(self.gradient_checkpointing)
 
@@ -126,7 +133,7 @@ class Transformer(nn.Module):
         rows = left.shape[0]
         feat = torch.cat([left, right], dim=0)
         last_index = len(self.self_attn_layers) - 1
-        use_checkpoint = self.checkpoints(rows, left.shape[1], left.device) if recompute is None else recompute
+        use_checkpoint = self.checkpoints(rows, left.shape[1], left.device, left.dtype) if recompute is None else recompute
         for idx, (self_layer, cross_layer) in enumerate(zip(self.self_attn_layers, self.cross_attn_layers)):
             rel_self, rel_cross = rel[idx]
             last = idx == last_index

@@ -227,7 +227,7 @@ def adapt(model: STTR, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: AdaptCon
     """Adapt ``model`` (left untouched) to rectified RGB ``pairs``; returns the best network."""
     for left, right in pairs:
         check_pair(left, right)
-    keep_freed_memory()
+    keep_freed_memory(training=True)
     t0 = time.monotonic()
     deadline = t0 + 60.0 * cfg.minutes if cfg.minutes > 0 else None
     train_idx, held_idx = split_pairs(len(pairs), cfg.held_out_every, cfg.max_held_out)

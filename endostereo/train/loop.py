@@ -37,6 +37,7 @@ from tqdm import tqdm
 import endostereo.sttr as sttr
 from endostereo.errors import InputError
 from endostereo.matching import torch_device
+from endostereo.sttr import fused_attention
 from endostereo.sttr.losses import sttr_losses, sttr_metrics
 from endostereo.sttr.predict import IMAGENET_MEAN, IMAGENET_STD, bfloat16_is_fast
 from endostereo.sttr.runtime import keep_freed_memory
@@ -167,7 +168,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         # Before anything is written, and in this process before loader workers fork (they share
         # the cached photos): a missing scikit-image stops the run at once.
         load_photos()
-    keep_freed_memory()
+    keep_freed_memory(training=True)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(torch_device(cfg.device))
@@ -274,9 +275,15 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto`` becomes bf16 where the device multiplies bfloat16 in hardware and fp32 elsewhere
-    (emulated bfloat16 made a step 1.4x slower than float32 on a CPU without AMX); other values pass."""
+    """``auto`` becomes fp32 on a CPU where the fused attention kernel runs, bf16 where the device
+    otherwise multiplies bfloat16 in hardware, and fp32 elsewhere; other values pass.
+
+    The kernel's training pass is float32 only and beats bfloat16 autocast on torch's operators
+    even with AMX (default model, 512 x 128, batch 2: 5.2 - 5.3 s against 8.7 s per step); emulated
+    bfloat16 made a step 1.4x slower than float32 on a CPU without AMX."""
     if precision == "auto":
+        if device.type == "cpu" and fused_attention.available():
+            return "fp32"
         return "bf16" if bfloat16_is_fast(device) else "fp32"
     if precision not in AUTOCAST_DTYPES:
         raise InputError(f"precision must be auto or one of {', '.join(AUTOCAST_DTYPES)}, got {precision!r}")
