@@ -128,6 +128,48 @@ def test_kernel_gradients_equal_those_of_the_explicit_attention(width, heads, he
 
 
 @needs_kernel
+def test_kernel_gradients_for_column_blocks_of_one_projection_and_a_strided_gradient():
+    # q, k, v as the attention passes them (column blocks of one projection's output, rows 3E
+    # apart) and a gradient that arrives transposed.
+    torch.manual_seed(7)
+    b, width, heads, d = 2, 19, 2, 8
+    e = heads * d
+    qkv = torch.randn(b, width, 3 * e, requires_grad=True)
+    tables = [torch.randn(heads, 2 * width - 1, d, requires_grad=True) for _ in range(2)]
+    q, k, v = qkv.split(e, -1)
+    grad_out = torch.randn(b, e, width).transpose(1, 2)
+    got = torch.autograd.grad(fused_attention.RelativeAttention.apply(q, k, v, *tables, heads), [qkv, *tables], grad_out)
+    want = torch.autograd.grad(_explicit_attention(q, k, v, *tables, heads), [qkv, *tables], grad_out.double())
+    for g, w in zip(got, want):
+        assert (g.double() - w).abs().max() < 1e-5 * (1 + w.abs().max())
+
+
+@needs_kernel
+def test_kernel_gradient_refuses_a_second_derivative():
+    x = [torch.randn(1, 5, 8, requires_grad=True) for _ in range(3)] + [torch.randn(1, 9, 8, requires_grad=True)] * 2
+    grad = torch.autograd.grad(fused_attention.RelativeAttention.apply(*x, 1).sum(), x[0], create_graph=True)[0]
+    with pytest.raises(RuntimeError):
+        grad.sum().backward()
+
+
+@needs_kernel
+def test_checkpointed_layers_recompute_on_the_path_their_forward_took():
+    # Forward with the kernel switched off, backward outside that context: the recomputation
+    # must not switch to the kernel (it would save other tensors and fail).
+    torch.manual_seed(5)
+    net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).transformer.train()
+    net.gradient_checkpointing = True
+    left, right = torch.randn(3, 20, 16, requires_grad=True), torch.randn(3, 20, 16)
+    rel = net.project_positions(relative_sine_table(20, 16, scale=3.0))
+    grads = []
+    for on in (False, True):
+        with fused_attention.enabled(on):
+            raw = net(left, right, rel)
+        grads.append(torch.autograd.grad(raw.logsumexp(-1).sum(), left)[0])
+    assert (grads[0] - grads[1]).abs().max() < 1e-4 * (1 + grads[1].abs().max())
+
+
+@needs_kernel
 def test_training_attention_keeps_no_width_by_width_maps():
     # What autograd keeps for the backward pass: with the kernel, nothing of size W x W (the
     # reason a training step needs half the memory); on torch's operators, the bias and more.
@@ -150,13 +192,16 @@ def test_training_attention_keeps_no_width_by_width_maps():
 
 
 @needs_kernel
-def test_network_gradients_are_the_same_with_the_kernel_or_torch_operators():
+def test_network_gradients_are_the_same_with_the_kernel_or_torch_operators(monkeypatch):
     # One training step's loss and every parameter's gradient, through the whole network.
     from endostereo.benchmarking import synthetic_training_batch
     from endostereo.sttr.losses import sttr_losses
 
     data = synthetic_training_batch((160, 128), 1, disparity_px=6, seed=2)
     results = []
+    calls = []
+    real_apply = fused_attention.RelativeAttention.apply
+    monkeypatch.setattr(fused_attention.RelativeAttention, "apply", lambda *a: calls.append(1) or real_apply(*a))
     for enabled in (True, False):
         torch.manual_seed(0)
         net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).train()
@@ -166,6 +211,8 @@ def test_network_gradients_are_the_same_with_the_kernel_or_torch_operators():
             loss = sttr_losses(out, data["disp"], data["occ_mask"])["aggregated"]
             loss.backward()
         results.append((loss.item(), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
+        assert bool(calls) == enabled  # the kernel ran exactly when switched on
+        calls.clear()
     (loss_fused, fused), (loss_plain, plain) = results
     assert abs(loss_fused - loss_plain) < 1e-4 * (1 + abs(loss_plain))
     assert fused.keys() == plain.keys() and any("attn" in n for n in fused)

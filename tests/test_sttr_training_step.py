@@ -127,7 +127,7 @@ def test_auto_checkpointing_recomputes_only_what_would_not_fit(monkeypatch):
     net.transformer.gradient_checkpointing = "auto"
     # 512 x 128 crops, batch 2, stride 3: 86 lines of 171 positions keep about 3.9 GB of maps.
     # On torch's operators, 86 lines of 171 positions keep about 3.9 GB of W x W maps; on the
-    # fused kernel, which keeps none, about 1.4 GB.
+    # fused kernel, which keeps none, about 1.1 GB.
     kept = net.transformer.kept_attention_bytes(86, 171)
     assert 3.5e9 < kept < 4.5e9
     assert 1.0e9 < net.transformer.kept_attention_bytes(86, 171, fused=True) < 2.0e9
@@ -139,7 +139,7 @@ def test_auto_checkpointing_recomputes_only_what_would_not_fit(monkeypatch):
         assert net.transformer.checkpoints(86, 171, cpu)
     if fused_attention.available():
         assert not net.transformer.checkpoints(86, 171, cpu)  # 8 GB hold what the kernel keeps
-        monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 4 << 30)
+        monkeypatch.setattr(transformer, "device_memory_bytes", lambda device: 2 << 30)
         assert net.transformer.checkpoints(86, 171, cpu)
     net.eval()
     assert not net.transformer.checkpoints(86, 171, cpu)

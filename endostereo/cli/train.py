@@ -52,8 +52,8 @@ def register(subparsers) -> None:
                         "layer and dustbin) gets twice it, as in the paper. On a resume it replaces the saved rate, "
                         "so a run can be stepped down (default 1e-4)")
     p.add_argument("--precision", choices=("auto", "bf16", "fp16", "fp32"), default="auto",
-                   help="autocast type; auto is fp32 on CPUs where endostereo's fused attention kernel runs (it trains "
-                        "in float32 only, faster than bf16 on torch's operators even with AMX), bf16 where the device "
+                   help="autocast type; auto is fp32 on CPUs where endostereo's fused attention kernel is available (it "
+                        "trains in float32 only, faster than bf16 on torch's operators even with AMX), bf16 where the device "
                         "otherwise has bfloat16 matrix units (AMX or AVX512-BF16 CPUs, CUDA GPUs) and fp32 elsewhere, "
                         "where emulated bf16 is slower; fp16 is for CUDA (default auto)")
     p.add_argument("--seed", type=int, default=0)

@@ -202,6 +202,7 @@ static void attend(const float *q, const float *k, const float *v, const float *
  *   k_r, q_r: heads x R x d row-major tables (R = 2W - 1), the rows of k_r_t / q_r_t.
  *   dk_r, dq_r: heads x R x d, this thread's own accumulators (zeroed by the caller).
  *   scratch: 2 d Wp + 2 W Wp + 2 W d floats.
+ * d <= 64 (8 vectors of accumulators): fused_attention.py refuses wider heads before calling.
  */
 static void attend_backward(const float *q, const float *k, const float *v, const float *dout,
                             const float *k_r_t, const float *q_r_t, const float *k_r, const float *q_r,

@@ -174,6 +174,11 @@ def trainable(q: Tensor, head_dim: int) -> bool:
             and _switched_on.get(True) and available())
 
 
+def switched_on() -> bool:
+    """The switch :func:`enabled` sets in this context (True by default)."""
+    return _switched_on.get(True)
+
+
 @contextmanager
 def enabled(on: bool) -> Iterator[None]:
     """Run the code inside on the kernel (``on``, where it is available) or on torch's operators
@@ -305,6 +310,7 @@ class RelativeAttention(torch.autograd.Function):
                                   heads, scale=1.0)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         q, k, v, k_r, q_r = ctx.saved_tensors
         dq, dk, dv, dk_r, dq_r = relative_attention_backward(q, k, v, k_r, q_r, grad_out, ctx.heads)

@@ -6,6 +6,7 @@ the same rows and returns the raw attention of the last cross-attention layer.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 import torch
@@ -134,12 +135,20 @@ class Transformer(nn.Module):
         feat = torch.cat([left, right], dim=0)
         last_index = len(self.self_attn_layers) - 1
         use_checkpoint = self.checkpoints(rows, left.shape[1], left.device, left.dtype) if recompute is None else recompute
+        # The recomputation in backward must take the path the forward pass took (kernel or
+        # torch's operators), wherever the backward pass is called from.
+        kernel_on = fused_attention.switched_on()
+
+        def recompute_context():
+            return contextlib.nullcontext(), fused_attention.enabled(kernel_on)
+
         for idx, (self_layer, cross_layer) in enumerate(zip(self.self_attn_layers, self.cross_attn_layers)):
             rel_self, rel_cross = rel[idx]
             last = idx == last_index
             if use_checkpoint:
-                feat = checkpoint(self_layer, feat, rel_self, use_reentrant=False)
-                a, b = checkpoint(cross_layer, feat[:rows], feat[rows:], rel_cross, last, use_reentrant=False)
+                feat = checkpoint(self_layer, feat, rel_self, use_reentrant=False, context_fn=recompute_context)
+                a, b = checkpoint(cross_layer, feat[:rows], feat[rows:], rel_cross, last, use_reentrant=False,
+                                  context_fn=recompute_context)
             else:
                 feat = self_layer(feat, rel_self)
                 a, b = cross_layer(feat[:rows], feat[rows:], rel_cross, last)

@@ -279,7 +279,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     otherwise multiplies bfloat16 in hardware, and fp32 elsewhere; other values pass.
 
     The kernel's training pass is float32 only and beats bfloat16 autocast on torch's operators
-    even with AMX (default model, 512 x 128, batch 2: 5.2 - 5.3 s against 8.7 s per step); emulated
+    even with AMX (default model, 512 x 128, batch 2: 5.2 - 5.3 s against 8.7 - 9.1 s per step); emulated
     bfloat16 made a step 1.4x slower than float32 on a CPU without AMX."""
     if precision == "auto":
         if device.type == "cpu" and fused_attention.available():
