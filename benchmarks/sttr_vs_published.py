@@ -36,7 +36,8 @@ def _run_json(cmd: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (what docs/benchmarks.md names machines by)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -84,7 +85,7 @@ def main() -> None:
     if args.torchvision_src:
         theirs_cmd += ["--torchvision-src", str(args.torchvision_src)]
 
-    device = _cpu_model() if args.device == "cpu" else args.device
+    device = cpu_model() if args.device == "cpu" else args.device
     print(f"{what}, {args.size}, stride {args.stride}, endostereo {args.ours_mode}, published float32; {device}, "
           f"{datetime.now():%Y-%m-%d %H:%M}")
     unit = "GPU GB" if args.device.startswith("cuda") else "RSS GB"
