@@ -157,21 +157,29 @@ def table_length(width: int) -> int:
 MAX_TRAINING_HEAD_DIM = 64
 
 
+def _runs_on(device: torch.device, dtype: torch.dtype, head_dim: int) -> bool:
+    """What both passes need: float32 on the CPU, no reduced-precision autocast, a head
+    dimension that is a multiple of 8, the kernel switched on and built."""
+    return (device.type == "cpu" and dtype == torch.float32 and head_dim % 8 == 0
+            and not torch.is_autocast_enabled("cpu") and _switched_on.get(True) and available())
+
+
 def usable(q: Tensor, head_dim: int) -> bool:
-    """Whether the kernel can compute this attention: float32 on the CPU (no reduced-precision
-    autocast), no gradient wanted, a head dimension that is a multiple of 8."""
-    return (q.device.type == "cpu" and q.dtype == torch.float32 and head_dim % 8 == 0
-            and not torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu")
-            and _switched_on.get(True) and available())
+    """Whether the kernel can compute this attention at inference: float32 on the CPU (no
+    reduced-precision autocast), no gradient wanted, a head dimension that is a multiple of 8."""
+    return not torch.is_grad_enabled() and _runs_on(q.device, q.dtype, head_dim)
+
+
+def trains_on(device: torch.device, dtype: torch.dtype, head_dim: int) -> bool:
+    """Whether :class:`RelativeAttention` (the kernel with its backward) trains attention of
+    ``dtype`` on ``device``: float32 on the CPU, no autocast, a head dimension that is a multiple
+    of 8 up to :data:`MAX_TRAINING_HEAD_DIM`."""
+    return head_dim <= MAX_TRAINING_HEAD_DIM and _runs_on(device, dtype, head_dim)
 
 
 def trainable(q: Tensor, head_dim: int) -> bool:
-    """Whether :class:`RelativeAttention` (the kernel with its backward) can run this attention
-    while a gradient is recorded: float32 on the CPU, no autocast, a head dimension that is a
-    multiple of 8 up to :data:`MAX_TRAINING_HEAD_DIM`."""
-    return (q.device.type == "cpu" and q.dtype == torch.float32 and head_dim % 8 == 0
-            and head_dim <= MAX_TRAINING_HEAD_DIM and not torch.is_autocast_enabled("cpu")
-            and _switched_on.get(True) and available())
+    """:func:`trains_on` for the device and type of ``q``."""
+    return trains_on(q.device, q.dtype, head_dim)
 
 
 def switched_on() -> bool:

@@ -103,7 +103,10 @@ class Transformer(nn.Module):
         On torch's operators, two heads x W x W maps per attention over both images' lines per
         layer (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated). With the fused CPU
         kernel (``fused``), which keeps no W x W map, about six W x C tensors per line and
-        attention: its q, k, v and output, the normalised input and the residual."""
+        attention: its q, k, v and output, the normalised input and the residual (1.1 GB at
+        512 x 128, batch 2; saved-tensor hooks counted 1.8 GB kept by the transformer and all
+        that follows it: optimal transport, the last causal logits, the context adjustment and the
+        losses)."""
         attentions_per_layer, images = 2, 2
         per_line = 6 * width * self.dim * itemsize if fused else 2 * self.heads * width * width * itemsize
         return per_line * attentions_per_layer * images * rows * len(self.self_attn_layers)
@@ -113,7 +116,7 @@ class Transformer(nn.Module):
         if not self.training or self.gradient_checkpointing is False:
             return False
         if self.gradient_checkpointing == "auto":
-            fused = fused_attention.trainable(torch.empty(0, dtype=dtype, device=device), self.dim // self.heads)
+            fused = fused_attention.trains_on(device, dtype, self.dim // self.heads)
             kept = self.kept_attention_bytes(rows, width, fused=fused)
             return kept > AUTO_CHECKPOINT_MEMORY_SHARE * device_memory_bytes(device)
         return bool(self.gradient_checkpointing)
