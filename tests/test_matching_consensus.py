@@ -89,27 +89,39 @@ def test_consensus_rules_pixel_by_pixel():
     agree[11:, :] = False
     np.testing.assert_allclose(d[smooth_rows][agree[smooth_rows]], (sttr_d + 0.75)[smooth_rows][agree[smooth_rows]],
                                atol=1e-5)
-    assert np.isnan(d[5, 5])  # both answer, 2.5 px apart, STTR smooth: a conflict, dropped
+    conf = out.confidence
+    untrusted = np.zeros((h, w), bool)
+    # Both answer, 2.5 px apart, STTR smooth: a conflict, SGBM's value but untrusted.
+    assert d[5, 5] == sgbm_d[5, 5]
+    untrusted[5, 5] = True
     np.testing.assert_allclose(d[0:11, 0:3], sttr_d[0:11, 0:3], atol=1e-5)  # STTR alone, smooth
     np.testing.assert_allclose(d[8:10, 8:10], sttr_d[8:10, 8:10], atol=1e-5)
-    # Next to the island STTR's neighbourhood is no plane, so without SGBM nothing is kept there.
-    assert np.isnan(d[2, 11:14]).all()
+    # Next to the island STTR's neighbourhood is no plane: without SGBM, STTR's value, untrusted.
+    np.testing.assert_array_equal(d[2, 10:14], sttr_d[2, 10:14])
+    untrusted[2, 10:14] = True
     # Rough rows: where STTR is 3 px above the plane it agrees with SGBM (1.5 px): the mean; where
     # it is 3 px below it disagrees: SGBM's answer; without SGBM (columns 0-2): nothing.
     rough = (slice(13, 16), slice(3, 16))
     up = checker[rough] > 0
     np.testing.assert_allclose(d[rough][up], (0.5 * (sttr_d + sgbm_d))[rough][up], atol=1e-5)
     np.testing.assert_allclose(d[rough][~up], sgbm_d[rough][~up], atol=1e-5)
-    assert np.isnan(d[13:, 0:3]).all()
-    assert out.occlusion_prob is sttr_occ and out.confidence is sttr_conf
+    # Without SGBM where STTR's windows reach the rough rows: STTR's value, untrusted.
+    np.testing.assert_array_equal(d[11:, 0:3], sttr_d[11:, 0:3])
+    untrusted[11:, 0:3] = True
+    assert np.isfinite(d).all()  # as dense as STTR's map
+    np.testing.assert_array_equal(conf[untrusted], 0.0)
+    np.testing.assert_array_equal(conf[~untrusted], sttr_conf[~untrusted])
+    assert out.occlusion_prob is sttr_occ
 
 
 def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
     sttr_d = np.full((8, 8), 10.0, np.float32)
     sttr_d[4, 4] = np.nan
     sgbm_d = np.full((8, 8), 14.0, np.float32)  # disagrees everywhere
-    d = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
-    assert d[4, 4] == 14.0 and np.isnan(np.delete(d.ravel(), 4 * 8 + 4)).all()
+    out = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d))
+    # Trusted where STTR has nothing to say against it; elsewhere a conflict with a smooth STTR.
+    assert (out.disparity_px == 14.0).all()
+    assert out.confidence[4, 4] == np.float32(0.7) and (np.delete(out.confidence.ravel(), 4 * 8 + 4) == 0).all()
 
 
 def test_consensus_thresholds_are_what_decides():
@@ -118,13 +130,17 @@ def test_consensus_thresholds_are_what_decides():
     sgbm_d[:, :4] = np.nan
     ys, xs = np.mgrid[0:8, 0:8]
     sttr_noisy = sttr_d + np.where((xs + ys) % 2 == 0, 0.5, -0.5).astype(np.float32)  # no plane fits a checkerboard
-    strict = ConsensusMatcher(None, None).combine(_result(sttr_noisy), _result(sgbm_d)).disparity_px
+    strict = ConsensusMatcher(None, None).combine(_result(sttr_noisy), _result(sgbm_d))
     loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0).combine(
-        _result(sttr_noisy), _result(sgbm_d)).disparity_px
-    # 2.4 - 3.4 px apart and STTR too rough for 0.2 px: SGBM's answer, and nothing where it has none.
-    assert np.isnan(strict[:, :4]).all() and (strict[:, 4:] == np.float32(12.9)).all()
-    np.testing.assert_allclose(loose[:, 4:], 0.5 * (sttr_noisy + sgbm_d)[:, 4:], atol=1e-5)  # they agree
-    np.testing.assert_allclose(loose[:, :4], sttr_noisy[:, :4], atol=1e-5)  # smooth enough for 2 px
+        _result(sttr_noisy), _result(sgbm_d))
+    # 2.4 - 3.4 px apart and STTR too rough for 0.2 px: SGBM's answer, trusted; where SGBM has
+    # none, STTR's rough one, untrusted.
+    assert (strict.disparity_px[:, 4:] == np.float32(12.9)).all() and (strict.confidence[:, 4:] == np.float32(0.7)).all()
+    np.testing.assert_array_equal(strict.disparity_px[:, :4], sttr_noisy[:, :4])
+    assert (strict.confidence[:, :4] == 0).all()
+    np.testing.assert_allclose(loose.disparity_px[:, 4:], 0.5 * (sttr_noisy + sgbm_d)[:, 4:], atol=1e-5)  # they agree
+    np.testing.assert_allclose(loose.disparity_px[:, :4], sttr_noisy[:, :4], atol=1e-5)  # smooth enough for 2 px
+    assert (loose.confidence == np.float32(0.7)).all()
     with pytest.raises(ValueError, match="agreement"):
         ConsensusMatcher(None, None, agreement_px=0)
     with pytest.raises(ValueError, match="roughness_window"):
@@ -135,8 +151,9 @@ def test_consensus_thresholds_are_what_decides():
 
 def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     """Real SGBM on the square scene, against a second matcher that is right on the wall and wrong
-    on the square (smooth, 5 px off): the consensus keeps the wall, drops the square's inside and
-    at the square's outline, where the second matcher's disparity is rough, takes SGBM's answer."""
+    on the square (smooth, 5 px off): the consensus keeps the wall, trusts nothing inside the square
+    (a conflict of two smooth answers, where it gives SGBM's) and at the square's outline, where the
+    second matcher's disparity is rough, takes SGBM's answer."""
     left, right, truth, occluded = square_scene()
     sgbm = SgbmMatcher(num_disparities=32, block_size=5)
 
@@ -158,12 +175,36 @@ def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     wall = ~square & ~occluded & answered
     assert np.isfinite(out.disparity_px[wall]).mean() > 0.97
     assert np.median(np.abs(out.disparity_px - truth)[wall]) < 0.2
-    assert not np.isfinite(out.disparity_px[inside]).any()
-    outline = square & ~inside & answered & np.isfinite(out.disparity_px)
+    assert (out.confidence[inside] == 0).all()
+    np.testing.assert_array_equal(out.disparity_px[inside], alone.disparity_px[inside])
+    assert np.median(np.abs(out.disparity_px - truth)[inside]) < 0.5  # SGBM's answer is the right one
+    outline = square & ~inside & answered & (out.confidence > 0)
     assert outline.sum() > 100
     np.testing.assert_array_equal(out.disparity_px[outline], alone.disparity_px[outline])
     assert np.array_equal(out.occlusion_prob, occluded.astype(np.float32))
     assert consensus.describe()["sgbm"]["name"] == "sgbm" and consensus.describe()["sttr"] == {"name": "other"}
+
+
+def test_reconstructs_filter_drops_what_the_consensus_does_not_trust():
+    """The consensus's map is dense; reconstruct's depth filter, at the matcher's default confidence
+    threshold, keeps only the trusted pixels (and all of them at --min-confidence 0)."""
+    from endostereo.calibration.rectify import Rectification
+    from endostereo.depth import DepthFilter
+    from tests.test_depth import rig
+
+    left, right, truth, occluded = square_scene()
+    sttr = MatchResult(np.where(truth > 10, truth + 5.0, truth).astype(np.float32), occluded.astype(np.float32),
+                       np.full(truth.shape, 0.9, np.float32))
+    out = ConsensusMatcher(None, None).combine(sttr, SgbmMatcher(num_disparities=32, block_size=5).match(left, right))
+    untrusted = out.confidence == 0
+    assert untrusted.sum() > 1000 and np.isfinite(out.disparity_px[untrusted]).all()
+    rect = Rectification.from_calibration(rig())
+    wide = dict(depth_range_mm=(1e-3, 1e9), speckle_px_per_mpx=0)
+    threshold = ReconstructSettings().confidence_threshold
+    keep, depth = DepthFilter(min_confidence=threshold, **wide).apply(out, rect)
+    assert keep.sum() > 5000 and not (keep & untrusted).any()
+    everything, _ = DepthFilter(min_confidence=0.0, **wide).apply(out, rect)
+    assert everything[untrusted & ~occluded].all()
 
 
 def test_reconstruct_defaults_to_the_consensus_with_sttrs_confidence_threshold():

@@ -27,23 +27,8 @@ def _stride(v: dict):
     return None if v["config"]["variant"] == "light" else v["stride"]
 
 
-@pytest.mark.parametrize("name", VECTORS)
-def test_inference_matches_published_outputs(name):
-    v = _vector(name)
-    model = _model(v).eval()
-    with torch.no_grad():
-        out = model(v["left"], v["right"], stride=_stride(v))
-    ref = v["outputs"]
-    assert out["disparity"].shape == ref["disp_pred"].shape
-    assert (out["disparity"] - ref["disp_pred"]).abs().max() <= 5e-3
-    assert (out["disparity_low_res"] - ref["disp_pred_low_res"]).abs().max() <= 1e-3
-    assert (out["occlusion"] - ref["occ_pred"]).abs().max() <= 1e-4
-
-
-@pytest.mark.parametrize("name", ["small_s3", "small_light_s4", "small_s1"])
-def test_raw_attention_matches_published(name):
-    v = _vector(name)
-    model = _model(v).eval()
+def _raw_attention(model: sttr.STTR, v: dict) -> torch.Tensor:
+    """The transformer's raw attention of every sampled row (rows x W x W), as the model runs it."""
     chunks = []
     forward = model.transformer.forward
 
@@ -52,10 +37,50 @@ def test_raw_attention_matches_published(name):
         return chunks[-1]
 
     model.transformer.forward = spy
+    try:
+        with torch.no_grad():
+            model(v["left"], v["right"], stride=_stride(v))
+    finally:
+        model.transformer.forward = forward
+    return torch.cat(chunks)
+
+
+def _match_gaps(model: sttr.STTR, v: dict) -> torch.Tensor:
+    """Relative gap between the best and second-best matching probability of every low-resolution
+    pixel (rows x W), from the model's own matching."""
     with torch.no_grad():
-        model(v["left"], v["right"], stride=_stride(v))
+        match = model.regression_head.match(_raw_attention(model, v))[..., :-1, :-1]
+    top = match.topk(2, dim=-1).values
+    return (top[..., 0] - top[..., 1]) / top[..., 0]
+
+
+@pytest.mark.parametrize("name", VECTORS)
+def test_inference_matches_published_outputs(name):
+    v = _vector(name)
+    model = _model(v).eval()
+    with torch.no_grad():
+        out = model(v["left"], v["right"], stride=_stride(v))
+    ref = v["outputs"]
+    assert out["disparity"].shape == ref["disp_pred"].shape
+    assert (out["occlusion"] - ref["occ_pred"]).abs().max() <= 1e-4
+    # Winner-take-all picks the best match of each pixel; where two are tied to float rounding
+    # (small_s2_odd has one such pixel), the summation order of the thread count in use decides,
+    # and the context adjustment layer spreads that pixel's disparity around it. Every other
+    # pixel must match.
+    flipped = (out["disparity_low_res"] - ref["disp_pred_low_res"]).abs() > 1e-3
+    if flipped.any():
+        assert flipped.sum() <= max(1, flipped.numel() // 1000)
+        assert (_match_gaps(model, v).view(flipped.shape[1:])[flipped[0]] < 1e-4).all(), "a mismatch that is no tie"
+    off = (out["disparity"] - ref["disp_pred"]).abs() > 5e-3
+    assert off.sum() <= 0.01 * off.numel() * int(flipped.sum())
+
+
+@pytest.mark.parametrize("name", ["small_s3", "small_light_s4", "small_s1"])
+def test_raw_attention_matches_published(name):
+    v = _vector(name)
+    model = _model(v).eval()
     ref = v["intermediate"]["transformer_raw_attention"][0]
-    raw = torch.cat(chunks).view(ref.shape)
+    raw = _raw_attention(model, v).view(ref.shape)
     finite = torch.isfinite(ref)
     assert torch.equal(finite, torch.isfinite(raw)), "the x_R <= x_L mask differs"
     assert (raw[finite] - ref[finite]).abs().max() <= 1e-3

@@ -24,7 +24,7 @@ from endostereo.train.datasets import (
 )
 from endostereo.train.evaluate import score
 from endostereo.sttr import fused_attention
-from endostereo.train.loop import TrainConfig, export, resolve_precision, train
+from endostereo.train.loop import TrainConfig, WeightAverage, export, resolve_precision, train
 from tests.conftest import shared_path
 
 TINY = {"channel_dim": 16, "nheads": 2, "num_attn_layers": 1, "cal_num_blocks": 1, "cal_feat_dim": 8,
@@ -67,6 +67,49 @@ def test_training_resumes_where_it_stopped_and_exports(tmp_path):
     model = sttr.load(path)
     assert model.config.channel_dim == 16
     assert sttr.load(path).state_dict().keys() == sttr.build(TINY).state_dict().keys()
+
+
+def test_weight_average_is_the_exponential_moving_average_of_the_steps():
+    model = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        model.weight.copy_(torch.tensor([[1.0, 2.0]]))
+        model.bias.fill_(4.0)
+    average = WeightAverage(model, 0.75)
+    for target in ([[3.0, 2.0]], [[5.0, -2.0]]):
+        with torch.no_grad():
+            model.weight.copy_(torch.tensor(target))
+        average.update(model)
+    # 0.75 * (0.75 * (1, 2) + 0.25 * (3, 2)) + 0.25 * (5, -2) = 0.75 * (1.5, 2) + (1.25, -0.5)
+    np.testing.assert_allclose(average.state_dict_for(model)["weight"].numpy(), [[2.375, 1.0]], rtol=1e-6)
+    assert average.state_dict_for(model)["bias"].item() == 4.0  # never moved
+    with pytest.raises(InputError, match="decay"):
+        WeightAverage(model, 1.0)
+
+
+def test_training_keeps_a_weight_average_across_a_resume_and_exports_it(tmp_path):
+    run = tmp_path / "run"
+    train(replace(_cfg(run, 3), ema=0.5), progress=False)
+    first = torch.load(run / "checkpoint_last.pt", weights_only=False)
+    floats = {k for k, v in first["model"]["state_dict"].items() if v.is_floating_point()}
+    assert first["ema_decay"] == 0.5 and set(first["ema"]) == floats and len(floats) > 20
+    train(_cfg(run, 5), progress=False)  # resumed without --ema: the average goes on
+    state = torch.load(run / "checkpoint_last.pt", weights_only=False)
+    assert state["ema_decay"] == 0.5 and state["step"] == 5
+    current, averaged = state["model"]["state_dict"], state["ema"]
+    moved = [k for k in current if not torch.equal(current[k], first["model"]["state_dict"][k])]
+    lagging = [k for k in moved if not torch.allclose(averaged[k], current[k], rtol=0, atol=1e-6)]
+    assert len(moved) > 20 and len(lagging) > 0.8 * len(moved)  # behind the weights it averages
+    exported = sttr.load(export(run, tmp_path / "average.pt")).state_dict()
+    assert all(torch.equal(exported[k], averaged[k]) for k in averaged)
+    assert torch.load(tmp_path / "average.pt", weights_only=False)["meta"]["weights"].startswith("moving average")
+    raw = sttr.load(export(run, tmp_path / "current.pt", weights="current")).state_dict()
+    assert all(torch.equal(raw[k], current[k]) for k in current)
+    plain = tmp_path / "plain"
+    train(_cfg(plain, 1), progress=False)
+    with pytest.raises(InputError, match="no weight average"):
+        export(plain, tmp_path / "x.pt", weights="average")
+    with pytest.raises(InputError, match="does not exist"):
+        export(tmp_path / "nowhere", tmp_path / "x.pt")
 
 
 def test_ctrl_c_saves_the_step_in_progress_and_the_same_command_resumes(tmp_path):

@@ -34,7 +34,8 @@ def register(subparsers) -> None:
     p.add_argument("--dataset", required=True, choices=("middlebury", "sceneflow", "kitti", "scared", "generic"))
     p.add_argument("--matcher", choices=("sttr", "sgbm", "sttr+sgbm"), default="sttr",
                    help="sttr (default: the network alone), sgbm, or sttr+sgbm (STTR cross-checked by SGBM, "
-                        "reconstruct's default; its dropped pixels count as errors here)")
+                        "reconstruct's default; scored dense, its untrusted pixels too, as STTR's "
+                        "unconfident ones are: reconstruct drops them by their confidence 0)")
     p.add_argument("--model", default="default", help="STTR weights: default (shipped) or a checkpoint file")
     p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
     p.add_argument("--mode", choices=("exact", "fast"), default="exact")

@@ -101,12 +101,12 @@ def register(subparsers) -> None:
     g.add_argument("--agreement", dest="agreement_px", type=float, default=S, metavar="PX",
                    help=f"sttr+sgbm: where both answer and agree within PX their mean is kept (weighted by "
                         f"inverse variance where STTR ran at a fraction of the size); where they "
-                        f"disagree, SGBM's answer if STTR's disparity is rough there, else none "
-                        f"(default {DEFAULT_AGREEMENT_PX:g})")
+                        f"disagree, SGBM's answer if STTR's disparity is rough there, else SGBM's "
+                        f"untrusted (confidence 0) (default {DEFAULT_AGREEMENT_PX:g})")
     g.add_argument("--max-roughness", dest="max_roughness_px", type=float, default=S, metavar="PX",
                    help=f"sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies "
-                        f"within PX (RMS) of a plane; only smooth STTR pixels fill SGBM's holes "
-                        f"(default {DEFAULT_MAX_ROUGHNESS_PX:g})")
+                        f"within PX (RMS) of a plane; only smooth STTR pixels fill SGBM's holes, rough ones "
+                        f"are untrusted (confidence 0) (default {DEFAULT_MAX_ROUGHNESS_PX:g})")
     g.add_argument("--stride", type=int, default=S, help="STTR attention stride; larger is faster and coarser (default 3)")
     g.add_argument("--sttr-max-width", dest="sttr_max_width", type=int, default=S, metavar="PX",
                    help="match wider pairs with STTR at 1/k of their size (the smallest whole k that brings them "
@@ -124,7 +124,8 @@ def register(subparsers) -> None:
     g.add_argument("--occlusion-threshold", type=float, default=S, metavar="P",
                    help="drop pixels whose occlusion probability exceeds P (default 0.5)")
     g.add_argument("--min-confidence", type=float, default=S, metavar="C",
-                   help="drop pixels whose confidence is below C (default 0.2 for STTR and sttr+sgbm, 0 for SGBM)")
+                   help="drop pixels whose confidence is below C (default 0.2 for STTR and sttr+sgbm, 0 for SGBM; "
+                        "sttr+sgbm at 0 keeps the pixels it does not trust too)")
     g.add_argument("--speckle-size", type=float, default=S, metavar="N",
                    help="drop speckles: connected regions of at most N px per megapixel of the image whose "
                         "disparity breaks off from their surroundings by more than 1 px (default "

@@ -64,7 +64,15 @@ def register(subparsers) -> None:
     p.add_argument("--train-only", choices=("all", "cal"), default="all",
                    help="all (the paper: the whole network) or cal: freeze everything but the context adjustment "
                         "layer, which then learns at twice --lr; a fine-tuning stage, a quarter of the step cost (default all)")
-    p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"), help="write RUN_DIR's weights as an endostereo checkpoint and exit")
+    p.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                   help="also keep a moving average of the weights (e.g. 0.998: about the last 500 steps), saved "
+                        "with each checkpoint and written by --export; batch-2 steps are noisy and the average "
+                        "smooths them (default: none)")
+    p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"),
+                   help="write RUN_DIR's weights as an endostereo checkpoint and exit: the moving average where "
+                        "the run keeps one (--export-weights)")
+    p.add_argument("--export-weights", choices=("auto", "average", "current"), default="auto",
+                   help="with --export: auto (the average where kept, else the current weights), average or current")
     p.set_defaults(func=run)
 
 
@@ -75,13 +83,13 @@ def run(args) -> int:
     from endostereo.train.loop import DEFAULT_MODEL, TrainConfig, export, train
 
     if args.export:
-        print(export(*args.export))
+        print(export(*args.export, weights=args.export_weights))
         return 0
     cfg = TrainConfig(out_dir=args.out, model=args.model_config or dict(DEFAULT_MODEL), init=args.init, data=args.data,
                       render_size=args.render_size, steps=args.steps, batch_size=args.batch_size, stride=args.stride,
                       lr=args.lr, lr_regression=2 * args.lr, precision=args.precision, seed=args.seed,
                       workers=args.workers, save_every=args.save_every, max_minutes=args.max_minutes,
-                      device=args.device, train_only=args.train_only)
+                      device=args.device, train_only=args.train_only, ema=args.ema)
     cfg = replace(cfg, augment=AugmentConfig(crop=args.crop))
     last = train(cfg)
     print(json.dumps(last, indent=2))

@@ -9,15 +9,21 @@ where its disparity is rough (depth edges, islands, noise), so per pixel:
   STTR matched at a fraction of the size (their sub-pixel errors are largely independent, and the
   mean fused a more accurate mesh than either value);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
-  none), else nothing (two matchers, each confident, in conflict);
+  none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
+  untrusted;
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
-  STTR's disparity where it is smooth, else nothing.
+  STTR's disparity, trusted where it is smooth, untrusted where it is rough.
 
 Smooth means that the disparity in the ``roughness_window`` around the pixel lies within
 ``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`). The occlusion probability
-and the confidence are STTR's (its occlusion output is the better one: SCARED IoU 0.922 against
-SGBM's 0.774), so the depth filter treats them as it treats STTR's.
+is STTR's (its occlusion output is the better one: SCARED IoU 0.922 against SGBM's 0.774), and so
+is the confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as
+dense as STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores
+it so, as it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels
+at any positive ``--min-confidence`` (mesh accuracy pays for the density: docs/reconstruct.md).
+Where the two conflict SGBM is right far more often than STTR, smooth or not (Middlebury: wrong on
+4 % of those pixels against STTR's 45 %), hence SGBM's value there.
 """
 from __future__ import annotations
 
@@ -133,14 +139,16 @@ class ConsensusMatcher:
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
         sttr_answers = np.isfinite(d_sttr)
-        sttr_alone = ~sgbm_answers & smooth & sttr_answers
-        sgbm_overrules = sgbm_answers & ~agree & (~smooth | ~sttr_answers)
-        disparity = np.full(d_sttr.shape, np.nan, dtype=np.float32)
+        # SGBM's value wherever it answers, else STTR's; then the mean where the two agree.
+        disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)
         w_sttr = np.float32(1.0 / (1.0 + sttr_scale * sttr_scale))
         disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
-        disparity[sttr_alone] = d_sttr[sttr_alone]
-        disparity[sgbm_overrules] = d_sgbm[sgbm_overrules]
-        return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=sttr.confidence)
+        conflict = sgbm_answers & ~agree & smooth & sttr_answers
+        rough_alone = ~sgbm_answers & sttr_answers & ~smooth
+        confidence = sttr.confidence
+        if (conflict | rough_alone).any():
+            confidence = np.where(conflict | rough_alone, np.float32(0.0), confidence).astype(np.float32)
+        return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]

@@ -12,7 +12,13 @@ augmentation; random crops; attention stride 3.
 transformer and dustbin are frozen and only the context adjustment layer learns, from the two loss terms that reach it (smooth L1 on the final disparity, occlusion
 entropy). A step costs about a quarter of a full one on a CPU (docs/model-card.md).
 
-A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state), ``log.csv``
+``ema`` (a decay such as 0.998) also keeps an exponential moving average of the weights, updated
+after every optimiser step and saved with them; :func:`export` then writes the average. With batch 2
+the weights at any one step are noisy (neighbouring checkpoints differ by ~0.4 points on
+Middlebury), and the average over the last ~1 / (1 - decay) steps smooths that noise the way a
+lower learning rate does, without slowing the line it averages.
+
+A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state, average), ``log.csv``
 (one line per step) and ``loss.png``; rerunning with the same directory resumes. Ctrl-C finishes
 the step in progress and saves it before stopping (a second Ctrl-C stops at once).
 """
@@ -76,6 +82,7 @@ class TrainConfig:
     max_minutes: float | None = None      # stop (with a checkpoint) after this wall time
     device: str = "auto"
     train_only: str = "all"               # "all", or "cal": the context adjustment layer alone
+    ema: float | None = None              # decay of the weights' moving average (None: none kept)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -122,6 +129,37 @@ def _set_train_mode(model: sttr.STTR, cfg: TrainConfig) -> None:
     else:
         model.train()
         model.transformer.gradient_checkpointing = "auto"
+
+
+class WeightAverage:
+    """Exponential moving average of a model's floating-point state (parameters and buffers).
+
+    ``update`` after each optimiser step: average <- decay * average + (1 - decay) * weights. It
+    starts from the weights it is given (a resumed or fine-tuned run averages from there on, with no
+    warm-up bias to correct). Kept in float32 on the model's device.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float, state: dict[str, torch.Tensor] | None = None) -> None:
+        if not 0.0 < decay < 1.0:
+            raise InputError(f"the weight average's decay must lie in (0, 1), e.g. 0.998; got {decay}")
+        self.decay = float(decay)
+        own = model.state_dict()
+        if state is not None and set(state) != {k for k, v in own.items() if v.is_floating_point()}:
+            raise InputError("the saved weight average does not match the model's parameters")
+        source = state if state is not None else own
+        self.average = {k: source[k].detach().to(own[k].device, torch.float32).clone()
+                        for k, v in own.items() if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        own = model.state_dict()
+        for k, avg in self.average.items():
+            avg.lerp_(own[k].detach().float(), 1.0 - self.decay)
+
+    def state_dict_for(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
+        """``model``'s state dict with the averaged values (integer buffers as they are)."""
+        own = model.state_dict()
+        return {k: (self.average[k].to(v.dtype) if k in self.average else v).detach().cpu() for k, v in own.items()}
 
 
 class _StopRequest:
@@ -195,6 +233,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             group["lr"], group["weight_decay"] = lr, cfg.weight_decay
         start = int(state["step"])
         gen.set_state(state["augment_rng"])
+    average = None
+    saved_average = state.get("ema") if state else None
+    if cfg.ema is not None or saved_average is not None:
+        # A resume continues the saved average (at its own decay unless cfg.ema names one, so a
+        # resume without --ema does not drop it); a run that kept none starts it from its weights.
+        decay = cfg.ema if cfg.ema is not None else state["ema_decay"]
+        average = WeightAverage(model, decay, saved_average)
     precision = resolve_precision(cfg.precision, device)
     record = asdict(cfg)
     record["precision"] = precision
@@ -251,6 +296,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                     scaler.update()
                 else:
                     optim.step()
+                if average is not None:
+                    average.update(model)
                 m = sttr_metrics(outputs["disparity"].detach().float(), outputs["occlusion"].detach().float(), disp, occ)
                 last = {k: float(v.detach()) for k, v in losses.items()}
                 last.update(epe=m["epe"], px3_error=100.0 * m["error_px"] / max(m["total_px"], 1), iou=m["iou"],
@@ -262,7 +309,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
             out_of_time = deadline is not None and time.monotonic() >= deadline
             last_step = step >= cfg.steps or out_of_time or stop.requested
             if step % cfg.save_every == 0 or last_step:
-                _save(ckpt_path, model, optim, step, gen, last)
+                _save(ckpt_path, model, optim, step, gen, last, average)
                 plot_losses(log_path, out / "loss.png")
             if last_step:
                 break
@@ -310,7 +357,8 @@ def _model_from(state: dict) -> sttr.STTR:
     return model
 
 
-def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, last: dict) -> None:
+def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, last: dict,
+          average: WeightAverage | None = None) -> None:
     blob = {
         "model": {"config": model.config.to_dict(), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}},
         "optimizer": optim.state_dict(),
@@ -318,16 +366,34 @@ def _save(path: Path, model: sttr.STTR, optim, step: int, gen: torch.Generator, 
         "augment_rng": gen.get_state(),
         "last": last,
     }
+    if average is not None:
+        blob["ema"] = {k: v.detach().cpu() for k, v in average.average.items()}
+        blob["ema_decay"] = average.decay
     tmp = path.with_suffix(".tmp")
     torch.save(blob, tmp)
     tmp.replace(path)
 
 
-def export(run_dir: str | Path, dest: str | Path, meta: dict | None = None) -> Path:
-    """Write the run's current weights as an endostereo checkpoint (e.g. the shipped default)."""
-    state = torch.load(Path(run_dir) / "checkpoint_last.pt", map_location="cpu", weights_only=False)
+def export(run_dir: str | Path, dest: str | Path, meta: dict | None = None, weights: str = "auto") -> Path:
+    """Write the run's weights as an endostereo checkpoint (e.g. the shipped default).
+
+    ``weights``: "auto" (the moving average where the run keeps one, else the current weights),
+    "average" or "current"."""
+    path = Path(run_dir) / "checkpoint_last.pt"
+    if not path.exists():
+        raise InputError(f"{path} does not exist: RUN_DIR must be a run folder of endostereo train")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if weights not in ("auto", "average", "current"):
+        raise InputError(f"weights must be auto, average or current, got {weights!r}")
+    if weights == "average" and "ema" not in state:
+        raise InputError(f"{path} keeps no weight average: train with --ema to keep one")
     model = _model_from(state)
-    return sttr.save(model, dest, meta={"steps": state["step"], "last": state.get("last", {}), **(meta or {})})
+    info = {"steps": state["step"], "last": state.get("last", {})}
+    if "ema" in state and weights != "current":
+        average = WeightAverage(model, state["ema_decay"], state["ema"])
+        model.load_state_dict(average.state_dict_for(model))
+        info["weights"] = f"moving average, decay {state['ema_decay']:g}"
+    return sttr.save(model, dest, meta={**info, **(meta or {})})
 
 
 def plot_losses(log_csv: Path, png: Path) -> Path | None:
