@@ -68,7 +68,9 @@ class DepthFilter:
 
     Attributes:
         occlusion_threshold: drop pixels whose occlusion probability exceeds this.
-        min_confidence: drop pixels whose confidence is below this.
+        min_confidence: drop pixels whose confidence is below this. The default 0 keeps every
+            pixel with a value, the consensus's untrusted ones (confidence 0) too; ``reconstruct``
+            passes the matcher's threshold (``ReconstructSettings.confidence_threshold``).
         depth_range_mm: (near, far); drop depths outside, mm.
         speckle_px_per_mpx: drop connected regions of at most this many pixels per megapixel of
             the image that survive the filters above (:func:`remove_speckles`); 0 keeps them.

@@ -100,7 +100,7 @@ def test_consensus_rules_pixel_by_pixel():
     np.testing.assert_array_equal(d[2, 10:14], sttr_d[2, 10:14])
     untrusted[2, 10:14] = True
     # Rough rows: where STTR is 3 px above the plane it agrees with SGBM (1.5 px): the mean; where
-    # it is 3 px below it disagrees: SGBM's answer; without SGBM (columns 0-2): nothing.
+    # it is 3 px below it disagrees: SGBM's answer; without SGBM (columns 0-2): below.
     rough = (slice(13, 16), slice(3, 16))
     up = checker[rough] > 0
     np.testing.assert_allclose(d[rough][up], (0.5 * (sttr_d + sgbm_d))[rough][up], atol=1e-5)
@@ -205,6 +205,14 @@ def test_reconstructs_filter_drops_what_the_consensus_does_not_trust():
     assert keep.sum() > 5000 and not (keep & untrusted).any()
     everything, _ = DepthFilter(min_confidence=0.0, **wide).apply(out, rect)
     assert everything[untrusted & ~occluded].all()
+    # At any positive threshold, with speckle removal too, the kept pixels and depths are those of
+    # the map with the untrusted pixels left empty.
+    emptied = MatchResult(np.where(untrusted, np.float32(np.nan), out.disparity_px), out.occlusion_prob, out.confidence)
+    for filt in (DepthFilter(min_confidence=threshold, **wide), DepthFilter(min_confidence=1e-6, depth_range_mm=(1e-3, 1e9),
+                                                                              speckle_px_per_mpx=20000)):
+        keep_dense, depth_dense = filt.apply(out, rect)
+        keep_empty, depth_empty = filt.apply(emptied, rect)
+        assert np.array_equal(keep_dense, keep_empty) and np.array_equal(depth_dense, depth_empty, equal_nan=True)
 
 
 def test_reconstruct_defaults_to_the_consensus_with_sttrs_confidence_threshold():

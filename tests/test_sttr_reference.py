@@ -67,12 +67,16 @@ def test_inference_matches_published_outputs(name):
     # (small_s2_odd has one such pixel), the summation order of the thread count in use decides,
     # and the context adjustment layer spreads that pixel's disparity around it. Every other
     # pixel must match.
-    flipped = (out["disparity_low_res"] - ref["disp_pred_low_res"]).abs() > 1e-3
+    flipped = (out["disparity_low_res"] - ref["disp_pred_low_res"]).abs()[0] > 1e-3
+    near_flip = torch.zeros(out["disparity"].shape[1:], dtype=torch.bool)
     if flipped.any():
         assert flipped.sum() <= max(1, flipped.numel() // 1000)
-        assert (_match_gaps(model, v).view(flipped.shape[1:])[flipped[0]] < 1e-4).all(), "a mismatch that is no tie"
-    off = (out["disparity"] - ref["disp_pred"]).abs() > 5e-3
-    assert off.sum() <= 0.01 * off.numel() * int(flipped.sum())
+        assert (_match_gaps(model, v).view(flipped.shape)[flipped] < 1e-4).all(), "a mismatch that is no tie"
+        for r, c in torch.nonzero(flipped).tolist():  # the layer's reach around each tie, px
+            y, x = int(out["sampled_rows"][r]), int(out["sampled_cols"][c])
+            near_flip[max(0, y - 16):y + 17, max(0, x - 16):x + 17] = True
+    off = (out["disparity"] - ref["disp_pred"]).abs()[0] > 5e-3
+    assert not (off & ~near_flip).any()
 
 
 @pytest.mark.parametrize("name", ["small_s3", "small_light_s4", "small_s1"])

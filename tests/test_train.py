@@ -92,10 +92,14 @@ def test_training_keeps_a_weight_average_across_a_resume_and_exports_it(tmp_path
     first = torch.load(run / "checkpoint_last.pt", weights_only=False)
     floats = {k for k, v in first["model"]["state_dict"].items() if v.is_floating_point()}
     assert first["ema_decay"] == 0.5 and set(first["ema"]) == floats and len(floats) > 20
-    train(_cfg(run, 5), progress=False)  # resumed without --ema: the average goes on
+    train(_cfg(run, 4), progress=False)  # resumed without --ema: the average goes on
     state = torch.load(run / "checkpoint_last.pt", weights_only=False)
-    assert state["ema_decay"] == 0.5 and state["step"] == 5
+    assert state["ema_decay"] == 0.5 and state["step"] == 4
+    assert json.loads((run / "config.json").read_text())["ema"] == 0.5
     current, averaged = state["model"]["state_dict"], state["ema"]
+    # Continued, not restarted: the step-3 average moved half way to the step-4 weights.
+    for k in floats:
+        torch.testing.assert_close(averaged[k], 0.5 * first["ema"][k] + 0.5 * current[k].float())
     moved = [k for k in current if not torch.equal(current[k], first["model"]["state_dict"][k])]
     lagging = [k for k in moved if not torch.allclose(averaged[k], current[k], rtol=0, atol=1e-6)]
     assert len(moved) > 20 and len(lagging) > 0.8 * len(moved)  # behind the weights it averages
@@ -104,12 +108,22 @@ def test_training_keeps_a_weight_average_across_a_resume_and_exports_it(tmp_path
     assert torch.load(tmp_path / "average.pt", weights_only=False)["meta"]["weights"].startswith("moving average")
     raw = sttr.load(export(run, tmp_path / "current.pt", weights="current")).state_dict()
     assert all(torch.equal(raw[k], current[k]) for k in current)
-    plain = tmp_path / "plain"
-    train(_cfg(plain, 1), progress=False)
+    train(replace(_cfg(run, 5), ema=0), progress=False)  # --ema 0 drops it
+    assert "ema" not in torch.load(run / "checkpoint_last.pt", weights_only=False)
+    assert json.loads((run / "config.json").read_text())["ema"] is None
     with pytest.raises(InputError, match="no weight average"):
-        export(plain, tmp_path / "x.pt", weights="average")
+        export(run, tmp_path / "x.pt", weights="average")
     with pytest.raises(InputError, match="does not exist"):
         export(tmp_path / "nowhere", tmp_path / "x.pt")
+
+
+def test_a_weight_average_of_another_model_is_refused_with_the_way_out():
+    model = sttr.build(TINY)
+    saved = {k: v.float() for k, v in model.state_dict().items() if v.is_floating_point()}
+    key = next(iter(saved))
+    saved[key] = torch.zeros(3)
+    with pytest.raises(InputError, match="--ema 0"):
+        WeightAverage(model, 0.9, saved)
 
 
 def test_ctrl_c_saves_the_step_in_progress_and_the_same_command_resumes(tmp_path):

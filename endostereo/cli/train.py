@@ -67,7 +67,7 @@ def register(subparsers) -> None:
     p.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="also keep a moving average of the weights (e.g. 0.998: about the last 500 steps), saved "
                         "with each checkpoint and written by --export; batch-2 steps are noisy and the average "
-                        "smooths them (default: none)")
+                        "smooths them. A resume goes on with the run's average; 0 drops it (default: none)")
     p.add_argument("--export", nargs=2, metavar=("RUN_DIR", "FILE"),
                    help="write RUN_DIR's weights as an endostereo checkpoint and exit: the moving average where "
                         "the run keeps one (--export-weights)")

@@ -21,9 +21,9 @@ is STTR's (its occlusion output is the better one: SCARED IoU 0.922 against SGBM
 is the confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as
 dense as STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores
 it so, as it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels
-at any positive ``--min-confidence`` (mesh accuracy pays for the density: docs/reconstruct.md).
-Where the two conflict SGBM is right far more often than STTR, smooth or not (Middlebury: wrong on
-4 % of those pixels against STTR's 45 %), hence SGBM's value there.
+at any positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels.
+Where the two conflict and STTR is smooth, SGBM was wrong less often than STTR (Middlebury: on 4 %
+of those pixels against STTR's 45 %; Scene Flow 61 against 69 %), hence SGBM's value there.
 """
 from __future__ import annotations
 
@@ -95,7 +95,8 @@ class ConsensusMatcher:
     """STTR and SGBM on the same pair, combined as the module docstring says.
 
     Args:
-        sttr: the STTR matcher (gives the occlusion probability and the confidence).
+        sttr: the STTR matcher (gives the occlusion probability, and the confidence of the pixels
+            the consensus trusts).
         sgbm: the SGBM matcher (where its occlusion probability exceeds 0.5 it has no trustworthy
             answer).
         agreement_px: largest difference of two disparities that agree, px.

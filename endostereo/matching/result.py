@@ -19,7 +19,9 @@ class MatchResult:
     Attributes:
         disparity_px: H x W float32, x_left - x_right in px (NaN where the matcher has no answer).
         occlusion_prob: H x W float32 in [0, 1], probability the pixel is not visible in the right view.
-        confidence: H x W float32 in [0, 1], how sure the matcher is of the disparity.
+        confidence: H x W float32 in [0, 1], how sure the matcher is of the disparity (0: a value
+            the matcher gives but does not vouch for, such as the consensus's untrusted pixels;
+            the depth filter drops it at any positive ``min_confidence``).
     """
 
     disparity_px: np.ndarray

@@ -56,7 +56,8 @@ FINGERPRINT_DECIDED_BY = ("matcher", "scene", "instrument_masks")
 #: STTR's (its matching mass) at 0.2 drops wrong matches that survive the occlusion and speckle
 #: tests at almost no cost in completeness; SGBM's (a ZNCC) at any threshold dropped far more
 #: right pixels than wrong ones (docs/reconstruct.md, "Decisions"). The consensus's confidence is
-#: STTR's, so it shares STTR's threshold.
+#: STTR's, so it shares STTR's threshold; its untrusted pixels have confidence 0, so any positive
+#: threshold drops them.
 DEFAULT_MIN_CONFIDENCE = {"sttr+sgbm": 0.2, "sttr": 0.2, "sgbm": 0.0}
 
 

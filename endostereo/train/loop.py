@@ -82,7 +82,8 @@ class TrainConfig:
     max_minutes: float | None = None      # stop (with a checkpoint) after this wall time
     device: str = "auto"
     train_only: str = "all"               # "all", or "cal": the context adjustment layer alone
-    ema: float | None = None              # decay of the weights' moving average (None: none kept)
+    ema: float | None = None              # decay of the weights' moving average (None: as the run
+                                          # folder has it, 0: keep none)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -144,8 +145,10 @@ class WeightAverage:
             raise InputError(f"the weight average's decay must lie in (0, 1), e.g. 0.998; got {decay}")
         self.decay = float(decay)
         own = model.state_dict()
-        if state is not None and set(state) != {k for k, v in own.items() if v.is_floating_point()}:
-            raise InputError("the saved weight average does not match the model's parameters")
+        if state is not None and (set(state) != {k for k, v in own.items() if v.is_floating_point()}
+                                  or any(state[k].shape != own[k].shape for k in state)):
+            raise InputError("the saved weight average does not match the model's parameters; "
+                             "resume with --ema 0 to drop it, or export --export-weights current")
         source = state if state is not None else own
         self.average = {k: source[k].detach().to(own[k].device, torch.float32).clone()
                         for k, v in own.items() if v.is_floating_point()}
@@ -235,14 +238,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         gen.set_state(state["augment_rng"])
     average = None
     saved_average = state.get("ema") if state else None
-    if cfg.ema is not None or saved_average is not None:
+    if cfg.ema != 0 and (cfg.ema is not None or saved_average is not None):
         # A resume continues the saved average (at its own decay unless cfg.ema names one, so a
-        # resume without --ema does not drop it); a run that kept none starts it from its weights.
+        # resume without --ema does not drop it; --ema 0 does); a run that kept none starts it
+        # from its weights.
         decay = cfg.ema if cfg.ema is not None else state["ema_decay"]
         average = WeightAverage(model, decay, saved_average)
     precision = resolve_precision(cfg.precision, device)
     record = asdict(cfg)
     record["precision"] = precision
+    record["ema"] = average.decay if average is not None else None
     config_path = out / "config.json"
     if state and config_path.exists():
         # --init only acts on a fresh run; a resume keeps the record of what the weights started from.
