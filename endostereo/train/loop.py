@@ -16,7 +16,9 @@ entropy). A step costs about a quarter of a full one on a CPU (docs/model-card.m
 after every optimiser step and saved with them; :func:`export` then writes the average. With batch 2
 the weights at any one step are noisy (neighbouring checkpoints differ by ~0.4 points on
 Middlebury), and the average over the last ~1 / (1 - decay) steps smooths that noise the way a
-lower learning rate does, without slowing the line it averages.
+lower learning rate does, without slowing the line it averages (decay 0.998 over 1,392 steps of
+the default model: 1.8 and 2.0 points better on Middlebury and Scene Flow than the weights at the
+same step; docs/model-card.md, "Releases").
 
 A run directory holds ``checkpoint_last.pt`` (model, optimiser, step, random state, average), ``log.csv``
 (one line per step) and ``loss.png``; rerunning with the same directory resumes. Ctrl-C finishes
