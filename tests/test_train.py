@@ -78,7 +78,7 @@ def test_weight_average_is_the_exponential_moving_average_of_the_steps():
     for target in ([[3.0, 2.0]], [[5.0, -2.0]]):
         with torch.no_grad():
             model.weight.copy_(torch.tensor(target))
-        average.update(model)
+        average.update()
     # 0.75 * (0.75 * (1, 2) + 0.25 * (3, 2)) + 0.25 * (5, -2) = 0.75 * (1.5, 2) + (1.25, -0.5)
     np.testing.assert_allclose(average.state_dict_for(model)["weight"].numpy(), [[2.375, 1.0]], rtol=1e-6)
     assert average.state_dict_for(model)["bias"].item() == 4.0  # never moved

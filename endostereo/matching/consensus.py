@@ -146,9 +146,7 @@ class ConsensusMatcher:
         disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
-        confidence = sttr.confidence
-        if (conflict | rough_alone).any():
-            confidence = np.where(conflict | rough_alone, np.float32(0.0), confidence).astype(np.float32)
+        confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:

@@ -32,7 +32,7 @@ from endostereo.synth.world import World, build_world
 LAYOUTS: tuple[str, ...] = ("separate", "top-bottom", "side-by-side", "images")
 VIDEO_NAMES = {"separate": ("left.mp4", "right.mp4"), "top-bottom": ("rgb.mp4",), "side-by-side": ("stereo.mp4",)}
 GROUND_TRUTH = "ground_truth"
-#: Largest breathing amplitude ``--deform`` accepts, mm (real breathing moves tissue 2-15 mm).
+#: Largest breathing amplitude ``--deform`` accepts, mm (real breathing moves the tissue by 2-15 mm).
 MAX_DEFORM_MM = 20.0
 
 

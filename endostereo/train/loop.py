@@ -154,12 +154,14 @@ class WeightAverage:
         source = state if state is not None else own
         self.average = {k: source[k].detach().to(own[k].device, torch.float32).clone()
                         for k, v in own.items() if v.is_floating_point()}
+        # The state dict's tensors share storage with the parameters, which the optimiser updates
+        # in place: kept once here, they need not be gathered again every step.
+        self._live = {k: own[k] for k in self.average}
 
     @torch.no_grad()
-    def update(self, model: torch.nn.Module) -> None:
-        own = model.state_dict()
+    def update(self) -> None:
         for k, avg in self.average.items():
-            avg.lerp_(own[k].detach().float(), 1.0 - self.decay)
+            avg.lerp_(self._live[k].float(), 1.0 - self.decay)
 
     def state_dict_for(self, model: torch.nn.Module) -> dict[str, torch.Tensor]:
         """``model``'s state dict with the averaged values (integer buffers as they are)."""
@@ -304,7 +306,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
                 else:
                     optim.step()
                 if average is not None:
-                    average.update(model)
+                    average.update()
                 m = sttr_metrics(outputs["disparity"].detach().float(), outputs["occlusion"].detach().float(), disp, occ)
                 last = {k: float(v.detach()) for k, v in losses.items()}
                 last.update(epe=m["epe"], px3_error=100.0 * m["error_px"] / max(m["total_px"], 1), iou=m["iou"],
@@ -386,12 +388,12 @@ def export(run_dir: str | Path, dest: str | Path, meta: dict | None = None, weig
 
     ``weights``: "auto" (the moving average where the run keeps one, else the current weights),
     "average" or "current"."""
+    if weights not in ("auto", "average", "current"):
+        raise InputError(f"weights must be auto, average or current, got {weights!r}")
     path = Path(run_dir) / "checkpoint_last.pt"
     if not path.exists():
         raise InputError(f"{path} does not exist: RUN_DIR must be a run folder of endostereo train")
     state = torch.load(path, map_location="cpu", weights_only=False)
-    if weights not in ("auto", "average", "current"):
-        raise InputError(f"weights must be auto, average or current, got {weights!r}")
     if weights == "average" and "ema" not in state:
         raise InputError(f"{path} keeps no weight average: train with --ema to keep one")
     model = _model_from(state)
