@@ -17,7 +17,8 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 
 ``--variant`` replaces the three default rows (``sttr+sgbm``, ``sttr`` and ``sgbm``, each with
 the default settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
-sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such.
+sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such, lists with
+``;`` between their items (``sttr+sgbm:sttr_scales=1;0.5``).
 
 ``--reuse-matches`` keeps every STTR and SGBM output in OUT/matches (keyed by the matcher, its
 weights and the pair's pixels), so rows that differ only after matching (``agreement_px``,
@@ -71,11 +72,15 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
 
 
 def _variant(text: str) -> tuple[str, dict]:
-    """``MATCHER[:KEY=VALUE,...]`` -> (label, settings overrides)."""
+    """``MATCHER[:KEY=VALUE,...]`` -> (label, settings overrides); a list value separates its
+    items by ``;`` (``sttr+sgbm:sttr_scales=1;0.5``)."""
     matcher, _, rest = text.partition(":")
     overrides: dict = {"matcher": matcher}
     for item in filter(None, rest.split(",")):
         key, _, value = item.partition("=")
+        if ";" in value:
+            overrides[key] = value.replace(";", ",")  # the settings read "1,0.5"
+            continue
         try:
             overrides[key] = float(value) if "." in value or "e" in value.lower() else int(value)
         except ValueError:
@@ -102,14 +107,28 @@ class SavedMatches:
     def __getattr__(self, name: str):
         return getattr(self.inner, name)  # e.g. SttrMatcher.scale_factor, which the consensus asks
 
-    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+    def _path(self, left_rect: np.ndarray, right_rect: np.ndarray, size: int | None = None) -> Path:
         digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
-        path = self.folder / f"{self.name}-{digest[:20]}.npz"
+        return self.folder / f"{self.name}-{digest[:20]}{'' if size is None else f'-size{size}'}.npz"
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        path = self._path(left_rect, right_rect)
         if path.is_file():
             return MatchResult.load(path)
         result = self.inner.match(left_rect, right_rect)
         result.save(path)
         return result
+
+    def match_sizes(self, left_rect: np.ndarray, right_rect: np.ndarray) -> list[MatchResult]:
+        """SttrMatcher.match_sizes, each size's answer kept (the consensus asks for them)."""
+        count = len(self.inner.sizes(left_rect.shape[1], left_rect.shape[0]))
+        paths = [self._path(left_rect, right_rect, i) for i in range(count)]
+        if all(p.is_file() for p in paths):
+            return [MatchResult.load(p) for p in paths]
+        answers = self.inner.match_sizes(left_rect, right_rect)
+        for path, answer in zip(paths, answers):
+            answer.save(path)
+        return answers
 
 
 def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float,

@@ -1,9 +1,10 @@
 """Speckles and the confidence threshold: what each filter setting keeps, and how wrong it is.
 
     python3 benchmarks/speckles.py [--model default|FILE] [--sizes 0,100,200,400,800,1600]
-                                   [--confidences 0,0.05,0.1,0.2,0.3] [--range 1] [--picture PNG] [--cache DIR]
+                                   [--confidences 0,0.05,0.1,0.2,0.3] [--range 1] [--scales 1,0.75,0.5]
+                                   [--picture PNG] [--cache DIR]
 
-Runs STTR (stride 3, exact) once per sample, then applies ``DepthFilter`` with every speckle size
+Runs STTR (stride 3, exact, at the sizes ``--scales`` names, as reconstruct does) once per sample, then applies ``DepthFilter`` with every speckle size
 (px per megapixel, ``--sizes``) and minimum confidence (``--confidences``):
 
 * on the samples with disparity ground truth (Middlebury 2014, Scene Flow): density (kept share of
@@ -34,6 +35,7 @@ from endostereo.depth import (
     DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX, DEFAULT_SPECKLE_RANGE_PX, DepthFilter, disparity_range_px,
 )
 from endostereo.matching import ConsensusMatcher, MatchResult, SgbmMatcher, SttrMatcher
+from endostereo.matching.sttr import DEFAULT_SCALES, check_scales, median_of_sizes, spread_px
 from endostereo.pipeline.recording import open_recording
 from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE, DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.train.datasets import FolderStereoDataset
@@ -52,6 +54,11 @@ class _Identity:
     @staticmethod
     def depth_from_disparity(disparity_px: np.ndarray) -> np.ndarray:
         return np.where(disparity_px > 0, 100.0, np.nan).astype(np.float32)
+
+
+def _scales_tag(matcher: SttrMatcher) -> str:
+    """Cache names of one size stay those of the runs made before STTR matched at several."""
+    return "" if matcher.scales == (1.0,) else "_scales" + "_".join(f"{f:g}" for f in matcher.scales)
 
 
 def _cached(cache: Path | None, name: str, compute) -> MatchResult:
@@ -101,7 +108,7 @@ def truth_rows(matcher, sizes, confidences, cache, range_px: float = DEFAULT_SPE
     print("|---|---|---|---|---|---|---|")
     for name, kind in TRUTH_SAMPLES:
         sample = FolderStereoDataset(SHARED / name, kind)[0]
-        match = _cached(cache, kind, lambda: matcher.match(sample.left, sample.right))
+        match = _cached(cache, kind + _scales_tag(matcher), lambda: matcher.match(sample.left, sample.right))
         scored = scored_pixels(sample) & ~sample.occ_mask
         wrong = np.abs(match.disparity_px - sample.disp) > THRESHOLD_PX
         for conf in confidences:
@@ -123,7 +130,17 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     left, right = rect.rectify(frame.left, frame.right)
     valid = rect.valid_left
     k = matcher.scale_factor(left.shape[1], left.shape[0])
-    sttr = _cached(cache, "scared_raw" + (f"_1of{k}" if k > 1 else ""), lambda: matcher.match(left, right))
+    tag = "scared_raw" + (f"_1of{k}" if k > 1 else "") + _scales_tag(matcher)
+    computed: list[MatchResult] = []  # every size at once, the first time one is not cached
+
+    def size(i: int) -> MatchResult:
+        if not computed:
+            computed.extend(matcher.match_sizes(left, right))
+        return computed[i]
+
+    count = len(matcher.sizes(left.shape[1], left.shape[0]))
+    answers = [_cached(cache, tag if count == 1 else f"{tag}_size{i}", lambda i=i: size(i)) for i in range(count)]
+    sttr = median_of_sizes(answers)
     low, high = disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM)
     sgbm_matcher = SgbmMatcher.for_disparity_range(low, high, image_width=left.shape[1])
     sgbm = _cached(cache, "scared_raw_sgbm", lambda: sgbm_matcher.match(left, right))
@@ -133,7 +150,8 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     print(f"\n| SCARED d1 kf1 ({left.shape[1]}x{left.shape[0]}) | min confidence | speckle px/Mpx | kept % | {labels} "
           "| kept off SGBM % | removed off SGBM % |")
     print("|---|---|---|---|" + "---|" * (len(REGION_BINS) + 2))
-    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm, sttr_scale=k)  # weighted as reconstruct does
+    # Weighted and checked for the sizes' spread as reconstruct does.
+    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm, sttr_scale=k, sttr_spread_px=spread_px(answers))
     rows = (("STTR", sttr, confidences), ("STTR+SGBM", consensus, [DEFAULT_MIN_CONFIDENCE["sttr+sgbm"]]),
             ("SGBM", sgbm, confidences[:1]))
     for label, match, row_confidences in rows:
@@ -184,11 +202,14 @@ def main() -> None:
                         help="disparity step within one region on the ground-truth samples, px (default 1)")
     parser.add_argument("--picture", type=Path, help="write the SCARED depth maps before / after as this PNG")
     parser.add_argument("--cache", type=Path, help="keep the network's outputs in this folder")
+    parser.add_argument("--scales", default=",".join(f"{f:g}" for f in DEFAULT_SCALES),
+                        help="STTR's sizes, fractions of the working size (default: reconstruct's; 1: one size)")
     args = parser.parse_args()
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
     # As reconstruct runs it: pairs wider than its default are matched at a whole fraction of their size.
-    matcher = SttrMatcher.load(args.model, stride=3, mode="exact", max_width_px=DEFAULT_STTR_MAX_WIDTH_PX)
+    matcher = SttrMatcher.load(args.model, stride=3, mode="exact", max_width_px=DEFAULT_STTR_MAX_WIDTH_PX,
+                               scales=check_scales(float(v) for v in args.scales.split(",")))
     truth_rows(matcher, sizes, confidences, args.cache, args.range)
     scared_rows(matcher, sizes, confidences, args.cache, args.picture)
 

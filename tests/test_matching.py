@@ -139,3 +139,91 @@ def test_sttr_default_weights_load_or_fail_clearly():
             SttrMatcher.load("default", device="cpu")
     with pytest.raises(InputError, match="does not exist"):
         SttrMatcher.load("/nonexistent/weights.pt", device="cpu")
+
+
+def test_sttr_scales_are_checked_and_put_largest_first():
+    import argparse
+
+    from endostereo.cli._args import scales
+    from endostereo.matching.sttr import check_scales
+
+    assert check_scales([0.5, 1, 0.75, 1.0]) == (1.0, 0.75, 0.5)
+    for bad in ([], [0.0], [1.5], [-0.5]):
+        with pytest.raises(ValueError, match="scales"):
+            check_scales(bad)
+    assert scales("1,0.5") == (1.0, 0.5)
+    with pytest.raises(argparse.ArgumentTypeError, match=r"e\.g\. 1,0\.75,0\.5"):
+        scales("1,2")
+    with pytest.raises(ValueError, match="scales"):
+        SttrMatcher(sttr_tiny(), scales=(2.0,))
+
+
+def sttr_tiny():
+    from endostereo import sttr
+
+    torch.manual_seed(0)
+    return sttr.build(TINY_STTR)
+
+
+def test_sttr_matches_at_each_scale_whose_sides_stay_at_128_px_or_more():
+    model = sttr_tiny()
+    assert SttrMatcher(model).sizes(640, 512) == [(640, 512), (480, 384), (320, 256)]
+    assert SttrMatcher(model).sizes(200, 160) == [(200, 160)]  # 150 x 120 and 100 x 80 are too small
+    assert SttrMatcher(model).sizes(300, 180) == [(300, 180), (225, 135)]
+    # Scales are fractions of the working size, after a wide pair's whole-fraction shrink.
+    assert SttrMatcher(model, max_width_px=1024).sizes(1280, 1024) == [(640, 512), (480, 384), (320, 256)]
+    assert SttrMatcher(model, scales=(1,)).sizes(640, 512) == [(640, 512)]
+    assert SttrMatcher(model, scales=(0.5,)).sizes(640, 512) == [(320, 256)]
+    assert SttrMatcher(model, scales=(0.75, 0.5)).sizes(200, 160) == [(200, 160)]  # all too small: the pair's
+
+
+def test_median_of_sizes_takes_each_maps_middle_value():
+    from endostereo.matching.sttr import median_of_sizes, spread_px
+
+    def result(d, o, c):
+        return MatchResult(np.array([[d]], np.float32), np.array([[o]], np.float32), np.array([[c]], np.float32))
+
+    answers = [result(10.0, 0.1, 0.9), result(30.0, 0.8, 0.2), result(11.0, 0.2, 0.5)]
+    m = median_of_sizes(answers)
+    assert (m.disparity_px[0, 0], m.occlusion_prob[0, 0], m.confidence[0, 0]) == (
+        np.float32(11.0), np.float32(0.2), np.float32(0.5))  # not the means 17, 0.37, 0.53
+    assert spread_px(answers)[0, 0] == 20.0
+
+
+def test_multi_scale_sttr_is_the_per_pixel_median_of_its_sizes_answers():
+    from endostereo import sttr
+
+    model = sttr_tiny()
+    left, right, _, _ = square_scene()
+    left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
+    result = SttrMatcher(model, scales=(1.0, 0.75, 0.5)).match(left, right)
+    maps = []
+    for size in ((256, 192), (192, 144), (128, 96)):
+        if size[1] < 128:
+            continue  # 128 x 96 is below STTR's smallest side
+        small = [cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in (left, right)]
+        pred = sttr.predict(model, *small, stride=3, mode="exact")
+        up = lambda m: cv2.resize(m, (256, 192), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+        maps.append((up(pred.disparity_px) * 256 / size[0], up(pred.occlusion_prob), up(pred.confidence)))
+    assert len(maps) == 2
+    for got, answers in zip((result.disparity_px, result.occlusion_prob, result.confidence), zip(*maps)):
+        np.testing.assert_allclose(got, (answers[0] + answers[1]) / 2, atol=1e-4)  # the median of two
+        assert got.dtype == np.float32
+
+
+def test_shipped_sttr_at_three_sizes_finds_a_wall_at_its_full_size_disparity():
+    """Each size's disparity is scaled back to the pair's pixels: a textured wall 24 px away in a
+    512 px wide pair is seen at 24, 18 and 12 px and reported at 24."""
+    from endostereo import sttr
+
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 255, (128, 300, 3)).astype(np.uint8)
+    wall = cv2.resize(noise, (600, 256), interpolation=cv2.INTER_LINEAR)
+    left, right = wall[:, 40:552].copy(), wall[:, 64:576].copy()
+    matcher = SttrMatcher(sttr.load("default"))
+    assert matcher.sizes(512, 256) == [(512, 256), (384, 192), (256, 128)]
+    out = matcher.match(left, right)
+    inner = (slice(None), slice(48, -8))
+    visible = out.occlusion_prob[inner] < 0.5
+    assert visible.mean() > 0.8
+    assert abs(np.median(out.disparity_px[inner][visible]) - 24.0) < 1.0

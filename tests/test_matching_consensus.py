@@ -124,6 +124,63 @@ def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
     assert out.confidence[4, 4] == np.float32(0.7) and (np.delete(out.confidence.ravel(), 4 * 8 + 4) == 0).all()
 
 
+def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
+    """A smooth STTR map whose sizes spread by more than max_spread_px is treated as rough: a
+    conflict there goes to SGBM, trusted; alone there, STTR's value is untrusted."""
+    sttr_d = np.full((8, 8), 10.0, np.float32)  # flat: smooth everywhere
+    sgbm_d = np.full((8, 8), 13.0, np.float32)  # disagrees everywhere ...
+    sgbm_d[:, :4] = np.nan  # ... where it answers (columns 4-7)
+    spread = np.zeros((8, 8), np.float32)
+    spread[:4, :] = 1.5  # rows 0-3: the sizes disagree
+    consensus = ConsensusMatcher(None, None, max_spread_px=1.0)
+    out = consensus.combine(_result(sttr_d), _result(sgbm_d), sttr_spread_px=spread)
+    conf = out.confidence
+    np.testing.assert_array_equal(out.disparity_px[:, 4:], 13.0)
+    np.testing.assert_array_equal(out.disparity_px[:, :4], 10.0)
+    assert (conf[:4, 4:] == np.float32(0.7)).all()  # conflict, sizes apart: SGBM's, trusted
+    assert (conf[4:, 4:] == 0).all()  # conflict, sizes agree: untrusted
+    assert (conf[:4, :4] == 0).all()  # STTR alone, sizes apart: untrusted
+    assert (conf[4:, :4] == np.float32(0.7)).all()  # STTR alone, sizes agree: trusted
+    # STTR at half size (k = 2): the limit holds at its working size, 1.5 px of the pair is 0.75 there.
+    half = consensus.combine(_result(sttr_d), _result(sgbm_d), sttr_scale=2, sttr_spread_px=spread)
+    assert (half.confidence[:, 4:] == 0).all()
+    # Without a spread (one size) or with a wider limit the flat map is smooth everywhere.
+    for out in (consensus.combine(_result(sttr_d), _result(sgbm_d)),
+                ConsensusMatcher(None, None, max_spread_px=2.0).combine(_result(sttr_d), _result(sgbm_d),
+                                                                        sttr_spread_px=spread)):
+        assert (out.confidence[:, 4:] == 0).all() and (out.confidence[:, :4] == np.float32(0.7)).all()
+    with pytest.raises(ValueError, match="max_spread_px"):
+        ConsensusMatcher(None, None, max_spread_px=-1)
+
+
+def test_consensus_asks_sttr_for_each_size_and_uses_their_spread():
+    from endostereo import sttr
+    from endostereo.matching.consensus import DEFAULT_MAX_SPREAD_PX
+    from endostereo.matching.sttr import median_of_sizes, spread_px
+
+    import torch
+
+    torch.manual_seed(0)
+    torch_model = sttr.build({"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1,
+                              "cal_feat_dim": 8, "cal_expansion_ratio": 2})
+    left, right, _, _ = square_scene()
+    left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
+    stm = SttrMatcher(torch_model)
+    sgbm = SgbmMatcher(num_disparities=32, block_size=5)
+    answers = stm.match_sizes(left, right)
+    assert [a.disparity_px.shape for a in answers] == [(192, 256), (192, 256)]  # 128 x 96 is too small
+    spread = spread_px(answers)
+    np.testing.assert_allclose(spread, np.abs(answers[0].disparity_px - answers[1].disparity_px), atol=1e-5)
+    assert spread_px(answers[:1]) is None and median_of_sizes(answers[:1]) is answers[0]
+    out = ConsensusMatcher(stm, sgbm).match(left, right)
+    expected = ConsensusMatcher(None, None).combine(median_of_sizes(answers), sgbm.match(left, right), 1, spread)
+    np.testing.assert_allclose(out.disparity_px, expected.disparity_px, atol=1e-4)
+    np.testing.assert_array_equal(out.confidence == 0, expected.confidence == 0)
+    # The random network's sizes disagree somewhere; there, without SGBM, nothing is trusted.
+    apart = (spread > DEFAULT_MAX_SPREAD_PX) & ~np.isfinite(sgbm.match(left, right).disparity_px)
+    assert apart.any() and (out.confidence[apart] == 0).all()
+
+
 def test_consensus_thresholds_are_what_decides():
     sttr_d = np.full((8, 8), 10.0, np.float32)
     sgbm_d = np.full((8, 8), 12.9, np.float32)
@@ -231,12 +288,34 @@ def test_only_consensus_runs_fingerprint_its_settings():
         assert "agreement_px" not in fingerprint and "max_roughness_px" not in fingerprint
     assert "sttr_max_width" not in ReconstructSettings(matcher="sgbm").fingerprint()
     assert ReconstructSettings(matcher="sttr").fingerprint()["sttr_max_width"] == 1024
+    assert "sttr_scales" not in ReconstructSettings(matcher="sgbm").fingerprint()
+    assert ReconstructSettings().fingerprint()["sttr_scales"] == [1.0, 0.75, 0.5]
     fingerprint = ReconstructSettings(agreement_px=5.0).fingerprint()
     assert fingerprint["agreement_px"] == 5.0 and fingerprint["max_roughness_px"] == 0.2
     with pytest.raises(InputError, match="--agreement"):
         ReconstructSettings(agreement_px=0).validate()
     with pytest.raises(InputError, match="--max-roughness"):
         ReconstructSettings(max_roughness_px=-1).validate()
+    with pytest.raises(InputError, match="--max-spread"):
+        ReconstructSettings(max_spread_px=-0.5).validate()
+    assert ReconstructSettings().fingerprint()["max_spread_px"] == 2.0
+    assert "max_spread_px" not in ReconstructSettings(matcher="sttr").fingerprint()
+
+
+def test_sttr_scales_setting_reads_a_list_or_text_and_refuses_what_no_run_can_use():
+    settings = ReconstructSettings(sttr_scales="0.5, 1")  # as endostereo.yaml may write it
+    settings.validate()
+    assert settings.sttr_scales == (1.0, 0.5) and settings.to_dict()["sttr_scales"] == [1.0, 0.5]
+    settings = ReconstructSettings(sttr_scales=1)
+    settings.validate()
+    assert settings.sttr_scales == (1.0,)
+    for bad in ("1,2", "0", "", "1,x", True, [1.5]):
+        with pytest.raises(InputError, match="--sttr-scales"):
+            ReconstructSettings(sttr_scales=bad).validate()
+    # Equal sets fingerprint alike, however they are written.
+    assert ReconstructSettings(sttr_scales="0.5,1,1").fingerprint() == ReconstructSettings(sttr_scales=[1, 0.5]).fingerprint()
+    # With one size the spread limit has nothing to compare: it leaves the fingerprint.
+    assert "max_spread_px" not in ReconstructSettings(sttr_scales=1).fingerprint()
 
 
 def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():

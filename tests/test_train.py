@@ -300,9 +300,27 @@ def test_shipped_weights_beat_plain_sgbm_and_find_occlusions(sample):
 
     kind, metric, bar = SHIPPED_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
-    matcher = SttrMatcher.load("default", stride=3, mode="exact")
+    matcher = SttrMatcher.load("default", stride=3, mode="exact", scales=(1.0,))  # the network alone
     value = evaluate(matcher, (data[i] for i in range(len(data))), progress=False).total[metric]
     assert (value < bar) if metric == "px3_error" else (value >= bar), (sample, metric, value)
+
+
+@pytest.mark.parametrize("sample", sorted(SHIPPED_BARS))
+def test_the_median_of_three_sizes_beats_one_size_with_the_shipped_weights(sample):
+    """The default STTR matcher (full, three-quarter and half size) errs less than the network at
+    full size, and keeps the occlusion output above the release bar."""
+    from endostereo.matching import SttrMatcher
+    from endostereo.train.evaluate import evaluate
+
+    kind, metric, bar = SHIPPED_BARS[sample]
+    data = FolderStereoDataset(shared_path("data", sample), kind)
+    total = lambda m: evaluate(m, (data[i] for i in range(len(data))), progress=False).total  # noqa: E731
+    one = total(SttrMatcher.load("default", scales=(1.0,)))
+    three = total(SttrMatcher.load("default"))
+    if metric == "px3_error":
+        assert three["px3_error"] < one["px3_error"] - 0.5 and three["epe"] < one["epe"], (sample, one, three)
+    else:
+        assert three["occ_iou"] >= bar, (sample, three)
 
 
 def test_shapes_without_scikit_image_stop_before_the_run_writes_anything(tmp_path, monkeypatch):

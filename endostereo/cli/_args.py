@@ -13,3 +13,14 @@ def size_wxh(text: str) -> tuple[int, int]:
     if w <= 0 or h <= 0:
         raise argparse.ArgumentTypeError(f"width and height must be positive, got {text!r}")
     return w, h
+
+
+def scales(text: str) -> tuple[float, ...]:
+    """``"1,0.75,0.5"`` -> (1.0, 0.75, 0.5): STTR's matching sizes, fractions of the working size."""
+    from endostereo.matching.sttr import check_scales
+
+    try:
+        return check_scales(float(v) for v in text.split(",") if v.strip())
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(
+            f"expected fractions in (0, 1] separated by commas, e.g. 1,0.75,0.5: {e}") from None

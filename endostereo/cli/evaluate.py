@@ -5,7 +5,9 @@ import argparse
 import json
 from pathlib import Path
 
+from endostereo.cli._args import scales
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
+from endostereo.matching.sttr import DEFAULT_SCALES
 
 EPILOG = """\
 examples:
@@ -33,15 +35,20 @@ def register(subparsers) -> None:
     p.add_argument("path", metavar="PATH", help="dataset folder")
     p.add_argument("--dataset", required=True, choices=("middlebury", "sceneflow", "kitti", "scared", "generic"))
     p.add_argument("--matcher", choices=("sttr", "sgbm", "sttr+sgbm"), default="sttr",
-                   help="sttr (default: the network alone), sgbm, or sttr+sgbm (STTR cross-checked by SGBM, "
-                        "reconstruct's default; scored dense, its untrusted pixels too, as STTR's "
+                   help="sttr (default: STTR alone, at the sizes of --sttr-scales), sgbm, or sttr+sgbm (STTR "
+                        "cross-checked by SGBM, reconstruct's default; scored dense, its untrusted pixels too, as STTR's "
                         "unconfident ones are: reconstruct drops them by their confidence 0)")
     p.add_argument("--model", default="default", help="STTR weights: default (shipped) or a checkpoint file")
     p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
     p.add_argument("--mode", choices=("exact", "fast"), default="exact")
     p.add_argument("--sttr-max-width", type=int, default=0, metavar="PX",
                    help="match pairs wider than PX with STTR at 1/k of their size, as reconstruct does "
-                        "(default 0: always at full size, as the paper scores)")
+                        "(default 0: always at full size)")
+    p.add_argument("--sttr-scales", type=scales, default=DEFAULT_SCALES, metavar="F,F,...",
+                   help="match with STTR at these fractions of that size and score the per-pixel median of "
+                        "the answers (default " + ",".join(f"{f:g}" for f in DEFAULT_SCALES) + ", as reconstruct "
+                        "runs it; 1: one size, as the paper scores the network; docs/sttr.md, "
+                        "\"Multi-scale matching\")")
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
@@ -65,7 +72,8 @@ def run(args) -> int:
             raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
         matcher = sgbm
     else:
-        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width)
+        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width,
+                                scales=args.sttr_scales)
         matcher = with_sgbm(sttr)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
@@ -74,7 +82,8 @@ def run(args) -> int:
         extra["before"] = evaluate(matcher, samples).total
         cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
         result = adapt(sttr.model, [(s.left, s.right) for s in samples], cfg)
-        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width))
+        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode,
+                                        max_width_px=args.sttr_max_width, scales=args.sttr_scales))
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": describe_matcher(matcher),

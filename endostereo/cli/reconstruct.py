@@ -8,13 +8,15 @@ from pathlib import Path
 
 from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.cli import _batch
+from endostereo.cli._args import scales
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import LAYOUTS
 from endostereo.errors import InputError
-from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX
+from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
+from endostereo.matching.sttr import DEFAULT_SCALES
 from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
 from endostereo.pipeline.settings import DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.sinks.progress import log_above_progress_bars
@@ -107,10 +109,19 @@ def register(subparsers) -> None:
                    help=f"sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies "
                         f"within PX (RMS) of a plane; only smooth STTR pixels fill SGBM's holes, rough ones "
                         f"are untrusted (confidence 0) (default {DEFAULT_MAX_ROUGHNESS_PX:g})")
+    g.add_argument("--max-spread", dest="max_spread_px", type=float, default=S, metavar="PX",
+                   help=f"sttr+sgbm: STTR counts as smooth only where its answers at its sizes (--sttr-scales) lie "
+                        f"within PX of each other; where they spread further the network guesses "
+                        f"(default {DEFAULT_MAX_SPREAD_PX:g})")
     g.add_argument("--stride", type=int, default=S, help="STTR attention stride; larger is faster and coarser (default 3)")
     g.add_argument("--sttr-max-width", dest="sttr_max_width", type=int, default=S, metavar="PX",
                    help="match wider pairs with STTR at 1/k of their size (the smallest whole k that brings them "
                         f"within PX), its outputs resized back; 0: always at full size (default {DEFAULT_STTR_MAX_WIDTH_PX})")
+    g.add_argument("--sttr-scales", dest="sttr_scales", type=scales, default=S, metavar="F,F,...",
+                   help="match with STTR at these fractions of that size and keep the per-pixel median of the "
+                        "answers, which drops most errors one size makes alone; 1: the working size alone, in "
+                        "about half the default's time "
+                        f"(default {','.join(f'{f:g}' for f in DEFAULT_SCALES)}; docs/sttr.md, \"Multi-scale matching\")")
     g.add_argument("--mode", choices=("exact", "fast"), default=S,
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,

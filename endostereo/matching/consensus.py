@@ -16,7 +16,10 @@ where its disparity is rough (depth edges, islands, noise), so per pixel:
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
 
 Smooth means that the disparity in the ``roughness_window`` around the pixel lies within
-``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`). The occlusion probability
+``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`) and, where STTR matched the
+pair at several sizes (:class:`SttrMatcher` ``scales``), that its answers there lie within
+``max_spread_px`` of each other: the sizes disagree where the network guesses (untextured areas,
+depth edges), and there its median is smooth and wrong as often as not. The occlusion probability
 is STTR's (its occlusion output is the better one: SCARED IoU 0.922 against SGBM's 0.774), and so
 is the confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as
 dense as STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores
@@ -31,6 +34,7 @@ import cv2
 import numpy as np
 
 from endostereo.matching.result import Matcher, MatchResult, describe_matcher
+from endostereo.matching.sttr import median_of_sizes, spread_px
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -40,6 +44,10 @@ DEFAULT_AGREEMENT_PX = 2.0
 DEFAULT_MAX_ROUGHNESS_PX = 0.2
 #: Side of the neighbourhood of that plane fit, px.
 DEFAULT_ROUGHNESS_WINDOW = 5
+#: STTR's answers at its several sizes agree at a pixel when they lie within this of each other,
+#: px: where they spread further it counts as rough (docs/reconstruct.md, "Decisions"). With one
+#: size the rule has nothing to compare.
+DEFAULT_MAX_SPREAD_PX = 2.0
 #: A plane fit needs at least this many finite disparities in the window.
 _MIN_FIT_PIXELS = 6
 
@@ -103,35 +111,46 @@ class ConsensusMatcher:
         max_roughness_px: STTR's disparity is smooth around a pixel when its plane-fit residual
             is at most this, px.
         roughness_window: side of that plane fit's neighbourhood, px (odd).
+        max_spread_px: where STTR matched at several sizes, the largest spread of their
+            disparities at which it still counts as smooth, px at STTR's working size.
     """
 
     name = "sttr+sgbm"
 
     def __init__(self, sttr: Matcher, sgbm: Matcher, agreement_px: float = DEFAULT_AGREEMENT_PX,
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
-                 roughness_window: int = DEFAULT_ROUGHNESS_WINDOW) -> None:
+                 roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
+                 max_spread_px: float = DEFAULT_MAX_SPREAD_PX) -> None:
         if agreement_px <= 0:
             raise ValueError(f"agreement_px must be positive, got {agreement_px}")
         if max_roughness_px < 0:
             raise ValueError(f"max_roughness_px must be >= 0, got {max_roughness_px}")
         if roughness_window < 3 or roughness_window % 2 == 0:
             raise ValueError(f"roughness_window must be odd and at least 3, got {roughness_window}")
+        if not max_spread_px >= 0:
+            raise ValueError(f"max_spread_px must be >= 0, got {max_spread_px}")
         self.sttr, self.sgbm = sttr, sgbm
         self.agreement_px = float(agreement_px)
         self.max_roughness_px = float(max_roughness_px)
         self.roughness_window = int(roughness_window)
+        self.max_spread_px = float(max_spread_px)
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
-                "roughness_window": self.roughness_window, "sttr": describe_matcher(self.sttr),
+                "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
+                "sttr": describe_matcher(self.sttr),
                 "sgbm": describe_matcher(self.sgbm)}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult, sttr_scale: int = 1) -> MatchResult:
+    def combine(self, sttr: MatchResult, sgbm: MatchResult, sttr_scale: int = 1,
+                sttr_spread_px: np.ndarray | None = None) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns).
 
         ``sttr_scale``: STTR matched the pair at 1/k of its size (:meth:`SttrMatcher.scale_factor`),
         so its disparity errors are k times as large; where the two agree they are weighted by
-        their inverse variances, 1 : k^2 (the plain mean at k = 1)."""
+        their inverse variances, 1 : k^2 (the plain mean at k = 1). ``sttr_spread_px``: H x W,
+        how far apart STTR's answers at its several sizes lie, px of the pair (:func:`spread_px`;
+        None: one size); ``max_spread_px`` applies to it at STTR's working size (spread / k), as it
+        was chosen at k = 1."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm = sttr.disparity_px, sgbm.disparity_px
@@ -139,6 +158,8 @@ class ConsensusMatcher:
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
+            if sttr_spread_px is not None:
+                smooth &= sttr_spread_px <= self.max_spread_px * sttr_scale
         sttr_answers = np.isfinite(d_sttr)
         # SGBM's value wherever it answers, else STTR's; then the mean where the two agree.
         disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)
@@ -152,4 +173,9 @@ class ConsensusMatcher:
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]
         scale = self.sttr.scale_factor(w, h) if hasattr(self.sttr, "scale_factor") else 1
-        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect), scale)
+        if hasattr(self.sttr, "match_sizes"):
+            answers = self.sttr.match_sizes(left_rect, right_rect)
+            sttr, spread = median_of_sizes(answers), spread_px(answers)
+        else:
+            sttr, spread = self.sttr.match(left_rect, right_rect), None
+        return self.combine(sttr, self.sgbm.match(left_rect, right_rect), scale, spread)

@@ -21,6 +21,29 @@ def torch_device(name: str = "auto") -> str:
 
 #: STTR's smallest image side, px (endostereo.sttr.predict refuses smaller pairs).
 MIN_SIDE_PX = 128
+#: Sizes, as fractions of the working size, at which STTR matches a pair; the per-pixel median of
+#: the three answers is the result. The shipped weights err in different places at different
+#: sizes (stride-3 sampling, distances the position encoding saw rarely, untextured areas wider
+#: than its reach), so the median drops most errors that one size makes alone: 3 px error 45.8 ->
+#: 38.5 % on Scene Flow, 13.6 -> 12.9 % on Middlebury, 10.8 -> 7.3 % on held-out flying shapes, for
+#: 1.7 times the time of one size (docs/sttr.md, "Multi-scale matching").
+DEFAULT_SCALES = (1.0, 0.75, 0.5)
+
+
+def check_scales(scales) -> tuple[float, ...]:
+    """The scales as a tuple of floats in (0, 1], largest first, without repeats.
+
+    Raises:
+        ValueError: none given, or one outside (0, 1].
+    """
+    values = tuple(float(f) for f in scales)
+    if not values:
+        raise ValueError("scales: give at least one size, e.g. 1 (full size only)")
+    bad = [f for f in values if not 0.0 < f <= 1.0]
+    if bad:
+        raise ValueError("scales must lie in (0, 1] (fractions of the working size), got "
+                         + ", ".join(f"{f:g}" for f in bad))
+    return tuple(sorted(set(values), reverse=True))
 
 
 class SttrMatcher:
@@ -33,12 +56,19 @@ class SttrMatcher:
         mode: "exact" (float32) or "fast" (bfloat16 matrix products).
         max_width_px: pairs wider than this are matched at 1/k of their size, the smallest
             whole k that brings them within it, and the outputs are resized back (disparity
-            scaled by the same factor); 0 or None: always at full size.
+            scaled by the same factor); 0 or None: always at full size. That size is the
+            working size.
+        scales: sizes, as fractions of the working size, at which the pair is matched; each
+            answer is resized back to the pair's size and the result is the per-pixel median of
+            the disparities, occlusion probabilities and confidences (:data:`DEFAULT_SCALES`;
+            ``(1.0,)``: the working size alone, as the paper scores). Sizes with a side below
+            STTR's 128 px are skipped (the working size is matched when all are).
     """
 
     name = "sttr"
 
-    def __init__(self, model, stride: int = 3, mode: str = "exact", max_width_px: int | None = None) -> None:
+    def __init__(self, model, stride: int = 3, mode: str = "exact", max_width_px: int | None = None,
+                 scales=DEFAULT_SCALES) -> None:
         if mode not in ("exact", "fast"):
             raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
         if max_width_px is not None and max_width_px < 0:
@@ -47,10 +77,11 @@ class SttrMatcher:
         self.stride = int(stride)
         self.mode = mode
         self.max_width_px = int(max_width_px or 0)
+        self.scales = check_scales(scales)
 
     @classmethod
     def load(cls, source: str = "default", stride: int = 3, mode: str = "exact", device: str = "auto",
-             max_width_px: int | None = None) -> "SttrMatcher":
+             max_width_px: int | None = None, scales=DEFAULT_SCALES) -> "SttrMatcher":
         """Load weights (``"default"``: the ones shipped with endostereo, or a checkpoint file).
 
         Raises:
@@ -58,11 +89,13 @@ class SttrMatcher:
         """
         from endostereo import sttr
 
-        return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode, max_width_px=max_width_px)
+        return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode, max_width_px=max_width_px,
+                   scales=scales)
 
     def describe(self) -> dict:
         config = getattr(self.model, "config", None)
         return {"name": self.name, "stride": self.stride, "mode": self.mode, "max_width_px": self.max_width_px,
+                "scales": list(self.scales),
                 "config": config.to_dict() if config is not None else None,
                 "device": str(next(self.model.parameters()).device)}
 
@@ -74,18 +107,59 @@ class SttrMatcher:
         k = -(-width_px // self.max_width_px)
         return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
 
-    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+    def sizes(self, width_px: int, height_px: int) -> list[tuple[int, int]]:
+        """(width, height) px of each size a ``width_px`` x ``height_px`` pair is matched at:
+        those of :attr:`scales` with both sides at least 128 px, or the working size alone when
+        none has."""
+        k = self.scale_factor(width_px, height_px)
+        working = (max(1, round(width_px / k)), max(1, round(height_px / k)))
+        sizes = []
+        for f in self.scales:
+            size = (max(1, round(width_px * f / k)), max(1, round(height_px * f / k)))
+            if min(size) >= MIN_SIDE_PX and size not in sizes:
+                sizes.append(size)
+        return sizes or [working]
+
+    def match_sizes(self, left_rect: np.ndarray, right_rect: np.ndarray) -> list[MatchResult]:
+        """One result per size of :meth:`sizes`, largest first, each resized back to the pair's
+        size (disparity in the pair's px)."""
         from endostereo import sttr
 
         h, w = left_rect.shape[:2]
-        k = self.scale_factor(w, h)
-        if k == 1:
-            pred = sttr.predict(self.model, left_rect, right_rect, stride=self.stride, mode=self.mode)
-            return MatchResult(disparity_px=pred.disparity_px, occlusion_prob=pred.occlusion_prob,
-                               confidence=pred.confidence)
-        small = (max(1, round(w / k)), max(1, round(h / k)))
-        shrink = lambda image: cv2.resize(image, small, interpolation=cv2.INTER_AREA)  # noqa: E731
-        pred = sttr.predict(self.model, shrink(left_rect), shrink(right_rect), stride=self.stride, mode=self.mode)
-        grow = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)  # noqa: E731
-        return MatchResult(disparity_px=(grow(pred.disparity_px) * np.float32(w / small[0])).astype(np.float32),
-                           occlusion_prob=grow(pred.occlusion_prob), confidence=grow(pred.confidence))
+        answers = []
+        for size in self.sizes(w, h):
+            if size == (w, h):
+                pred = sttr.predict(self.model, left_rect, right_rect, stride=self.stride, mode=self.mode)
+                answers.append(MatchResult(pred.disparity_px, pred.occlusion_prob, pred.confidence))
+                continue
+            shrink = lambda image: cv2.resize(image, size, interpolation=cv2.INTER_AREA)  # noqa: E731
+            pred = sttr.predict(self.model, shrink(left_rect), shrink(right_rect), stride=self.stride, mode=self.mode)
+            grow = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+            disparity = (grow(pred.disparity_px) * np.float32(w / size[0])).astype(np.float32)
+            answers.append(MatchResult(disparity, grow(pred.occlusion_prob), grow(pred.confidence)))
+        return answers
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        return median_of_sizes(self.match_sizes(left_rect, right_rect))
+
+
+def median_of_sizes(answers: list[MatchResult]) -> MatchResult:
+    """The per-pixel median of each map over the answers at several sizes (the answer itself for
+    one size)."""
+    if len(answers) == 1:
+        return answers[0]
+    def median(name: str) -> np.ndarray:
+        return np.median(np.stack([getattr(a, name) for a in answers]), axis=0).astype(np.float32)
+
+    return MatchResult(median("disparity_px"), median("occlusion_prob"), median("confidence"))
+
+
+def spread_px(answers: list[MatchResult]) -> np.ndarray | None:
+    """H x W float32: how far apart the sizes' disparities are (largest - smallest), px; None for
+    one size. Where the sizes agree within 1 px the shipped weights err (> 3 px) on 2 - 3 % of the
+    pixels, where they spread by more than 10 px on 72 - 81 % (docs/sttr.md, "Multi-scale
+    matching")."""
+    if len(answers) < 2:
+        return None
+    stack = np.stack([a.disparity_px for a in answers])
+    return (stack.max(axis=0) - stack.min(axis=0)).astype(np.float32)

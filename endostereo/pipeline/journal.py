@@ -101,6 +101,13 @@ def has_previous_run(out: Path, settings: ReconstructSettings) -> bool:
     return found
 
 
+def _flag_value(value) -> str:
+    """A setting's value as its flag takes it: lists comma-separated (``--sttr-scales 1``)."""
+    if isinstance(value, (list, tuple)):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+    return str(value)
+
+
 def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) -> dict[int, dict]:
     """Records of frames finished by a previous run in ``out`` (resume), after checking that it
     used the same settings; an empty dict for a fresh run."""
@@ -119,12 +126,14 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
         mattered = set(ReconstructSettings(**shape).fingerprint())
         before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before and k in mattered},
                   **before}
-        # A setting one side leaves out (it did not matter there) had its default value.
-        shown = lambda fp, k: fp.get(k, getattr(ReconstructSettings, k, None))  # noqa: E731
+        # A setting one side leaves out (it did not matter there) had its default value (as JSON
+        # has it: a tuple default compares as the list a report holds).
+        shown = lambda fp, k: json.loads(json.dumps(fp.get(k, getattr(ReconstructSettings, k, None))))  # noqa: E731
         changed = sorted(k for k in set(before) | set(now) if shown(before, k) != shown(now, k))
         if changed:
             detail = ", ".join(f"{k}: {shown(before, k)!r} -> {shown(now, k)!r}" for k in changed)
-            flags = [f"{CHANGED_DEFAULT_FLAGS[k]} {shown(before, k)}" for k in changed if k in CHANGED_DEFAULT_FLAGS]
+            flags = [f"{CHANGED_DEFAULT_FLAGS[k]} {_flag_value(shown(before, k))}" for k in changed
+                     if k in CHANGED_DEFAULT_FLAGS]
             hint = f" (pass {' '.join(flags)} to continue the previous run)" if flags else ""
             raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}){hint}; "
                              "use the same settings, or --overwrite")

@@ -54,10 +54,11 @@ def build_matcher(settings: ReconstructSettings, rect: Rectification,
     if settings.matcher == "sgbm":
         return sgbm()
     sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device,
-                                 max_width_px=settings.sttr_max_width))
+                                 max_width_px=settings.sttr_max_width, scales=settings.sttr_scales))
     if settings.matcher == "sttr":
         return sttr
-    return ConsensusMatcher(sttr, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px)
+    return ConsensusMatcher(sttr, sgbm(), agreement_px=settings.agreement_px,
+                            max_roughness_px=settings.max_roughness_px, max_spread_px=settings.max_spread_px)
 
 
 def _versions() -> dict:

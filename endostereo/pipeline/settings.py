@@ -12,7 +12,8 @@ from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.errors import InputError
 from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
-from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX
+from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
+from endostereo.matching.sttr import DEFAULT_SCALES, check_scales
 from endostereo.io.frames import FrameRange
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import Manifest
@@ -34,15 +35,20 @@ _DYNAMIC_ONLY = ("scene", "memory_s", "keyframe_every")
 _MASKING_ONLY = ("instrument_margin_px",)
 _SEGMENTER_ONLY = ("instrument_segmenter",)
 #: Settings of the STTR + SGBM consensus only (runs of the other matchers leave them out).
-_CONSENSUS_ONLY = ("agreement_px", "max_roughness_px")
+_CONSENSUS_ONLY = ("agreement_px", "max_roughness_px", "max_spread_px")
+#: Settings that only matter while STTR matches at several sizes.
+_SEVERAL_SIZES_ONLY = ("max_spread_px",)
 #: Settings of the runs that use STTR (SGBM runs leave them out).
-_STTR_ONLY = ("sttr_max_width",)
+_STTR_ONLY = ("sttr_max_width", "sttr_scales")
 #: What runs made before a setting existed did, for comparing their fingerprints on --resume.
-FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off", "sttr_max_width": 0}
+#: (Runs before --max-spread matched at one size, where the spread rule never applies: any value
+#: reproduces them, so they count as made with the default.)
+FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off", "sttr_max_width": 0, "sttr_scales": [1.0],
+                              "max_spread_px": DEFAULT_MAX_SPREAD_PX}
 #: Settings whose default changed since earlier versions, and their flags: a resume refused for
 #: one of them says which flag continues the previous run.
 CHANGED_DEFAULT_FLAGS = {"matcher": "--matcher", "instrument_masks": "--instrument-masks",
-                         "sttr_max_width": "--sttr-max-width"}
+                         "sttr_max_width": "--sttr-max-width", "sttr_scales": "--sttr-scales"}
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)
@@ -70,9 +76,11 @@ class ReconstructSettings:
     Matching:
         matcher ("sttr+sgbm" | "sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
         ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda"),
-        sttr_max_width (STTR matches wider pairs at 1/k of their size; 0: always full size);
+        sttr_max_width (STTR matches wider pairs at 1/k of their size; 0: always full size),
+        sttr_scales (fractions of that working size STTR matches at, the per-pixel median kept);
         for "sttr+sgbm": agreement_px (largest difference of agreeing disparities) and
-        max_roughness_px (where only STTR answers, its largest plane-fit residual kept).
+        max_roughness_px (where only STTR answers, its largest plane-fit residual kept) and
+        max_spread_px (the largest spread of STTR's sizes' answers at which it counts as smooth).
     Filtering and depth:
         occlusion_threshold (drop above), min_confidence (drop below; None: the matcher's
         :data:`DEFAULT_MIN_CONFIDENCE`), depth_range_mm (near, far),
@@ -109,8 +117,10 @@ class ReconstructSettings:
     mode: str = "exact"
     device: str = "auto"
     sttr_max_width: int = DEFAULT_STTR_MAX_WIDTH_PX
+    sttr_scales: tuple[float, ...] = DEFAULT_SCALES
     agreement_px: float = DEFAULT_AGREEMENT_PX
     max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX
+    max_spread_px: float = DEFAULT_MAX_SPREAD_PX
 
     occlusion_threshold: float = 0.5
     min_confidence: float | None = None
@@ -142,6 +152,17 @@ class ReconstructSettings:
 
     def __post_init__(self) -> None:
         self.depth_range_mm = tuple(float(v) for v in self.depth_range_mm)  # type: ignore[assignment]
+        # "1,0.75,0.5" or a number in endostereo.yaml; largest first without repeats, so equal sets
+        # fingerprint alike. What check_scales refuses stays as given, for validate() to name.
+        scales = self.sttr_scales
+        if isinstance(scales, str):
+            scales = tuple(v for v in scales.split(",") if v.strip())
+        elif isinstance(scales, (int, float)) and not isinstance(scales, bool):
+            scales = (scales,)
+        try:
+            self.sttr_scales = check_scales(scales)
+        except (TypeError, ValueError):
+            self.sttr_scales = scales
         # YAML reads a bare off / on in endostereo.yaml as a boolean.
         if isinstance(self.instrument_masks, bool):
             self.instrument_masks = "auto" if self.instrument_masks else "off"
@@ -184,8 +205,15 @@ class ReconstructSettings:
         need(self.mode in ("exact", "fast"), f"--mode must be exact or fast, got {self.mode!r}")
         need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
         need(self.sttr_max_width >= 0, f"--sttr-max-width must be >= 0 px, got {self.sttr_max_width}")
+        try:
+            if isinstance(self.sttr_scales, (bool, str)):
+                raise ValueError(f"expected fractions in (0, 1] such as 1,0.75,0.5, got {self.sttr_scales!r}")
+            self.sttr_scales = check_scales(self.sttr_scales)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"--sttr-scales: {e}") from None
         need(self.agreement_px > 0, f"--agreement must be a positive number of px, got {self.agreement_px}")
         need(self.max_roughness_px >= 0, f"--max-roughness must be >= 0 px, got {self.max_roughness_px}")
+        need(self.max_spread_px >= 0, f"--max-spread must be >= 0 px, got {self.max_spread_px}")
         need(0.0 <= self.occlusion_threshold <= 1.0, f"--occlusion-threshold must lie in [0, 1], got {self.occlusion_threshold}")
         need(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
              f"--min-confidence must lie in [0, 1], got {self.min_confidence}")
@@ -206,10 +234,13 @@ class ReconstructSettings:
         need(self.partial_mesh_every >= 0, f"--mesh-every must be >= 0, got {self.partial_mesh_every}")
         need(not (self.resume and self.overwrite), "--resume and --overwrite exclude each other")
         FrameRange(self.start, self.end, self.every)
-        if self.matcher != "sttr+sgbm" and (self.agreement_px, self.max_roughness_px) != (
-                DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX):
-            log.warning("--agreement and --max-roughness are for --matcher sttr+sgbm; --matcher %s ignores them",
-                        self.matcher)
+        if self.matcher != "sttr+sgbm" and (self.agreement_px, self.max_roughness_px, self.max_spread_px) != (
+                DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX):
+            log.warning("--agreement, --max-roughness and --max-spread are for --matcher sttr+sgbm; --matcher %s "
+                        "ignores them", self.matcher)
+        elif len(self.sttr_scales) == 1 and self.max_spread_px != DEFAULT_MAX_SPREAD_PX:
+            log.warning("--max-spread compares STTR's sizes; with --sttr-scales %g there is one, so it does nothing",
+                        self.sttr_scales[0])
         if self.scene == "static":
             # Not an error (a manifest may keep them for other runs), but say they do nothing here.
             unused = [f"{flag} {value:g}" for flag, value, default in (
@@ -232,6 +263,7 @@ class ReconstructSettings:
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)
         data["depth_range_mm"] = list(self.depth_range_mm)
+        data["sttr_scales"] = list(self.sttr_scales) if isinstance(self.sttr_scales, tuple) else self.sttr_scales
         data["confidence_threshold"] = self.confidence_threshold  # what ran, whoever chose it
         return data
 
@@ -242,5 +274,9 @@ class ReconstructSettings:
             + (_MASKING_ONLY if self.instrument_masks == "off" else ()) \
             + (_SEGMENTER_ONLY if self.instrument_masks != "auto" else ()) \
             + (_CONSENSUS_ONLY if self.matcher != "sttr+sgbm" else ()) \
-            + (_STTR_ONLY if not self.uses_sttr else ())
+            + (_STTR_ONLY if not self.uses_sttr else ()) \
+            + (_SEVERAL_SIZES_ONLY if self._one_size() else ())
         return {k: v for k, v in self.to_dict().items() if k not in skip}
+
+    def _one_size(self) -> bool:
+        return isinstance(self.sttr_scales, tuple) and len(self.sttr_scales) == 1
