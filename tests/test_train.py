@@ -315,9 +315,9 @@ def test_the_median_of_three_sizes_beats_one_size_with_the_shipped_weights(sampl
     kind, metric, bar = SHIPPED_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
     total = lambda m: evaluate(m, (data[i] for i in range(len(data))), progress=False).total  # noqa: E731
-    one = total(SttrMatcher.load("default", scales=(1.0,)))
     three = total(SttrMatcher.load("default"))
     if metric == "px3_error":
+        one = total(SttrMatcher.load("default", scales=(1.0,)))
         assert three["px3_error"] < one["px3_error"] - 0.5 and three["epe"] < one["epe"], (sample, one, three)
     else:
         assert three["occ_iou"] >= bar, (sample, three)
