@@ -131,15 +131,14 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
     valid = rect.valid_left
     k = matcher.scale_factor(left.shape[1], left.shape[0])
     tag = "scared_raw" + (f"_1of{k}" if k > 1 else "") + _scales_tag(matcher)
-    computed: list[MatchResult] = []  # every size at once, the first time one is not cached
-
-    def size(i: int) -> MatchResult:
-        if not computed:
-            computed.extend(matcher.match_sizes(left, right))
-        return computed[i]
-
     count = len(matcher.sizes(left.shape[1], left.shape[0]))
-    answers = [_cached(cache, tag if count == 1 else f"{tag}_size{i}", lambda i=i: size(i)) for i in range(count)]
+    paths = [cache / f"{tag if count == 1 else f'{tag}_size{i}'}.npz" for i in range(count)] if cache else []
+    if paths and all(p.exists() for p in paths):
+        answers = [MatchResult.load(p) for p in paths]
+    else:
+        answers = matcher.match_sizes(left, right)
+        for path, answer in zip(paths, answers):
+            answer.save(path)
     sttr = median_of_sizes(answers)
     low, high = disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM)
     sgbm_matcher = SgbmMatcher.for_disparity_range(low, high, image_width=left.shape[1])

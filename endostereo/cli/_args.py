@@ -20,7 +20,6 @@ def scales(text: str) -> tuple[float, ...]:
     from endostereo.matching.sttr import check_scales
 
     try:
-        return check_scales(float(v) for v in text.split(",") if v.strip())
+        return check_scales(text)
     except ValueError as e:
-        raise argparse.ArgumentTypeError(
-            f"expected fractions in (0, 1] separated by commas, e.g. 1,0.75,0.5: {e}") from None
+        raise argparse.ArgumentTypeError(str(e)) from None

@@ -120,7 +120,7 @@ def register(subparsers) -> None:
     g.add_argument("--sttr-scales", dest="sttr_scales", type=scales, default=S, metavar="F,F,...",
                    help="match with STTR at these fractions of that size and keep the per-pixel median of the "
                         "answers, which drops most errors one size makes alone; 1: the working size alone, in "
-                        "about half the default's time "
+                        "60 %% of the default's network time "
                         f"(default {','.join(f'{f:g}' for f in DEFAULT_SCALES)}; docs/sttr.md, \"Multi-scale matching\")")
     g.add_argument("--mode", choices=("exact", "fast"), default=S,
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")

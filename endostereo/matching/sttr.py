@@ -31,18 +31,27 @@ DEFAULT_SCALES = (1.0, 0.75, 0.5)
 
 
 def check_scales(scales) -> tuple[float, ...]:
-    """The scales as a tuple of floats in (0, 1], largest first, without repeats.
+    """The scales as a tuple of floats in (0, 1], largest first, without repeats (so equal sets
+    compare equal). ``scales``: numbers, one number, or text such as ``"1,0.75,0.5"`` (a flag's or
+    endostereo.yaml's).
 
     Raises:
-        ValueError: none given, or one outside (0, 1].
+        ValueError: none given, one outside (0, 1], or not numbers.
     """
-    values = tuple(float(f) for f in scales)
+    given, hint = scales, "(fractions of the working size, e.g. 1,0.75,0.5)"
+    if isinstance(scales, str):
+        scales = [v for v in scales.split(",") if v.strip()]
+    elif isinstance(scales, (int, float)) and not isinstance(scales, bool):  # YAML's yes / no is no size
+        scales = [scales]
+    try:
+        values = tuple(float(f) for f in scales)
+    except (TypeError, ValueError):
+        raise ValueError(f"scales must be numbers, got {given!r} {hint}") from None
     if not values:
-        raise ValueError("scales: give at least one size, e.g. 1 (full size only)")
+        raise ValueError(f"scales: give at least one size {hint}")
     bad = [f for f in values if not 0.0 < f <= 1.0]
     if bad:
-        raise ValueError("scales must lie in (0, 1] (fractions of the working size), got "
-                         + ", ".join(f"{f:g}" for f in bad))
+        raise ValueError(f"scales must lie in (0, 1], got {', '.join(f'{f:g}' for f in bad)} {hint}")
     return tuple(sorted(set(values), reverse=True))
 
 
@@ -129,14 +138,13 @@ class SttrMatcher:
         answers = []
         for size in self.sizes(w, h):
             if size == (w, h):
-                pred = sttr.predict(self.model, left_rect, right_rect, stride=self.stride, mode=self.mode)
-                answers.append(MatchResult(pred.disparity_px, pred.occlusion_prob, pred.confidence))
-                continue
-            shrink = lambda image: cv2.resize(image, size, interpolation=cv2.INTER_AREA)  # noqa: E731
-            pred = sttr.predict(self.model, shrink(left_rect), shrink(right_rect), stride=self.stride, mode=self.mode)
-            grow = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)  # noqa: E731
-            disparity = (grow(pred.disparity_px) * np.float32(w / size[0])).astype(np.float32)
-            answers.append(MatchResult(disparity, grow(pred.occlusion_prob), grow(pred.confidence)))
+                pair, grow = (left_rect, right_rect), (lambda m: m)
+            else:
+                pair = tuple(cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left_rect, right_rect))
+                grow = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+            pred = sttr.predict(self.model, *pair, stride=self.stride, mode=self.mode)
+            answers.append(MatchResult(grow(pred.disparity_px) * np.float32(w / size[0]), grow(pred.occlusion_prob),
+                                       grow(pred.confidence)))
         return answers
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:

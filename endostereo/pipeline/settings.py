@@ -152,17 +152,12 @@ class ReconstructSettings:
 
     def __post_init__(self) -> None:
         self.depth_range_mm = tuple(float(v) for v in self.depth_range_mm)  # type: ignore[assignment]
-        # "1,0.75,0.5" or a number in endostereo.yaml; largest first without repeats, so equal sets
-        # fingerprint alike. What check_scales refuses stays as given, for validate() to name.
-        scales = self.sttr_scales
-        if isinstance(scales, str):
-            scales = tuple(v for v in scales.split(",") if v.strip())
-        elif isinstance(scales, (int, float)) and not isinstance(scales, bool):
-            scales = (scales,)
+        # Text or numbers (endostereo.yaml), put in one order so equal sets fingerprint alike; what
+        # check_scales refuses stays as given, for validate() to name.
         try:
-            self.sttr_scales = check_scales(scales)
-        except (TypeError, ValueError):
-            self.sttr_scales = scales
+            self.sttr_scales = check_scales(self.sttr_scales)
+        except ValueError:
+            pass
         # YAML reads a bare off / on in endostereo.yaml as a boolean.
         if isinstance(self.instrument_masks, bool):
             self.instrument_masks = "auto" if self.instrument_masks else "off"
@@ -206,10 +201,8 @@ class ReconstructSettings:
         need(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
         need(self.sttr_max_width >= 0, f"--sttr-max-width must be >= 0 px, got {self.sttr_max_width}")
         try:
-            if isinstance(self.sttr_scales, (bool, str)):
-                raise ValueError(f"expected fractions in (0, 1] such as 1,0.75,0.5, got {self.sttr_scales!r}")
             self.sttr_scales = check_scales(self.sttr_scales)
-        except (TypeError, ValueError) as e:
+        except ValueError as e:
             raise InputError(f"--sttr-scales: {e}") from None
         need(self.agreement_px > 0, f"--agreement must be a positive number of px, got {self.agreement_px}")
         need(self.max_roughness_px >= 0, f"--max-roughness must be >= 0 px, got {self.max_roughness_px}")
