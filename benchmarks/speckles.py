@@ -35,7 +35,7 @@ from endostereo.depth import (
     DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX, DEFAULT_SPECKLE_RANGE_PX, DepthFilter, disparity_range_px,
 )
 from endostereo.matching import ConsensusMatcher, MatchResult, SgbmMatcher, SttrMatcher
-from endostereo.matching.sttr import DEFAULT_SCALES, check_scales, median_of_sizes, spread_px
+from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES, check_scales, spread_px
 from endostereo.pipeline.recording import open_recording
 from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE, DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.train.datasets import FolderStereoDataset
@@ -59,6 +59,12 @@ class _Identity:
 def _scales_tag(matcher: SttrMatcher) -> str:
     """Cache names of one size stay those of the runs made before STTR matched at several."""
     return "" if matcher.scales == (1.0,) else "_scales" + "_".join(f"{f:g}" for f in matcher.scales)
+
+
+def _refine_tag(matcher: SttrMatcher) -> str:
+    """Refined results are kept apart from the unrefined ones (the sizes' answers are shared)."""
+    rounds = matcher.refinement.iterations
+    return f"_refined{rounds}" if rounds else ""
 
 
 def _cached(cache: Path | None, name: str, compute) -> MatchResult:
@@ -108,7 +114,7 @@ def truth_rows(matcher, sizes, confidences, cache, range_px: float = DEFAULT_SPE
     print("|---|---|---|---|---|---|---|")
     for name, kind in TRUTH_SAMPLES:
         sample = FolderStereoDataset(SHARED / name, kind)[0]
-        match = _cached(cache, kind + _scales_tag(matcher), lambda: matcher.match(sample.left, sample.right))
+        match = _cached(cache, kind + _scales_tag(matcher) + _refine_tag(matcher), lambda: matcher.match(sample.left, sample.right))
         scored = scored_pixels(sample) & ~sample.occ_mask
         wrong = np.abs(match.disparity_px - sample.disp) > THRESHOLD_PX
         for conf in confidences:
@@ -139,7 +145,7 @@ def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
         answers = matcher.match_sizes(left, right)
         for path, answer in zip(paths, answers):
             answer.save(path)
-    sttr = median_of_sizes(answers)
+    sttr = matcher.refined(left, right, answers)  # as reconstruct refines it
     low, high = disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM)
     sgbm_matcher = SgbmMatcher.for_disparity_range(low, high, image_width=left.shape[1])
     sgbm = _cached(cache, "scared_raw_sgbm", lambda: sgbm_matcher.match(left, right))
@@ -203,12 +209,15 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, help="keep the network's outputs in this folder")
     parser.add_argument("--scales", default=",".join(f"{f:g}" for f in DEFAULT_SCALES),
                         help="STTR's sizes, fractions of the working size (default: reconstruct's; 1: one size)")
+    parser.add_argument("--refine", type=int, default=DEFAULT_REFINE_ITERATIONS,
+                        help=f"rounds of refinement near STTR's depth edges (default: reconstruct's, "
+                             f"{DEFAULT_REFINE_ITERATIONS}; 0: none)")
     args = parser.parse_args()
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
     # As reconstruct runs it: pairs wider than its default are matched at a whole fraction of their size.
     matcher = SttrMatcher.load(args.model, stride=3, mode="exact", max_width_px=DEFAULT_STTR_MAX_WIDTH_PX,
-                               scales=check_scales(float(v) for v in args.scales.split(",")))
+                               scales=check_scales(float(v) for v in args.scales.split(",")), refine_iterations=args.refine)
     truth_rows(matcher, sizes, confidences, args.cache, args.range)
     scared_rows(matcher, sizes, confidences, args.cache, args.picture)
 

@@ -1,6 +1,6 @@
-"""STTR at several sizes: which sets of sizes err least, and how far apart the sizes' answers are where they err.
+"""STTR at several sizes, refined near depth edges or not: which err least, and how far apart the sizes' answers are where they err.
 
-    python3 benchmarks/sttr_scales.py [--model default|FILE] [--sets 1 0.75 1,0.75,0.5 ...] [--pairs 6]
+    python3 benchmarks/sttr_scales.py [--model default|FILE] [--sets 1 0.75 1,0.75,0.5 ...] [--pairs 6] [--refine 3]
 
 Matches every pair once at each size any set names (``SttrMatcher`` with that one scale: the pair
 resized by INTER_AREA, the answer resized back and its disparity scaled), then scores each set's
@@ -12,6 +12,10 @@ per-pixel median (what ``SttrMatcher(scales=SET)`` returns) by the paper's rules
   current generator, seed 999) and synthetic laparoscopy at 640 x 512 (``SyntheticStereoDataset``,
   seed 999), ``--pairs`` each, 3 px error % over their non-occluded pixels;
 * time: the set's network time per pair relative to one full size (the sum of its sizes' times).
+
+Each set has a second row, "+ refined": the median refined near its depth edges for ``--refine``
+rounds with the sizes' answers as candidates (what ``SttrMatcher(scales=SET)`` returns by default,
+:mod:`endostereo.matching.refine`); its time adds the refinement's to the network's.
 
 Then, for the default set, the 3 px error of the median by how far apart the sizes' disparities are
 (largest - smallest, px at the pair's size) on the two samples: what the consensus's --max-spread
@@ -27,7 +31,8 @@ import numpy as np
 
 from endostereo import sttr
 from endostereo.matching import MatchResult, SttrMatcher
-from endostereo.matching.sttr import DEFAULT_SCALES, check_scales, median_of_sizes, spread_px
+from endostereo.matching.refine import RefineConfig, refine_disparity
+from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES, check_scales, median_of_sizes, spread_px
 from endostereo.train.datasets import FolderStereoDataset
 from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX, score, scored_pixels
 
@@ -59,12 +64,30 @@ def main() -> None:
                         help="sets of sizes, each comma-separated fractions of the pair's size")
     parser.add_argument("--pairs", type=int, default=6, help="held-out synthetic pairs of each kind")
     parser.add_argument("--data", type=Path, default=SHARED)
+    parser.add_argument("--refine", type=int, default=DEFAULT_REFINE_ITERATIONS,
+                        help=f"rounds of refinement of the refined rows (default {DEFAULT_REFINE_ITERATIONS})")
     args = parser.parse_args()
     sets = [check_scales(float(v) for v in text.split(",")) for text in args.sets]
     sizes = sorted({f for s in sets for f in s}, reverse=True)
     model = sttr.load(args.model)
-    one = {f: SttrMatcher(model, scales=(f,)) for f in sizes}
+    one = {f: SttrMatcher(model, scales=(f,), refine_iterations=0) for f in sizes}
     seconds = {f: 0.0 for f in sizes}
+    refinement = RefineConfig(iterations=args.refine)
+    labels = [",".join(f"{f:g}" for f in s) for s in sets]
+    refine_seconds = {label: 0.0 for label in labels}
+
+    def results(left, right, by_size) -> dict[str, MatchResult]:
+        """Each set's median, and it refined (key ``LABEL + refined``)."""
+        out = {}
+        for s, label in zip(sets, labels):
+            chosen = [by_size[f] for f in s]
+            median = out[label] = median_of_sizes(chosen)
+            start = time.perf_counter()
+            d = refine_disparity(left, right, median.disparity_px, [a.disparity_px for a in chosen] if len(s) > 1 else [],
+                                 refinement)
+            refine_seconds[label] += time.perf_counter() - start
+            out[label + " + refined"] = MatchResult(d, median.occlusion_prob, median.confidence)
+        return out
 
     def answers(left, right) -> dict[float, MatchResult]:
         out = {}
@@ -74,13 +97,13 @@ def main() -> None:
             seconds[f] += time.perf_counter() - start
         return out
 
-    rows: dict[str, list[str]] = {",".join(f"{f:g}" for f in s): [] for s in sets}
+    rows: dict[str, list[str]] = {k: [] for label in labels for k in (label, label + " + refined")}
     spread_rows = []
     for name, kind in SAMPLES:
         sample = FolderStereoDataset(args.data / name, kind)[0]
         by_size = answers(sample.left, sample.right)
-        for s, label in zip(sets, rows):
-            m = score(median_of_sizes([by_size[f] for f in s]), sample, with_disparity=kind != "scared").metrics()
+        for label, result in results(sample.left, sample.right, by_size).items():
+            m = score(result, sample, with_disparity=kind != "scared").metrics()
             rows[label].append(f"{m['occ_iou']:.3f}" if kind == "scared" else f"{m['px3_error']:.2f} / {m['epe']:.2f}")
         if kind != "scared" and all(f in by_size for f in DEFAULT_SCALES):
             default = [by_size[f] for f in DEFAULT_SCALES]
@@ -95,21 +118,25 @@ def main() -> None:
         bad = {label: [0, 0] for label in rows}
         for left, right, gt, scored in held_out(kind, args.pairs):
             by_size = answers(left, right)
-            for s, label in zip(sets, rows):
-                m = median_of_sizes([by_size[f] for f in s])
+            for label, m in results(left, right, by_size).items():
                 d = np.where(m.occlusion_prob > OCCLUDED_ABOVE, 0.0, m.disparity_px)
                 bad[label][0] += int((scored & (np.abs(d - gt) > THRESHOLD_PX)).sum())
                 bad[label][1] += int(scored.sum())
         for label, (wrong, total) in bad.items():
             rows[label].append(f"{100.0 * wrong / total:.2f}")
-    for s, label in zip(sets, rows):
-        rows[label].append(f"{sum(seconds[f] for f in s) / seconds[1.0]:.2f}" if 1.0 in seconds else "")
+    for s, label in zip(sets, labels):
+        network = sum(seconds[f] for f in s)
+        for key, spent in ((label, network), (label + " + refined", network + refine_seconds[label])):
+            rows[key].append(f"{spent / seconds[1.0]:.2f}" if 1.0 in seconds else "")
 
     print(f"| sizes | Middlebury 3 px % / EPE | Scene Flow 3 px % / EPE | SCARED occ IoU | shapes 960x540 3 px % "
           f"({args.pairs} pairs) | laparoscopy 640x512 3 px % | time vs one size |")
     print("|---|---|---|---|---|---|---|")
     for label, values in rows.items():
         print(f"| {label} | " + " | ".join(values) + " |")
+    pairs = len(SAMPLES) + 2 * args.pairs
+    print(f"\nSeconds per pair (mean of {pairs}): the network at one size {seconds.get(1.0, float('nan')) / pairs:.2f}; "
+          + "; ".join(f"refining {label} {refine_seconds[label] / pairs:.2f}" for label in labels))
     print(f"\n| sample | spread of sizes {','.join(f'{f:g}' for f in DEFAULT_SCALES)} px | share of scored pixels % "
           f"| 3 px error of the median % |")
     print("|---|---|---|---|")

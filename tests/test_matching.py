@@ -196,7 +196,7 @@ def test_multi_scale_sttr_is_the_per_pixel_median_of_its_sizes_answers():
     model = sttr_tiny()
     left, right, _, _ = square_scene()
     left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
-    result = SttrMatcher(model, scales=(1.0, 0.75, 0.5)).match(left, right)
+    result = SttrMatcher(model, scales=(1.0, 0.75, 0.5), refine_iterations=0).match(left, right)
     maps = []
     for size in ((256, 192), (192, 144), (128, 96)):
         if size[1] < 128:

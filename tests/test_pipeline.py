@@ -141,8 +141,8 @@ def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
 
 
 def test_a_run_of_an_earlier_version_resumes_only_as_it_was_made(synth_case, reference, tmp_path):
-    """A report written before --sttr-max-width and --sttr-scales existed: an STTR run then
-    matched at full size, at one size."""
+    """A report written before --sttr-max-width, --sttr-scales and --sttr-refine existed: an STTR
+    run then matched at full size, at one size, unrefined."""
     import shutil
 
     out = tmp_path / "earlier"
@@ -154,17 +154,20 @@ def test_a_run_of_an_earlier_version_resumes_only_as_it_was_made(synth_case, ref
     fingerprint.pop("sttr_max_width", None)
     fingerprint.pop("sttr_scales", None)
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024, sttr_scales: \[1.0\] -> \[1.0, 0.75, 0.5\]\) "
-                                         r"\(pass --sttr-max-width 0 --sttr-scales 1 to continue the previous run\)"):
+    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024, sttr_refine: 0 -> 3, sttr_scales: \[1.0\] -> "
+                                         r"\[1.0, 0.75, 0.5\]\) \(pass --sttr-max-width 0 --sttr-refine 0 --sttr-scales 1 "
+                                         r"to continue the previous run\)"):
         reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
-    # A run made with --sttr-max-width but before --sttr-scales: only the scales are named.
+    # A run made with --sttr-max-width and --sttr-scales but before --sttr-refine: only the
+    # refinement is named.
     fingerprint["sttr_max_width"] = 1024
+    fingerprint["sttr_scales"] = [1.0, 0.75, 0.5]
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"\(sttr_scales: \[1.0\] -> \[1.0, 0.75, 0.5\]\) \(pass --sttr-scales 1 to"):
+    with pytest.raises(InputError, match=r"\(sttr_refine: 0 -> 3\) \(pass --sttr-refine 0 to"):
         reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
     # What the message says continues it (every frame is done, so nothing is matched again).
     assert main(["reconstruct", str(synth_case), "--out", str(out), "--matcher", "sttr", "--resume",
-                 "--sttr-scales", "1", "--rerun", "off", "--quiet"]) == 0
+                 "--sttr-refine", "0", "--rerun", "off", "--quiet"]) == 0
 
 
 # -- interruption and resume --------------------------------------------------------------

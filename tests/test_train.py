@@ -300,27 +300,46 @@ def test_shipped_weights_beat_plain_sgbm_and_find_occlusions(sample):
 
     kind, metric, bar = SHIPPED_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
-    matcher = SttrMatcher.load("default", stride=3, mode="exact", scales=(1.0,))  # the network alone
+    matcher = SttrMatcher.load("default", stride=3, mode="exact", scales=(1.0,), refine_iterations=0)  # the network alone
     value = evaluate(matcher, (data[i] for i in range(len(data))), progress=False).total[metric]
     assert (value < bar) if metric == "px3_error" else (value >= bar), (sample, metric, value)
 
 
-@pytest.mark.parametrize("sample", sorted(SHIPPED_BARS))
-def test_the_median_of_three_sizes_beats_one_size_with_the_shipped_weights(sample):
-    """The default STTR matcher (full, three-quarter and half size) errs less than the network at
-    full size, and keeps the occlusion output above the release bar."""
-    from endostereo.matching import SttrMatcher
-    from endostereo.train.evaluate import evaluate
+#: What the shipped weights must reach as endostereo runs them (three sizes, refined near depth
+#: edges): 3 px error below 10 % on Middlebury and 40 % on Scene Flow, SCARED occlusion IoU at
+#: least 0.9 (docs/model-card.md).
+DEFAULT_MATCHER_BARS = {"middlebury2014_motorcycle_quarter": 10.0, "sceneflow_flyingthings3d_A0032_0006": 40.0,
+                        "scared_d1_keyframe1_rectified": 0.9}
 
-    kind, metric, bar = SHIPPED_BARS[sample]
+
+@pytest.mark.parametrize("sample", sorted(SHIPPED_BARS))
+def test_three_sizes_and_the_refinement_each_improve_on_the_shipped_network_alone(sample):
+    """The default STTR matcher: the median of the full, three-quarter and half size errs less
+    than the network at full size, the refinement near depth edges less again, and the occlusion
+    output stays above the release bar."""
+    from endostereo.matching import SttrMatcher
+    from endostereo.matching.sttr import median_of_sizes
+    from endostereo.train.evaluate import Counts, score
+
+    kind, metric, _ = SHIPPED_BARS[sample]
+    bar = DEFAULT_MATCHER_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
-    total = lambda m: evaluate(m, (data[i] for i in range(len(data))), progress=False).total  # noqa: E731
-    three = total(SttrMatcher.load("default"))
+    matcher = SttrMatcher.load("default")
+    one, three, refined = Counts(), Counts(), Counts()
+    for i in range(len(data)):
+        s = data[i]
+        answers = matcher.match_sizes(s.left, s.right)
+        with_disparity = metric == "px3_error"
+        one += score(answers[0], s, with_disparity=with_disparity)  # the full size: the network alone
+        three += score(median_of_sizes(answers), s, with_disparity=with_disparity)
+        refined += score(matcher.refined(s.left, s.right, answers), s, with_disparity=with_disparity)
+    one, three, refined = one.metrics(), three.metrics(), refined.metrics()
     if metric == "px3_error":
-        one = total(SttrMatcher.load("default", scales=(1.0,)))
         assert three["px3_error"] < one["px3_error"] - 0.5 and three["epe"] < one["epe"], (sample, one, three)
+        assert refined["px3_error"] < three["px3_error"] - 3.0 and refined["epe"] < three["epe"], (sample, three, refined)
+        assert refined["px3_error"] < bar, (sample, refined)
     else:
-        assert three["occ_iou"] >= bar, (sample, three)
+        assert three["occ_iou"] >= bar and refined["occ_iou"] >= bar, (sample, three, refined)
 
 
 def test_shapes_without_scikit_image_stop_before_the_run_writes_anything(tmp_path, monkeypatch):

@@ -23,3 +23,14 @@ def scales(text: str) -> tuple[float, ...]:
         return check_scales(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def rounds(text: str) -> int:
+    """``"3"`` -> 3: a whole number of rounds, 0 or more (``--sttr-refine``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of rounds (0: none), got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"rounds must be >= 0 (0: none), got {value}")
+    return value

@@ -5,9 +5,9 @@ import argparse
 import json
 from pathlib import Path
 
-from endostereo.cli._args import scales
+from endostereo.cli._args import rounds, scales
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
-from endostereo.matching.sttr import DEFAULT_SCALES
+from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES
 
 EPILOG = """\
 examples:
@@ -49,6 +49,12 @@ def register(subparsers) -> None:
                         "the answers (default " + ",".join(f"{f:g}" for f in DEFAULT_SCALES) + ", as reconstruct "
                         "runs it; 1: one size, as the paper scores the network; docs/sttr.md, "
                         "\"Multi-scale matching\")")
+    p.add_argument("--sttr-refine", type=rounds, default=DEFAULT_REFINE_ITERATIONS, metavar="N",
+                   help="refine STTR's disparity near its depth edges for N rounds: each pixel there may take a "
+                        "neighbour's or another size's disparity where the images match better with it "
+                        "(guided-filter matching cost), moving an edge by up to 3 px; 0: the median of the "
+                        "sizes as it is (with --sttr-scales 1, the network's answer, as the paper scores it) "
+                        f"(default {DEFAULT_REFINE_ITERATIONS}; docs/sttr.md, \"Refinement near depth edges\")")
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
@@ -73,7 +79,7 @@ def run(args) -> int:
         matcher = sgbm
     else:
         sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width,
-                                scales=args.sttr_scales)
+                                scales=args.sttr_scales, refine_iterations=args.sttr_refine)
         matcher = with_sgbm(sttr)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
@@ -83,7 +89,8 @@ def run(args) -> int:
         cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
         result = adapt(sttr.model, [(s.left, s.right) for s in samples], cfg)
         matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode,
-                                        max_width_px=args.sttr_max_width, scales=args.sttr_scales))
+                                        max_width_px=args.sttr_max_width, scales=args.sttr_scales,
+                                        refine_iterations=args.sttr_refine))
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": describe_matcher(matcher),

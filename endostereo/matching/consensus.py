@@ -19,7 +19,9 @@ Smooth means that the disparity in the ``roughness_window`` around the pixel lie
 ``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`) and, where STTR matched the
 pair at several sizes (:class:`SttrMatcher` ``scales``), that its answers there lie within
 ``max_spread_px`` of each other: the sizes disagree where the network guesses (untextured areas,
-depth edges), and there its median is smooth and wrong as often as not. The occlusion probability
+depth edges), and there its median is smooth and wrong as often as not (the spread is that of the
+sizes' own answers; the disparity compared with SGBM's is their median refined near its depth
+edges, :meth:`SttrMatcher.refined`). The occlusion probability
 is STTR's (its occlusion output is the better one: SCARED IoU 0.922 against SGBM's 0.774), and so
 is the confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as
 dense as STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores
@@ -175,7 +177,9 @@ class ConsensusMatcher:
         scale = self.sttr.scale_factor(w, h) if hasattr(self.sttr, "scale_factor") else 1
         if hasattr(self.sttr, "match_sizes"):
             answers = self.sttr.match_sizes(left_rect, right_rect)
-            sttr, spread = median_of_sizes(answers), spread_px(answers)
+            refined = getattr(self.sttr, "refined", None)
+            sttr = refined(left_rect, right_rect, answers) if refined else median_of_sizes(answers)
+            spread = spread_px(answers)
         else:
             sttr, spread = self.sttr.match(left_rect, right_rect), None
         return self.combine(sttr, self.sgbm.match(left_rect, right_rect), scale, spread)

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 
 from endostereo.errors import InputError
+from endostereo.matching.refine import RefineConfig, refine_disparity
 from endostereo.matching.result import MatchResult
 
 
@@ -28,6 +29,11 @@ MIN_SIDE_PX = 128
 #: 38.5 % on Scene Flow, 13.6 -> 12.9 % on Middlebury, 10.8 -> 7.3 % on held-out flying shapes, for
 #: 1.7 times the time of one size (docs/sttr.md, "Multi-scale matching").
 DEFAULT_SCALES = (1.0, 0.75, 0.5)
+#: Rounds of photometric refinement near the depth edges of STTR's disparity
+#: (:mod:`endostereo.matching.refine`; 0: none): 3 px error 12.9 -> 7.2 % on Middlebury, 38.5 ->
+#: 31.4 % on Scene Flow at three sizes, for about a fifth more time (docs/sttr.md, "Refinement near
+#: depth edges").
+DEFAULT_REFINE_ITERATIONS = 3
 
 
 def check_scales(scales) -> tuple[float, ...]:
@@ -72,12 +78,14 @@ class SttrMatcher:
             the disparities, occlusion probabilities and confidences (:data:`DEFAULT_SCALES`;
             ``(1.0,)``: the working size alone, as the paper scores). Sizes with a side below
             STTR's 128 px are skipped (the working size is matched when all are).
+        refine_iterations: rounds of photometric refinement of the result near its depth edges,
+            the sizes' answers among the candidates (:mod:`endostereo.matching.refine`; 0: none).
     """
 
     name = "sttr"
 
     def __init__(self, model, stride: int = 3, mode: str = "exact", max_width_px: int | None = None,
-                 scales=DEFAULT_SCALES) -> None:
+                 scales=DEFAULT_SCALES, refine_iterations: int = DEFAULT_REFINE_ITERATIONS) -> None:
         if mode not in ("exact", "fast"):
             raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
         if max_width_px is not None and max_width_px < 0:
@@ -87,10 +95,12 @@ class SttrMatcher:
         self.mode = mode
         self.max_width_px = int(max_width_px or 0)
         self.scales = check_scales(scales)
+        self.refinement = RefineConfig(iterations=int(refine_iterations))
 
     @classmethod
     def load(cls, source: str = "default", stride: int = 3, mode: str = "exact", device: str = "auto",
-             max_width_px: int | None = None, scales=DEFAULT_SCALES) -> "SttrMatcher":
+             max_width_px: int | None = None, scales=DEFAULT_SCALES,
+             refine_iterations: int = DEFAULT_REFINE_ITERATIONS) -> "SttrMatcher":
         """Load weights (``"default"``: the ones shipped with endostereo, or a checkpoint file).
 
         Raises:
@@ -99,12 +109,12 @@ class SttrMatcher:
         from endostereo import sttr
 
         return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode, max_width_px=max_width_px,
-                   scales=scales)
+                   scales=scales, refine_iterations=refine_iterations)
 
     def describe(self) -> dict:
         config = getattr(self.model, "config", None)
         return {"name": self.name, "stride": self.stride, "mode": self.mode, "max_width_px": self.max_width_px,
-                "scales": list(self.scales),
+                "scales": list(self.scales), "refine_iterations": self.refinement.iterations,
                 "config": config.to_dict() if config is not None else None,
                 "device": str(next(self.model.parameters()).device)}
 
@@ -147,8 +157,36 @@ class SttrMatcher:
                                        grow(pred.confidence)))
         return answers
 
+    def refined(self, left_rect: np.ndarray, right_rect: np.ndarray, answers: list[MatchResult]) -> MatchResult:
+        """The median of the sizes' ``answers`` (:meth:`match_sizes`) with its depth edges refined
+        (the answers are candidates too); occlusion and confidence stay the median's.
+
+        The refinement runs at the working size, where STTR matched: its cost grows with the
+        pixels times the disparity range, eight times over at twice the size. There the maps are
+        sampled (not averaged) down to that size, and the pixels it moves take their new value
+        back at the pair's size by nearest neighbour (disparity scaled), so every value is still
+        one of the answers'; the others keep the median's."""
+        result = median_of_sizes(answers)
+        if self.refinement.iterations == 0:
+            return result
+        h, w = left_rect.shape[:2]
+        k = self.scale_factor(w, h)
+        maps = [result.disparity_px] + ([a.disparity_px for a in answers] if len(answers) > 1 else [])
+        if k == 1:
+            disparity = refine_disparity(left_rect, right_rect, maps[0], maps[1:], self.refinement)
+            return MatchResult(disparity, result.occlusion_prob, result.confidence)
+        size = (max(1, round(w / k)), max(1, round(h / k)))
+        factor = np.float32(w / size[0])
+        small = [cv2.resize(m, size, interpolation=cv2.INTER_NEAREST) / factor for m in maps]
+        pair = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left_rect, right_rect)]
+        moved = refine_disparity(*pair, small[0], small[1:], self.refinement)
+        changed = (moved != small[0]) & np.isfinite(moved)
+        back = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+        disparity = np.where(back(changed.astype(np.uint8)) > 0, back(moved) * factor, result.disparity_px)
+        return MatchResult(disparity.astype(np.float32), result.occlusion_prob, result.confidence)
+
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        return median_of_sizes(self.match_sizes(left_rect, right_rect))
+        return self.refined(left_rect, right_rect, self.match_sizes(left_rect, right_rect))
 
 
 def median_of_sizes(answers: list[MatchResult]) -> MatchResult:

@@ -54,7 +54,8 @@ def build_matcher(settings: ReconstructSettings, rect: Rectification,
     if settings.matcher == "sgbm":
         return sgbm()
     sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device,
-                                 max_width_px=settings.sttr_max_width, scales=settings.sttr_scales))
+                                 max_width_px=settings.sttr_max_width, scales=settings.sttr_scales,
+                                 refine_iterations=settings.sttr_refine))
     if settings.matcher == "sttr":
         return sttr
     return ConsensusMatcher(sttr, sgbm(), agreement_px=settings.agreement_px,

@@ -13,7 +13,7 @@ from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.errors import InputError
 from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
 from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
-from endostereo.matching.sttr import DEFAULT_SCALES, check_scales
+from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES, check_scales
 from endostereo.io.frames import FrameRange
 from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import Manifest
@@ -39,16 +39,17 @@ _CONSENSUS_ONLY = ("agreement_px", "max_roughness_px", "max_spread_px")
 #: Settings that only matter while STTR matches at several sizes.
 _SEVERAL_SIZES_ONLY = ("max_spread_px",)
 #: Settings of the runs that use STTR (SGBM runs leave them out).
-_STTR_ONLY = ("sttr_max_width", "sttr_scales")
+_STTR_ONLY = ("sttr_max_width", "sttr_scales", "sttr_refine")
 #: What runs made before a setting existed did, for comparing their fingerprints on --resume.
 #: (Runs before --max-spread matched at one size, where the spread rule never applies: any value
 #: reproduces them, so they count as made with the default.)
 FINGERPRINT_BEFORE_SETTING = {"instrument_masks": "off", "sttr_max_width": 0, "sttr_scales": [1.0],
-                              "max_spread_px": DEFAULT_MAX_SPREAD_PX}
+                              "max_spread_px": DEFAULT_MAX_SPREAD_PX, "sttr_refine": 0}
 #: Settings whose default changed since earlier versions, and their flags: a resume refused for
 #: one of them says which flag continues the previous run.
 CHANGED_DEFAULT_FLAGS = {"matcher": "--matcher", "instrument_masks": "--instrument-masks",
-                         "sttr_max_width": "--sttr-max-width", "sttr_scales": "--sttr-scales"}
+                         "sttr_max_width": "--sttr-max-width", "sttr_scales": "--sttr-scales",
+                         "sttr_refine": "--sttr-refine"}
 #: Settings that do not change results: a run may be resumed with other values.
 #: (The input's identity is checked through the rectification, so the layout and the
 #: calibration's path may differ too.)
@@ -77,7 +78,8 @@ class ReconstructSettings:
         matcher ("sttr+sgbm" | "sttr" | "sgbm"), model ("default" | checkpoint file), stride, mode
         ("exact" | "fast"; SGBM ignores stride and mode), device ("auto" | "cpu" | "cuda"),
         sttr_max_width (STTR matches wider pairs at 1/k of their size; 0: always full size),
-        sttr_scales (fractions of that working size STTR matches at, the per-pixel median kept);
+        sttr_scales (fractions of that working size STTR matches at, the per-pixel median kept),
+        sttr_refine (rounds of photometric refinement near STTR's depth edges; 0: none);
         for "sttr+sgbm": agreement_px (largest difference of agreeing disparities) and
         max_roughness_px (where only STTR answers, its largest plane-fit residual kept) and
         max_spread_px (the largest spread of STTR's sizes' answers at which it counts as smooth).
@@ -118,6 +120,7 @@ class ReconstructSettings:
     device: str = "auto"
     sttr_max_width: int = DEFAULT_STTR_MAX_WIDTH_PX
     sttr_scales: tuple[float, ...] = DEFAULT_SCALES
+    sttr_refine: int = DEFAULT_REFINE_ITERATIONS
     agreement_px: float = DEFAULT_AGREEMENT_PX
     max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX
     max_spread_px: float = DEFAULT_MAX_SPREAD_PX
@@ -204,6 +207,8 @@ class ReconstructSettings:
             self.sttr_scales = check_scales(self.sttr_scales)
         except ValueError as e:
             raise InputError(f"--sttr-scales: {e}") from None
+        need(isinstance(self.sttr_refine, int) and not isinstance(self.sttr_refine, bool) and self.sttr_refine >= 0,
+             f"--sttr-refine must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
         need(self.agreement_px > 0, f"--agreement must be a positive number of px, got {self.agreement_px}")
         need(self.max_roughness_px >= 0, f"--max-roughness must be >= 0 px, got {self.max_roughness_px}")
         need(self.max_spread_px >= 0, f"--max-spread must be >= 0 px, got {self.max_spread_px}")
