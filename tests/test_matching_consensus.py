@@ -173,8 +173,11 @@ def test_consensus_asks_sttr_for_each_size_and_uses_their_spread():
     np.testing.assert_allclose(spread, np.abs(answers[0].disparity_px - answers[1].disparity_px), atol=1e-5)
     assert spread_px(answers[:1]) is None and median_of_sizes(answers[:1]) is answers[0]
     out = ConsensusMatcher(stm, sgbm).match(left, right)
-    # STTR's side is its refined median (SttrMatcher.refined, tested in test_matching_refine.py).
-    expected = ConsensusMatcher(None, None).combine(stm.refined(left, right, answers), sgbm.match(left, right), 1, spread)
+    # STTR's side is its refined median (SttrMatcher.refined, tested in test_matching_refine.py),
+    # which here differs from the plain median.
+    refined = stm.refined(left, right, answers)
+    assert np.count_nonzero(refined.disparity_px != median_of_sizes(answers).disparity_px) > 0
+    expected = ConsensusMatcher(None, None).combine(refined, sgbm.match(left, right), 1, spread)
     np.testing.assert_allclose(out.disparity_px, expected.disparity_px, atol=1e-4)
     np.testing.assert_array_equal(out.confidence == 0, expected.confidence == 0)
     # The random network's sizes disagree somewhere; there, without SGBM, nothing is trusted.

@@ -123,8 +123,10 @@ def test_bad_inputs_are_named():
         refine_disparity(left, right, d, [d[:, :10]])
     with pytest.raises(ValueError, match=r"disparity must be H x W"):
         refine_disparity(left, right, d[None])
-    with pytest.raises(ValueError, match=r"left image is float with values up to \d+: scale it to 0..1"):
+    with pytest.raises(ValueError, match=r"left image is float with values in \d+..\d+: scale it to 0..1"):
         refine_disparity(left.astype(np.float32), right, d)
+    with pytest.raises(ValueError, match=r"right image is float with values in -0\.48\d*\.\.0\.48"):
+        refine_disparity(left, right.astype(np.float32) / 255 - 0.5, d)
     with pytest.raises(ValueError, match=r"must be uint8, uint16 or float"):
         refine_disparity(left.astype(np.int32), right, d)
     np.testing.assert_array_equal(refine_disparity(left[:, :2], right[:, :2], np.full((96, 2), 50, np.float32)), 50)
@@ -213,12 +215,14 @@ def test_a_pair_wider_than_sttrs_width_is_refined_at_the_working_size():
     assert set(np.unique(out)) <= set(np.unique(given))  # no value blended from two
 
 
-def test_holes_do_not_grow_when_a_wide_pair_is_refined():
+def test_holes_neither_grow_nor_fill_when_a_wide_pair_is_refined():
     left, right, truth, occluded, given = _wide_square_scene()
-    given[100:110, 355:365] = np.nan
+    given[100:110, 355:365] = np.nan  # across the edge
+    given[120:200:2, 361:368:2] = np.nan  # single pixels in the fattened band, where pixels move
     ones = np.ones_like(given)
     out = SttrMatcher(sttr_tiny(), max_width_px=240).refined(left, right, [MatchResult(given, 0 * ones, ones)])
     np.testing.assert_array_equal(np.isnan(out.disparity_px), np.isnan(given))
+    assert np.count_nonzero(out.disparity_px[120:200, 360:368] != given[120:200, 360:368]) > 100  # they did move
 
 
 def test_pixels_and_candidates_whose_match_leaves_the_right_image_take_no_part():

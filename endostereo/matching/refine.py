@@ -149,9 +149,9 @@ def _rgb01(image: np.ndarray, name: str, shape: tuple[int, int]) -> np.ndarray:
         return image.astype(np.float32) * np.float32(1.0 / np.iinfo(image.dtype).max)
     if not np.issubdtype(image.dtype, np.floating):
         raise ValueError(f"{name} image must be uint8, uint16 or float in 0..1, got {image.dtype}")
-    if image.size and float(np.nanmax(image)) > 1.0 + 1e-6:
-        raise ValueError(f"{name} image is float with values up to {float(np.nanmax(image)):g}: "
-                         "scale it to 0..1 (or pass uint8)")
+    if image.size and (float(np.nanmax(image)) > 1.0 + 1e-6 or float(np.nanmin(image)) < 0.0):
+        raise ValueError(f"{name} image is float with values in {float(np.nanmin(image)):g}.."
+                         f"{float(np.nanmax(image)):g}: scale it to 0..1 (or pass uint8)")
     return np.ascontiguousarray(image, np.float32)
 
 
@@ -218,7 +218,9 @@ def _cost_volume(left: np.ndarray, right: np.ndarray, disparities: range, pixels
         gradient = cv2.absdiff(grad_l, _shift_right_view(grad_r, d))
         cost = weight_c * np.minimum(colour, np.float32(config.colour_cap)) \
             + weight_g * np.minimum(gradient, np.float32(config.gradient_cap))
-        costs[i] = gf(cost).reshape(-1)[pixels]
+        # The filter's linear fit can overshoot below zero; a cost is never negative (the 10 % rule
+        # compares ratios).
+        costs[i] = np.maximum(gf(cost).reshape(-1)[pixels], 0.0)
         costs[i][(columns < d) | (columns - d > w - 1)] = np.inf  # the match leaves the right image
     return costs
 

@@ -182,7 +182,9 @@ class SttrMatcher:
         moved = refine_disparity(*pair, small[0], small[1:], self.refinement)
         changed = (moved != small[0]) & np.isfinite(moved)
         back = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)  # noqa: E731
-        disparity = np.where(back(changed.astype(np.uint8)) > 0, back(moved) * factor, result.disparity_px)
+        # A hole of the pair's map stays a hole, whatever its nearest working-size pixel did.
+        take = (back(changed.astype(np.uint8)) > 0) & np.isfinite(result.disparity_px)
+        disparity = np.where(take, back(moved) * factor, result.disparity_px)
         return MatchResult(disparity.astype(np.float32), result.occlusion_prob, result.confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
