@@ -99,10 +99,10 @@ class SavedMatches:
         if isinstance(inner, SttrMatcher):
             path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
             described["weights"] = [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]
-        self.key = json.dumps(described, sort_keys=True, default=str)
-        # The sizes' answers come before the refinement, so they are shared by every refine setting.
+        # STTR's saved answers are its sizes' (match_sizes), which come before the refinement, so
+        # every refine setting shares them.
         described.pop("refine_iterations", None)
-        self.sizes_key = json.dumps(described, sort_keys=True, default=str)
+        self.key = json.dumps(described, sort_keys=True, default=str)
 
     def describe(self) -> dict:
         return self.described
@@ -111,8 +111,7 @@ class SavedMatches:
         return getattr(self.inner, name)  # e.g. SttrMatcher.scale_factor, which the consensus asks
 
     def _path(self, left_rect: np.ndarray, right_rect: np.ndarray, size: int | None = None) -> Path:
-        key = self.key if size is None else self.sizes_key
-        digest = hashlib.sha1(key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
+        digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
         return self.folder / f"{self.name}-{digest[:20]}{'' if size is None else f'-size{size}'}.npz"
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:

@@ -326,10 +326,10 @@ def test_three_sizes_and_the_refinement_each_improve_on_the_shipped_network_alon
     data = FolderStereoDataset(shared_path("data", sample), kind)
     matcher = SttrMatcher.load("default")
     one, three, refined = Counts(), Counts(), Counts()
+    with_disparity = metric == "px3_error"
     for i in range(len(data)):
         s = data[i]
         answers = matcher.match_sizes(s.left, s.right)
-        with_disparity = metric == "px3_error"
         one += score(answers[0], s, with_disparity=with_disparity)  # the full size: the network alone
         three += score(median_of_sizes(answers), s, with_disparity=with_disparity)
         refined += score(matcher.refined(s.left, s.right, answers), s, with_disparity=with_disparity)

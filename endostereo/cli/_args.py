@@ -3,6 +3,15 @@ from __future__ import annotations
 
 import argparse
 
+from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS
+
+#: ``--sttr-refine``'s help, the same for ``reconstruct`` and ``evaluate``.
+REFINE_HELP = ("refine STTR's disparity near its depth edges for N rounds: each pixel there may take a "
+               "neighbour's or another size's disparity where the images match better with it "
+               "(guided-filter matching cost), moving an edge by up to 3 px; 0: the median of the "
+               "sizes as it is (with --sttr-scales 1, the network's answer, as the paper scores it) "
+               f"(default {DEFAULT_REFINE_ITERATIONS}; docs/sttr.md, \"Refinement near depth edges\")")
+
 
 def size_wxh(text: str) -> tuple[int, int]:
     """``"640x512"`` -> (640, 512)."""

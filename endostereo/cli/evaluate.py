@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from endostereo.cli._args import rounds, scales
+from endostereo.cli._args import REFINE_HELP, rounds, scales
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
 from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES
 
@@ -50,11 +50,7 @@ def register(subparsers) -> None:
                         "runs it; 1: one size, as the paper scores the network; docs/sttr.md, "
                         "\"Multi-scale matching\")")
     p.add_argument("--sttr-refine", type=rounds, default=DEFAULT_REFINE_ITERATIONS, metavar="N",
-                   help="refine STTR's disparity near its depth edges for N rounds: each pixel there may take a "
-                        "neighbour's or another size's disparity where the images match better with it "
-                        "(guided-filter matching cost), moving an edge by up to 3 px; 0: the median of the "
-                        "sizes as it is (with --sttr-scales 1, the network's answer, as the paper scores it) "
-                        f"(default {DEFAULT_REFINE_ITERATIONS}; docs/sttr.md, \"Refinement near depth edges\")")
+                   help=REFINE_HELP)
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from endostereo.calibration.rectify import DEFAULT_ALPHA
 from endostereo.cli import _batch
-from endostereo.cli._args import rounds, scales
+from endostereo.cli._args import REFINE_HELP, rounds, scales
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
 from endostereo.depth import DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX
 from endostereo.fusion import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
@@ -16,7 +16,7 @@ from endostereo.instruments import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.io.manifest import LAYOUTS
 from endostereo.errors import InputError
 from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
-from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES
+from endostereo.matching.sttr import DEFAULT_SCALES
 from endostereo.pipeline import DEFAULT_OUT_NAME, MATCHERS, ReconstructSettings, reconstruct
 from endostereo.pipeline.settings import DEFAULT_STTR_MAX_WIDTH_PX
 from endostereo.sinks.progress import log_above_progress_bars
@@ -123,11 +123,7 @@ def register(subparsers) -> None:
                         "60 %% of the default's network time "
                         f"(default {','.join(f'{f:g}' for f in DEFAULT_SCALES)}; docs/sttr.md, \"Multi-scale matching\")")
     g.add_argument("--sttr-refine", dest="sttr_refine", type=rounds, default=S, metavar="N",
-                   help="refine STTR's disparity near its depth edges for N rounds: each pixel there may take a "
-                        "neighbour's or another size's disparity where the images match better with it "
-                        "(guided-filter matching cost), moving an edge by up to 3 px; 0: the median of the "
-                        "sizes as it is (with --sttr-scales 1, the network's answer, as the paper scores it) "
-                        f"(default {DEFAULT_REFINE_ITERATIONS}; docs/sttr.md, \"Refinement near depth edges\")")
+                   help=REFINE_HELP)
     g.add_argument("--mode", choices=("exact", "fast"), default=S,
                    help="exact: float32; fast: bfloat16 matrix products (STTR only; default exact)")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default=S,

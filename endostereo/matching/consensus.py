@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from endostereo.matching.result import Matcher, MatchResult, describe_matcher
-from endostereo.matching.sttr import median_of_sizes, spread_px
+from endostereo.matching.sttr import spread_px
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -177,9 +177,7 @@ class ConsensusMatcher:
         scale = self.sttr.scale_factor(w, h) if hasattr(self.sttr, "scale_factor") else 1
         if hasattr(self.sttr, "match_sizes"):
             answers = self.sttr.match_sizes(left_rect, right_rect)
-            refined = getattr(self.sttr, "refined", None)
-            sttr = refined(left_rect, right_rect, answers) if refined else median_of_sizes(answers)
-            spread = spread_px(answers)
+            sttr, spread = self.sttr.refined(left_rect, right_rect, answers), spread_px(answers)
         else:
             sttr, spread = self.sttr.match(left_rect, right_rect), None
         return self.combine(sttr, self.sgbm.match(left_rect, right_rect), scale, spread)

@@ -180,7 +180,7 @@ def refine_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray, disparity_px: 
     finite = np.isfinite(out)
     if config.iterations == 0 or not finite.any():
         return out
-    h, w = shape
+    w = shape[1]
     edges = near_depth_edges(out, config.edge_range_px, config.edge_window)
     reach = config.max_shift_px - config.edge_window // 2  # beyond the window's own half
     if reach > 0:
