@@ -2,6 +2,8 @@
 and normalisation, against what they replace."""
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -10,6 +12,7 @@ import endostereo.sttr as sttr
 from endostereo.sttr.feature_extractor import conv3x3_in_place
 from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels
 from endostereo.sttr.norm import BatchStatNorm2d
+from tests.float64_reference import assert_as_accurate
 
 
 def _unfolded(x, images, w_t, b_t, w_conv):
@@ -58,6 +61,7 @@ def test_folded_step_rejects_an_image_larger_than_the_upsampled_features():
 
 def test_tokenizer_gives_the_same_features_at_inference_and_in_training():
     # Inference takes the folded path, a recorded gradient the published one.
+    # Both against the published path in float64: the folded one as accurate as the published one.
     torch.manual_seed(0)
     net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 1})
     images = torch.randn(2, 3, 130, 141)
@@ -66,7 +70,9 @@ def test_tokenizer_gives_the_same_features_at_inference_and_in_training():
         folded = net.tokenizer([f.detach() for f in features], images)
     plain = net.tokenizer(features, images)
     assert plain.requires_grad and folded.shape == plain.shape == (2, 16, 130, 141)
-    assert (folded - plain.detach()).abs().max() < 1e-4
+    reference = copy.deepcopy(net.tokenizer).double()([f.detach().double() for f in features], images.double())
+    assert reference.requires_grad  # the published path
+    assert_as_accurate({"x": folded}, {"x": plain.detach()}, {"x": reference.detach()})
 
 
 def test_tokenizer_builds_the_folded_kernels_once_per_state_of_the_weights():
@@ -83,20 +89,24 @@ def test_tokenizer_builds_the_folded_kernels_once_per_state_of_the_weights():
         folded = net.tokenizer(features, images)
         assert net.tokenizer._folded_kernels is not first
     plain = net.tokenizer(features, images)  # the published path, with the changed weight
-    assert (folded - plain.detach()).abs().max() < 1e-4
+    reference = copy.deepcopy(net.tokenizer).double()([f.double() for f in features], images.double())
+    assert_as_accurate({"x": folded}, {"x": plain.detach()}, {"x": reference.detach()})
 
 
 @pytest.mark.parametrize(("height", "strip_rows", "fmt"), [(5, 64, torch.channels_last), (65, 64, torch.channels_last),
                                                          (130, 64, torch.contiguous_format), (9, 2, torch.channels_last),
                                                          (7, 1, torch.channels_last)])
 def test_conv3x3_in_place_equals_the_convolution(height, strip_rows, fmt):
+    # Both against the convolution in float64: in place as accurate as torch's convolution.
     torch.manual_seed(height)
     conv = torch.nn.Conv2d(6, 6, 3, padding=1, bias=False)
     x = torch.randn(2, 6, height, 13).contiguous(memory_format=fmt)
     with torch.no_grad():
         expected = conv(x)
         out = conv3x3_in_place(conv, x.clone(memory_format=fmt), strip_rows=strip_rows)
-    assert torch.allclose(out, expected, atol=1e-6, rtol=0)
+        reference = F.conv2d(x.double(), conv.weight.double(), padding=1)
+    assert out.shape == expected.shape
+    assert_as_accurate({"x": out}, {"x": expected}, {"x": reference})
 
 
 def test_conv3x3_in_place_refuses_other_convolutions():
@@ -112,17 +122,20 @@ def test_batch_norm_in_place_equals_batch_norm_and_refuses_a_gradient():
     with torch.no_grad():
         norm.weight.uniform_(0.5, 1.5)
         norm.bias.normal_()
+    # Each against the normalisation in float64: in place as accurate as the module's forward.
+    norm64 = copy.deepcopy(norm).double()
     x = (torch.randn(2, 5, 9, 11) * 3 + 1).contiguous(memory_format=torch.channels_last)
-    expected = norm(x)
+    expected, reference = norm(x), norm64(x.double())
     with torch.no_grad():
         target = x.clone(memory_format=torch.channels_last)
         out = norm.forward_(target)
     assert out.data_ptr() == target.data_ptr()
-    assert torch.allclose(out, expected, atol=1e-6, rtol=0)
+    assert_as_accurate({"x": out}, {"x": expected.detach()}, {"x": reference.detach()})
     for other in (x.contiguous(), torch.randn(2, 5, 9, 22)[..., ::2]):  # NCHW, and a strided view
-        expected = norm(other)
+        expected, reference = norm(other), norm64(other.double())
         with torch.no_grad():
             out = norm.forward_(other)
-        assert out.data_ptr() == other.data_ptr() and torch.allclose(out, expected, atol=1e-6, rtol=0)
+        assert out.data_ptr() == other.data_ptr()
+        assert_as_accurate({"x": out}, {"x": expected.detach()}, {"x": reference.detach()})
     with pytest.raises(RuntimeError, match="overwrites its input"):
         norm.forward_(torch.zeros(1, 5, 2, 2, requires_grad=True))

@@ -1,6 +1,7 @@
 """The compiled CPU attention kernel against torch's operators and the explicit formula."""
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from endostereo.benchmarking import random_stereo_pair
 from endostereo.sttr import fused_attention
 from endostereo.sttr.attention import RelativeMultiheadAttention
 from endostereo.sttr.position_encoding import relative_sine_table
+from tests.float64_reference import PinnedBranches, assert_as_accurate, compared
 
 
 def _cpu_flags() -> set[str]:
@@ -34,15 +36,16 @@ def test_kernel_builds_where_a_compiler_and_avx2_exist():
 needs_kernel = pytest.mark.skipif(not CAN_BUILD, reason="no C compiler or no AVX2/FMA")
 
 
-def _explicit_attention(q, k, v, k_r, q_r, heads):
-    """softmax_j(q_i.k_j + q_i.k_r[W-1-i+j] + k_j.q_r[W-1-i+j]) v_j per head in float64, with the
+def _explicit_attention(q, k, v, k_r, q_r, heads, dtype=torch.float64):
+    """softmax_j(q_i.k_j + q_i.k_r[W-1-i+j] + k_j.q_r[W-1-i+j]) v_j per head in ``dtype``
+    (float64 by default; float32 for torch's operators as the float32 reference), with the
     W x W table of encodings gathered for every (i, j)."""
     b, w, e = q.shape
     d = e // heads
-    split = lambda t: t.double().view(b, w, heads, d).transpose(1, 2)  # noqa: E731
+    split = lambda t: t.to(dtype).view(b, w, heads, d).transpose(1, 2)  # noqa: E731
     q, k, v = split(q), split(k), split(v)
     i, j = torch.arange(w)[:, None], torch.arange(w)[None]
-    kr, qr = k_r.double()[:, w - 1 - i + j], q_r.double()[:, w - 1 - i + j]  # heads x W x W x d
+    kr, qr = k_r.to(dtype)[:, w - 1 - i + j], q_r.to(dtype)[:, w - 1 - i + j]  # heads x W x W x d
     logits = (q @ k.transpose(-1, -2) + torch.einsum("bhid,hijd->bhij", q, kr)
               + torch.einsum("bhjd,hijd->bhij", k, qr))
     return (logits.softmax(-1) @ v).transpose(1, 2).reshape(b, w, e)
@@ -71,18 +74,20 @@ def test_kernel_equals_the_explicit_attention(width, heads, head_dim):
 def test_attention_module_gives_the_same_values_with_and_without_the_kernel(width):
     # Self- and cross-attention, with the relative projections in both directions, as the
     # transformer calls them; the reference is torch's operators (banded products and SDPA).
+    # Both against a float64 run: the kernel as accurate as torch's operators in float32.
     torch.manual_seed(0)
     attn = RelativeMultiheadAttention(32, 4).eval()
     left, right = torch.randn(6, width, 32), torch.randn(6, width, 32)
     table = relative_sine_table(width, 32, scale=3.0)
     results = []
-    for enabled in (True, False):
+    for module, dtype, enabled in ((attn, torch.float32, True), (attn, torch.float32, False),
+                                   (copy.deepcopy(attn).double(), torch.float64, False)):
         with torch.no_grad(), fused_attention.enabled(enabled):
-            rel = attn.project_positions(table)
+            rel = module.project_positions(table.to(dtype))
             assert (rel.k_r_t is not None) == enabled
-            results.append((attn(left, rel=rel), attn(right, left, rel=rel.reversed())))
-    for fused, plain in zip(*results):
-        assert (fused - plain).abs().max() < 1e-5
+            results.append({"self": module(left.to(dtype), rel=rel),
+                            "cross": module(right.to(dtype), left.to(dtype), rel=rel.reversed())})
+    assert_as_accurate(*results)
 
 
 @needs_kernel
@@ -112,7 +117,8 @@ def test_kernel_stays_out_of_autograd_and_reduced_precision():
                                                           (131, 8, 16), (40, 1, 64)])
 def test_kernel_gradients_equal_those_of_the_explicit_attention(width, heads, head_dim):
     # Every input's gradient, the two tables' (summed over lines and threads) included, against
-    # autograd through the float64 formula.
+    # autograd through the float64 formula: as accurate as autograd through the float32 formula.
+    # (At width 1 only v's gradient is not zero.)
     torch.manual_seed(width)
     b, e = 3, heads * head_dim
     inputs = (torch.randn(b, width, e) * head_dim ** -0.5, torch.randn(b, width, e), torch.randn(b, width, e),
@@ -121,10 +127,13 @@ def test_kernel_gradients_equal_those_of_the_explicit_attention(width, heads, he
     grad_out = torch.randn(b, width, e)
     out = fused_attention.RelativeAttention.apply(*inputs, heads)
     grads = torch.autograd.grad(out, inputs, grad_out)
-    expected = torch.autograd.grad(_explicit_attention(*inputs, heads), inputs, grad_out.double())
-    for name, got, want in zip(("q", "k", "v", "k_r", "q_r"), grads, expected):
+    inputs64 = [t.detach().double().requires_grad_() for t in inputs]
+    expected = torch.autograd.grad(_explicit_attention(*inputs64, heads), inputs64, grad_out.double())
+    plain = torch.autograd.grad(_explicit_attention(*inputs, heads, dtype=torch.float32), inputs, grad_out)
+    names = ("q", "k", "v", "k_r", "q_r")
+    for name, got, want in zip(names, grads, expected):
         assert got.dtype == torch.float32 and got.shape == want.shape, name
-        assert (got.double() - want).abs().max() < 1e-5 * (1 + want.abs().max()), name
+    assert_as_accurate(dict(zip(names, grads)), dict(zip(names, plain)), dict(zip(names, expected)))
 
 
 @needs_kernel
@@ -138,10 +147,14 @@ def test_kernel_gradients_for_column_blocks_of_one_projection_and_a_strided_grad
     tables = [torch.randn(heads, 2 * width - 1, d, requires_grad=True) for _ in range(2)]
     q, k, v = qkv.split(e, -1)
     grad_out = torch.randn(b, e, width).transpose(1, 2)
-    got = torch.autograd.grad(fused_attention.RelativeAttention.apply(q, k, v, *tables, heads), [qkv, *tables], grad_out)
-    want = torch.autograd.grad(_explicit_attention(q, k, v, *tables, heads), [qkv, *tables], grad_out.double())
-    for g, w in zip(got, want):
-        assert (g.double() - w).abs().max() < 1e-5 * (1 + w.abs().max())
+    leaves = [qkv, *tables]
+    got = torch.autograd.grad(fused_attention.RelativeAttention.apply(q, k, v, *tables, heads), leaves, grad_out)
+    plain = torch.autograd.grad(_explicit_attention(q, k, v, *tables, heads, dtype=torch.float32), leaves, grad_out)
+    leaves64 = [t.detach().double().requires_grad_() for t in leaves]
+    want = torch.autograd.grad(_explicit_attention(*leaves64[0].split(e, -1), *leaves64[1:], heads), leaves64,
+                               grad_out.double())
+    names = ("qkv", "k_r", "q_r")
+    assert_as_accurate(dict(zip(names, got)), dict(zip(names, plain)), dict(zip(names, want)))
 
 
 @needs_kernel
@@ -159,14 +172,19 @@ def test_checkpointed_layers_recompute_on_the_path_their_forward_took():
     torch.manual_seed(5)
     net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).transformer.train()
     net.gradient_checkpointing = True
-    left, right = torch.randn(3, 20, 16, requires_grad=True), torch.randn(3, 20, 16)
-    rel = net.project_positions(relative_sine_table(20, 16, scale=3.0))
-    grads = []
-    for on in (False, True):
+    left, right = torch.randn(3, 20, 16), torch.randn(3, 20, 16)
+    table = relative_sine_table(20, 16, scale=3.0)
+
+    def gradient(model, dtype, on):
+        x = left.to(dtype).requires_grad_()
+        rel = model.project_positions(table.to(dtype))
         with fused_attention.enabled(on):
-            raw = net(left, right, rel)
-        grads.append(torch.autograd.grad(raw.logsumexp(-1).sum(), left)[0])
-    assert (grads[0] - grads[1]).abs().max() < 1e-4 * (1 + grads[1].abs().max())
+            raw = model(x, right.to(dtype), rel)
+        return {"left": torch.autograd.grad(raw.logsumexp(-1).sum(), x)[0]}
+
+    # Against a float64 run, the kernel's gradient is as accurate as that of torch's operators.
+    reference = gradient(copy.deepcopy(net).double(), torch.float64, False)
+    assert_as_accurate(gradient(net, torch.float32, True), gradient(net, torch.float32, False), reference)
 
 
 @needs_kernel
@@ -193,31 +211,46 @@ def test_training_attention_keeps_no_width_by_width_maps():
 
 @needs_kernel
 def test_network_gradients_are_the_same_with_the_kernel_or_torch_operators(monkeypatch):
-    # One training step's loss and every parameter's gradient, through the whole network.
+    # One training step's loss and every parameter's gradient, through the whole network, against
+    # a float64 run of torch's operators (the kernel is float32 only). The kernel's error must be
+    # of the size of the float32 torch operators' own: both round through Sinkhorn and the loss's
+    # logarithms, by amounts that differ between CPUs.
     from endostereo.benchmarking import synthetic_training_batch
     from endostereo.sttr.losses import sttr_losses
 
     data = synthetic_training_batch((160, 128), 1, disparity_px=6, seed=2)
-    results = []
+    torch.manual_seed(0)
+    net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).train()
+    branches = PinnedBranches(monkeypatch)
     calls = []
     real_apply = fused_attention.RelativeAttention.apply
     monkeypatch.setattr(fused_attention.RelativeAttention, "apply", lambda *a: calls.append(1) or real_apply(*a))
-    for enabled in (True, False):
-        torch.manual_seed(0)
-        net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).train()
-        with fused_attention.enabled(enabled):
-            out = net(data["left"], data["right"], stride=2, disp=data["disp"], occ_mask=data["occ_mask"],
-                      occ_mask_right=data["occ_mask_right"])
-            loss = sttr_losses(out, data["disp"], data["occ_mask"])["aggregated"]
-            loss.backward()
-        results.append((loss.item(), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
-        assert bool(calls) == enabled  # the kernel ran exactly when switched on
-        calls.clear()
-    (loss_fused, fused), (loss_plain, plain) = results
-    assert abs(loss_fused - loss_plain) < 1e-4 * (1 + abs(loss_plain))
-    assert fused.keys() == plain.keys() and any("attn" in n for n in fused)
-    for name in plain:
-        assert (fused[name] - plain[name]).abs().max() <= 1e-3 * (1e-3 + plain[name].abs().max()), name
+
+    def step(dtype, kernel):
+        def run():
+            model = copy.deepcopy(net).to(dtype)
+            batch = {k: v.to(dtype) if v.is_floating_point() else v for k, v in data.items()}
+            calls.clear()
+            with fused_attention.enabled(kernel):
+                out = model(batch["left"], batch["right"], stride=2, disp=batch["disp"], occ_mask=batch["occ_mask"],
+                            occ_mask_right=batch["occ_mask_right"])
+                loss = sttr_losses(out, batch["disp"], batch["occ_mask"])["aggregated"]
+                loss.backward()
+            assert bool(calls) == kernel  # the kernel ran exactly when switched on (never in float64)
+            grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+            return {"loss": loss.detach()}, grads
+        return run
+
+    loss64, reference = branches.reference(step(torch.float64, kernel=False))
+    loss_kernel, kernel = branches.replayed(step(torch.float32, kernel=True))
+    loss_torch, plain = branches.replayed(step(torch.float32, kernel=False))
+    assert_as_accurate(loss_kernel, loss_torch, loss64)
+    assert kernel.keys() == plain.keys() == reference.keys()
+    # Gradients that are zero but for rounding (biases right before a normalisation) are measured
+    # on the scale of the whole gradient; all others on their own.
+    own_scale = compared(reference)
+    assert any("attn" in n for n in own_scale) and len(own_scale) > len(reference) // 2
+    assert_as_accurate(kernel, plain, reference)
 
 
 def test_heads_whose_dimension_the_kernel_cannot_take_run_on_torch_operators():
@@ -279,16 +312,32 @@ def test_kernel_rejects_what_it_cannot_compute():
 
 
 @needs_kernel
-def test_network_output_is_the_same_with_the_kernel_or_torch_operators():
+def test_network_output_is_the_same_with_the_kernel_or_torch_operators(monkeypatch):
+    # Disparity and occlusion against a float64 run of torch's operators: the kernel's error is
+    # of the size of the float32 torch operators' own, winner-take-all near-ties pinned.
+    from endostereo.sttr.predict import normalise
+
     torch.manual_seed(0)
     net = sttr.build({"channel_dim": 16, "nheads": 2, "num_attn_layers": 2}).eval()
     left, right = random_stereo_pair((160, 128), seed=1, shift_px=6)
-    preds = []
-    for enabled in (True, False):
-        with fused_attention.enabled(enabled):
-            preds.append(sttr.predict(net, left, right, stride=2))
-    assert abs(preds[0].disparity_px - preds[1].disparity_px).max() < 1e-3
-    assert abs(preds[0].occlusion_prob - preds[1].occlusion_prob).max() < 1e-4
+    branches = PinnedBranches(monkeypatch, relu=False)
+
+    def reference():
+        cpu = torch.device("cpu")
+        with torch.no_grad():
+            out = copy.deepcopy(net).double()(normalise(left, cpu).double(), normalise(right, cpu).double(), stride=2)
+        return {"disparity": out["disparity"][0], "occlusion": out["occlusion"][0]}
+
+    def predicted(kernel):
+        def run():
+            with fused_attention.enabled(kernel):
+                pred = sttr.predict(net, left, right, stride=2)
+            return {"disparity": torch.from_numpy(pred.disparity_px), "occlusion": torch.from_numpy(pred.occlusion_prob)}
+        return run
+
+    expected = branches.reference(reference)
+    assert_as_accurate(branches.replayed(predicted(True)), branches.replayed(predicted(False)), expected,
+                       ["disparity", "occlusion"])
 
 
 @needs_kernel

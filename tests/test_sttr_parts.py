@@ -2,6 +2,7 @@
 window, stride sampling, checkpoints and input errors."""
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 import warnings
@@ -18,6 +19,7 @@ from endostereo.sttr.context_adjustment import cat_channels
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.predict import bfloat16_is_fast
 from endostereo.sttr.regression import optimal_transport, windowed_disparity
+from tests.float64_reference import EPS32, PinnedBranches, assert_as_accurate
 
 SMALL = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 4,
          "cal_expansion_ratio": 2}
@@ -25,15 +27,20 @@ SMALL = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks":
 
 @pytest.mark.parametrize("block", [1, 2, 3, 5, 64])
 def test_banded_relative_picks_the_diagonals(block):
+    # Against the diagonals gathered in float64, within the float32 error bound of a sum of d
+    # products (and the 1 it accumulates onto): at most (d + 1) eps of the sum of their magnitudes.
     torch.manual_seed(4)
     h, b, w, d = 2, 3, 5, 4
     x, table = torch.randn(h, b, w, d), torch.randn(h, 2 * w - 1, d)
     out = banded_relative(x, table, block=block)
-    for a in range(w):
-        for j in range(w):
-            assert torch.allclose(out[:, :, a, j], (x[:, :, a] * table[:, None, w - 1 - a + j]).sum(-1), atol=1e-6)
+    a, j = torch.arange(w)[:, None], torch.arange(w)[None]
+    rows = table.double()[:, w - 1 - a + j]  # h x W x W x d: row W-1-a+j for query a, key j
+    expected = torch.einsum("hbad,hajd->hbaj", x.double(), rows)
+    magnitude = torch.einsum("hbad,hajd->hbaj", x.double().abs(), rows.abs())
+    assert ((out.double() - expected).abs() <= d * EPS32 * magnitude).all()
     acc = torch.ones(h, b, w, w)
-    assert torch.allclose(banded_relative(x, table, block=block, out=acc, accumulate=True), out + 1, atol=1e-6)
+    summed = banded_relative(x, table, block=block, out=acc, accumulate=True)
+    assert ((summed.double() - (expected + 1)).abs() <= (d + 1) * EPS32 * (magnitude + 1)).all()
     transposed = torch.empty(h, b, w, w)
     banded_relative(x, table, block=block, out=transposed.transpose(-1, -2))
     assert torch.equal(transposed, out.transpose(-1, -2))
@@ -131,15 +138,25 @@ def test_light_variant_fixed_stride_and_quarter_resolution():
         model(torch.randn(1, 3, 130, 170), torch.randn(1, 3, 130, 170), stride=3)
 
 
-def test_row_chunks_do_not_change_the_result():
+def test_row_chunks_do_not_change_the_result(monkeypatch):
+    # One row per chunk against all rows at once, both against a float64 run of all rows at
+    # once: as accurate as each other, winner-take-all near-ties pinned.
     torch.manual_seed(2)
     model = sttr.build(SMALL).eval()
     left, right = torch.randn(1, 3, 128, 144), torch.randn(1, 3, 128, 144)
-    with torch.no_grad():
-        whole = model(left, right, stride=2, row_budget_mb=1e6)
-        chunked = model(left, right, stride=2, row_budget_mb=0.001)
+    branches = PinnedBranches(monkeypatch, relu=False)
+
+    def disparity(net, dtype, row_budget_mb):
+        def run():
+            with torch.no_grad():
+                return {"disparity": net(left.to(dtype), right.to(dtype), stride=2, row_budget_mb=row_budget_mb)["disparity"]}
+        return run
+
+    reference = branches.reference(disparity(copy.deepcopy(model).double(), torch.float64, 1e6))
+    whole = branches.replayed(disparity(model, torch.float32, 1e6))
+    chunked = branches.replayed(disparity(model, torch.float32, 0.001))
     assert model.rows_per_chunk(72, 0.001) == 1
-    assert torch.allclose(whole["disparity"], chunked["disparity"], atol=1e-5)
+    assert_as_accurate(chunked, whole, reference, ["disparity"])
 
 
 def test_endostereo_checkpoint_round_trip(tmp_path):
@@ -289,13 +306,15 @@ def test_cat_channels_equals_cat_channels_last_at_inference_nchw_with_a_gradient
 def test_double_conv_consume_equals_forward_and_takes_the_input():
     from endostereo.sttr.feature_extractor import DoubleConv
 
+    # Both against the forward in float64: consume as accurate as the forward in float32.
     torch.manual_seed(2)
     block = DoubleConv(5, 4)
     x = torch.randn(2, 5, 9, 10)
     holder = [x.clone()]
     with torch.no_grad():
         out = block.consume(holder)
-        assert holder == [] and torch.allclose(out, block(x), atol=1e-6)
+        assert holder == []
+        assert_as_accurate({"x": out}, {"x": block(x)}, {"x": copy.deepcopy(block).double()(x.double())})
 
 
 def test_a_direct_forward_applies_the_allocator_settings_once():

@@ -6,8 +6,10 @@ import torch
 import pytest
 
 import endostereo.sttr as sttr
-from endostereo.sttr.losses import sttr_losses, sttr_metrics
+import endostereo.sttr.model as sttr_model
+from endostereo.sttr.losses import PX_THRESHOLD, sttr_losses, sttr_metrics
 from tests.conftest import shared_path
+from tests.float64_reference import TIE_GAP
 
 VECTORS = ["small_s3", "small_s2_odd", "small_s1", "softmax_s3", "nocal_s3", "nopos_s3",
            "default_s3", "light_s4", "small_light_s4"]
@@ -90,22 +92,72 @@ def test_raw_attention_matches_published(name):
     assert (raw[finite] - ref[finite]).abs().max() <= 1e-3
 
 
+class _FlippedTie:
+    """``windowed_disparity`` that finds the near-ties of winner-take-all (relative gap below
+    TIE_GAP, pixels numbered in the order the model matches them) and, for the pixel ``flip``,
+    takes the second-best match instead (raised to the next float above the best)."""
+
+    def __init__(self, monkeypatch) -> None:
+        self.flip: int | None = None
+        self.ties: list[int] = []
+        self.first = 0
+        windowed = sttr_model.windowed_disparity
+        monkeypatch.setattr(sttr_model, "windowed_disparity", lambda match, occ=None: windowed(self._match(match), occ))
+
+    def _match(self, match: torch.Tensor) -> torch.Tensor:
+        top = match.detach().topk(2, dim=-1)
+        pixel = torch.arange(self.first, self.first + top.indices[..., 0].numel()).view(top.indices.shape[:-1])
+        self.first += pixel.numel()
+        if self.flip is None:
+            gap = (top.values[..., 0] - top.values[..., 1]) / top.values[..., 0]
+            self.ties += pixel[gap < TIE_GAP].tolist()
+            return match
+        here = pixel == self.flip
+        above = torch.nextafter(top.values[..., 0], torch.tensor(float("inf")))
+        raise_by = torch.where(here, above - top.values[..., 1], 0)[..., None]
+        return match + torch.zeros_like(match).scatter_(-1, top.indices[..., 1:2], raise_by)
+
+
 @pytest.mark.parametrize("name", [n for n in VECTORS if n not in ("default_s3", "light_s4")])
-def test_training_losses_and_metrics_match_published(name):
+def test_training_losses_and_metrics_match_published(name, monkeypatch):
     v = _vector(name)
-    model = _model(v).train()
     t = v["train"]
-    out = model(v["left"], v["right"], stride=_stride(v), disp=t["disp"], occ_mask=t["occ_mask"],
-                occ_mask_right=t["occ_mask_right"])
-    losses = sttr_losses(out, t["disp"], t["occ_mask"])
+    ties = _FlippedTie(monkeypatch)
+
+    def step():
+        ties.first = 0
+        model = _model(v).train()
+        out = model(v["left"], v["right"], stride=_stride(v), disp=t["disp"], occ_mask=t["occ_mask"],
+                    occ_mask_right=t["occ_mask_right"])
+        losses = sttr_losses(out, t["disp"], t["occ_mask"])
+        values = {k: float(losses[k].detach()) for k in ("rr", "l1_raw", "l1", "occ_be", "aggregated")}
+        return model, out, losses, {**values, **sttr_metrics(out["disparity"], out["occlusion"], t["disp"], t["occ_mask"])}
+
+    model, out, losses, got = step()
+    # Winner-take-all at a near-tie may pick either match, by the summation order of the CPU and
+    # thread count (the published run's included): each tie adds to the tolerance what taking its
+    # other match changes.
+    slack = dict.fromkeys(got, 0.0)
+    for pixel in list(ties.ties):
+        ties.flip = pixel
+        flipped = step()[3]
+        slack = {k: slack[k] + abs(flipped[k] - got[k]) for k in got}
+    ties.flip = None
     for key in ("rr", "l1_raw", "l1", "occ_be", "aggregated"):
         ref = t["losses"][key]
-        assert abs(float(losses[key].detach()) - ref) <= 1e-4 * abs(ref), key
-    metrics = sttr_metrics(out["disparity"], out["occlusion"], t["disp"], t["occ_mask"])
-    assert metrics["error_px"] == t["losses"]["error_px"]
-    assert metrics["total_px"] == t["losses"]["total_px"]
-    assert metrics["epe"] == pytest.approx(t["losses"]["epe"], rel=1e-4)
-    assert metrics["iou"] == pytest.approx(t["losses"]["iou"], rel=1e-4)
+        assert abs(got[key] - ref) <= 1e-4 * abs(ref) + slack[key], key
+    # The counts at a threshold: a pixel within the outputs' own tolerance of it (5e-3 px of
+    # disparity, 1e-4 of occlusion, as at inference) may fall on either side; each such pixel moves
+    # error_px by at most 1 and the IoU by at most 2 / (total_px - such pixels).
+    valid = t["disp"] > 0
+    err = (out["disparity"].detach() - t["disp"]).abs()[valid]
+    near_error = int(((err - PX_THRESHOLD).abs() <= 5e-3).sum())
+    near_occlusion = int(((out["occlusion"].detach() - 0.5).abs() <= 1e-4).sum())
+    assert abs(got["error_px"] - t["losses"]["error_px"]) <= near_error + slack["error_px"]
+    assert got["total_px"] == t["losses"]["total_px"]
+    assert got["epe"] == pytest.approx(t["losses"]["epe"], rel=1e-4, abs=slack["epe"])
+    iou_slack = 2 * near_occlusion / (got["total_px"] - near_occlusion) + slack["iou"]
+    assert got["iou"] == pytest.approx(t["losses"]["iou"], rel=1e-4, abs=iou_slack)
     losses["aggregated"].backward()
     assert model.regression_head.phi.grad is not None
 

@@ -2,6 +2,8 @@
 autograd, and the training-step benchmark's batch."""
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -12,6 +14,7 @@ from endostereo.sttr.attention import RELATIVE_BLOCK, RelativeBias, RelativeMult
 from endostereo.sttr.losses import sttr_losses
 from endostereo.sttr.position_encoding import relative_sine_table
 from endostereo.sttr.runtime import activation_format
+from tests.float64_reference import PinnedBranches, assert_as_accurate
 
 SMALL = {"channel_dim": 16, "num_attn_layers": 2, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 4,
          "cal_expansion_ratio": 2}
@@ -39,11 +42,14 @@ def test_relative_bias_value_and_gradient_equal_the_explicit_terms(width):
     as64 = [t.detach().double().requires_grad_() for t in inputs]
     expected = _explicit_bias(*as64)
     expected_grads = torch.autograd.grad(expected, as64, grad_out.double())
-    assert torch.allclose(out.double(), expected, atol=1e-4)
+    # Against the explicit terms in float64: as accurate as the explicit terms in float32.
+    plain = _explicit_bias(*inputs)
+    plain_grads = torch.autograd.grad(plain, inputs, grad_out)
+    assert_as_accurate({"bias": out}, {"bias": plain}, {"bias": expected})
     with torch.no_grad():
         assert torch.equal(relative_bias(*inputs), out)  # the inference path: same values, no graph
-    for got, want in zip(grads, expected_grads):
-        assert torch.allclose(got.double(), want, atol=1e-3 * want.abs().max().item())
+    names = ("q", "k", "k_r", "q_r")
+    assert_as_accurate(dict(zip(names, grads)), dict(zip(names, plain_grads)), dict(zip(names, expected_grads)))
 
 
 def test_relative_bias_passes_gradcheck_on_transposed_inputs():
@@ -146,22 +152,29 @@ def test_auto_checkpointing_recomputes_only_what_would_not_fit(monkeypatch):
 
 
 @pytest.mark.parametrize("checkpointing", [True, False])
-def test_training_gradients_do_not_depend_on_checkpointing_or_row_chunks(checkpointing):
+def test_training_gradients_do_not_depend_on_checkpointing_or_row_chunks(monkeypatch, checkpointing):
     torch.manual_seed(1)
     net = sttr.build(SMALL).train()
     batch = synthetic_training_batch((160, 128), 1, disparity_px=4)
+    branches = PinnedBranches(monkeypatch)
 
-    def gradients(recompute, row_budget_mb):
-        net.transformer.gradient_checkpointing = recompute
-        out = net(batch["left"], batch["right"], stride=2, disp=batch["disp"], occ_mask=batch["occ_mask"],
-                  occ_mask_right=batch["occ_mask_right"], row_budget_mb=row_budget_mb)
-        net.zero_grad()
-        sttr_losses(out, batch["disp"], batch["occ_mask"])["aggregated"].backward()
-        return torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None])
+    def gradients(dtype, recompute, row_budget_mb):
+        def run():
+            model = copy.deepcopy(net).to(dtype)
+            model.transformer.gradient_checkpointing = recompute
+            data = {k: v.to(dtype) if v.is_floating_point() else v for k, v in batch.items()}
+            out = model(data["left"], data["right"], stride=2, disp=data["disp"], occ_mask=data["occ_mask"],
+                        occ_mask_right=data["occ_mask_right"], row_budget_mb=row_budget_mb)
+            sttr_losses(out, data["disp"], data["occ_mask"])["aggregated"].backward()
+            return {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+        return run
 
     assert net.rows_per_chunk(80, 0.3) < 64 <= net.rows_per_chunk(80, 48)  # 64 lines: chunked / all at once
-    reference = gradients(False, 48)
-    assert torch.allclose(gradients(checkpointing, 0.3), reference, atol=1e-5, rtol=1e-4)
+    # Against a float64 run of all lines at once, the chunked (and recomputed) float32 gradients
+    # are as accurate as the float32 ones of all lines at once.
+    reference = branches.reference(gradients(torch.float64, False, 48))
+    whole = branches.replayed(gradients(torch.float32, False, 48))
+    assert_as_accurate(branches.replayed(gradients(torch.float32, checkpointing, 0.3)), whole, reference)
 
 
 def test_bfloat16_training_gradients_stay_close_to_float32():

@@ -199,10 +199,10 @@ class STTR(nn.Module):
         for start in range(0, len(left_lines), chunk):
             sl = slice(start, start + chunk)
             raw = self.transformer(left_lines[sl], right_lines[sl], rel, recompute=recompute)
-            # Optimal transport and the window regression always run in float32: in bfloat16
-            # the Sinkhorn potentials and the argmax lose too much.
+            # Optimal transport and the window regression run in float32 at least (float64 in a
+            # float64 model): in bfloat16 the Sinkhorn potentials and the argmax lose too much.
             with torch.autocast(device_type=raw.device.type, enabled=False):
-                probs = self.regression_head.match(raw.float())
+                probs = self.regression_head.match(raw.to(torch.promote_types(raw.dtype, torch.float32)))
             del raw
             match = probs[:, :-1, :-1]
             d, o, m = windowed_disparity(match, None if occ_lines is None else occ_lines[sl])
@@ -220,7 +220,8 @@ class STTR(nn.Module):
         occ_raw = torch.cat(occ_low).view(n, hs, ws)
         disparity, occlusion = self.regression_head.refine(disp_low_res, occ_raw,
                                                            left.contiguous(memory_format=activation_format()))
-        disparity, occlusion = disparity.float(), occlusion.float()
+        at_least_float32 = torch.promote_types(disparity.dtype, torch.float32)
+        disparity, occlusion = disparity.to(at_least_float32), occlusion.to(at_least_float32)
         confidence = F.interpolate(torch.cat(mass).view(n, 1, hs, ws), size=(h, w), mode="nearest")[:, 0]
         out: dict[str, Any] = {
             "disparity": disparity,
@@ -244,9 +245,8 @@ class STTR(nn.Module):
         Per row (left and right lines), float32: the optimal-transport temporaries ((W+1)^2, a
         few copies) and, on torch's operators, the logits and both relative-score tensors of one
         attention (heads x W x (2W-1) each) and the softmax; with the fused CPU kernel
-        (``fused``) no heads x W x W map exists, only the projections (W x 4C per line). Fewer,
-        larger chunks then pay: 640 x 512, stride 3, 3 rows per chunk 7.8 - 8.4 s, 6 - 50 rows
-        7.0 - 7.8 s (docs/benchmarks.md).
+        (``fused``) no heads x W x W map exists, only the projections (W x 4C per line), so
+        fewer, larger chunks pay (docs/benchmarks.md, "STTR inference speed").
         """
         heads, channels = self.config.nheads, self.config.channel_dim
         attention = 2 * width * 4 * channels if fused else 2 * heads * width * (5 * width)
