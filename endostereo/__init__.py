@@ -15,4 +15,4 @@ import os as _os
 # Only a default: a value in the environment wins, and it must be set before torch is imported.
 _os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

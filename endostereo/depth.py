@@ -6,6 +6,7 @@ name says ``raw``. Dropped pixels are NaN.
 """
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 
 import cv2
@@ -14,6 +15,7 @@ import numpy as np
 from endostereo.calibration.model import StereoCalibration
 from endostereo.calibration.rectify import Rectification
 from endostereo.matching import MatchResult
+from endostereo.options import flag_of, option, require
 
 #: Default working range of a laparoscope, mm: tissue is rarely nearer than 2 cm (out of focus)
 #: and 25 cm is beyond the far wall of an insufflated abdomen.
@@ -70,7 +72,7 @@ class DepthFilter:
         occlusion_threshold: drop pixels whose occlusion probability exceeds this.
         min_confidence: drop pixels whose confidence is below this. The default 0 keeps every
             pixel with a value, the consensus's untrusted ones (confidence 0) too; ``reconstruct``
-            passes the matcher's threshold (``ReconstructSettings.confidence_threshold``).
+            passes the matcher's threshold (:meth:`FilterSettings.confidence_threshold`).
         depth_range_mm: (near, far); drop depths outside, mm.
         speckle_px_per_mpx: drop connected regions of at most this many pixels per megapixel of
             the image that survive the filters above (:func:`remove_speckles`); 0 keeps them.
@@ -127,6 +129,70 @@ class DepthFilter:
         keep = remove_speckles(match.disparity_px, keep, speckle_area_px((w, h), self.speckle_px_per_mpx),
                                self.speckle_range_px)
         return keep, np.where(keep, depth, np.float32(np.nan)).astype(np.float32)
+
+
+#: The confidence below which a matcher's pixels are dropped unless --min-confidence says otherwise.
+#: STTR's (its matching mass) at 0.2 drops wrong matches that survive the occlusion and speckle
+#: tests at almost no cost in completeness; SGBM's (a ZNCC) at any threshold drops more right
+#: pixels than wrong ones (docs/reconstruct.md, "Decisions"). The consensus's confidence is STTR's,
+#: so it shares STTR's threshold; its untrusted pixels have confidence 0, which any positive
+#: threshold drops.
+DEFAULT_MIN_CONFIDENCE = {"sttr+sgbm": 0.2, "sttr": 0.2, "sgbm": 0.0}
+
+
+def _mm(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of mm, got {text!r}") from None
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Which matched pixels a run keeps (flags of the "filtering and depth" group); see
+    :class:`DepthFilter` for what each does."""
+
+    occlusion_threshold: float = option(0.5, "--occlusion-threshold", type=float, metavar="P",
+                                        help="drop pixels whose occlusion probability exceeds P")
+    min_confidence: float | None = option(
+        None, "--min-confidence", type=float, metavar="C", show_default=False,
+        help="drop pixels whose confidence is below C (default 0.2 for STTR and sttr+sgbm, 0 for SGBM; sttr+sgbm "
+             "at 0 keeps the pixels it does not trust too)")
+    depth_range_mm: tuple[float, float] = option(
+        DEFAULT_DEPTH_RANGE_MM, "--depth-range", type=_mm, metavar=("NEAR", "FAR"), nargs=2,
+        help="keep depths within NEAR..FAR mm; SGBM searches the disparities of this range")
+    speckle_size: float = option(
+        DEFAULT_SPECKLE_PX_PER_MPX, "--speckle-size", type=float, metavar="N",
+        help="drop speckles: connected regions of at most N px per megapixel of the image whose disparity breaks "
+             "off from their surroundings by more than 1 px; 0 keeps them")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "depth_range_mm", tuple(float(v) for v in self.depth_range_mm))
+
+    def confidence_threshold(self, matcher: str) -> float:
+        """The minimum confidence in force for ``matcher``: the one given, else its default."""
+        return DEFAULT_MIN_CONFIDENCE[matcher] if self.min_confidence is None else float(self.min_confidence)
+
+    def depth_filter(self, matcher: str) -> "DepthFilter":
+        """The filter these settings describe, for ``matcher``'s confidence."""
+        return DepthFilter(self.occlusion_threshold, self.confidence_threshold(matcher), self.depth_range_mm,
+                           self.speckle_size)
+
+    def relevant(self, matcher: str) -> dict:
+        """The fields that decide results, the confidence threshold as it is in force."""
+        return {"occlusion_threshold": self.occlusion_threshold, "confidence_threshold": self.confidence_threshold(matcher),
+                "depth_range_mm": list(self.depth_range_mm), "speckle_size": self.speckle_size}
+
+    def validate(self) -> None:
+        """Raise InputError, naming the flag, for a value no run can use."""
+        flag = lambda name: flag_of(self, name)  # noqa: E731
+        require(0.0 <= self.occlusion_threshold <= 1.0,
+                f"{flag('occlusion_threshold')} must lie in [0, 1], got {self.occlusion_threshold}")
+        require(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
+                f"{flag('min_confidence')} must lie in [0, 1], got {self.min_confidence}")
+        require(self.speckle_size >= 0, f"{flag('speckle_size')} must be >= 0 px per megapixel, got {self.speckle_size}")
+        require(len(self.depth_range_mm) == 2 and 0 < self.depth_range_mm[0] < self.depth_range_mm[1],
+                f"{flag('depth_range_mm')} needs 0 < NEAR < FAR, got {' '.join(f'{v:g}' for v in self.depth_range_mm)}")
 
 
 def disparity_range_px(rect: Rectification, depth_range_mm: tuple[float, float]) -> tuple[float, float]:

@@ -13,7 +13,7 @@ import rerun as rr
 
 from endostereo.cli import main
 from endostereo.errors import InputError
-from endostereo.fusion import FadingTsdfFusion, FusionSettings, TsdfFusion
+from endostereo.fusion import FadingTsdfFusion, VolumeSettings, TsdfFusion
 from endostereo.io.ply import read_mesh_ply
 from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
@@ -50,8 +50,8 @@ def weights_of_active_blocks(fusion: TsdfFusion, near_mm: float = 0.0, far_mm: f
 def test_fading_fusion_follows_a_plane_that_moved_static_fusion_does_not(z_b):
     z_a = 60.0
     # 15 frames (0.6 s) at each depth; the fading half-life is a third of that.
-    fading = FadingTsdfFusion(FusionSettings(voxel_size_mm=0.5, truncation_mm=3.0), memory_s=0.2, device="cpu")
-    static = TsdfFusion(FusionSettings(voxel_size_mm=0.5, truncation_mm=3.0), device="cpu")
+    fading = FadingTsdfFusion(VolumeSettings(voxel_size_mm=0.5, truncation_mm=3.0), memory_s=0.2, device="cpu")
+    static = TsdfFusion(VolumeSettings(voxel_size_mm=0.5, truncation_mm=3.0), device="cpu")
     fuse_moving_plane(fading, z_a, z_b, 15)
     fuse_moving_plane(static, z_a, z_b, 15)
     dyn = fading.extract_mesh().vertices[:, 2]
@@ -70,7 +70,7 @@ def test_fading_fusion_follows_a_plane_that_moved_static_fusion_does_not(z_b):
 
 
 def test_weights_halve_every_memory_time_and_the_grid_really_changes():
-    fusion = FadingTsdfFusion(FusionSettings(), memory_s=0.1, device="cpu")
+    fusion = FadingTsdfFusion(VolumeSettings(), memory_s=0.1, device="cpu")
     fusion.integrate(plane(60.0), GREY, K, np.eye(4), time_s=0.0)
     assert weights_of_active_blocks(fusion).max() == pytest.approx(1.0)
     # A plane far behind: the first plane's blocks are not observed again, only faded.
@@ -89,7 +89,7 @@ def test_the_same_memory_at_any_frame_rate():
     """Fading runs on frame time: 10 or 50 frames per second over the same second fade alike."""
     thresholds = []
     for fps in (10.0, 50.0):
-        fusion = FadingTsdfFusion(FusionSettings(), memory_s=0.25, device="cpu")
+        fusion = FadingTsdfFusion(VolumeSettings(), memory_s=0.25, device="cpu")
         for i in range(int(1.5 * fps)):  # 1 s at 60 mm, then 0.5 s (2 half-lives) at 120 mm
             fusion.integrate(plane(60.0 if i < fps else 120.0), GREY, K, np.eye(4), time_s=i / fps)
         # The old plane's weight relative to the threshold: about 2 x 2^-2 at both rates.
@@ -99,7 +99,7 @@ def test_the_same_memory_at_any_frame_rate():
 
 
 def test_faded_blocks_are_freed_and_start_again_unobserved():
-    fusion = FadingTsdfFusion(FusionSettings(), memory_s=0.05, device="cpu")
+    fusion = FadingTsdfFusion(VolumeSettings(), memory_s=0.05, device="cpu")
     fusion.integrate(plane(60.0), GREY, K, np.eye(4), time_s=0.0)
     at_a = fusion.blocks
     for i in range(1, 20):
@@ -119,7 +119,7 @@ def test_frames_without_depth_fade_the_volume_but_do_not_raise_the_threshold():
     observation: a plane seen for 0.2 s, then 8 empty frames (0.32 s, less than the memory), is
     still extracted, and its weights faded by the elapsed time all the same."""
     memory_s = 0.5
-    fusion = FadingTsdfFusion(FusionSettings(), memory_s=memory_s, device="cpu")
+    fusion = FadingTsdfFusion(VolumeSettings(), memory_s=memory_s, device="cpu")
     seen, empty = 5, 8
     for i in range(seen):
         assert fusion.integrate(plane(60.0), GREY, K, np.eye(4), time_s=i / FPS)
@@ -196,13 +196,13 @@ def test_dynamic_run_writes_keyframe_meshes(dynamic_run):
 
 def test_dynamic_run_report(dynamic_run):
     report = json.loads((dynamic_run / "report.json").read_text())
-    assert report["settings"]["scene"] == "dynamic"
+    assert report["settings"]["fusion"]["scene"] == "dynamic"
     assert report["fusion"]["scene"] == "dynamic" and report["fusion"]["memory_s"] == 0.5
     assert report["fusion"]["keyframe_every"] == EVERY
     assert report["outputs"]["meshes"] == "meshes/NNNNNN.ply"
     assert report["mesh"]["keyframes"]["count"] == 3 and report["mesh"]["keyframes"]["frames"] == KEYFRAMES
     assert report["timing"]["stages"]["keyframe"]["total_s"] > 0
-    assert report["settings_fingerprint"]["scene"] == "dynamic"
+    assert report["settings_fingerprint"]["fusion"]["scene"] == "dynamic"
 
 
 def test_recording_has_the_mesh_at_every_keyframe(dynamic_run):
@@ -230,25 +230,25 @@ def test_dynamic_run_resumes(case, dynamic_run, tmp_path):
 def test_static_and_dynamic_runs_do_not_resume_each_other(case, dynamic_run):
     with pytest.raises(InputError, match="scene"):
         reconstruct(case, dynamic_run, settings(case, scene="static", resume=True))
-    with pytest.raises(InputError, match="memory_s"):
+    with pytest.raises(InputError, match="--memory-s"):
         reconstruct(case, dynamic_run, settings(case, memory_s=1.0, resume=True))
 
 
 def test_static_fingerprint_leaves_the_dynamic_settings_out():
-    static = ReconstructSettings(memory_s=2.0).fingerprint()
-    assert "scene" not in static and "memory_s" not in static and "keyframe_every" not in static
-    assert ReconstructSettings(scene="dynamic").fingerprint()["memory_s"] == 0.5
+    static = ReconstructSettings.from_values(memory_s=2.0).fingerprint()["fusion"]
+    assert static["scene"] == "static" and "memory_s" not in static and "keyframe_every" not in static
+    assert ReconstructSettings.from_values(scene="dynamic").fingerprint()["fusion"]["memory_s"] == 0.5
 
 
 def test_dynamic_settings_in_a_static_run_are_warned_about_not_refused(caplog):
     with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings(memory_s=2.0, keyframe_every=3).validate()  # static: runs, with a warning
+        ReconstructSettings.from_values(memory_s=2.0, keyframe_every=3).validate()  # static: runs, with a warning
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warned) == 1
     assert "--memory-s 2" in warned[0] and "--keyframe-every 3" in warned[0] and "--scene dynamic" in warned[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings(scene="dynamic", memory_s=2.0, keyframe_every=3).validate()
+        ReconstructSettings.from_values(scene="dynamic", memory_s=2.0, keyframe_every=3).validate()
         ReconstructSettings().validate()
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
 
@@ -261,4 +261,4 @@ def test_bad_scene_settings_are_refused(case, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     for bad, message in (({"memory_s": 0.0}, "--memory-s"), ({"keyframe_every": 0}, "--keyframe-every")):
         with pytest.raises(InputError, match=message):
-            ReconstructSettings(scene="dynamic", **bad).validate()
+            ReconstructSettings.from_values(scene="dynamic", **bad).validate()

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endostereo.fusion import FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
+from endostereo.fusion import FilePoses, VolumeSettings, ModelTracker, StaticPoses, TsdfFusion
 from endostereo.io.ply import read_mesh_ply, write_mesh_ply
 from endostereo.io.poses import read_poses
 from endostereo.mesh_eval import distances_to_surface, surface_metrics
@@ -48,7 +48,7 @@ def sphere_mesh() -> Mesh:
 
 
 def test_two_views_of_a_sphere_fuse_to_the_sphere(tmp_path):
-    fusion = TsdfFusion(FusionSettings(voxel_size_mm=0.5, truncation_mm=2.0), device="cpu")
+    fusion = TsdfFusion(VolumeSettings(voxel_size_mm=0.5, truncation_mm=2.0), device="cpu")
     colour = np.full((H, W, 3), 200, np.uint8)
     views = [pose(-8.0, 8.0), pose(8.0, -8.0)]
     for P in views:
@@ -71,7 +71,7 @@ def test_two_views_of_a_sphere_fuse_to_the_sphere(tmp_path):
 
 
 def test_min_weight_drops_surfaces_seen_too_rarely():
-    fusion = TsdfFusion(FusionSettings(min_weight=2.0), device="cpu")
+    fusion = TsdfFusion(VolumeSettings(min_weight=2.0), device="cpu")
     fusion.integrate(sphere_depth(CENTRE, RADIUS, np.eye(4)), np.zeros((H, W, 3), np.uint8), K, np.eye(4))
     assert len(fusion.extract_mesh().vertices) == 0
     assert TsdfFusion(device="cpu").extract_mesh() is None
@@ -79,7 +79,7 @@ def test_min_weight_drops_surfaces_seen_too_rarely():
 
 def test_ray_cast_is_refined_onto_the_surface():
     """Open3D's cast is up to ~0.8 voxel off; the refined depth sits on the fused surface."""
-    fusion = TsdfFusion(FusionSettings(voxel_size_mm=1.0, truncation_mm=4.0), device="cpu")
+    fusion = TsdfFusion(VolumeSettings(voxel_size_mm=1.0, truncation_mm=4.0), device="cpu")
     P = pose(3.3, 5.0)
     P[:3, 3] += [0, 1.7, -2.1]
     truth = sphere_depth(CENTRE, RADIUS, P)
@@ -148,7 +148,7 @@ def scene_view(scene, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def test_frame_to_model_tracking_follows_a_moving_camera():
-    fusion = TsdfFusion(FusionSettings(voxel_size_mm=0.5, truncation_mm=2.0), device="cpu")
+    fusion = TsdfFusion(VolumeSettings(voxel_size_mm=0.5, truncation_mm=2.0), device="cpu")
     tracker = ModelTracker(fusion, K, (W, H), (10.0, 250.0), np.eye(4))
     scene = _scene()
     for i in range(4):

@@ -20,6 +20,7 @@ PACKAGE = REPO / "endostereo"
 #: Bottom to top. Each entry is a top-level module or package of endostereo.
 LAYERS: list[set[str]] = [
     {"errors", "plain", "results"},      # foundation: errors, plain data, what sinks receive
+    {"options"},                         # settings fields that carry their flag
     {"io"},                              # ingest and file formats
     {"calibration"},                     # calibration and rectification
     {"sttr"},                            # the network

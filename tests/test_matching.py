@@ -1,4 +1,5 @@
-"""The matchers: SGBM's disparity, left-right occlusion check and confidence; STTR's plumbing."""
+"""The matchers: SGBM's disparity, left-right occlusion check and confidence; STTR's plumbing; the
+multi-scale part's sizes, median and spread; what a result keeps when saved."""
 from __future__ import annotations
 
 import cv2
@@ -9,7 +10,7 @@ import torch
 from endostereo.errors import InputError
 from endostereo.io.images import read_rgb
 from endostereo.io.pfm import read_pfm, write_pfm
-from endostereo.matching import Matcher, MatchResult, SgbmMatcher, SttrMatcher
+from endostereo.matching import Matcher, MatchResult, MultiScaleMatcher, SgbmMatcher, SttrMatcher
 
 H, W = 96, 160
 D_BACK, D_FRONT = 6, 16
@@ -104,6 +105,38 @@ def test_match_result_saves_and_loads_whole(tmp_path):
         assert np.array_equal(getattr(loaded, name), getattr(result, name))
         assert getattr(loaded, name).dtype == np.float32
     assert sorted(p.name for p in path.parent.iterdir()) == ["pair.npz"]  # the partial file was renamed
+    assert loaded.spread_px is None and loaded.candidates_px == () and loaded.downscale == 1
+
+
+def test_match_result_saves_and_loads_every_field(tmp_path):
+    rng = np.random.default_rng(2)
+    maps = [rng.random((4, 6), dtype=np.float32) for _ in range(6)]
+    maps[0][1, 2] = np.nan
+    result = MatchResult(*maps[:3], spread_px=maps[3], candidates_px=[maps[4], maps[5]], downscale=3)
+    assert isinstance(result.candidates_px, tuple)
+    result.save(tmp_path / "pair.npz")
+    loaded = MatchResult.load(tmp_path / "pair.npz")
+    for name in ("disparity_px", "occlusion_prob", "confidence", "spread_px"):
+        assert np.array_equal(getattr(loaded, name), getattr(result, name), equal_nan=True)
+        assert getattr(loaded, name).dtype == np.float32
+    assert len(loaded.candidates_px) == 2 and loaded.downscale == 3 and isinstance(loaded.downscale, int)
+    for got, given in zip(loaded.candidates_px, (maps[4], maps[5])):
+        assert np.array_equal(got, given) and got.dtype == np.float32
+    # A file with the three maps alone loads with the defaults.
+    np.savez(tmp_path / "three.npz", disparity_px=maps[0], occlusion_prob=maps[1], confidence=maps[2])
+    three = MatchResult.load(tmp_path / "three.npz")
+    assert three.spread_px is None and three.candidates_px == () and three.downscale == 1
+
+
+def test_match_result_refuses_fields_that_do_not_fit():
+    d = np.zeros((4, 6), np.float32)
+    with pytest.raises(ValueError, match=r"spread_px has shape \(4, 5\)"):
+        MatchResult(d, d, d, spread_px=d[:, :5])
+    with pytest.raises(ValueError, match=r"candidates_px\[1\] has shape \(3, 6\)"):
+        MatchResult(d, d, d, candidates_px=(d, d[:3]))
+    for bad in (0, 1.5, True, -2):
+        with pytest.raises(ValueError, match="downscale must be a whole number >= 1"):
+            MatchResult(d, d, d, downscale=bad)
 
 
 TINY_STTR = {"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1, "cal_feat_dim": 8,
@@ -144,8 +177,11 @@ def test_sttr_default_weights_load_or_fail_clearly():
 def test_sttr_scales_are_checked_and_put_largest_first():
     import argparse
 
-    from endostereo.cli._args import scales
-    from endostereo.matching.sttr import check_scales
+    from endostereo.matching.multiscale import check_scales
+    from endostereo.matching.settings import MatchingSettings
+    from endostereo.options import options_of
+
+    scales = next(f for f in options_of(MatchingSettings) if f.name == "sttr_scales").metadata["type"]  # the flag's parser
 
     assert check_scales([0.5, 1, 0.75, 1.0]) == (1.0, 0.75, 0.5)
     for bad in ([], [0.0], [1.5], [-0.5]):
@@ -155,7 +191,9 @@ def test_sttr_scales_are_checked_and_put_largest_first():
     with pytest.raises(argparse.ArgumentTypeError, match=r"e\.g\. 1,0\.75,0\.5"):
         scales("1,2")
     with pytest.raises(ValueError, match="scales"):
-        SttrMatcher(sttr_tiny(), scales=(2.0,))
+        MultiScaleMatcher(SttrMatcher(sttr_tiny()), scales=(2.0,))
+    with pytest.raises(ValueError, match="max_width_px must be >= 0"):
+        MultiScaleMatcher(SttrMatcher(sttr_tiny()), max_width_px=-1)
 
 
 def sttr_tiny():
@@ -165,20 +203,103 @@ def sttr_tiny():
     return sttr.build(TINY_STTR)
 
 
-def test_sttr_matches_at_each_scale_whose_sides_stay_at_128_px_or_more():
-    model = sttr_tiny()
-    assert SttrMatcher(model).sizes(640, 512) == [(640, 512), (480, 384), (320, 256)]
-    assert SttrMatcher(model).sizes(200, 160) == [(200, 160)]  # 150 x 120 and 100 x 80 are too small
-    assert SttrMatcher(model).sizes(300, 180) == [(300, 180), (225, 135)]
+class SizedStub:
+    """A matcher whose answer depends on the width it is given: a constant disparity (px of that
+    size), occlusion and confidence per width, so every resized answer is known exactly. It keeps
+    the pairs it was asked to match."""
+
+    name = "stub"
+
+    def __init__(self, answers: dict[int, tuple[float, float, float]]) -> None:
+        self.answers, self.pairs, self.results = answers, [], []
+
+    def describe(self) -> dict:
+        return {"name": self.name}
+
+    def match(self, left_rect, right_rect):
+        self.pairs.append((left_rect, right_rect))
+        h, w = left_rect.shape[:2]
+        d, o, c = (np.full((h, w), v, np.float32) for v in self.answers[w])
+        self.results.append(MatchResult(d, o, c))
+        return self.results[-1]
+
+
+def _pair(w: int, h: int):
+    rng = np.random.default_rng(4)
+    return _texture(rng, h, w), _texture(rng, h, w)
+
+
+def test_multi_scale_matches_at_each_scale_whose_sides_stay_at_128_px_or_more():
+    inner = SizedStub({})
+    assert MultiScaleMatcher(inner).sizes(640, 512) == [(640, 512), (480, 384), (320, 256)]
+    assert MultiScaleMatcher(inner).sizes(200, 160) == [(200, 160)]  # 150 x 120 and 100 x 80 are too small
+    assert MultiScaleMatcher(inner).sizes(300, 180) == [(300, 180), (225, 135)]
     # Scales are fractions of the working size, after a wide pair's whole-fraction shrink.
-    assert SttrMatcher(model, max_width_px=1024).sizes(1280, 1024) == [(640, 512), (480, 384), (320, 256)]
-    assert SttrMatcher(model, scales=(1,)).sizes(640, 512) == [(640, 512)]
-    assert SttrMatcher(model, scales=(0.5,)).sizes(640, 512) == [(320, 256)]
-    assert SttrMatcher(model, scales=(0.75, 0.5)).sizes(200, 160) == [(200, 160)]  # all too small: the pair's
+    assert MultiScaleMatcher(inner, max_width_px=1024).sizes(1280, 1024) == [(640, 512), (480, 384), (320, 256)]
+    assert MultiScaleMatcher(inner, scales=(1,)).sizes(640, 512) == [(640, 512)]
+    assert MultiScaleMatcher(inner, scales=(0.5,)).sizes(640, 512) == [(320, 256)]
+    assert MultiScaleMatcher(inner, scales=(0.75, 0.5)).sizes(200, 160) == [(200, 160)]  # all too small: the pair's
+
+
+def test_multi_scale_working_size_is_a_whole_fraction_of_a_wide_pair():
+    inner = SizedStub({})
+    assert MultiScaleMatcher(inner, max_width_px=1024).scale_factor(1280) == 2
+    assert MultiScaleMatcher(inner, max_width_px=1024).scale_factor(1024) == 1
+    assert MultiScaleMatcher(inner, max_width_px=1000).scale_factor(2100) == 3
+    assert MultiScaleMatcher(inner).scale_factor(5000) == 1
+    assert MultiScaleMatcher(inner, max_width_px=100).scale_factor(1000, 300) == 2  # 128 px a side at least
+
+
+def test_multi_scale_result_is_the_median_of_the_sizes_with_their_spread_and_candidates():
+    left, right = _pair(512, 384)
+    # Width -> (disparity px of that size, occlusion, confidence): 10, 9 * 4/3 = 12 and 4 * 2 = 8 px
+    # of the pair.
+    inner = SizedStub({512: (10.0, 0.1, 0.5), 384: (9.0, 0.9, 0.2), 256: (4.0, 0.3, 0.8)})
+    matcher = MultiScaleMatcher(inner, scales=(1.0, 0.75, 0.5))
+    assert matcher.name == "stub" and isinstance(matcher, Matcher)
+    assert matcher.describe() == {"name": "stub", "max_width_px": 0, "scales": [1.0, 0.75, 0.5]}
+    out = matcher.match(left, right)
+    # The pair itself at full size, then resized by INTER_AREA.
+    assert inner.pairs[0][0] is left and inner.pairs[0][1] is right
+    for (got_left, got_right), size in zip(inner.pairs[1:], ((384, 288), (256, 192))):
+        np.testing.assert_array_equal(got_left, cv2.resize(left, size, interpolation=cv2.INTER_AREA))
+        np.testing.assert_array_equal(got_right, cv2.resize(right, size, interpolation=cv2.INTER_AREA))
+    for name, value in (("disparity_px", 10.0), ("occlusion_prob", 0.3), ("confidence", 0.5)):
+        arr = getattr(out, name)
+        assert arr.shape == (384, 512) and arr.dtype == np.float32
+        np.testing.assert_allclose(arr, value, rtol=1e-6)  # not the means 10, 0.43, 0.5
+    np.testing.assert_allclose(out.spread_px, 12.0 - 8.0, rtol=1e-6)
+    assert [float(c[100, 100]) for c in out.candidates_px] == pytest.approx([10.0, 12.0, 8.0], rel=1e-6)
+    assert out.candidates_px[0] is inner.results[0].disparity_px  # the full size's answer as it came
+    assert out.downscale == 1
+
+
+def test_multi_scale_with_one_size_at_the_pairs_size_returns_the_inner_answer():
+    left, right = _pair(256, 192)
+    inner = SizedStub({256: (7.0, 0.2, 0.6)})
+    out = MultiScaleMatcher(inner, scales=(1.0,)).match(left, right)
+    assert out is inner.results[0]
+    # Sizes below 128 px a side are skipped: the pair alone is matched here too.
+    inner = SizedStub({256: (7.0, 0.2, 0.6)})
+    assert MultiScaleMatcher(inner, scales=(1.0, 0.5)).match(left, right) is inner.results[0]
+
+
+def test_multi_scale_of_a_wide_pair_says_its_working_size():
+    left, right = _pair(512, 384)
+    inner = SizedStub({256: (4.0, 0.3, 0.8), 192: (2.5, 0.1, 0.4)})
+    one = MultiScaleMatcher(inner, scales=(1.0,), max_width_px=300).match(left, right)
+    assert [p[0].shape[:2] for p in inner.pairs] == [(192, 256)]
+    assert one.downscale == 2 and one.spread_px is None and one.candidates_px == ()
+    np.testing.assert_allclose(one.disparity_px, 8.0, rtol=1e-6)  # 4 px at half size
+    assert one.disparity_px.shape == (384, 512)
+    two = MultiScaleMatcher(inner, scales=(1.0, 0.75), max_width_px=300).match(left, right)
+    assert two.downscale == 2 and len(two.candidates_px) == 2
+    np.testing.assert_allclose(two.disparity_px, (8.0 + 2.5 * 512 / 192) / 2, rtol=1e-6)  # the median of two
+    np.testing.assert_allclose(two.spread_px, 8.0 - 2.5 * 512 / 192, rtol=1e-5)
 
 
 def test_median_of_sizes_takes_each_maps_middle_value():
-    from endostereo.matching.sttr import median_of_sizes, spread_px
+    from endostereo.matching.multiscale import median_of_sizes
 
     def result(d, o, c):
         return MatchResult(np.array([[d]], np.float32), np.array([[o]], np.float32), np.array([[c]], np.float32))
@@ -187,7 +308,12 @@ def test_median_of_sizes_takes_each_maps_middle_value():
     m = median_of_sizes(answers)
     assert (m.disparity_px[0, 0], m.occlusion_prob[0, 0], m.confidence[0, 0]) == (
         np.float32(11.0), np.float32(0.2), np.float32(0.5))  # not the means 17, 0.37, 0.53
-    assert spread_px(answers)[0, 0] == 20.0
+    assert m.spread_px[0, 0] == 20.0 and m.spread_px.dtype == np.float32
+    assert [c[0, 0] for c in m.candidates_px] == [10.0, 30.0, 11.0]
+    assert median_of_sizes(answers[:1]) is answers[0]
+    assert median_of_sizes(answers[:1], downscale=2).downscale == 2
+    with pytest.raises(ValueError, match="at least one answer"):
+        median_of_sizes([])
 
 
 def test_multi_scale_sttr_is_the_per_pixel_median_of_its_sizes_answers():
@@ -196,7 +322,7 @@ def test_multi_scale_sttr_is_the_per_pixel_median_of_its_sizes_answers():
     model = sttr_tiny()
     left, right, _, _ = square_scene()
     left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
-    result = SttrMatcher(model, scales=(1.0, 0.75, 0.5), refine_iterations=0).match(left, right)
+    result = MultiScaleMatcher(SttrMatcher(model), scales=(1.0, 0.75, 0.5)).match(left, right)
     maps = []
     for size in ((256, 192), (192, 144), (128, 96)):
         if size[1] < 128:
@@ -209,19 +335,20 @@ def test_multi_scale_sttr_is_the_per_pixel_median_of_its_sizes_answers():
     for got, answers in zip((result.disparity_px, result.occlusion_prob, result.confidence), zip(*maps)):
         np.testing.assert_allclose(got, (answers[0] + answers[1]) / 2, atol=1e-4)  # the median of two
         assert got.dtype == np.float32
+    np.testing.assert_allclose(result.spread_px, np.abs(maps[0][0] - maps[1][0]), atol=1e-4)
 
 
 def test_shipped_sttr_at_three_sizes_finds_a_wall_at_its_full_size_disparity():
     """Each size's disparity is scaled back to the pair's pixels: a textured wall 24 px away in a
     512 px wide pair is seen at 24, 18 and 12 px and reported at 24."""
-    from endostereo import sttr
+    from endostereo.matching import MatchingSettings, build_matcher
 
     rng = np.random.default_rng(1)
     noise = rng.integers(0, 255, (128, 300, 3)).astype(np.uint8)
     wall = cv2.resize(noise, (600, 256), interpolation=cv2.INTER_LINEAR)
     left, right = wall[:, 40:552].copy(), wall[:, 64:576].copy()
-    matcher = SttrMatcher(sttr.load("default"))
-    assert matcher.sizes(512, 256) == [(512, 256), (384, 192), (256, 128)]
+    matcher = build_matcher(MatchingSettings(matcher="sttr", sttr_max_width=0), (0, 0), device="cpu")
+    assert matcher.inner.sizes(512, 256) == [(512, 256), (384, 192), (256, 128)]
     out = matcher.match(left, right)
     inner = (slice(None), slice(48, -8))
     visible = out.occlusion_prob[inner] < 0.5

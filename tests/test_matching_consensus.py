@@ -1,15 +1,21 @@
 """STTR cross-checked by SGBM: the plane-fit roughness and the rules that combine two matchers."""
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
 
 from endostereo.errors import InputError
-from endostereo.matching import ConsensusMatcher, Matcher, MatchResult, SgbmMatcher, SttrMatcher, plane_fit_residual_px
-from endostereo.pipeline import MATCHERS, ReconstructSettings
+from endostereo.matching import (
+    MATCHERS, ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MatchResult, MultiScaleMatcher,
+    SgbmMatcher, SttrMatcher, plane_fit_residual_px,
+)
+from endostereo.matching.refine import RefineConfig
+from endostereo.pipeline import ReconstructSettings
 
-from tests.test_matching import square_scene
+from tests.test_matching import square_scene, sttr_tiny
 
 
 def _lstsq_rms(d: np.ndarray, y: int, x: int, r: int) -> float:
@@ -59,10 +65,24 @@ def test_plane_fit_residual_needs_six_finite_pixels():
         plane_fit_residual_px(d[None])
 
 
-def _result(disparity, occlusion=None, confidence=None) -> MatchResult:
+def _result(disparity, occlusion=None, confidence=None, spread_px=None, downscale=1) -> MatchResult:
     d = np.asarray(disparity, dtype=np.float32)
     return MatchResult(d, np.zeros_like(d) if occlusion is None else np.asarray(occlusion, np.float32),
-                       np.full_like(d, 0.7) if confidence is None else np.asarray(confidence, np.float32))
+                       np.full_like(d, 0.7) if confidence is None else np.asarray(confidence, np.float32),
+                       spread_px=spread_px, downscale=downscale)
+
+
+class Given:
+    """A matcher that answers every pair with one given result."""
+
+    def __init__(self, result: MatchResult, name: str = "given") -> None:
+        self.result, self.name = result, name
+
+    def describe(self) -> dict:
+        return {"name": self.name}
+
+    def match(self, left_rect, right_rect):
+        return self.result
 
 
 def test_consensus_rules_pixel_by_pixel():
@@ -133,7 +153,7 @@ def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
     spread = np.zeros((8, 8), np.float32)
     spread[:4, :] = 1.5  # rows 0-3: the sizes disagree
     consensus = ConsensusMatcher(None, None, max_spread_px=1.0)
-    out = consensus.combine(_result(sttr_d), _result(sgbm_d), sttr_spread_px=spread)
+    out = consensus.combine(_result(sttr_d, spread_px=spread), _result(sgbm_d))
     conf = out.confidence
     np.testing.assert_array_equal(out.disparity_px[:, 4:], 13.0)
     np.testing.assert_array_equal(out.disparity_px[:, :4], 10.0)
@@ -142,47 +162,60 @@ def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
     assert (conf[:4, :4] == 0).all()  # STTR alone, sizes apart: untrusted
     assert (conf[4:, :4] == np.float32(0.7)).all()  # STTR alone, sizes agree: trusted
     # STTR at half size (k = 2): the limit holds at its working size, 1.5 px of the pair is 0.75 there.
-    half = consensus.combine(_result(sttr_d), _result(sgbm_d), sttr_scale=2, sttr_spread_px=spread)
+    half = consensus.combine(_result(sttr_d, spread_px=spread, downscale=2), _result(sgbm_d))
     assert (half.confidence[:, 4:] == 0).all()
     # Without a spread (one size) or with a wider limit the flat map is smooth everywhere.
     for out in (consensus.combine(_result(sttr_d), _result(sgbm_d)),
-                ConsensusMatcher(None, None, max_spread_px=2.0).combine(_result(sttr_d), _result(sgbm_d),
-                                                                        sttr_spread_px=spread)):
+                ConsensusMatcher(None, None, max_spread_px=2.0).combine(_result(sttr_d, spread_px=spread),
+                                                                        _result(sgbm_d))):
         assert (out.confidence[:, 4:] == 0).all() and (out.confidence[:, :4] == np.float32(0.7)).all()
     with pytest.raises(ValueError, match="max_spread_px"):
         ConsensusMatcher(None, None, max_spread_px=-1)
 
 
-def test_consensus_asks_sttr_for_each_size_and_uses_their_spread():
-    from endostereo import sttr
+def test_consensus_reads_the_working_size_and_the_spread_from_sttrs_result():
+    """What STTR's result says of itself decides: its downscale weighs the agreement, its spread
+    marks it rough, with nothing passed beside the two results."""
+    sttr_d = np.full((8, 8), 10.0, np.float32)
+    sgbm_d = np.full((8, 8), 11.0, np.float32)
+    sgbm_d[:, :4] = np.nan
+    spread = np.zeros((8, 8), np.float32)
+    spread[:4, :] = 3.0  # rows 0-3: the sizes disagree at k = 1, agree (1.5 px) at k = 2
+    left = right = np.zeros((8, 8, 3), np.uint8)
+    for k in (1, 2):
+        sttr = _result(sttr_d, spread_px=spread, downscale=k)
+        out = ConsensusMatcher(Given(sttr), Given(_result(sgbm_d))).match(left, right)
+        w = 1.0 / (1.0 + k * k)
+        np.testing.assert_allclose(out.disparity_px[:, 4:], w * 10.0 + (1 - w) * 11.0, atol=1e-6)
+        np.testing.assert_array_equal(out.disparity_px[:, :4], 10.0)
+        rough = out.confidence[:4, :4] == 0  # STTR alone where its sizes spread
+        assert rough.all() if k == 1 else not rough.any()
+        assert (out.confidence[4:, :4] == np.float32(0.7)).all()
+    plain = ConsensusMatcher(Given(_result(sttr_d)), Given(_result(sgbm_d))).match(left, right)
+    assert (plain.confidence == np.float32(0.7)).all()
+
+
+def test_consensus_of_the_refined_multi_scale_sttr_uses_its_spread():
     from endostereo.matching.consensus import DEFAULT_MAX_SPREAD_PX
-    from endostereo.matching.sttr import median_of_sizes, spread_px
 
-    import torch
-
-    torch.manual_seed(0)
-    torch_model = sttr.build({"channel_dim": 16, "num_attn_layers": 1, "nheads": 2, "cal_num_blocks": 1,
-                              "cal_feat_dim": 8, "cal_expansion_ratio": 2})
     left, right, _, _ = square_scene()
     left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
-    stm = SttrMatcher(torch_model)
+    sizes = MultiScaleMatcher(SttrMatcher(sttr_tiny()))
+    stm = EdgeRefinedMatcher(sizes, RefineConfig())
     sgbm = SgbmMatcher(num_disparities=32, block_size=5)
-    answers = stm.match_sizes(left, right)
-    assert [a.disparity_px.shape for a in answers] == [(192, 256), (192, 256)]  # 128 x 96 is too small
-    spread = spread_px(answers)
-    np.testing.assert_allclose(spread, np.abs(answers[0].disparity_px - answers[1].disparity_px), atol=1e-5)
-    assert spread_px(answers[:1]) is None and median_of_sizes(answers[:1]) is answers[0]
+    median, refined = sizes.match(left, right), stm.match(left, right)
+    # STTR's side is its refined median, which here differs from the plain median.
+    assert np.count_nonzero(refined.disparity_px != median.disparity_px) > 0
+    np.testing.assert_allclose(refined.spread_px, np.abs(median.candidates_px[0] - median.candidates_px[1]), atol=1e-5)
     out = ConsensusMatcher(stm, sgbm).match(left, right)
-    # STTR's side is its refined median (SttrMatcher.refined, tested in test_matching_refine.py),
-    # which here differs from the plain median.
-    refined = stm.refined(left, right, answers)
-    assert np.count_nonzero(refined.disparity_px != median_of_sizes(answers).disparity_px) > 0
-    expected = ConsensusMatcher(None, None).combine(refined, sgbm.match(left, right), 1, spread)
-    np.testing.assert_allclose(out.disparity_px, expected.disparity_px, atol=1e-4)
-    np.testing.assert_array_equal(out.confidence == 0, expected.confidence == 0)
+    expected = ConsensusMatcher(None, None).combine(refined, sgbm.match(left, right))
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        np.testing.assert_array_equal(getattr(out, name), getattr(expected, name))
     # The random network's sizes disagree somewhere; there, without SGBM, nothing is trusted.
-    apart = (spread > DEFAULT_MAX_SPREAD_PX) & ~np.isfinite(sgbm.match(left, right).disparity_px)
+    apart = (refined.spread_px > DEFAULT_MAX_SPREAD_PX) & ~np.isfinite(sgbm.match(left, right).disparity_px)
     assert apart.any() and (out.confidence[apart] == 0).all()
+    without = ConsensusMatcher(None, None).combine(dataclasses.replace(refined, spread_px=None), sgbm.match(left, right))
+    assert (without.confidence[apart] > 0).any()  # so the spread, not the roughness alone, drops them
 
 
 def test_consensus_thresholds_are_what_decides():
@@ -218,14 +251,8 @@ def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     left, right, truth, occluded = square_scene()
     sgbm = SgbmMatcher(num_disparities=32, block_size=5)
 
-    class WrongOnTheSquare:
-        name = "other"
-
-        def match(self, left_rect, right_rect):
-            d = np.where(truth > 10, truth + 5.0, truth).astype(np.float32)
-            return MatchResult(d, occluded.astype(np.float32), np.ones_like(d))
-
-    consensus = ConsensusMatcher(WrongOnTheSquare(), sgbm)
+    d = np.where(truth > 10, truth + 5.0, truth).astype(np.float32)
+    consensus = ConsensusMatcher(Given(MatchResult(d, occluded.astype(np.float32), np.ones_like(d)), "other"), sgbm)
     assert isinstance(consensus, Matcher)
     out = consensus.match(left, right)
     alone = sgbm.match(left, right)
@@ -277,56 +304,57 @@ def test_reconstructs_filter_drops_what_the_consensus_does_not_trust():
 
 
 def test_reconstruct_defaults_to_the_consensus_with_sttrs_confidence_threshold():
-    settings = ReconstructSettings()
-    assert MATCHERS[0] == settings.matcher == "sttr+sgbm"
-    assert settings.uses_sttr and ReconstructSettings(matcher="sttr").uses_sttr
-    assert not ReconstructSettings(matcher="sgbm").uses_sttr
-    assert settings.confidence_threshold == ReconstructSettings(matcher="sttr").confidence_threshold == 0.2
+    settings = MatchingSettings()
+    assert MATCHERS[0] == settings.matcher == ReconstructSettings().matching.matcher == "sttr+sgbm"
+    assert settings.uses_sttr and MatchingSettings(matcher="sttr").uses_sttr
+    assert not MatchingSettings(matcher="sgbm").uses_sttr
+    assert ReconstructSettings().confidence_threshold == \
+        ReconstructSettings.from_values(matcher="sttr").confidence_threshold == 0.2
 
 
 def test_only_consensus_runs_fingerprint_its_settings():
-    """Runs of STTR or SGBM alone (all runs made before the consensus) stay resumable: their
-    fingerprints leave the consensus's settings out."""
+    """Runs of STTR or SGBM alone stay resumable whatever the consensus's settings: what decides
+    their results leaves those out."""
     for matcher in ("sttr", "sgbm"):
-        fingerprint = ReconstructSettings(matcher=matcher, agreement_px=5.0).fingerprint()
-        assert "agreement_px" not in fingerprint and "max_roughness_px" not in fingerprint
-    assert "sttr_max_width" not in ReconstructSettings(matcher="sgbm").fingerprint()
-    assert ReconstructSettings(matcher="sttr").fingerprint()["sttr_max_width"] == 1024
-    assert "sttr_scales" not in ReconstructSettings(matcher="sgbm").fingerprint()
-    assert ReconstructSettings().fingerprint()["sttr_scales"] == [1.0, 0.75, 0.5]
-    fingerprint = ReconstructSettings(agreement_px=5.0).fingerprint()
-    assert fingerprint["agreement_px"] == 5.0 and fingerprint["max_roughness_px"] == 0.2
+        relevant = MatchingSettings(matcher=matcher, agreement_px=5.0).relevant()
+        assert "agreement_px" not in relevant and "max_roughness_px" not in relevant
+    assert "sttr_max_width" not in MatchingSettings(matcher="sgbm").relevant()
+    assert MatchingSettings(matcher="sttr").relevant()["sttr_max_width"] == 1024
+    assert "sttr_scales" not in MatchingSettings(matcher="sgbm").relevant()
+    assert MatchingSettings().relevant()["sttr_scales"] == [1.0, 0.75, 0.5]
+    relevant = MatchingSettings(agreement_px=5.0).relevant()
+    assert relevant["agreement_px"] == 5.0 and relevant["max_roughness_px"] == 0.2
     with pytest.raises(InputError, match="--agreement"):
-        ReconstructSettings(agreement_px=0).validate()
+        MatchingSettings(agreement_px=0).validate()
     with pytest.raises(InputError, match="--max-roughness"):
-        ReconstructSettings(max_roughness_px=-1).validate()
+        MatchingSettings(max_roughness_px=-1).validate()
     with pytest.raises(InputError, match="--max-spread"):
-        ReconstructSettings(max_spread_px=-0.5).validate()
-    assert ReconstructSettings().fingerprint()["max_spread_px"] == 2.0
-    assert "max_spread_px" not in ReconstructSettings(matcher="sttr").fingerprint()
+        MatchingSettings(max_spread_px=-0.5).validate()
+    assert MatchingSettings().relevant()["max_spread_px"] == 2.0
+    assert "max_spread_px" not in MatchingSettings(matcher="sttr").relevant()
 
 
 def test_sttr_scales_setting_reads_a_list_or_text_and_refuses_what_no_run_can_use():
-    settings = ReconstructSettings(sttr_scales="0.5, 1")  # as endostereo.yaml may write it
+    settings = MatchingSettings(sttr_scales="0.5, 1")  # as endostereo.yaml may write it
     settings.validate()
-    assert settings.sttr_scales == (1.0, 0.5) and settings.to_dict()["sttr_scales"] == [1.0, 0.5]
-    settings = ReconstructSettings(sttr_scales=1)
+    assert settings.sttr_scales == (1.0, 0.5) and settings.relevant()["sttr_scales"] == [1.0, 0.5]
+    settings = MatchingSettings(sttr_scales=1)
     settings.validate()
     assert settings.sttr_scales == (1.0,)
     for bad in ("1,2", "0", "", "1,x", True, [1.5]):
         with pytest.raises(InputError, match="--sttr-scales"):
-            ReconstructSettings(sttr_scales=bad).validate()
-    # Equal sets fingerprint alike, however they are written.
-    assert ReconstructSettings(sttr_scales="0.5,1,1").fingerprint() == ReconstructSettings(sttr_scales=[1, 0.5]).fingerprint()
-    # With one size the spread limit has nothing to compare: it leaves the fingerprint.
-    assert "max_spread_px" not in ReconstructSettings(sttr_scales=1).fingerprint()
+            MatchingSettings(sttr_scales=bad).validate()
+    # Equal sets are alike, however they are written.
+    assert MatchingSettings(sttr_scales="0.5,1,1").relevant() == MatchingSettings(sttr_scales=[1, 0.5]).relevant()
+    # With one size the spread limit has nothing to compare: it leaves what decides the results.
+    assert "max_spread_px" not in MatchingSettings(sttr_scales=1).relevant()
 
 
 def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
     sttr_d = np.full((8, 8), 10.0, np.float32)
     sgbm_d = np.full((8, 8), 11.0, np.float32)
     full = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
-    half = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d), sttr_scale=2).disparity_px
+    half = ConsensusMatcher(None, None).combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
     np.testing.assert_allclose(full, 10.5, atol=1e-6)  # equal weights
     np.testing.assert_allclose(half, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # inverse variances 1 : 4
 
@@ -334,22 +362,16 @@ def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
 def test_sttr_matches_wide_pairs_at_a_whole_fraction_of_their_size():
     from endostereo import sttr
 
-    model = sttr.load("default")
-    assert SttrMatcher(model, max_width_px=1024).scale_factor(1280) == 2
-    assert SttrMatcher(model, max_width_px=1024).scale_factor(1024) == 1
-    assert SttrMatcher(model, max_width_px=1000).scale_factor(2100) == 3
-    assert SttrMatcher(model).scale_factor(5000) == 1
-    assert SttrMatcher(model, max_width_px=100).scale_factor(1000, 300) == 2  # 128 px a side at least
-    with pytest.raises(ValueError, match="max_width_px"):
-        SttrMatcher(model, max_width_px=-1)
     # A textured wall 24 px away in a 512 px wide pair: at half size STTR sees 12 px, and the
     # disparity it reports at full size is 24 again.
     rng = np.random.default_rng(1)
     noise = rng.integers(0, 255, (128, 300, 3)).astype(np.uint8)
     wall = cv2.resize(noise, (600, 256), interpolation=cv2.INTER_LINEAR)
     left, right = wall[:, 40:552].copy(), wall[:, 64:576].copy()
-    out = SttrMatcher(model, max_width_px=256).match(left, right)
+    sizes = MultiScaleMatcher(SttrMatcher(sttr.load("default")), max_width_px=256)
+    out = EdgeRefinedMatcher(sizes, RefineConfig()).match(left, right)
     assert out.disparity_px.shape == out.occlusion_prob.shape == out.confidence.shape == (256, 512)
+    assert out.downscale == 2
     inner = (slice(None), slice(48, -8))
     visible = out.occlusion_prob[inner] < 0.5
     assert visible.mean() > 0.8

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from endostereo.matching import MatchResult, SttrMatcher
-from endostereo.matching.refine import RefineConfig, near_depth_edges, refine_disparity
+from endostereo.matching import EdgeRefinedMatcher, Matcher, MatchResult, MultiScaleMatcher, SttrMatcher
+from endostereo.matching.refine import RefineConfig, near_depth_edges, refine_disparity, refine_result
 
 from tests.test_matching import D_FRONT, X0, X1, _texture, square_scene, sttr_tiny
 
@@ -137,35 +137,68 @@ def test_bad_inputs_are_named():
             RefineConfig(**bad)
 
 
-def test_sttr_matcher_refines_the_median_of_its_sizes():
+class Given:
+    """A matcher that answers every pair with one given result."""
+
+    name = "given"
+
+    def __init__(self, result: MatchResult) -> None:
+        self.result = result
+
+    def describe(self) -> dict:
+        return {"name": self.name}
+
+    def match(self, left_rect, right_rect):
+        return self.result
+
+
+def test_edge_refinement_refines_the_median_of_the_sizes_with_their_answers_as_candidates():
     left, right, _, _ = square_scene()
     left, right = cv2.resize(left, (256, 192)), cv2.resize(right, (256, 192))
-    model = sttr_tiny()
-    plain = SttrMatcher(model, refine_iterations=0)
-    refined = SttrMatcher(model)
-    assert plain.describe()["refine_iterations"] == 0 and refined.describe()["refine_iterations"] == 3
-    answers = plain.match_sizes(left, right)
-    median = plain.match(left, right)
-    result = refined.refined(left, right, answers)
-    expected = refine_disparity(left, right, median.disparity_px, [a.disparity_px for a in answers])
+    sizes = MultiScaleMatcher(SttrMatcher(sttr_tiny()))
+    refined = EdgeRefinedMatcher(sizes, RefineConfig())
+    assert isinstance(refined, Matcher) and refined.name == "sttr"
+    assert refined.describe()["refine_iterations"] == 3 and refined.describe()["scales"] == [1.0, 0.75, 0.5]
+    median = sizes.match(left, right)
+    assert len(median.candidates_px) == 2  # 128 x 96 is too small
+    expected = refine_disparity(left, right, median.disparity_px, median.candidates_px)
     assert np.count_nonzero(expected != median.disparity_px) > 0  # the random network's map has edges to move
+    result = refined.match(left, right)
     np.testing.assert_array_equal(result.disparity_px, expected)
+    # Everything but the disparity is the median's, for the consensus to read.
     np.testing.assert_array_equal(result.occlusion_prob, median.occlusion_prob)
-    np.testing.assert_array_equal(refined.match(left, right).disparity_px, expected)
-    assert isinstance(result, MatchResult)
+    np.testing.assert_array_equal(result.confidence, median.confidence)
+    np.testing.assert_array_equal(result.spread_px, median.spread_px)
+    assert result.downscale == 1 and len(result.candidates_px) == 2
+
+
+def test_edge_refinement_keeps_every_field_but_the_disparity():
+    left, right, truth, _ = square_scene()
+    given = _fattened(truth, 3)
+    rng = np.random.default_rng(0)
+    occlusion, confidence, spread = (rng.random(given.shape, dtype=np.float32) for _ in range(3))
+    candidate = np.full_like(given, 6.0)
+    inner = Given(MatchResult(given, occlusion, confidence, spread_px=spread, candidates_px=(candidate,)))
+    out = EdgeRefinedMatcher(inner).match(left, right)
+    np.testing.assert_array_equal(out.disparity_px, refine_disparity(left, right, given, [candidate]))
+    assert np.count_nonzero(out.disparity_px != given) > 50
+    assert out.occlusion_prob is occlusion and out.confidence is confidence and out.spread_px is spread
+    assert out.candidates_px[0] is candidate and out.downscale == 1
+    assert EdgeRefinedMatcher(inner, RefineConfig(iterations=0)).match(left, right) is inner.result
+    assert EdgeRefinedMatcher(inner, RefineConfig(iterations=0)).describe() == {"name": "given", "refine_iterations": 0}
 
 
 def test_refine_setting_is_checked_fingerprinted_and_parsed_from_the_flag(capsys):
     from endostereo.cli import main
     from endostereo.errors import InputError
-    from endostereo.pipeline import ReconstructSettings
+    from endostereo.matching import MatchingSettings
 
-    assert ReconstructSettings().fingerprint()["sttr_refine"] == 3
-    assert ReconstructSettings(matcher="sttr", sttr_refine=0).fingerprint()["sttr_refine"] == 0
-    assert "sttr_refine" not in ReconstructSettings(matcher="sgbm").fingerprint()
+    assert MatchingSettings().relevant()["sttr_refine"] == 3
+    assert MatchingSettings(matcher="sttr", sttr_refine=0).relevant()["sttr_refine"] == 0
+    assert "sttr_refine" not in MatchingSettings(matcher="sgbm").relevant()
     for bad in (-1, True, 1.5, "2"):
         with pytest.raises(InputError, match="--sttr-refine"):
-            ReconstructSettings(sttr_refine=bad).validate()
+            MatchingSettings(sttr_refine=bad).validate()
     for bad, message in (("-1", "rounds must be >= 0"), ("x", "whole number of rounds")):
         with pytest.raises(SystemExit) as stop:
             main(["reconstruct", "some_dir", "--sttr-refine", bad])
@@ -200,9 +233,11 @@ def test_a_pair_wider_than_sttrs_width_is_refined_at_the_working_size():
     from the edges keep the median's value exactly."""
     left, right, truth, occluded, given = _wide_square_scene()
     ones = np.ones_like(given)
-    matcher = SttrMatcher(sttr_tiny(), max_width_px=240)
-    assert matcher.scale_factor(480, 288) == 2
-    out = matcher.refined(left, right, [MatchResult(given, 0 * ones, ones)]).disparity_px
+    assert MultiScaleMatcher(SttrMatcher(sttr_tiny()), max_width_px=240).scale_factor(480, 288) == 2
+    spread = np.full_like(given, 0.5)
+    result = EdgeRefinedMatcher(Given(MatchResult(given, 0 * ones, ones, spread_px=spread, downscale=2))).match(left, right)
+    assert result.downscale == 2 and result.spread_px is spread  # what the consensus reads
+    out = result.disparity_px
     wrong = lambda d: np.count_nonzero((np.abs(d - truth) > 2) & ~occluded)  # noqa: E731
     assert wrong(given) >= 8 * 168
     # The edge lands within 3 px of the truth (1.5 px at the working size); the 5 px beyond come back.
@@ -220,7 +255,7 @@ def test_holes_neither_grow_nor_fill_when_a_wide_pair_is_refined():
     given[100:110, 355:365] = np.nan  # across the edge
     given[120:200:2, 361:368:2] = np.nan  # single pixels in the fattened band, where pixels move
     ones = np.ones_like(given)
-    out = SttrMatcher(sttr_tiny(), max_width_px=240).refined(left, right, [MatchResult(given, 0 * ones, ones)])
+    out = refine_result(left, right, MatchResult(given, 0 * ones, ones, downscale=2))
     np.testing.assert_array_equal(np.isnan(out.disparity_px), np.isnan(given))
     assert np.count_nonzero(out.disparity_px[120:200, 360:368] != given[120:200, 360:368]) > 100  # they did move
 

@@ -132,42 +132,34 @@ def test_strict_makes_a_corrupt_frame_fatal(tmp_path, capsys):
 def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
     code = main(["reconstruct", str(synth_case), "--out", str(reference), "--matcher", "sgbm", "--quiet"])
     assert code == 2 and "--resume" in capsys.readouterr().err
-    with pytest.raises(InputError, match=r"settings differ .*voxel_size_mm: 0.5 -> 1.0"):
+    with pytest.raises(InputError, match=r"settings differ .*--voxel-size: 0.5 -> 1.0"):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, voxel_size_mm=1.0))
-    # A run of another matcher (e.g. the default of an earlier version) says how to continue it.
-    with pytest.raises(InputError, match=r"differ from the previous run \(confidence_threshold: 0.0 -> 0.2, matcher: 'sgbm' -> 'sttr\+sgbm'\) "
-                                         r"\(pass --matcher sgbm to continue the previous run\)"):
+    # Every setting that differs is named by its flag, with both values.
+    with pytest.raises(InputError, match=r"differ from the previous run \(.*--matcher: 'sgbm' -> 'sttr\+sgbm'.*\); "
+                                         r"use the same settings, or --overwrite"):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 
-def test_a_run_of_an_earlier_version_resumes_only_as_it_was_made(synth_case, reference, tmp_path):
-    """A report written before --sttr-max-width, --sttr-scales and --sttr-refine existed: an STTR
-    run then matched at full size, at one size, unrefined."""
+def test_a_run_of_another_report_format_is_refused_with_the_way_out(synth_case, reference, tmp_path, capsys):
     import shutil
 
     out = tmp_path / "earlier"
     shutil.copytree(reference, out)
     report = json.loads((out / "report.json").read_text())
-    fingerprint = report["settings_fingerprint"]
-    fingerprint["matcher"] = "sttr"
-    fingerprint["confidence_threshold"] = 0.2
-    fingerprint.pop("sttr_max_width", None)
-    fingerprint.pop("sttr_scales", None)
+    report["version"] = 1
+    report["versions"]["endostereo"] = "0.1.0"
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"\(sttr_max_width: 0 -> 1024, sttr_refine: 0 -> 3, sttr_scales: \[1.0\] -> "
-                                         r"\[1.0, 0.75, 0.5\]\) \(pass --sttr-max-width 0 --sttr-refine 0 --sttr-scales 1 "
-                                         r"to continue the previous run\)"):
-        reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
-    # A run made with --sttr-max-width and --sttr-scales but before --sttr-refine: only the
-    # refinement is named.
-    fingerprint["sttr_max_width"] = 1024
-    fingerprint["sttr_scales"] = [1.0, 0.75, 0.5]
-    (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"\(sttr_refine: 0 -> 3\) \(pass --sttr-refine 0 to"):
-        reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr"))
-    # What the message says continues it (every frame is done, so nothing is matched again).
-    assert main(["reconstruct", str(synth_case), "--out", str(out), "--matcher", "sttr", "--resume",
-                 "--sttr-refine", "0", "--rerun", "off", "--quiet"]) == 0
+    with pytest.raises(InputError, match=r"report format 1 \(made by endostereo 0.1.0\).*Finish that run with "
+                                         r"endostereo 0.1.0, or start over here with --overwrite"):
+        reconstruct(synth_case, out, settings(synth_case, resume=True))
+    # A finished run of another format is not taken for this one's either.
+    assert is_complete(out)
+    with pytest.raises(InputError, match="report format 1"):
+        reconstruct(synth_case, out, settings(synth_case, resume=True))
+    # --overwrite starts over and writes this format.
+    reconstruct(synth_case, out, settings(synth_case, overwrite=True))
+    from endostereo.pipeline import REPORT_FORMAT_VERSION
+    assert json.loads((out / "report.json").read_text())["version"] == REPORT_FORMAT_VERSION != 1
 
 
 # -- interruption and resume --------------------------------------------------------------
@@ -208,14 +200,20 @@ def test_a_crash_keeps_what_was_written_and_resume_gives_the_same_result(synth_c
 
 # The child gets Python's own Ctrl-C handler whatever the test process inherited: a process
 # started with SIGINT ignored (as earlier tests in a session can leave it) would never see it.
+# The matcher matches frame 0 and then waits inside the match of frame 1 for the Ctrl-C (a
+# sleep that SIGINT ends); had none come in two minutes, the run fails instead of going on.
 SLOW_MATCHER_CLI = """
 import signal, sys, time
 signal.signal(signal.SIGINT, signal.default_int_handler)
 from endostereo.matching import SgbmMatcher
 import endostereo.pipeline.runner as runner
 class Slow(SgbmMatcher):
+    calls = 0
     def match(self, left, right):
-        time.sleep(0.5)
+        Slow.calls += 1
+        if Slow.calls > 1:
+            time.sleep(120)
+            raise RuntimeError("no Ctrl-C came")
         return super().match(left, right)
 runner.build_matcher = lambda settings, rect, wrap=None: Slow(0, 48)
 from endostereo.cli import main
@@ -236,24 +234,36 @@ def test_ctrl_c_keeps_what_was_written(synth_case, tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-c", SLOW_MATCHER_CLI, str(synth_case), str(out)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_journal(proc, out / "frames.jsonl", 1)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _wait_for_journal(proc, out / "frames.jsonl", 1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
     assert proc.returncode == 130 and "interrupted; everything written so far is kept" in err
     report = json.loads((out / "report.json").read_text())
-    assert report["status"] == "interrupted" and 1 <= report["frames"]["done"] < 5
+    # Frame 0 was written before the Ctrl-C; the match of frame 1 was under way and is dropped.
+    assert report["status"] == "interrupted" and report["frames"]["done"] == 1
     assert (out / "mesh.ply").is_file() and (out / "trajectory.txt").is_file()
     assert (out / "depth" / "000000.exr").is_file()
 
 
-# The matcher is what paces the journal: a slow caller sink has a thread of its own and would not.
+# The matcher is what paces the journal (a slow caller sink has a thread of its own and would
+# not): it matches frames 0 and 1, then waits inside the match of frame 2 for the kill; had none
+# come in two minutes, the run fails instead of going on.
 SLOW_RUN = """
 import sys, time
 from endostereo.pipeline import ReconstructSettings, reconstruct
 def slow(matcher):
     match = matcher.match
+    calls = []
     def slow_match(left, right):
-        time.sleep(0.5)
+        calls.append(1)
+        if len(calls) > 2:
+            time.sleep(120)
+            raise RuntimeError("the process was not killed")
         return match(left, right)
     matcher.match = slow_match
     return matcher
@@ -271,11 +281,13 @@ def test_a_killed_process_resumes_to_the_same_result(synth_case, reference, tmp_
         _wait_for_journal(proc, journal, 2)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
+        if proc.poll() is None:
+            proc.kill()
         proc.wait(timeout=30)
     assert json.loads((out / "report.json").read_text())["status"] == "running"
     assert not (out / "mesh.ply").exists()
     done_before = len(journal.read_text().splitlines())
-    assert 2 <= done_before < 5
+    assert done_before == 2  # frames 0 and 1; the match of frame 2 was under way
     summary = reconstruct(synth_case, out, settings(synth_case, resume=True))
     assert summary.report["frames"]["done_before"] == done_before
     assert_same_result(out, reference)
@@ -301,30 +313,50 @@ def test_progress_bar_shows_rate_and_eta(synth_case, tmp_path, capsys):
     assert "3/3 frames done" in captured.out
 
 
-class TimedMatcher(SgbmMatcher):
-    """SGBM that records when and on which thread it runs, and takes at least 0.2 s."""
+#: How long one side of a handshake waits for the other before the test fails (instead of hanging).
+HANDSHAKE_TIMEOUT_S = 60
 
-    def __init__(self, log: list, **kw) -> None:
+
+class Handshakes:
+    """Events between the matcher and a sink: ``matching[i]`` once the matcher has begun frame i,
+    ``writing[i]`` once the sink has begun frame i, and what each side saw of the other."""
+
+    def __init__(self, frames: int) -> None:
+        self.matching = [threading.Event() for _ in range(frames)]
+        self.writing = [threading.Event() for _ in range(frames)]
+        self.log: list = []
+
+
+class HandshakeMatcher(SgbmMatcher):
+    """SGBM that, in frame i + 1, waits until the sink has begun frame i: it returns only if the
+    sink writes a frame while the matcher works on the next one."""
+
+    def __init__(self, shakes: Handshakes, **kw) -> None:
         super().__init__(**kw)
-        self.log = log
+        self.shakes = shakes
+        self.calls = 0
 
     def match(self, left_rect, right_rect):
-        t0 = time.monotonic()
-        result = super().match(left_rect, right_rect)
-        time.sleep(max(0.0, 0.2 - (time.monotonic() - t0)))
-        self.log.append(("match", threading.current_thread().name, t0, time.monotonic()))
-        return result
+        index, self.calls = self.calls, self.calls + 1
+        self.shakes.matching[index].set()
+        saw_sink = index == 0 or self.shakes.writing[index - 1].wait(HANDSHAKE_TIMEOUT_S)
+        self.shakes.log.append(("match", index, threading.current_thread().name, saw_sink))
+        return super().match(left_rect, right_rect)
 
 
-class TimedSink(FailAt):
-    def __init__(self, log: list) -> None:
+class HandshakeSink(FailAt):
+    """A sink that, in frame i, waits until the matcher has begun frame i + 1."""
+
+    def __init__(self, shakes: Handshakes) -> None:
         super().__init__(-1, RuntimeError())
-        self.log = log
+        self.shakes = shakes
 
     def on_frame(self, result):
-        t0 = time.monotonic()
-        time.sleep(0.15)
-        self.log.append(("sink", threading.current_thread().name, t0, time.monotonic()))
+        i = result.index
+        self.shakes.writing[i].set()
+        last = i + 1 == len(self.shakes.matching)
+        saw_matcher = last or self.shakes.matching[i + 1].wait(HANDSHAKE_TIMEOUT_S)
+        self.shakes.log.append(("sink", i, threading.current_thread().name, saw_matcher))
 
 
 def test_a_matcher_and_a_wrapper_for_the_settings_matchers_are_refused_together(synth_case, tmp_path):
@@ -335,17 +367,19 @@ def test_a_matcher_and_a_wrapper_for_the_settings_matchers_are_refused_together(
 
 
 def test_sinks_run_behind_the_matcher_on_their_own_thread(synth_case, tmp_path):
-    log: list = []
-    reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[TimedSink(log)],
-                matcher=TimedMatcher(log, min_disparity_px=0, num_disparities=48))
-    matches = [e for e in log if e[0] == "match"]
-    sinks = [e for e in log if e[0] == "sink"]
-    assert len(matches) == len(sinks) == 5
-    assert {e[1] for e in matches} == {threading.main_thread().name}
-    assert {e[1] for e in sinks} == {"endostereo-sink-0"}
-    # While frame i was written, the matcher already worked on a later frame.
-    overlaps = sum(any(m[2] < s[3] and s[2] < m[3] for m in matches[i + 1:]) for i, s in enumerate(sinks[:-1]))
-    assert overlaps >= 3
+    # Frame i's sink call and frame i + 1's match each wait for the other to begin: both return
+    # only if the two run at the same time, on different threads. Run one after the other, the
+    # first to wait would time out and the test fail.
+    shakes = Handshakes(5)
+    reconstruct(synth_case, tmp_path / "out", settings(synth_case), sinks=[HandshakeSink(shakes)],
+                matcher=HandshakeMatcher(shakes, min_disparity_px=0, num_disparities=48))
+    matches = [e for e in shakes.log if e[0] == "match"]
+    sinks = [e for e in shakes.log if e[0] == "sink"]
+    assert [e[1] for e in matches] == [e[1] for e in sinks] == [0, 1, 2, 3, 4]
+    assert {e[2] for e in matches} == {threading.main_thread().name}
+    assert {e[2] for e in sinks} == {"endostereo-sink-0"}
+    # While frame i was written, the matcher already worked on frame i + 1.
+    assert all(e[3] for e in matches + sinks), shakes.log
 
 
 def test_the_confidence_threshold_is_the_matchers_unless_given(tmp_path):
@@ -363,4 +397,4 @@ def test_the_confidence_threshold_is_the_matchers_unless_given(tmp_path):
     assert main(["reconstruct", str(case), "--out", str(out), "--matcher", "sgbm", "--speckle-size", "0",
                  "--rerun", "off", "--quiet"]) == 0
     settings = json.loads((out / "report.json").read_text())["settings"]
-    assert settings["speckle_size"] == 0 and settings["confidence_threshold"] == 0.0
+    assert settings["filtering"]["speckle_size"] == 0 and settings["filtering"]["confidence_threshold"] == 0.0

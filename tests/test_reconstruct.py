@@ -58,7 +58,7 @@ def test_outputs_units_and_report(static_run, static_case):
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "complete" and is_complete(out)
     assert report["frames"]["done"] == 4 and report["frames"]["skipped"] == {}
-    assert report["settings"]["matcher"] == "sgbm" and report["input"]["layout"] == "separate"
+    assert report["settings"]["matching"]["matcher"] == "sgbm" and report["input"]["layout"] == "separate"
     assert report["input"]["fps"] == 25.0 and report["versions"]["open3d"]
     for i in range(4):
         depth = read_exr(out / "depth" / f"{i:06d}.exr")

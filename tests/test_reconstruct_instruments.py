@@ -100,7 +100,7 @@ def test_folder_masks_that_do_not_fit_fail_before_any_frame(case, tmp_path):
 def test_auto_masks_find_the_instruments_and_reach_rerun(case):
     out = _run(case, "run-auto")
     report = json.loads((out / "report.json").read_text())
-    assert report["settings"]["instrument_masks"] == "auto" and report["instruments"]["source"] == "auto"
+    assert report["settings"]["instruments"]["instrument_masks"] == "auto" and report["instruments"]["source"] == "auto"
     assert "instruments" in report["timing"]["stages"]
     scores = []
     for i in range(FRAMES):
@@ -131,13 +131,12 @@ def test_resume_reads_the_masks_back(case, box_masks):
     assert frame_values(store, "/world/camera/left/instrument") == list(range(FRAMES))
 
 
-def test_runs_from_before_instrument_masks_resume_with_masks_off(case):
-    out = _run(case, "run-old", end=2, instrument_masks="off")
+def test_a_run_with_masks_off_resumes_only_with_masks_off(case):
+    out = _run(case, "run-masks-off", end=2, instrument_masks="off")
     report = json.loads((out / "report.json").read_text())
-    del report["settings_fingerprint"]["instrument_masks"]  # what a run of an earlier version wrote
     report["status"] = "interrupted"
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(Exception, match=r"instrument_masks: 'off' -> 'auto'.*pass --instrument-masks off"):
+    with pytest.raises(Exception, match=r"--instrument-masks: 'off' -> 'auto'"):
         _run(case, out.name, resume=True)
     summary = reconstruct(case, out, ReconstructSettings.load(case, matcher="sgbm", progress=False, resume=True,
                                                                instrument_masks="off"))
@@ -149,7 +148,7 @@ def test_manifest_off_means_no_masks(case, tmp_path):
     try:
         manifest = yaml.safe_load((tmp_path / "kept.yaml").read_text())
         (case / "endostereo.yaml").write_text(yaml.safe_dump(manifest) + "reconstruct:\n  instrument_masks: off\n")
-        assert ReconstructSettings.load(case).instrument_masks == "off"
+        assert ReconstructSettings.load(case).instruments.instrument_masks == "off"
     finally:
         (tmp_path / "kept.yaml").replace(case / "endostereo.yaml")
 

@@ -300,7 +300,7 @@ def test_shipped_weights_beat_plain_sgbm_and_find_occlusions(sample):
 
     kind, metric, bar = SHIPPED_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
-    matcher = SttrMatcher.load("default", stride=3, mode="exact", scales=(1.0,), refine_iterations=0)  # the network alone
+    matcher = SttrMatcher.load("default", stride=3, mode="exact")  # the network alone, at the pair's size
     value = evaluate(matcher, (data[i] for i in range(len(data))), progress=False).total[metric]
     assert (value < bar) if metric == "px3_error" else (value >= bar), (sample, metric, value)
 
@@ -317,22 +317,24 @@ def test_three_sizes_and_the_refinement_each_improve_on_the_shipped_network_alon
     """The default STTR matcher: the median of the full, three-quarter and half size errs less
     than the network at full size, the refinement near depth edges less again, and the occlusion
     output stays above the release bar."""
-    from endostereo.matching import SttrMatcher
-    from endostereo.matching.sttr import median_of_sizes
+    from endostereo.matching import MultiScaleMatcher, SttrMatcher
+    from endostereo.matching.multiscale import median_of_sizes
+    from endostereo.matching.refine import refine_result
     from endostereo.train.evaluate import Counts, score
 
     kind, metric, _ = SHIPPED_BARS[sample]
     bar = DEFAULT_MATCHER_BARS[sample]
     data = FolderStereoDataset(shared_path("data", sample), kind)
-    matcher = SttrMatcher.load("default")
+    matcher = MultiScaleMatcher(SttrMatcher.load("default"))  # the default sizes, no max width
     one, three, refined = Counts(), Counts(), Counts()
     with_disparity = metric == "px3_error"
     for i in range(len(data)):
         s = data[i]
         answers = matcher.match_sizes(s.left, s.right)
         one += score(answers[0], s, with_disparity=with_disparity)  # the full size: the network alone
-        three += score(median_of_sizes(answers), s, with_disparity=with_disparity)
-        refined += score(matcher.refined(s.left, s.right, answers), s, with_disparity=with_disparity)
+        median = median_of_sizes(answers)
+        three += score(median, s, with_disparity=with_disparity)
+        refined += score(refine_result(s.left, s.right, median), s, with_disparity=with_disparity)  # default rounds
     one, three, refined = one.metrics(), three.metrics(), refined.metrics()
     if metric == "px3_error":
         assert three["px3_error"] < one["px3_error"] - 0.5 and three["epe"] < one["epe"], (sample, one, three)

@@ -178,7 +178,7 @@ def test_reconstruct_adapts_first_and_resume_reuses_the_weights(small_case, tmp_
     assert main(args) == 0
     weights = out / "adapted_sttr.pt"
     report = json.loads((out / "report.json").read_text())
-    assert report["status"] == "complete" and report["settings"]["model"] == str(weights)
+    assert report["status"] == "complete" and report["settings"]["matching"]["model"] == str(weights)
     assert report["matcher"]["name"] == "sttr+sgbm"  # the default matcher runs the adapted network
     stamp = weights.stat().st_mtime_ns
     assert main(args + ["--resume"]) == 0

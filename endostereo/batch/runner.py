@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -113,11 +113,10 @@ class BatchSummary:
 
 def prepare_overrides(overrides: dict | None) -> dict:
     """Check the settings given for every case and make file paths absolute."""
-    from endostereo.pipeline import ReconstructSettings
+    from endostereo.pipeline.settings import GROUP_OF
 
     values = dict(overrides or {})
-    known = {f.name for f in fields(ReconstructSettings)}
-    unknown = sorted(set(values) - known)
+    unknown = sorted(set(values) - set(GROUP_OF))
     if unknown:
         raise TypeError(f"unknown settings {', '.join(unknown)}")
     if str(values.get("rerun", "save")).startswith("spawn"):

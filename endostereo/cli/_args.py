@@ -1,16 +1,49 @@
-"""Argument types shared by the sub-commands."""
+"""Argument types shared by the sub-commands, and argument groups made from settings groups."""
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
-from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS
+from endostereo.options import format_default, options_of
 
-#: ``--sttr-refine``'s help, the same for ``reconstruct`` and ``evaluate``.
-REFINE_HELP = ("refine STTR's disparity near its depth edges for N rounds: each pixel there may take a "
-               "neighbour's or another size's disparity where the images match better with it "
-               "(guided-filter matching cost), moving an edge by up to 3 px; 0: the median of the "
-               "sizes as it is (with --sttr-scales 1, the network's answer, as the paper scores it) "
-               f"(default {DEFAULT_REFINE_ITERATIONS}; docs/sttr.md, \"Refinement near depth edges\")")
+
+def add_group(parser: argparse.ArgumentParser, settings_cls: type, title: str, *, defaults: dict | None = None,
+              only: tuple[str, ...] | None = None, suppress: bool = True) -> argparse._ArgumentGroup:
+    """An argument group with one flag per field of ``settings_cls`` made by
+    :func:`endostereo.options.option` (its flag, help, parser, metavar, choices).
+
+    Args:
+        defaults: field name -> the default this command shows (and, without ``suppress``, uses).
+        only: the fields to offer (default: all with a flag).
+        suppress: leave flags that were not given out of the namespace, so they fall back to the
+            manifest, then the field's default (reconstruct); else every field gets its default.
+    """
+    group = parser.add_argument_group(title)
+    for f in options_of(settings_cls):
+        if only is not None and f.name not in only:
+            continue
+        meta = f.metadata
+        default = (defaults or {}).get(f.name, f.default)
+        shown = " ".join(format_default(v) for v in default) if meta["nargs"] else format_default(default)
+        text = meta["help"] + (f" (default {shown})" if meta["show_default"] else "")
+        kwargs: dict[str, Any] = {"dest": f.name, "help": text.replace("%", "%%"),
+                                  "default": argparse.SUPPRESS if suppress else default}
+        if meta["action"]:
+            kwargs["action"] = meta["action"]
+        else:
+            kwargs.update({k: meta[k] for k in ("type", "metavar", "choices", "nargs") if meta[k] is not None})
+        group.add_argument(meta["flag"], **kwargs)
+    return group
+
+
+def given_settings(args: argparse.Namespace, *settings_classes: type) -> dict:
+    """The fields of ``settings_classes`` the user gave as flags (with ``suppress``), by field name."""
+    names = {f.name for cls in settings_classes for f in options_of(cls)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    for key, value in given.items():
+        if isinstance(value, list):  # nargs: the settings hold tuples
+            given[key] = tuple(value)
+    return given
 
 
 def size_wxh(text: str) -> tuple[int, int]:
@@ -23,23 +56,3 @@ def size_wxh(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"width and height must be positive, got {text!r}")
     return w, h
 
-
-def scales(text: str) -> tuple[float, ...]:
-    """``"1,0.75,0.5"`` -> (1.0, 0.75, 0.5): STTR's matching sizes, fractions of the working size."""
-    from endostereo.matching.sttr import check_scales
-
-    try:
-        return check_scales(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def rounds(text: str) -> int:
-    """``"3"`` -> 3: a whole number of rounds, 0 or more (``--sttr-refine``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of rounds (0: none), got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"rounds must be >= 0 (0: none), got {value}")
-    return value

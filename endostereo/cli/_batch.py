@@ -48,7 +48,7 @@ def run(args: argparse.Namespace, overrides: dict) -> int:
     if args.out is None:
         raise CliError("a batch needs --out OUT: each case goes to OUT/<case name>/, the summary to OUT/batch.json")
     options = BatchOptions(address=args.ray or None, num_cpus=args.num_cpus, cpus_per_case=args.cpus_per_case,
-                           gpus_per_case=args.gpus_per_case, retries=args.retries, progress=not args.quiet)
+                           gpus_per_case=args.gpus_per_case, retries=args.retries, progress=vars(args).get("progress", True))
     summary = run_batch(args.video_dir, args.out, overrides, options)
     totals = summary.totals
     print(f"{totals['complete']}/{totals['cases']} cases complete ({totals['already_complete']} already before), "

@@ -5,9 +5,13 @@ import argparse
 import json
 from pathlib import Path
 
-from endostereo.cli._args import REFINE_HELP, rounds, scales
+from endostereo.cli._args import add_group, given_settings
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
-from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES
+from endostereo.matching.settings import MatchingSettings
+
+#: Where evaluate's matching defaults differ from reconstruct's: STTR alone (``sttr+sgbm`` is
+#: scored dense, its untrusted pixels too, as STTR's unconfident ones are), at full size.
+EVALUATE_DEFAULTS = {"matcher": "sttr", "sttr_max_width": 0}
 
 EPILOG = """\
 examples:
@@ -34,23 +38,8 @@ def register(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("path", metavar="PATH", help="dataset folder")
     p.add_argument("--dataset", required=True, choices=("middlebury", "sceneflow", "kitti", "scared", "generic"))
-    p.add_argument("--matcher", choices=("sttr", "sgbm", "sttr+sgbm"), default="sttr",
-                   help="sttr (default: STTR alone, at the sizes of --sttr-scales), sgbm, or sttr+sgbm (STTR "
-                        "cross-checked by SGBM, reconstruct's default; scored dense, its untrusted pixels too, as STTR's "
-                        "unconfident ones are: reconstruct drops them by their confidence 0)")
-    p.add_argument("--model", default="default", help="STTR weights: default (shipped) or a checkpoint file")
-    p.add_argument("--stride", type=int, default=3, help="STTR attention stride (default 3)")
-    p.add_argument("--mode", choices=("exact", "fast"), default="exact")
-    p.add_argument("--sttr-max-width", type=int, default=0, metavar="PX",
-                   help="match pairs wider than PX with STTR at 1/k of their size, as reconstruct does "
-                        "(default 0: always at full size)")
-    p.add_argument("--sttr-scales", type=scales, default=DEFAULT_SCALES, metavar="F,F,...",
-                   help="match with STTR at these fractions of that size and score the per-pixel median of "
-                        "the answers (default " + ",".join(f"{f:g}" for f in DEFAULT_SCALES) + ", as reconstruct "
-                        "runs it; 1: one size, as the paper scores the network; docs/sttr.md, "
-                        "\"Multi-scale matching\")")
-    p.add_argument("--sttr-refine", type=rounds, default=DEFAULT_REFINE_ITERATIONS, metavar="N",
-                   help=REFINE_HELP)
+    # The matching group of reconstruct, with evaluate's defaults: STTR alone, always at full size.
+    add_group(p, MatchingSettings, "matching", defaults=EVALUATE_DEFAULTS, suppress=False)
     p.add_argument("--max-disparity", type=int, default=128, help="SGBM search range, px, rounded up to 16 (default 128)")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
@@ -61,35 +50,34 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from endostereo.errors import InputError
-    from endostereo.matching import ConsensusMatcher, SgbmMatcher, SttrMatcher, describe_matcher
+    from endostereo.matching import build_matcher, torch_device
     from endostereo.train.datasets import FolderStereoDataset
     from endostereo.train.evaluate import evaluate
 
+    if args.matcher == "sgbm" and args.adapt is not None:
+        raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
     data = FolderStereoDataset(args.path, args.dataset)
     extra: dict = {}
-    sgbm = SgbmMatcher(num_disparities=-(-args.max_disparity // 16) * 16, block_size=5)
-    with_sgbm = (lambda sttr: ConsensusMatcher(sttr, sgbm)) if args.matcher == "sttr+sgbm" else (lambda sttr: sttr)
-    if args.matcher == "sgbm":
-        if args.adapt is not None:
-            raise InputError("--adapt adapts STTR: it cannot go with --matcher sgbm")
-        matcher = sgbm
-    else:
-        sttr = SttrMatcher.load(args.model, stride=args.stride, mode=args.mode, max_width_px=args.sttr_max_width,
-                                scales=args.sttr_scales, refine_iterations=args.sttr_refine)
-        matcher = with_sgbm(sttr)
+    settings = MatchingSettings(**given_settings(args, MatchingSettings))
+    # SGBM searches 0 .. --max-disparity rounded up to 16, over the whole width.
+    window_px = (0, -(-args.max_disparity // 16) * 16 - 1)
+    network = None
+    if args.adapt is not None:  # adaptation needs the network itself
+        from endostereo import sttr
+
+        network = sttr.load(args.model, device=torch_device("auto"))
+    matcher = build_matcher(settings, window_px, network=network)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
 
         samples = [data[i] for i in range(len(data))]
         extra["before"] = evaluate(matcher, samples).total
         cfg = config_from_args(args, args.adapt, stride=args.stride, max_disparity_px=float(args.max_disparity))
-        result = adapt(sttr.model, [(s.left, s.right) for s in samples], cfg)
-        matcher = with_sgbm(SttrMatcher(result.model, stride=args.stride, mode=args.mode,
-                                        max_width_px=args.sttr_max_width, scales=args.sttr_scales,
-                                        refine_iterations=args.sttr_refine))
+        result = adapt(network, [(s.left, s.right) for s in samples], cfg)
+        matcher = build_matcher(settings, window_px, network=result.model)
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
-    text = json.dumps({"matcher": describe_matcher(matcher),
+    text = json.dumps({"matcher": matcher.describe(),
                        "dataset": args.dataset, **report.to_dict(), **extra}, indent=2)
     print(text)
     if args.json:

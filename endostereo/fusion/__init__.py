@@ -7,10 +7,11 @@ processed frame's raw left camera (the calibration's camera 1).
 """
 from endostereo.fusion.fading import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S, FadingTsdfFusion
 from endostereo.fusion.poses import FilePoses, ModelTracker, StaticPoses
+from endostereo.fusion.settings import FusionSettings
 from endostereo.fusion.tsdf import (
-    DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM, FusionSettings, TsdfFusion, select_device,
+    DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM, TsdfFusion, VolumeSettings, select_device,
 )
 
 __all__ = ["DEFAULT_KEYFRAME_EVERY", "DEFAULT_MEMORY_S", "DEFAULT_TRUNCATION_MM", "DEFAULT_VOXEL_SIZE_MM",
            "FadingTsdfFusion", "FilePoses", "FusionSettings", "ModelTracker", "StaticPoses", "TsdfFusion",
-           "select_device"]
+           "VolumeSettings", "select_device"]

@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from endostereo.errors import InputError
-from endostereo.fusion.tsdf import FusionSettings, TsdfFusion, to_torch
+from endostereo.fusion.tsdf import VolumeSettings, TsdfFusion, to_torch
 
 if TYPE_CHECKING:
     import torch
@@ -51,7 +51,7 @@ class FadingTsdfFusion(TsdfFusion):
         device: as for :class:`TsdfFusion`.
     """
 
-    def __init__(self, settings: FusionSettings = FusionSettings(), memory_s: float = DEFAULT_MEMORY_S,
+    def __init__(self, settings: VolumeSettings = VolumeSettings(), memory_s: float = DEFAULT_MEMORY_S,
                  device: str = "auto") -> None:
         if not memory_s > 0:
             raise InputError(f"--memory-s must be a positive number of seconds, got {memory_s}")

@@ -44,7 +44,7 @@ def select_device(name: str = "auto") -> o3d.core.Device:
 
 
 @dataclass(frozen=True)
-class FusionSettings:
+class VolumeSettings:
     """TSDF volume parameters.
 
     Attributes:
@@ -96,7 +96,7 @@ class TsdfFusion:
     Not thread-safe: one thread integrates (the pipeline's fusion thread).
     """
 
-    def __init__(self, settings: FusionSettings = FusionSettings(), device: str = "auto") -> None:
+    def __init__(self, settings: VolumeSettings = VolumeSettings(), device: str = "auto") -> None:
         self.settings = settings
         self.device = select_device(device)
         self.grid = o3d.t.geometry.VoxelBlockGrid(

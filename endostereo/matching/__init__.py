@@ -2,16 +2,24 @@
 
 A matcher takes a rectified pair (H x W x 3 uint8 RGB) and returns, for the rectified left view,
 disparity in px, an occlusion probability and a confidence, all H x W float32
-(:class:`MatchResult`).
+(:class:`MatchResult`). Matchers compose; :func:`build_matcher` puts them together from
+:class:`MatchingSettings`:
 
 * :class:`SgbmMatcher`: OpenCV's semi-global block matching with a left-right check.
-* :class:`SttrMatcher`: the STTR network.
+* :class:`SttrMatcher`: the STTR network at the pair's own size.
+* :class:`MultiScaleMatcher`: a matcher at several sizes of the pair, the per-pixel median.
+* :class:`EdgeRefinedMatcher`: a matcher's disparity refined near its depth edges.
 * :class:`ConsensusMatcher`: STTR cross-checked by SGBM, the default of ``reconstruct``.
 """
+from endostereo.matching.build import build_matcher
 from endostereo.matching.consensus import ConsensusMatcher, plane_fit_residual_px
-from endostereo.matching.result import Matcher, MatchResult, describe_matcher
+from endostereo.matching.multiscale import DEFAULT_SCALES, MultiScaleMatcher, check_scales
+from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS, EdgeRefinedMatcher, RefineConfig
+from endostereo.matching.result import Matcher, MatchResult
+from endostereo.matching.settings import DEFAULT_STTR_MAX_WIDTH_PX, MATCHERS, MatchingSettings
 from endostereo.matching.sgbm import SgbmMatcher
 from endostereo.matching.sttr import SttrMatcher, torch_device
 
-__all__ = ["ConsensusMatcher", "MatchResult", "Matcher", "SgbmMatcher", "SttrMatcher", "describe_matcher",
-           "plane_fit_residual_px", "torch_device"]
+__all__ = ["DEFAULT_REFINE_ITERATIONS", "DEFAULT_SCALES", "DEFAULT_STTR_MAX_WIDTH_PX", "MATCHERS", "ConsensusMatcher",
+           "EdgeRefinedMatcher", "MatchResult", "Matcher", "MatchingSettings", "MultiScaleMatcher", "RefineConfig",
+           "SgbmMatcher", "SttrMatcher", "build_matcher", "check_scales", "plane_fit_residual_px", "torch_device"]

@@ -1,13 +1,12 @@
 """STTR cross-checked by SGBM: the default matcher of ``endostereo reconstruct``.
 
 The shipped STTR weights keep almost every pixel but are less precise than SGBM, which is precise
-where it answers and silent on a third of the tissue (docs/benchmarks.md, "Matchers"). Two
-matchers that work so differently rarely make the same mistake, and STTR's wrong matches gather
-where its disparity is rough (depth edges, islands, noise), so per pixel:
+where it answers and silent on much of the tissue (docs/benchmarks.md, "Matchers"). Two matchers
+that work so differently rarely make the same mistake, and STTR's wrong matches gather where its
+disparity is rough (depth edges, islands, noise), so per pixel:
 
 * both answer and agree within ``agreement_px``: their mean, weighted by inverse variance where
-  STTR matched at a fraction of the size (their sub-pixel errors are largely independent, and the
-  mean fused a more accurate mesh than either value);
+  STTR worked at a fraction of the pair's size (their sub-pixel errors are largely independent);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
   untrusted;
@@ -16,27 +15,27 @@ where its disparity is rough (depth edges, islands, noise), so per pixel:
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
 
 Smooth means that the disparity in the ``roughness_window`` around the pixel lies within
-``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`) and, where STTR matched the
-pair at several sizes (:class:`SttrMatcher` ``scales``), that its answers there lie within
-``max_spread_px`` of each other: the sizes disagree where the network guesses (untextured areas,
-depth edges), and there its median is smooth and wrong as often as not (the spread is that of the
-sizes' own answers; the disparity compared with SGBM's is their median refined near its depth
-edges, :meth:`SttrMatcher.refined`). The occlusion probability
-is STTR's (its occlusion output is the better one: SCARED IoU 0.922 against SGBM's 0.774), and so
-is the confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as
-dense as STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores
-it so, as it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels
-at any positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels.
-Where the two conflict and STTR is smooth, SGBM was wrong less often than STTR (Middlebury: on 4 %
-of those pixels against STTR's 45 %; Scene Flow 61 against 69 %), hence SGBM's value there.
+``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`) and, where STTR's result is
+the median of several sizes (:attr:`MatchResult.spread_px`, set by
+:class:`~endostereo.matching.multiscale.MultiScaleMatcher`), that the sizes' answers there lie
+within ``max_spread_px`` of each other: the sizes disagree where the network guesses (untextured
+areas, depth edges), and there its median can be smooth and wrong. The disparity compared with
+SGBM's is STTR's result as given (by default the median refined near its depth edges,
+:class:`~endostereo.matching.refine.EdgeRefinedMatcher`, which keeps the spread and the working
+size). The occlusion probability is STTR's (its occlusion output is the better one), and so is the
+confidence of trusted pixels; untrusted pixels have confidence 0. The map is therefore as dense as
+STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores it so, as
+it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels at any
+positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
+the two conflict and STTR is smooth, SGBM was wrong less often than STTR, hence SGBM's value
+there. The measurements behind these rules are in docs/reconstruct.md, "Decisions".
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from endostereo.matching.result import Matcher, MatchResult, describe_matcher
-from endostereo.matching.sttr import spread_px
+from endostereo.matching.result import Matcher, MatchResult
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -106,7 +105,8 @@ class ConsensusMatcher:
 
     Args:
         sttr: the STTR matcher (gives the occlusion probability, and the confidence of the pixels
-            the consensus trusts).
+            the consensus trusts); its result's :attr:`~MatchResult.downscale` and
+            :attr:`~MatchResult.spread_px` weigh and check it (:meth:`combine`).
         sgbm: the SGBM matcher (where its occlusion probability exceeds 0.5 it has no trustworthy
             answer).
         agreement_px: largest difference of two disparities that agree, px.
@@ -140,32 +140,30 @@ class ConsensusMatcher:
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
-                "sttr": describe_matcher(self.sttr),
-                "sgbm": describe_matcher(self.sgbm)}
+                "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult, sttr_scale: int = 1,
-                sttr_spread_px: np.ndarray | None = None) -> MatchResult:
-        """The consensus of two results for the same pair (what :meth:`match` returns).
+    def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
+        """The consensus of two results for the same pair (what :meth:`match` returns), H x W
+        maps at the pair's size (its spread, candidates and downscale are the defaults).
 
-        ``sttr_scale``: STTR matched the pair at 1/k of its size (:meth:`SttrMatcher.scale_factor`),
-        so its disparity errors are k times as large; where the two agree they are weighted by
-        their inverse variances, 1 : k^2 (the plain mean at k = 1). ``sttr_spread_px``: H x W,
-        how far apart STTR's answers at its several sizes lie, px of the pair (:func:`spread_px`;
-        None: one size); ``max_spread_px`` applies to it at STTR's working size (spread / k), as it
-        was chosen at k = 1."""
+        ``sttr.downscale`` k: STTR worked at 1/k of the pair's size, so its disparity errors are
+        k times as large; where the two agree they are weighted by their inverse variances,
+        1 : k^2 (the plain mean at k = 1). ``sttr.spread_px``: how far apart STTR's answers at
+        its several sizes lie, px of the pair (None: one size, no spread rule);
+        ``max_spread_px`` applies to it at STTR's working size (spread / k)."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
-        d_sttr, d_sgbm = sttr.disparity_px, sgbm.disparity_px
+        d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
-            if sttr_spread_px is not None:
-                smooth &= sttr_spread_px <= self.max_spread_px * sttr_scale
+            if sttr.spread_px is not None:
+                smooth &= sttr.spread_px <= self.max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
         # SGBM's value wherever it answers, else STTR's; then the mean where the two agree.
         disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)
-        w_sttr = np.float32(1.0 / (1.0 + sttr_scale * sttr_scale))
+        w_sttr = np.float32(1.0 / (1.0 + k * k))
         disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
@@ -173,11 +171,4 @@ class ConsensusMatcher:
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        h, w = left_rect.shape[:2]
-        scale = self.sttr.scale_factor(w, h) if hasattr(self.sttr, "scale_factor") else 1
-        if hasattr(self.sttr, "match_sizes"):
-            answers = self.sttr.match_sizes(left_rect, right_rect)
-            sttr, spread = self.sttr.refined(left_rect, right_rect, answers), spread_px(answers)
-        else:
-            sttr, spread = self.sttr.match(left_rect, right_rect), None
-        return self.combine(sttr, self.sgbm.match(left_rect, right_rect), scale, spread)
+        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect))

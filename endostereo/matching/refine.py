@@ -1,17 +1,16 @@
 """Photometric refinement of a disparity map near its depth edges.
 
 STTR answers at every third pixel (its attention stride) and the context adjustment layer draws the
-full-resolution map from those answers and the left image; along depth edges the two together
-place the edge a few pixels off, which is where most of the shipped weights' remaining 3 px errors
-lie (Middlebury: 9 of 12.9 points within 5 px of a depth edge). The images themselves say where the
-edge is. Each pixel near a depth edge of the map may take a disparity from a small set of
-candidates (PatchMatch-style propagation, Bleyer et al., BMVC 2011): its neighbours' at 1 - 13 px
-in the four directions, and the answers of the network's other sizes. It takes the candidate whose
-matching cost is lowest, where the cost is aggregated by a guided filter of the left image, an
-edge-preserving window (Hosni et al., "Fast cost-volume filtering", CVPR 2011), so the window
-stops at the image's edges instead of fattening the foreground. Every output value is the map's or
-a candidate's, a disparity the network gave nearby: the refinement places edges, it invents no
-depth.
+full-resolution map from those answers and the left image; along depth edges the two together place
+the edge a few pixels off, which is where most of the shipped weights' remaining 3 px errors lie.
+The images themselves say where the edge is. Each pixel near a depth edge of the map may take a
+disparity from a small set of candidates (PatchMatch-style propagation, Bleyer et al., BMVC 2011):
+its neighbours' at 1 - 13 px in the four directions, and the answers of the network's other sizes.
+It takes the candidate whose matching cost is lowest, where the cost is aggregated by a guided
+filter of the left image, an edge-preserving window (Hosni et al., "Fast cost-volume filtering",
+CVPR 2011), so the window stops at the image's edges instead of fattening the foreground. Every
+output value is the map's or a candidate's, a disparity the network gave nearby: the refinement
+places edges, it invents no depth.
 
 Three rules keep it where the evidence is strong:
 
@@ -23,17 +22,24 @@ Three rules keep it where the evidence is strong:
 * a pixel whose current match has no cost to compare (it leaves the right image, or lies outside
   the disparities the volume spans) keeps its value, and such candidates are never taken.
 
-docs/sttr.md, "Refinement near depth edges", has the measurements.
+:class:`EdgeRefinedMatcher` refines another matcher's result so, at the size that matcher worked
+at. docs/sttr.md, "Refinement near depth edges", has the measurements.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from endostereo.matching.result import Matcher, MatchResult
+
 #: Distances to the neighbours whose disparities are candidates, px (in each of four directions).
 DEFAULT_STEPS_PX = (1, 2, 3, 5, 8, 13)
+#: Rounds of refinement STTR's disparity gets by default (0: none; docs/sttr.md, "Refinement near
+#: depth edges").
+DEFAULT_REFINE_ITERATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -60,7 +66,7 @@ class RefineConfig:
             widened by this, px; candidates outside cost infinitely much.
     """
 
-    iterations: int = 3
+    iterations: int = DEFAULT_REFINE_ITERATIONS
     radius_px: int = 4
     eps: float = 1e-4
     steps_px: tuple[int, ...] = DEFAULT_STEPS_PX
@@ -259,3 +265,66 @@ def _propagate(out: np.ndarray, others: list[np.ndarray], costs: np.ndarray, d_m
             best = np.where(better, values, best)
             best_cost = np.where(better, c, best_cost)
         out[ys, xs] = best
+
+
+def refine_result(left_rect: np.ndarray, right_rect: np.ndarray, result: MatchResult,
+                  config: RefineConfig = RefineConfig()) -> MatchResult:
+    """``result`` with its disparity refined near depth edges (:func:`refine_disparity`), its
+    :attr:`~MatchResult.candidates_px` among the candidates; every other field stays as it is.
+
+    The refinement runs at the working size, 1/k of the pair's (k = ``result.downscale``), where
+    the matcher matched: its cost grows with the pixels times the disparity range, eight times
+    over at twice the size. For k > 1 the maps are sampled (nearest neighbour, not averaged) down
+    to that size and the pair resized by INTER_AREA; the pixels the refinement moves take their
+    new value back at the pair's size by nearest neighbour (disparity times the pair's width over
+    the working width), so every value is still the result's or a candidate's, and a hole (NaN)
+    of the result stays a hole. ``config.iterations`` 0: ``result`` itself.
+
+    Args:
+        left_rect, right_rect: the rectified pair ``result`` answers, H x W x 3 RGB.
+        result: H x W maps at the pair's size.
+        config: see :class:`RefineConfig`.
+    """
+    if config.iterations == 0:
+        return result
+    h, w = left_rect.shape[:2]
+    k = result.downscale
+    maps = [result.disparity_px, *result.candidates_px]
+    if k == 1:
+        disparity = refine_disparity(left_rect, right_rect, maps[0], maps[1:], config)
+        return dataclasses.replace(result, disparity_px=disparity)
+    size = (max(1, round(w / k)), max(1, round(h / k)))
+    factor = np.float32(w / size[0])
+    small = [cv2.resize(m, size, interpolation=cv2.INTER_NEAREST) / factor for m in maps]
+    pair = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left_rect, right_rect)]
+    moved = refine_disparity(*pair, small[0], small[1:], config)
+    changed = (moved != small[0]) & np.isfinite(moved)
+    back = lambda m: cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    # A hole of the pair's map stays a hole, whatever its nearest working-size pixel did.
+    take = (back(changed.astype(np.uint8)) > 0) & np.isfinite(result.disparity_px)
+    disparity = np.where(take, back(moved) * factor, result.disparity_px)
+    return dataclasses.replace(result, disparity_px=disparity.astype(np.float32))
+
+
+class EdgeRefinedMatcher:
+    """``inner``'s result with its disparity refined near depth edges (:func:`refine_result`):
+    at ``inner``'s working size (:attr:`MatchResult.downscale`), its sizes' answers
+    (:attr:`MatchResult.candidates_px`) among the candidates. Occlusion, confidence, spread,
+    candidates and downscale stay ``inner``'s; with ``config.iterations`` 0 the result is
+    ``inner``'s unchanged.
+
+    Args:
+        inner: the matcher whose disparity is refined (e.g. a
+            :class:`~endostereo.matching.multiscale.MultiScaleMatcher` of STTR).
+        config: see :class:`RefineConfig`.
+    """
+
+    def __init__(self, inner: Matcher, config: RefineConfig = RefineConfig()) -> None:
+        self.inner, self.config = inner, config
+        self.name = inner.name
+
+    def describe(self) -> dict:
+        return {**self.inner.describe(), "refine_iterations": self.config.iterations}
+
+    def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        return refine_result(left_rect, right_rect, self.inner.match(left_rect, right_rect), self.config)

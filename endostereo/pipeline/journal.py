@@ -11,9 +11,7 @@ import yaml
 
 from endostereo.calibration.rectify import Rectification
 from endostereo.errors import InputError
-from endostereo.pipeline.settings import (
-    CHANGED_DEFAULT_FLAGS, FINGERPRINT_BEFORE_SETTING, FINGERPRINT_DECIDED_BY, ReconstructSettings,
-)
+from endostereo.pipeline.settings import REPORT_FORMAT_VERSION, ReconstructSettings, changed_settings
 from endostereo.sinks.files import MESH_NAME, MESHES_DIR, REPORT_NAME, TRAJECTORY_NAME, frame_name
 
 JOURNAL_NAME = "frames.jsonl"
@@ -63,6 +61,17 @@ def read_report(out_dir: str | Path) -> dict | None:
         return None
 
 
+def check_format(out: Path, report: dict) -> None:
+    """InputError unless ``report`` (OUT's report.json) has this endostereo's report format: a run
+    of another format is finished by the version that made it, or started over."""
+    version = report.get("version")
+    if version != REPORT_FORMAT_VERSION:
+        made_by = report.get("versions", {}).get("endostereo", "an earlier endostereo")
+        raise InputError(f"{out} holds a run of report format {version} (made by endostereo {made_by}); this "
+                         f"endostereo writes format {REPORT_FORMAT_VERSION}. Finish that run with endostereo "
+                         f"{made_by}, or start over here with --overwrite")
+
+
 def is_complete(out_dir: str | Path) -> bool:
     """Whether ``out_dir`` holds a finished run (report.json ``"status": "complete"``)."""
     report = read_report(out_dir)
@@ -93,7 +102,7 @@ def has_previous_run(out: Path, settings: ReconstructSettings) -> bool:
     neither ``resume`` nor ``overwrite`` (checked before any work, so nothing is spent on a run
     that cannot start)."""
     found = (out / REPORT_NAME).is_file() or (out / JOURNAL_NAME).is_file()
-    if found and not (settings.resume or settings.overwrite):
+    if found and not (settings.run.resume or settings.run.overwrite):
         raise InputError(
             f"{out} holds a previous run; pass --resume to continue it or --overwrite to start over "
             "(or choose another --out)"
@@ -101,41 +110,21 @@ def has_previous_run(out: Path, settings: ReconstructSettings) -> bool:
     return found
 
 
-def _flag_value(value) -> str:
-    """A setting's value as its flag takes it: lists comma-separated (``--sttr-scales 1``)."""
-    if isinstance(value, (list, tuple)):
-        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
-    return str(value)
-
-
 def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) -> dict[int, dict]:
     """Records of frames finished by a previous run in ``out`` (resume), after checking that it
-    used the same settings; an empty dict for a fresh run."""
+    was made by this report format with the same settings; an empty dict for a fresh run."""
     if not has_previous_run(out, settings):
         return {}
-    if settings.overwrite:
+    if settings.run.overwrite:
         clear_outputs(out)
         return {}
     report = read_report(out) or {}
-    before = report.get("settings_fingerprint")
-    if before is not None:
-        now = json.loads(json.dumps(settings.fingerprint()))
-        # What runs made before a setting existed did, where that setting mattered to that run
-        # (an SGBM run never had an STTR setting).
-        shape = {k: before[k] for k in FINGERPRINT_DECIDED_BY if k in before}
-        mattered = set(ReconstructSettings(**shape).fingerprint())
-        before = {**{k: v for k, v in FINGERPRINT_BEFORE_SETTING.items() if k not in before and k in mattered},
-                  **before}
-        # A setting one side leaves out (it did not matter there) had its default value (as JSON
-        # has it: a tuple default compares as the list a report holds).
-        shown = lambda fp, k: json.loads(json.dumps(fp.get(k, getattr(ReconstructSettings, k, None))))  # noqa: E731
-        changed = sorted(k for k in set(before) | set(now) if shown(before, k) != shown(now, k))
+    if report:
+        check_format(out, report)
+        before = report.get("settings_fingerprint") or {}
+        changed = changed_settings(before, json.loads(json.dumps(settings.fingerprint())))
         if changed:
-            detail = ", ".join(f"{k}: {shown(before, k)!r} -> {shown(now, k)!r}" for k in changed)
-            flags = [f"{CHANGED_DEFAULT_FLAGS[k]} {_flag_value(shown(before, k))}" for k in changed
-                     if k in CHANGED_DEFAULT_FLAGS]
-            hint = f" (pass {' '.join(flags)} to continue the previous run)" if flags else ""
-            raise InputError(f"cannot resume {out}: settings differ from the previous run ({detail}){hint}; "
+            raise InputError(f"cannot resume {out}: settings differ from the previous run ({'; '.join(changed)}); "
                              "use the same settings, or --overwrite")
     saved = out / RECTIFICATION_NAME
     if saved.is_file():

@@ -2,18 +2,13 @@
 ``rectify_recording()`` for ``endostereo rectify``."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import platform
-import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
-import numpy as np
 from tqdm import tqdm
 
-from endostereo import __version__
 from endostereo.calibration.rectify import DEFAULT_ALPHA, Rectification
 from endostereo.depth import disparity_range_px
 from endostereo.errors import InputError
@@ -22,16 +17,17 @@ from endostereo.io.frames import FrameRange, SkippedFrame
 from endostereo.io.images import write_rgb
 from endostereo.io.manifest import Manifest
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import ConsensusMatcher, Matcher, SgbmMatcher, SttrMatcher, describe_matcher, torch_device
+from endostereo.matching import Matcher, torch_device
+from endostereo.matching import build_matcher as build_matching
 from endostereo.pipeline.journal import (
     JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
 )
 from endostereo.pipeline.recording import open_recording
-from endostereo.pipeline.settings import ReconstructSettings
+from endostereo.pipeline.settings import REPORT_FORMAT_VERSION, ReconstructSettings
+from endostereo.pipeline.report import finish_report, sink_meta, start_report
 from endostereo.pipeline.stages import Run
 from endostereo.results import RunSummary
-from endostereo.fusion.fading import KEEP_FRACTION
-from endostereo.sinks.files import MESH_NAME, MESHES_DIR, TRAJECTORY_NAME, frame_name
+from endostereo.sinks.files import MESH_NAME, frame_name
 from endostereo.sinks.progress import ProgressSink
 
 log = logging.getLogger("endostereo.pipeline")
@@ -41,70 +37,15 @@ DEFAULT_OUT_NAME = "endostereo"
 
 def build_matcher(settings: ReconstructSettings, rect: Rectification,
                   wrap: Callable[[Matcher], Matcher] | None = None) -> Matcher:
-    """The matcher the settings name; STTR weights are loaded here (fails early when missing).
-
-    ``wrap``, when given, is applied to STTR and SGBM before they are combined (a benchmark
-    caches their outputs through it)."""
-    wrap = wrap or (lambda matcher: matcher)
-
-    def sgbm() -> Matcher:
-        return wrap(SgbmMatcher.for_disparity_range(*disparity_range_px(rect, settings.depth_range_mm),
-                                                    image_width=rect.image_size[0]))
-
-    if settings.matcher == "sgbm":
-        return sgbm()
-    sttr = wrap(SttrMatcher.load(settings.model, stride=settings.stride, mode=settings.mode, device=settings.device,
-                                 max_width_px=settings.sttr_max_width, scales=settings.sttr_scales,
-                                 refine_iterations=settings.sttr_refine))
-    if settings.matcher == "sttr":
-        return sttr
-    return ConsensusMatcher(sttr, sgbm(), agreement_px=settings.agreement_px,
-                            max_roughness_px=settings.max_roughness_px, max_spread_px=settings.max_spread_px)
-
-
-def _versions() -> dict:
-    import cv2
-    import open3d
-
-    versions = {"endostereo": __version__, "python": platform.python_version(), "numpy": np.__version__,
-                "opencv": cv2.__version__, "open3d": open3d.__version__}
-    try:
-        import torch
-
-        versions["torch"] = torch.__version__
-    except ImportError:
-        pass
-    return versions
-
-
-def _stage_report(run: Run) -> dict:
-    n = max(1, len(run.new_done))
-    stages = {k: {"total_s": round(v, 4), "per_frame_ms": round(1000 * v / n, 2)} for k, v in sorted(run.stage_s.items())}
-    match_s = run.stage_s.get("match", 0.0)
-    per_thread = {
-        "reader": run.stage_s.get("decode", 0.0) + run.stage_s.get("rectify", 0.0) + run.stage_s.get("instruments", 0.0),
-        "matcher": match_s + run.stage_s.get("filter", 0.0),
-        "fusion": run.stage_s.get("fuse", 0.0) + run.stage_s.get("keyframe", 0.0),
-        "writer": run.stage_s.get("write", 0.0),
-        **{w.name: w.busy_s for w in run.sink_workers},
-    }
-    loop = run.loop_s
-    return {
-        "stages": stages,
-        "thread_busy_s": {k: round(v, 4) for k, v in per_thread.items()},
-        "bottleneck": max(per_thread, key=per_thread.get) if run.new_done else None,
-        "wall_s": round(loop, 4),
-        "frames_processed": len(run.new_done),
-        "frames_per_s": round(len(run.new_done) / loop, 3) if loop > 0 else None,
-        "matcher_frames_per_s": round(len(run.new_done) / match_s, 3) if match_s > 0 else None,
-        # 1.0: the matcher never waited; the pipeline ran at the matcher's speed.
-        "matcher_busy_fraction": round(match_s / loop, 3) if loop > 0 else None,
-        **{k: round(v, 4) for k, v in run.wait_s.items()},
-    }
+    """The matcher the settings name for this recording: SGBM searches the disparities of the
+    depth range (:func:`endostereo.depth.disparity_range_px`), STTR's weights are loaded here (a
+    missing file fails before any frame). ``wrap``: see :func:`endostereo.matching.build_matcher`."""
+    return build_matching(settings.matching, disparity_range_px(rect, settings.filtering.depth_range_mm),
+                          image_width=rect.image_size[0], device=settings.run.device, wrap=wrap)
 
 
 def _rerun_sink(settings: ReconstructSettings, out: Path):
-    mode, _, url = settings.rerun.partition("=")
+    mode, _, url = settings.outputs.rerun.partition("=")
     if mode == "off":
         return None
     try:
@@ -136,10 +77,11 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
         out_dir: where outputs go (default ``video_dir/endostereo``).
         settings: the options (default: :meth:`ReconstructSettings.load` of ``video_dir``).
         sinks: extra sinks (beside files, the progress bar and Rerun, which the settings choose).
-        matcher: a matcher to run instead of the one the settings name (anything with ``name``
-            and ``match``, see :class:`endostereo.matching.Matcher`); the report describes it.
-        wrap_matcher: applied to each matcher the settings name (STTR and SGBM, before the
-            consensus combines them), e.g. to cache their outputs; not with ``matcher`` (InputError).
+        matcher: a matcher to run instead of the one the settings name (anything with ``name``,
+            ``match`` and ``describe``, see :class:`endostereo.matching.Matcher`).
+        wrap_matcher: applied to the matchers the settings name before they are combined (see
+            :func:`endostereo.matching.build_matcher`), e.g. to cache their outputs; not with
+            ``matcher`` (InputError).
     Returns:
         The summary; ``summary.report["status"]`` is "complete" after a full run.
     Raises:
@@ -154,98 +96,45 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
     settings.validate()
     out = Path(out_dir) if out_dir is not None else video_dir / DEFAULT_OUT_NAME
     manifest = Manifest.load(video_dir)
-    if settings.poses is None and manifest.poses:
-        settings = dataclasses.replace(settings, poses=str(video_dir / manifest.poses))
-    recording = open_recording(video_dir, settings.layout, settings.calibration, settings.fps, settings.alpha)
-    source, rect = recording.source, recording.rectification
-    wanted = list(FrameRange(settings.start, settings.end, settings.every).indices(source.frame_count))
+    if settings.fusion.poses is None and manifest.poses:
+        settings = settings.replace(poses=str(video_dir / manifest.poses))
+
+    # Ingest: the recording, its rectification, the frames selected.
+    ingest = settings.ingest
+    recording = open_recording(video_dir, ingest.layout, ingest.calibration, ingest.fps, ingest.alpha)
+    rect = recording.rectification
+    wanted = list(ingest.frames.indices(recording.source.frame_count))
     if not wanted:
-        raise InputError(f"the frame range selects no frame: {video_dir} has {source.frame_count} frames "
-                         f"(--start {settings.start}, --end {settings.end})")
-    if settings.resume and is_complete(out):
-        report = read_report(out)
-        if report.get("settings_fingerprint") == json.loads(json.dumps(settings.fingerprint())) \
-                and report.get("frames", {}).get("selected") == len(wanted):
-            log.info("%s is already complete", out)
-            return _finished_summary(out, report)
+        raise InputError(f"the frame range selects no frame: {video_dir} has {recording.source.frame_count} frames "
+                         f"(--start {ingest.start}, --end {ingest.end})")
+    finished = _finished(out, settings, len(wanted))
+    if finished is not None:
+        return finished
     # Everything that can refuse the input comes before previous_run, which --overwrite lets
     # delete the earlier run: a bad weights file or mask folder must not cost the user that run.
     matcher = matcher if matcher is not None else build_matcher(settings, rect, wrap=wrap_matcher)
+    ins = settings.instruments
     instruments = InstrumentMasks.from_setting(
-        settings.instrument_masks, rect, wanted,
-        torch_device(settings.device) if settings.instrument_masks == "auto" else "cpu", settings.instrument_segmenter)
+        ins.instrument_masks, rect, wanted, torch_device(settings.run.device) if ins.instrument_masks == "auto" else "cpu",
+        ins.instrument_segmenter)
     done = {i: r for i, r in previous_run(out, settings, rect).items() if i in set(wanted)}
 
+    # The stages: decode + rectify (earlier frames replayed) -> match -> filter -> fuse -> sinks.
     out.mkdir(parents=True, exist_ok=True)
     rect.save(out / RECTIFICATION_NAME)
-    extra = list(sinks or [])
     rerun = _rerun_sink(settings, out)
-    progress = ProgressSink(disable=not settings.progress)
-    run = Run(recording, out, settings, matcher, [*extra, *([rerun] if rerun else []), progress], done, wanted,
+    progress = ProgressSink(disable=not settings.run.progress)
+    run = Run(recording, out, settings, matcher, [*(sinks or []), *([rerun] if rerun else []), progress], done, wanted,
               instruments)
-    dynamic = settings.scene == "dynamic"
-
-    report: dict[str, Any] = {
-        "format": "endostereo-report", "version": 1, "status": "running",
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "video_dir": str(video_dir), "out_dir": str(out),
-        "settings": settings.to_dict(), "settings_fingerprint": settings.fingerprint(),
-        "versions": _versions(), "input": source.describe(),
-        "calibration": {"source": recording.calibration.metadata.get("source"),
-                        "image_size": list(recording.calibration.image_size),
-                        "distortion_model": recording.calibration.distortion_model},
-        "rectification": {"file": RECTIFICATION_NAME, "alpha": rect.alpha, "focal_px": rect.focal_px,
-                          "baseline_mm": rect.baseline_mm,
-                          "disparity_range_px": list(disparity_range_px(rect, settings.depth_range_mm))},
-        "matcher": describe_matcher(matcher),
-        "instruments": ({"masks": "off"} if instruments is None else
-                        {"masks": settings.instrument_masks, "margin_px": settings.instrument_margin_px,
-                         **instruments.describe()}),
-        "fusion": {"device": str(run.fusion.device), "voxel_size_mm": settings.voxel_size_mm,
-                   "truncation_mm": settings.truncation_mm, "poses": run.poses.kind, "scene": settings.scene,
-                   **({"memory_s": settings.memory_s, "keyframe_every": settings.keyframe_every,
-                       "keep_fraction": KEEP_FRACTION} if dynamic else {})},
-        "frames": {"selected": len(wanted), "first": wanted[0], "last": wanted[-1], "every": settings.every,
-                   "done_before": len(done)},
-    }
-    meta = {
-        "report": report, "settings": settings.to_dict(), "image_size": rect.image_size, "K_rect": rect.K,
-        "fps": source.fps, "baseline_mm": rect.baseline_mm, "depth_range_mm": settings.depth_range_mm,
-        "max_disparity_px": disparity_range_px(rect, settings.depth_range_mm)[1], "name": video_dir.name,
-        "frames_total": len(wanted), "frames_already_done": len(done), "out_dir": str(out),
-    }
+    report = start_report(video_dir, out, settings, run)
     for sink in run.sinks:
-        sink.on_start(meta)
-
+        sink.on_start(sink_meta(report, video_dir, run))
     status = run.execute()
     mesh = run.fusion.extract_mesh()
-    frames_done = sorted(run.world_from_rect)
-    report.update({
-        "status": status,
-        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "frames": {**report["frames"], "done": len(frames_done), "done_this_run": len(run.new_done),
-                   "skipped": {str(k): v for k, v in sorted(run.skipped.items())},
-                   "missing": len(set(wanted) - set(frames_done) - set(run.skipped))},
-        "timing": _stage_report(run),
-        "mesh": {"file": MESH_NAME if mesh is not None else None,
-                 "vertices": 0 if mesh is None else int(len(mesh.vertices)),
-                 "triangles": 0 if mesh is None else int(len(mesh.triangles)),
-                 "min_weight": run.fusion.min_weight(), "frame": "first processed frame's raw left camera, mm",
-                 "voxel_blocks": int(run.fusion.grid.hashmap().size()),
-                 **({"at": "the last frame's model", "blocks_freed": run.fusion.blocks_freed,
-                     "keyframes": {"count": len(run.keyframes), "frames": sorted(run.keyframes),
-                                   "files": f"{MESHES_DIR}/NNNNNN.ply"}} if dynamic else {})},
-        "outputs": {"depth": "depth/NNNNNN.exr", "confidence": "confidence/NNNNNN.exr",
-                    "occlusion": "occlusion/NNNNNN.png", "mesh": MESH_NAME,
-                    **({"instrument": "instrument/NNNNNN.png"} if instruments is not None else {}), "trajectory": TRAJECTORY_NAME,
-                    "rectification": RECTIFICATION_NAME, "journal": JOURNAL_NAME,
-                    **({"depth_raw": "depth_raw/NNNNNN.exr"} if settings.depth_frame == "raw" else {}),
-                    **({"meshes": f"{MESHES_DIR}/NNNNNN.ply"} if dynamic else {}),
-                    **({"recording": RECORDING_NAME} if rerun is not None else {})},
-    })
-    if run.error is not None:
-        report["error"] = f"{type(run.error).__name__}: {run.error}"
-    summary = RunSummary(out, frames_done, dict(run.skipped), mesh, run.world_from_rect, report, run.times_s)
+    finish_report(report, run, status, mesh, with_recording=rerun is not None)
+
+    summary = RunSummary(out, sorted(run.world_from_rect), dict(run.skipped), mesh, run.world_from_rect, report,
+                         run.times_s)
     for sink in run.sinks:  # the files sink first: report.json and mesh.ply survive a failing sink
         try:
             sink.on_finish(summary)
@@ -256,6 +145,20 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
     if run.error is not None:
         raise run.error
     return summary
+
+
+def _finished(out: Path, settings: ReconstructSettings, selected: int) -> RunSummary | None:
+    """The summary of the finished run in ``out`` when ``--resume`` asks for one made with these
+    settings and frames, else None."""
+    if not (settings.run.resume and is_complete(out)):
+        return None
+    report = read_report(out)
+    if report.get("version") != REPORT_FORMAT_VERSION or \
+            report.get("settings_fingerprint") != json.loads(json.dumps(settings.fingerprint())) or \
+            report.get("frames", {}).get("selected") != selected:
+        return None
+    log.info("%s is already complete", out)
+    return _finished_summary(out, report)
 
 
 # -- rectify only -------------------------------------------------------------------------

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from endostereo.calibration.rectify import Rectification
-from endostereo.depth import DepthFilter, RawDepthResampler
+from endostereo.depth import RawDepthResampler
 from endostereo.errors import InputError
 from endostereo.instruments import InstrumentMasks, grow
-from endostereo.fusion import FadingTsdfFusion, FilePoses, FusionSettings, ModelTracker, StaticPoses, TsdfFusion
-from endostereo.io.frames import FrameRange, SkippedFrame, StereoFrame
+from endostereo.fusion import FadingTsdfFusion, FilePoses, ModelTracker, StaticPoses, TsdfFusion, VolumeSettings
+from endostereo.io.frames import SkippedFrame, StereoFrame
 from endostereo.io.poses import read_poses
 from endostereo.matching import Matcher, MatchResult
 from endostereo.pipeline.journal import JOURNAL_NAME, Journal
@@ -33,37 +33,40 @@ log = logging.getLogger("endostereo.pipeline")
 def make_poses(settings: ReconstructSettings, rect: Rectification, fusion: TsdfFusion,
                fps: float) -> StaticPoses | FilePoses | ModelTracker:
     """The pose source the settings name (``static``, ``estimate`` or a poses file)."""
-    kind = settings.poses or "static"
+    kind = settings.fusion.poses or "static"
     if kind == "static":
         return StaticPoses(rect.raw_from_rect)
     if kind == "estimate":
-        return ModelTracker(fusion, rect.K, rect.image_size, settings.depth_range_mm, rect.raw_from_rect)
-    return FilePoses(read_poses(kind, settings.pose_unit), rect.raw_from_rect, tolerance_s=0.5 / fps)
+        return ModelTracker(fusion, rect.K, rect.image_size, settings.filtering.depth_range_mm, rect.raw_from_rect)
+    return FilePoses(read_poses(kind, settings.fusion.pose_unit), rect.raw_from_rect, tolerance_s=0.5 / fps)
 
 
 @dataclass
 class _Decoded:
-    """Reader -> matcher: a rectified frame; for a frame done by an earlier run (replay), also
-    its saved maps and journal record."""
+    """Reader -> matcher: a rectified frame to match."""
 
     frame: StereoFrame
     left_rect: np.ndarray
     right_rect: np.ndarray
     timings_s: dict[str, float]
-    saved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # replay: depth, confidence, occlusion
-    record: dict | None = None
     instrument: np.ndarray | None = None  # H x W bool, rectified left view
     exclude: np.ndarray | None = None  # the instrument grown by the margin: what the filter drops
 
 
 @dataclass
 class _Matched:
-    """Matcher -> fusion: the match, what the filter kept, depth in mm (NaN where dropped)."""
+    """Matcher -> fusion: the match, what the filter kept, depth in mm (NaN where dropped).
+
+    A frame an earlier run finished comes from the reader already matched (its saved maps, the
+    pose its journal line recorded: ``world_from_rect``), so every later stage treats both alike.
+    """
 
     decoded: _Decoded
     match: MatchResult
     keep: np.ndarray
     depth_mm: np.ndarray
+    world_from_rect: np.ndarray | None = None  # known pose (replayed), else located by fusion
+    replayed: bool = False
 
 
 @dataclass
@@ -99,23 +102,21 @@ class Run:
         self.matcher = matcher
         self.done_before = done
         self.wanted = wanted
-        self.filter = DepthFilter(settings.occlusion_threshold, settings.confidence_threshold, settings.depth_range_mm,
-                                  settings.speckle_size)
-        fusion_settings = FusionSettings(settings.voxel_size_mm, settings.truncation_mm, settings.depth_range_mm[1],
-                                         settings.mesh_min_weight)
-        self.fusion = (FadingTsdfFusion(fusion_settings, settings.memory_s, settings.device)
-                       if settings.scene == "dynamic" else TsdfFusion(fusion_settings, settings.device))
+        self.filter = settings.filtering.depth_filter(settings.matching.matcher)
+        fu, device = settings.fusion, settings.run.device
+        volume = VolumeSettings(fu.voxel_size_mm, fu.truncation_mm, settings.filtering.depth_range_mm[1], fu.mesh_min_weight)
+        self.fusion = FadingTsdfFusion(volume, fu.memory_s, device) if fu.scene == "dynamic" else TsdfFusion(volume, device)
         self.position = {index: p for p, index in enumerate(wanted)}  # keyframes count selected frames
         self.keyframes: list[int] = []
         self.poses = make_poses(settings, self.rect, self.fusion, recording.source.fps)
-        resampler = RawDepthResampler(recording.calibration, self.rect) if settings.depth_frame == "raw" else None
+        resampler = RawDepthResampler(recording.calibration, self.rect) if settings.outputs.depth_frame == "raw" else None
         self.files = FilesSink(out, self.rect.raw_from_rect, resampler)
         self.sinks = [self.files, *sinks]
         # The files sink and the progress bar run on the writer thread; every other sink (Rerun,
         # a caller's) gets a thread and queue of its own, so a slow one delays nothing else.
         self.inline_sinks = [s for s in sinks if isinstance(s, ProgressSink)]
         self.live_sinks = [s for s in sinks if not isinstance(s, ProgressSink)]
-        self.sink_workers = [SinkWorker(s, i, settings.prefetch) for i, s in enumerate(self.live_sinks)]
+        self.sink_workers = [SinkWorker(s, i, settings.run.prefetch) for i, s in enumerate(self.live_sinks)]
         self.journal = Journal(out / JOURNAL_NAME)
         self.flags = Flags()
         self.world_from_rect: dict[int, np.ndarray] = {}
@@ -129,41 +130,68 @@ class Run:
 
     # reader thread: decode + rectify ahead of the matcher
     def _read(self, q_in: queue.Queue) -> None:
-        frames = self.rec.source.frames(FrameRange(self.settings.start, self.settings.end, self.settings.every))
+        frames = self._frames()
         try:
             while not self.flags.halt.is_set():
-                t0 = time.perf_counter()
                 item = next(frames, END)
-                t_decode = time.perf_counter() - t0
                 if item is END:
                     break
-                if isinstance(item, StereoFrame):
-                    t1 = time.perf_counter()
-                    left_rect, right_rect = self.rect.rectify(item.left, item.right)
-                    timings = {"decode": t_decode, "rectify": time.perf_counter() - t1}
-                    record = self.done_before.get(item.index)
-                    saved = self.files.read_frame(item.index) if record is not None else None
-                    instrument = exclude = None
-                    if record is not None and self.instruments is not None:
-                        instrument = self.files.read_instrument(item.index)
-                    elif self.instruments is not None:
-                        # On the reader thread, ahead of the matcher, as rectification is.
-                        t2 = time.perf_counter()
-                        instrument = self.instruments.rectified(item.index, left_rect)
-                        exclude = grow(instrument, self.settings.instrument_margin_px)
-                        timings["instruments"] = time.perf_counter() - t2
-                    item = _Decoded(item, left_rect, right_rect, timings, saved, record, instrument, exclude)
                 if not put(q_in, item, self.flags, stop_on_halt=True):
                     return
         finally:
             frames.close()
             put(q_in, END, self.flags, stop_on_halt=True)  # halted: the matcher no longer reads
 
+    def _frames(self):
+        """The source of the run: each selected frame decoded and rectified, with its instrument
+        mask, to be matched (:class:`_Decoded`); a frame an earlier run finished is replayed from
+        its saved maps instead, already matched (:class:`_Matched`); a frame that cannot be
+        decoded as :class:`SkippedFrame`."""
+        frames = self.rec.source.frames(self.settings.ingest.frames)
+        try:
+            while True:
+                t0 = time.perf_counter()
+                item = next(frames, END)
+                t_decode = time.perf_counter() - t0
+                if item is END:
+                    return
+                if isinstance(item, SkippedFrame):
+                    yield item
+                    continue
+                t1 = time.perf_counter()
+                left_rect, right_rect = self.rect.rectify(item.left, item.right)
+                timings = {"decode": t_decode, "rectify": time.perf_counter() - t1}
+                record = self.done_before.get(item.index)
+                if record is not None:
+                    yield self._replayed(_Decoded(item, left_rect, right_rect, timings), record)
+                    continue
+                decoded = _Decoded(item, left_rect, right_rect, timings)
+                if self.instruments is not None:
+                    # On the reader thread, ahead of the matcher, as rectification is.
+                    t2 = time.perf_counter()
+                    decoded.instrument = self.instruments.rectified(item.index, left_rect)
+                    decoded.exclude = grow(decoded.instrument, self.settings.instruments.instrument_margin_px)
+                    timings["instruments"] = time.perf_counter() - t2
+                yield decoded
+        finally:
+            frames.close()
+
+    def _replayed(self, decoded: _Decoded, record: dict) -> _Matched:
+        """A frame an earlier run finished, from its saved depth, confidence, occlusion and
+        instrument mask and the pose its journal line recorded."""
+        depth, confidence, occlusion = self.files.read_frame(decoded.frame.index)
+        if self.instruments is not None:
+            decoded.instrument = self.files.read_instrument(decoded.frame.index)
+        match = MatchResult(self.rect.disparity_from_depth(depth), occlusion, confidence)
+        world_from_raw = np.asarray(record["world_from_raw"], dtype=np.float64).reshape(4, 4)
+        return _Matched(decoded, match, np.isfinite(depth), depth, world_from_raw @ self.rect.raw_from_rect,
+                        replayed=True)
+
     # fusion thread: pose + integration
     def _fuse(self, q_fuse: queue.Queue, q_write: queue.Queue) -> None:
         since_mesh = 0
         # Dynamic scenes send their keyframe meshes instead of partial ones.
-        every = self.settings.partial_mesh_every if self.live_sinks and self.settings.scene == "static" else 0
+        every = self.settings.outputs.partial_mesh_every if self.live_sinks and self.settings.fusion.scene == "static" else 0
         while True:
             item = get(q_fuse, self.flags)
             if item is END:
@@ -188,7 +216,8 @@ class Run:
         """Dynamic scenes, every ``keyframe_every``-th selected frame: the surface now, then the
         faded blocks freed. Replayed keyframes are extracted again for the live sinks (the model
         is rebuilt as it was, so the recording gets every keyframe); their files are kept."""
-        if self.settings.scene != "dynamic" or (self.position.get(result.index, 0) + 1) % self.settings.keyframe_every:
+        if self.settings.fusion.scene != "dynamic" or \
+                (self.position.get(result.index, 0) + 1) % self.settings.fusion.keyframe_every:
             return None
         t0 = time.perf_counter()
         mesh = None
@@ -200,30 +229,23 @@ class Run:
         result.timings_s["keyframe"] = time.perf_counter() - t0
         return _Keyframe(result.index, result.time_s, mesh, result.replayed)
 
-    def _fuse_one(self, item: "_Decoded | _Matched") -> FrameResult:
+    def _fuse_one(self, item: _Matched) -> FrameResult:
         t0 = time.perf_counter()
-        if isinstance(item, _Decoded):  # replayed from an earlier run
-            decoded = item
-            depth, confidence, occlusion = decoded.saved
-            keep = np.isfinite(depth)
-            disparity = self.rect.disparity_from_depth(depth)
-            world_from_rect = np.asarray(decoded.record["world_from_raw"], dtype=np.float64).reshape(4, 4) @ self.rect.raw_from_rect
-            self.poses.observe(decoded.frame.index, decoded.frame.time_s, world_from_rect)
-            replayed = True
+        decoded, match = item.decoded, item.match
+        frame = decoded.frame
+        if item.world_from_rect is not None:  # known (replayed): the tracker still sees it
+            world_from_rect = item.world_from_rect
+            self.poses.observe(frame.index, frame.time_s, world_from_rect)
         else:
-            decoded = item.decoded
-            depth, confidence, occlusion = item.depth_mm, item.match.confidence, item.match.occlusion_prob
-            keep, disparity = item.keep, item.match.disparity_px
-            world_from_rect = self.poses.locate(decoded.frame.index, decoded.frame.time_s, depth, decoded.left_rect)
-            replayed = False
-        self.fusion.integrate(depth, decoded.left_rect, self.rect.K, world_from_rect, decoded.frame.time_s)
+            world_from_rect = self.poses.locate(frame.index, frame.time_s, item.depth_mm, decoded.left_rect)
+        self.fusion.integrate(item.depth_mm, decoded.left_rect, self.rect.K, world_from_rect, frame.time_s)
         timings = dict(decoded.timings_s)
         timings["fuse"] = time.perf_counter() - t0
         return FrameResult(
-            index=decoded.frame.index, time_s=decoded.frame.time_s, left_rect=decoded.left_rect,
-            right_rect=decoded.right_rect, disparity_px=disparity, occlusion_prob=occlusion,
-            confidence=confidence, keep=keep, depth_mm=depth, K_rect=self.rect.K,
-            world_from_rect=world_from_rect, timings_s=timings, replayed=replayed, instrument=decoded.instrument,
+            index=frame.index, time_s=frame.time_s, left_rect=decoded.left_rect, right_rect=decoded.right_rect,
+            disparity_px=match.disparity_px, occlusion_prob=match.occlusion_prob, confidence=match.confidence,
+            keep=item.keep, depth_mm=item.depth_mm, K_rect=self.rect.K, world_from_rect=world_from_rect,
+            timings_s=timings, replayed=item.replayed, instrument=decoded.instrument,
         )
 
     # writer thread: files, journal, progress; then hand the frame to the other sinks
@@ -304,25 +326,28 @@ class Run:
             self.wait_s["match_waiting_for_frames"] += time.perf_counter() - t0
             if item is END:
                 break
-            if isinstance(item, SkippedFrame) and self.settings.strict:
+            if isinstance(item, SkippedFrame) and self.settings.run.strict:
                 raise InputError(f"{item.reason} (--strict: a corrupt frame is fatal; frames before it are kept)")
-            if isinstance(item, _Decoded) and item.record is None:
-                t1 = time.perf_counter()
-                match = self.matcher.match(item.left_rect, item.right_rect)
-                t2 = time.perf_counter()
-                keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left, item.exclude)
-                item.timings_s["match"] = t2 - t1
-                item.timings_s["filter"] = time.perf_counter() - t2
-                item = _Matched(item, match, keep, depth)
+            if isinstance(item, _Decoded):  # replayed frames arrive matched
+                item = self._match_one(item)
             t3 = time.perf_counter()
             if not put(q_fuse, item, self.flags):
                 raise Abort()
             self.wait_s["match_waiting_for_fusion"] += time.perf_counter() - t3
 
+    def _match_one(self, item: _Decoded) -> _Matched:
+        t1 = time.perf_counter()
+        match = self.matcher.match(item.left_rect, item.right_rect)
+        t2 = time.perf_counter()
+        keep, depth = self.filter.apply(match, self.rect, self.rect.valid_left, item.exclude)
+        item.timings_s["match"] = t2 - t1
+        item.timings_s["filter"] = time.perf_counter() - t2
+        return _Matched(item, match, keep, depth)
+
     def execute(self) -> str:
         """Run the threads; returns the status ("complete" | "interrupted" | "failed") and
         re-raises what stopped the run after the stages have drained."""
-        depth = self.settings.prefetch
+        depth = self.settings.run.prefetch
         q_in, q_fuse, q_write = queue.Queue(depth), queue.Queue(depth), queue.Queue(depth)
         threads = [
             make_thread("reader", lambda: self._read(q_in), self.flags),

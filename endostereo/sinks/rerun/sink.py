@@ -112,7 +112,7 @@ class RerunSink:
         self._depth_bounds_mm = None if rng is None else (float(rng[0]), float(rng[1]))
         self._disparity_bound_px = None if meta.get("max_disparity_px") is None else float(meta["max_disparity_px"])
         # A dynamic scene's mesh changes with time: keyframe meshes on the timeline, not one static mesh.
-        self._dynamic = (meta.get("settings") or {}).get("scene") == "dynamic"
+        self._dynamic = (meta.get("settings") or {}).get("fusion", {}).get("scene") == "dynamic"
         self._rec = self._open_stream()
         name = meta.get("name") or (self.path.parent.name if self.path is not None else None)
         if name:

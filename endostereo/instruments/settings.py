@@ -1,0 +1,50 @@
+"""``InstrumentSettings``: which instrument masks a run uses (flags of the "instruments" group)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from endostereo.instruments.source import DEFAULT_INSTRUMENT_MARGIN_PX
+from endostereo.options import flag_of, option, require
+
+
+@dataclass(frozen=True)
+class InstrumentSettings:
+    """Where instrument masks come from and how far around them pixels are dropped."""
+
+    instrument_masks: str = option(
+        "auto", "--instrument-masks", metavar="auto|off|DIR",
+        help="auto: the built-in segmenter finds instruments in each rectified left frame; DIR: your masks, one "
+             "image per raw left frame named by frame number (000012.png, frame012.png), non-zero = instrument, "
+             "as EndoVis ships them; off: fuse everything. Masked pixels never reach the mesh; the masks go to "
+             "OUT/instrument/")
+    instrument_segmenter: str = option(
+        "default", "--instrument-segmenter", metavar="default|FILE",
+        help="weights for --instrument-masks auto (endostereo train-instruments makes them)")
+    instrument_margin_px: int = option(
+        DEFAULT_INSTRUMENT_MARGIN_PX, "--instrument-margin", type=int, metavar="PX",
+        help="also drop PX pixels around each instrument, where depth edges bleed")
+
+    def __post_init__(self) -> None:
+        # YAML reads a bare off / on in endostereo.yaml as a boolean.
+        masks = self.instrument_masks
+        if isinstance(masks, bool):
+            masks = "auto" if masks else "off"
+        object.__setattr__(self, "instrument_masks", str(masks))
+
+    def relevant(self) -> dict:
+        """The fields that decide results: none but the choice with masks off, the segmenter only
+        with ``auto``."""
+        values = dataclasses.asdict(self)
+        if self.instrument_masks != "auto":
+            values.pop("instrument_segmenter")
+        if self.instrument_masks == "off":
+            values.pop("instrument_margin_px")
+        return values
+
+    def validate(self) -> None:
+        """Raise InputError, naming the flag, for a value no run can use."""
+        require(bool(self.instrument_masks.strip()), f"{flag_of(self, 'instrument_masks')} must be auto, off or a "
+                                                     "folder of masks")
+        require(self.instrument_margin_px >= 0,
+                f"{flag_of(self, 'instrument_margin_px')} must be >= 0 px, got {self.instrument_margin_px}")

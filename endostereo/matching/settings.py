@@ -1,0 +1,132 @@
+"""``MatchingSettings``: which matcher a run builds and how (flags of the "matching" group)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass
+
+from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
+from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
+from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
+from endostereo.options import flag_of, option, require
+
+#: The default first: STTR cross-checked by SGBM (:mod:`endostereo.matching.consensus`), then each alone.
+MATCHERS = ("sttr+sgbm", "sttr", "sgbm")
+#: STTR matches pairs wider than this at 1/k of their size: the shipped weights, trained on crops
+#: up to 512 px wide, lose most of a 1280 x 1024 recording at full size (docs/reconstruct.md,
+#: "Decisions").
+DEFAULT_STTR_MAX_WIDTH_PX = 1024
+
+
+def _scales_arg(text: str) -> tuple[float, ...]:
+    try:
+        return check_scales(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _rounds_arg(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of rounds (0: none), got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"rounds must be >= 0 (0: none), got {value}")
+    return value
+
+
+#: The fields of each part (:func:`endostereo.matching.build_matcher`).
+_STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
+_SGBM_FIELDS: tuple[str, ...] = ()
+_CONSENSUS_FIELDS = ("agreement_px", "max_roughness_px", "max_spread_px")
+
+
+@dataclass(frozen=True)
+class MatchingSettings:
+    """Which matcher to build (:func:`endostereo.matching.build_matcher`) and its parameters.
+
+    The STTR fields apply wherever the matcher runs STTR, the consensus fields to ``sttr+sgbm``
+    alone; :meth:`relevant` names the ones a given matcher uses.
+    """
+
+    matcher: str = option(
+        "sttr+sgbm", "--matcher", choices=MATCHERS,
+        help="stereo matcher: sttr+sgbm (STTR cross-checked by SGBM, per pixel the more trustworthy answer), "
+             "sttr (STTR alone, the densest) or sgbm (OpenCV's SGBM alone, the fastest, no weights)")
+    model: str = option("default", "--model", metavar="default|FILE", show_default=False,
+                        help="STTR weights: default (the shipped ones, the default) or a checkpoint file (ours or the "
+                             "published STTR's)")
+    stride: int = option(3, "--stride", type=int, metavar="N",
+                         help="STTR attention stride; larger is faster and coarser")
+    mode: str = option("exact", "--mode", choices=("exact", "fast"),
+                       help="exact: float32; fast: bfloat16 matrix products (STTR only)")
+    sttr_max_width: int = option(
+        DEFAULT_STTR_MAX_WIDTH_PX, "--sttr-max-width", type=int, metavar="PX",
+        help="match wider pairs with STTR at 1/k of their size (the smallest whole k that brings them within PX), "
+             "its outputs resized back; 0: always at full size")
+    sttr_scales: tuple[float, ...] = option(
+        DEFAULT_SCALES, "--sttr-scales", type=_scales_arg, metavar="F,F,...",
+        help="match with STTR at these fractions of that working size and keep the per-pixel median of the "
+             "answers, which drops most errors one size makes alone; 1: the working size alone, as the paper "
+             "scores the network (docs/sttr.md, \"Multi-scale matching\")")
+    sttr_refine: int = option(
+        DEFAULT_REFINE_ITERATIONS, "--sttr-refine", type=_rounds_arg, metavar="N",
+        help="refine STTR's disparity near its depth edges for N rounds: a pixel there may take a neighbour's or "
+             "another size's disparity where the images match better with it (guided-filter matching cost), "
+             "moving an edge by up to 3 px; 0: none (docs/sttr.md, \"Refinement near depth edges\")")
+    agreement_px: float = option(
+        DEFAULT_AGREEMENT_PX, "--agreement", type=float, metavar="PX",
+        help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX")
+    max_roughness_px: float = option(
+        DEFAULT_MAX_ROUGHNESS_PX, "--max-roughness", type=float, metavar="PX",
+        help="sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies within PX (RMS) "
+             "of a plane; only smooth STTR pixels fill SGBM's holes")
+    max_spread_px: float = option(
+        DEFAULT_MAX_SPREAD_PX, "--max-spread", type=float, metavar="PX",
+        help="sttr+sgbm: STTR counts as smooth only where its answers at its sizes (--sttr-scales) lie within PX "
+             "of each other")
+
+    def __post_init__(self) -> None:
+        # Text or numbers (endostereo.yaml) in one order, so equal sets fingerprint alike; what
+        # check_scales refuses stays as given, for validate() to name.
+        try:
+            object.__setattr__(self, "sttr_scales", check_scales(self.sttr_scales))
+        except ValueError:
+            pass
+
+    @property
+    def uses_sttr(self) -> bool:
+        """Whether the matcher runs the STTR network (weights, stride, mode, adaptation)."""
+        return "sttr" in self.matcher.split("+")
+
+    @property
+    def uses_sgbm(self) -> bool:
+        """Whether the matcher runs SGBM."""
+        return "sgbm" in self.matcher.split("+")
+
+    def relevant(self) -> dict:
+        """The fields that decide this matcher's results (what a run's fingerprint keeps): each
+        part's fields where that part runs; the spread rule compares nothing with one size."""
+        values = dataclasses.asdict(self)
+        values["sttr_scales"] = list(self.sttr_scales)
+        keep = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
+        if self.matcher == "sttr+sgbm":
+            keep += [k for k in _CONSENSUS_FIELDS if not (k == "max_spread_px" and len(self.sttr_scales) == 1)]
+        return {k: values[k] for k in keep}
+
+    def validate(self) -> None:
+        """Raise InputError, naming the flag, for a value no run can use."""
+        flag = lambda name: flag_of(self, name)  # noqa: E731
+        require(self.matcher in MATCHERS, f"{flag('matcher')} must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        require(self.mode in ("exact", "fast"), f"{flag('mode')} must be exact or fast, got {self.mode!r}")
+        require(isinstance(self.stride, int) and self.stride >= 1, f"{flag('stride')} must be >= 1, got {self.stride!r}")
+        require(self.sttr_max_width >= 0, f"{flag('sttr_max_width')} must be >= 0 px, got {self.sttr_max_width}")
+        try:
+            check_scales(self.sttr_scales)
+        except ValueError as e:
+            require(False, f"{flag('sttr_scales')}: {e}")
+        require(isinstance(self.sttr_refine, int) and not isinstance(self.sttr_refine, bool) and self.sttr_refine >= 0,
+                f"{flag('sttr_refine')} must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
+        require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
+        require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
+        require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")

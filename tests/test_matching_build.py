@@ -1,0 +1,132 @@
+"""``build_matcher`` composes the matching parts, each settings' matcher exactly as if wired by hand,
+and the package composes them without probing what a matcher has."""
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from endostereo.errors import InputError
+from endostereo.matching import (
+    ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MultiScaleMatcher, SgbmMatcher, SttrMatcher,
+    build_matcher,
+)
+from endostereo.matching.refine import RefineConfig
+
+from tests.conftest import REPO
+from tests.test_matching import square_scene, sttr_tiny
+
+WINDOW_PX = (2.0, 40.0)  # SGBM's disparity window in these tests
+
+
+def _pair(w: int = 256, h: int = 192):
+    left, right, _, _ = square_scene()
+    return cv2.resize(left, (w, h)), cv2.resize(right, (w, h))
+
+
+def _by_hand(network, settings: MatchingSettings, image_width: int):
+    """The parts the docs name, put together here without build_matcher."""
+    sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width)
+    sttr = EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
+                                                scales=settings.sttr_scales, max_width_px=settings.sttr_max_width),
+                              RefineConfig(iterations=settings.sttr_refine))
+    return {"sgbm": sgbm, "sttr": sttr, "sttr+sgbm": ConsensusMatcher(
+        sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
+        max_spread_px=settings.max_spread_px)}[settings.matcher]
+
+
+def _assert_same(a, b) -> None:
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    assert a.downscale == b.downscale
+    assert (a.spread_px is None) == (b.spread_px is None)
+    if a.spread_px is not None:
+        assert np.array_equal(a.spread_px, b.spread_px, equal_nan=True)
+
+
+@pytest.mark.parametrize("settings", [
+    MatchingSettings(),  # the default: the consensus, three sizes, refined
+    MatchingSettings(matcher="sttr"),
+    MatchingSettings(matcher="sgbm"),
+    MatchingSettings(sttr_max_width=200, sttr_refine=1, agreement_px=1.0),  # half size: one size left, k = 2
+    MatchingSettings(matcher="sttr", sttr_scales=(1.0,), sttr_refine=0),  # the network alone
+], ids=["default", "sttr", "sgbm", "half-size", "network-alone"])
+def test_built_matcher_is_the_parts_wired_by_hand_bit_for_bit(settings):
+    left, right = _pair(320, 256) if settings.sttr_max_width == 200 else _pair()
+    network = sttr_tiny()
+    built = build_matcher(settings, WINDOW_PX, image_width=left.shape[1], network=network)
+    hand = _by_hand(network, settings, left.shape[1])
+    assert type(built) is type(hand) and isinstance(built, Matcher)
+    assert built.name == settings.matcher
+    assert built.describe() == hand.describe()
+    got, expected = built.match(left, right), hand.match(left, right)
+    _assert_same(got, expected)
+    if settings.sttr_max_width == 200:
+        assert built.sttr.match(left, right).downscale == 2
+
+
+def test_the_default_matcher_describes_each_part():
+    network = sttr_tiny()
+    built = build_matcher(MatchingSettings(), WINDOW_PX, image_width=256, network=network)
+    assert isinstance(built, ConsensusMatcher)
+    assert isinstance(built.sttr, EdgeRefinedMatcher) and isinstance(built.sttr.inner, MultiScaleMatcher)
+    assert isinstance(built.sttr.inner.inner, SttrMatcher) and built.sttr.inner.inner.model is network
+    described = built.describe()
+    assert described["name"] == "sttr+sgbm" and described["sgbm"]["name"] == "sgbm"
+    sttr = described["sttr"]
+    assert (sttr["name"], sttr["stride"], sttr["mode"], sttr["max_width_px"], sttr["scales"], sttr["refine_iterations"]) \
+        == ("sttr", 3, "exact", 1024, [1.0, 0.75, 0.5], 3)
+    assert sttr["config"]["channel_dim"] == 16 and sttr["device"] == "cpu"
+
+
+class Tagged:
+    """A wrapper that marks what build_matcher wrapped."""
+
+    def __init__(self, inner: Matcher) -> None:
+        self.inner, self.name = inner, inner.name
+
+    def describe(self) -> dict:
+        return self.inner.describe()
+
+    def match(self, left_rect, right_rect):
+        return self.inner.match(left_rect, right_rect)
+
+
+def test_wrap_applies_to_sgbm_and_to_the_multi_scale_sttr_before_its_refinement():
+    network = sttr_tiny()
+    built = build_matcher(MatchingSettings(), WINDOW_PX, network=network, wrap=Tagged)
+    assert isinstance(built.sgbm, Tagged) and isinstance(built.sgbm.inner, SgbmMatcher)
+    assert isinstance(built.sttr, EdgeRefinedMatcher)  # the refinement runs on the wrapped answers
+    assert isinstance(built.sttr.inner, Tagged) and isinstance(built.sttr.inner.inner, MultiScaleMatcher)
+    assert isinstance(build_matcher(MatchingSettings(matcher="sgbm"), WINDOW_PX, wrap=Tagged), Tagged)
+    alone = build_matcher(MatchingSettings(matcher="sttr"), WINDOW_PX, network=network, wrap=Tagged)
+    assert isinstance(alone, EdgeRefinedMatcher) and isinstance(alone.inner, Tagged)
+
+
+def test_sgbm_searches_the_window_it_is_given_at_most_half_the_width():
+    # evaluate's window for --max-disparity 128 and 100: SGBM over 0 .. 127 and 0 .. 111.
+    for largest, count in ((127, 128), (111, 112)):
+        built = build_matcher(MatchingSettings(matcher="sgbm"), (0, largest))
+        assert built.describe() == SgbmMatcher(num_disparities=count, block_size=5).describe()
+    capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 300), image_width=160)
+    assert capped.min_disparity_px == 0 and capped.num_disparities == 80
+
+
+def test_settings_no_run_can_use_fail_before_any_weights_load():
+    for bad, flag in ((MatchingSettings(matcher="sift"), "--matcher"), (MatchingSettings(stride=0), "--stride"),
+                      (MatchingSettings(sttr_refine=-1), "--sttr-refine")):
+        with pytest.raises(InputError, match=flag):
+            build_matcher(bad, WINDOW_PX, network=sttr_tiny())
+    with pytest.raises(InputError, match="does not exist"):
+        build_matcher(dataclasses.replace(MatchingSettings(), model="/nonexistent/weights.pt"), WINDOW_PX, device="cpu")
+
+
+def test_no_part_of_the_matching_package_probes_for_attributes():
+    package = REPO / "endostereo" / "matching"
+    probing = [f"{path.name}:{n}" for path in sorted(package.rglob("*.py"))
+               for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+               if re.search(r"\bhasattr\(", line)]
+    assert probing == [], "a matcher's parts call the Matcher protocol and read MatchResult fields, never probe"

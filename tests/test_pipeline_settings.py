@@ -1,0 +1,141 @@
+"""The settings groups of ``endostereo reconstruct``: one field per option, its flag, the manifest,
+the fingerprint a resume compares, and the messages that name the flag."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import re
+
+import pytest
+import yaml
+
+from endostereo.cli import build_parser
+from endostereo.cli._args import add_group, given_settings
+from endostereo.errors import InputError
+from endostereo.matching import MatchingSettings
+from endostereo.options import flag_of, options_of
+from endostereo.pipeline.settings import GROUP_OF, GROUPS, ReconstructSettings, changed_settings
+from tests.conftest import REPO
+
+
+def _reconstruct_help() -> str:
+    parser = build_parser()
+    action = next(a for a in parser._subparsers._group_actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices["reconstruct"].format_help()
+
+
+def test_every_option_has_one_flag_help_and_a_place_in_the_docs():
+    text = _reconstruct_help()
+    docs = (REPO / "docs" / "reconstruct.md").read_text(encoding="utf-8")
+    flags = [f.metadata["flag"] for cls in GROUPS.values() for f in options_of(cls)]
+    assert len(flags) == len(set(flags)) == len(GROUP_OF), "every field of every group has its own flag"
+    for cls in GROUPS.values():
+        for f in options_of(cls):
+            assert f.metadata["help"].strip(), f.name
+            assert f.metadata["flag"] in text, f"{f.metadata['flag']} is missing from reconstruct --help"
+            assert f"`{f.metadata['flag']}" in docs, f"docs/reconstruct.md does not document {f.metadata['flag']}"
+
+
+def test_flags_parse_into_the_fields_of_their_group():
+    parser = argparse.ArgumentParser()
+    for name, cls in GROUPS.items():
+        add_group(parser, cls, name)
+    args = parser.parse_args(["--voxel-size", "1.5", "--depth-range", "30", "120", "--sttr-scales", "0.5,1",
+                              "--quiet", "--instrument-margin", "7", "--matcher", "sgbm"])
+    given = given_settings(args, *GROUPS.values())
+    assert given == {"voxel_size_mm": 1.5, "depth_range_mm": (30.0, 120.0), "sttr_scales": (1.0, 0.5),
+                     "progress": False, "instrument_margin_px": 7, "matcher": "sgbm"}
+    s = ReconstructSettings.from_values(**given)
+    assert s.fusion.voxel_size_mm == 1.5 and s.filtering.depth_range_mm == (30.0, 120.0)
+    assert s.matching.sttr_scales == (1.0, 0.5) and s.run.progress is False and s.instruments.instrument_margin_px == 7
+    # Flags not given stay out, so the manifest and then the defaults apply.
+    assert given_settings(parser.parse_args([]), *GROUPS.values()) == {}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--sttr-scales", "2"])
+
+
+def test_from_values_replace_and_unknown_names():
+    s = ReconstructSettings.from_values(matcher="sttr", memory_s=2.0, resume=True)
+    assert (s.matching.matcher, s.fusion.memory_s, s.run.resume) == ("sttr", 2.0, True)
+    t = s.replace(voxel_size_mm=2.0, matcher="sgbm")
+    assert (t.fusion.voxel_size_mm, t.fusion.memory_s, t.matching.matcher) == (2.0, 2.0, "sgbm")
+    assert s.matching.matcher == "sttr" and s.fusion.voxel_size_mm == 0.5  # frozen: a copy
+    with pytest.raises(TypeError, match="unknown settings voxel_size"):
+        ReconstructSettings.from_values(voxel_size=1.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.matching.matcher = "sgbm"
+
+
+def test_the_manifest_fills_the_groups_and_names_a_wrong_key(tmp_path):
+    (tmp_path / "endostereo.yaml").write_text(yaml.safe_dump(
+        {"fps": 20, "poses": "poses.txt", "reconstruct": {"matcher": "sgbm", "instrument_masks": False,
+                                                            "sttr_scales": "0.5, 1", "depth_range_mm": [30, 90]}}))
+    s = ReconstructSettings.load(tmp_path, voxel_size_mm=1.0)
+    assert s.ingest.fps == 20 and s.matching.matcher == "sgbm" and s.fusion.voxel_size_mm == 1.0
+    assert s.fusion.poses == str(tmp_path / "poses.txt")  # relative to the manifest's folder
+    assert s.instruments.instrument_masks == "off"  # YAML's bare off is a boolean
+    assert s.matching.sttr_scales == (1.0, 0.5) and s.filtering.depth_range_mm == (30.0, 90.0)
+    assert ReconstructSettings.load(tmp_path, matcher="sttr").matching.matcher == "sttr"  # flags win
+    (tmp_path / "endostereo.yaml").write_text(yaml.safe_dump({"reconstruct": {"voxel_size": 1.0}}))
+    with pytest.raises(InputError, match=r"endostereo.yaml: unknown reconstruct settings voxel_size"):
+        ReconstructSettings.load(tmp_path)
+
+
+@pytest.mark.parametrize("values, flag", [
+    ({"agreement_px": 0}, "--agreement"), ({"max_roughness_px": -1}, "--max-roughness"),
+    ({"max_spread_px": -0.5}, "--max-spread"), ({"sttr_refine": -1}, "--sttr-refine"),
+    ({"sttr_refine": 1.5}, "--sttr-refine"), ({"sttr_scales": "2"}, "--sttr-scales"),
+    ({"matcher": "raft"}, "--matcher"), ({"stride": 0}, "--stride"), ({"min_confidence": 2.0}, "--min-confidence"),
+    ({"depth_range_mm": (50, 20)}, "--depth-range"), ({"speckle_size": -1}, "--speckle-size"),
+    ({"voxel_size_mm": 0}, "--voxel-size"), ({"voxel_size_mm": 4.0}, "--truncation"), ({"scene": "x"}, "--scene"),
+    ({"instrument_margin_px": -1}, "--instrument-margin"), ({"depth_frame": "left"}, "--depth-frame"),
+    ({"rerun": "tv"}, "--rerun"), ({"prefetch": 0}, "--prefetch"), ({"every": 0}, "every"),
+    ({"resume": True, "overwrite": True}, "--resume and --overwrite"),
+])
+def test_a_bad_value_is_refused_naming_its_flag(values, flag):
+    with pytest.raises(InputError, match=re.escape(flag)):
+        ReconstructSettings.from_values(**values).validate()
+
+
+def test_the_fingerprint_keeps_what_decides_results_by_group():
+    default = ReconstructSettings().fingerprint()
+    assert set(default) == set(GROUPS) - {"run"}  # run control never decides results
+    assert default["matching"]["sttr_scales"] == [1.0, 0.75, 0.5] and default["matching"]["max_spread_px"] == 2.0
+    assert default["filtering"]["confidence_threshold"] == 0.2
+    assert "end" not in default["ingest"] and "calibration" not in default["ingest"]  # a resume may go further
+    assert ReconstructSettings.from_values(matcher="sgbm").fingerprint()["matching"] == {"matcher": "sgbm"}
+    sttr = ReconstructSettings.from_values(matcher="sttr", agreement_px=5.0).fingerprint()["matching"]
+    assert "agreement_px" not in sttr and sttr["sttr_max_width"] == 1024
+    assert "max_spread_px" not in ReconstructSettings.from_values(sttr_scales=1).fingerprint()["matching"]
+    assert ReconstructSettings.from_values(sttr_scales="0.5,1,1").fingerprint() == \
+        ReconstructSettings.from_values(sttr_scales=[1, 0.5]).fingerprint()
+    off = ReconstructSettings.from_values(instrument_masks="off").fingerprint()["instruments"]
+    assert off == {"instrument_masks": "off"}
+    assert ReconstructSettings.from_values(resume=True, prefetch=9, device="cpu", rerun="off").fingerprint() == default
+
+
+def test_changed_settings_name_flags_and_both_values():
+    before = ReconstructSettings.from_values(matcher="sgbm").fingerprint()
+    now = ReconstructSettings.from_values(voxel_size_mm=1.0, matcher="sgbm").fingerprint()
+    assert changed_settings(before, now) == ["--voxel-size: 0.5 -> 1.0"]
+    assert changed_settings(now, now) == []
+    lines = changed_settings(before, ReconstructSettings().fingerprint())
+    assert "--matcher: 'sgbm' -> 'sttr+sgbm'" in lines and "--sttr-refine: '-' -> 3" in lines
+
+
+def test_each_group_belongs_to_the_package_it_configures():
+    owners = {"ingest": "endostereo.pipeline", "matching": "endostereo.matching", "filtering": "endostereo.depth",
+              "instruments": "endostereo.instruments", "fusion": "endostereo.fusion", "outputs": "endostereo.sinks",
+              "run": "endostereo.pipeline"}
+    for name, cls in GROUPS.items():
+        assert cls.__module__.startswith(owners[name]), (name, cls.__module__)
+        assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen
+    assert flag_of(MatchingSettings, "sttr_refine") == "--sttr-refine"
+
+
+def test_every_matching_field_belongs_to_exactly_one_part():
+    """So a new matching option enters the fingerprint of the runs whose part uses it."""
+    from endostereo.matching import settings as matching
+
+    parts = ("matcher",) + matching._STTR_FIELDS + matching._SGBM_FIELDS + matching._CONSENSUS_FIELDS
+    assert sorted(parts) == sorted(f.name for f in dataclasses.fields(MatchingSettings))
