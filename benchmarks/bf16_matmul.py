@@ -48,4 +48,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "bf16_matmul")

@@ -7,7 +7,8 @@
 # PUBLISHED_CHECKOUT: a checkout of mli0603/stereo-transformer (only its .py files are needed).
 # Needs torch with CUDA and numpy (and torchvision for the published code, or TORCHVISION_SRC=DIR
 # naming an unpacked torchvision); endostereo runs from this checkout (PYTHONPATH), so nothing is
-# installed. Every table also goes to OUT_DIR/*.md; a table that fails is noted and the rest run.
+# installed. Every table also goes to OUT_DIR/*.md (the comparisons to benchmarks/results/cuda_*.json,
+# for docs/benchmarks.md); a table that fails is noted and the rest run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PUBLISHED=${1:?usage: bash benchmarks/cuda_check.sh PUBLISHED_CHECKOUT [OUT_DIR]}
@@ -21,7 +22,7 @@ TV_ARGS=()
 if [ -n "${TORCHVISION_SRC:-}" ]; then TV_ARGS=(--torchvision-src "$TORCHVISION_SRC"); fi
 compare() {  # NAME ARGS...: one interleaved table
   local name=$1; shift
-  python3 benchmarks/sttr_vs_published.py --published "$PUBLISHED" "${TV_ARGS[@]}" --device cuda "$@" \
+  python3 benchmarks/sttr_vs_published.py --published "$PUBLISHED" "${TV_ARGS[@]}" --device cuda "$@" --results-name "cuda_$name" \
     | tee "$OUT/$name.md" || echo "$name failed" | tee -a "$OUT/failed.md"
 }
 # Inference at the issue's size, exact and fast, 5 timed passes per process.

@@ -103,7 +103,7 @@ def run(case: Path, out: Path, matcher: str, threshold_mm: float, reuse: bool = 
     summary = reconstruct(case, out, settings)
     report = summary.report
     frames = summary.frames_done
-    if settings.scene == "dynamic":
+    if settings.fusion.scene == "dynamic":
         keyframes = report["mesh"]["keyframes"]["frames"]
         scores = [judge(read_mesh_ply(out / "meshes" / f"{k:06d}.ply"), case, k, threshold_mm) for k in keyframes]
         at_keyframes = scores
@@ -191,7 +191,7 @@ def main() -> None:
     parser.add_argument("--size", type=_size, default=(640, 512), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--motion", default="handheld", help="camera motion (poses come from ground truth)")
-    parser.add_argument("--matcher", default=ReconstructSettings.matcher, choices=MATCHERS,
+    parser.add_argument("--matcher", default=MATCHERS[0], choices=MATCHERS,
                         help="sttr+sgbm (default), sttr or sgbm")
     parser.add_argument("--memory", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0],
                         help="dynamic half-lives to measure, s")
@@ -247,4 +247,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "dynamic_scenes")

@@ -91,4 +91,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "fused_attention")

@@ -21,9 +21,9 @@ sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as 
 ``;`` between their items (``sttr+sgbm:sttr_scales=1;0.5``).
 
 ``--reuse-matches`` keeps every STTR and SGBM output in OUT/matches (keyed by the matcher, its
-weights and the pair's pixels), so rows that differ only after matching (``agreement_px``,
-``max_roughness_px``, the filters, fusion) do not run the network again; use it with ``--out``
-(the fps columns then time the saved files, not the matchers).
+weights and the pair's pixels), so rows that differ only after matching (``sttr_refine``,
+``agreement_px``, ``max_roughness_px``, the filters, fusion) do not run the network again; use it
+with ``--out`` (the fps columns then time the saved files, not the matchers).
 
 STTR rows need trained weights (``--model``; the shipped ``default`` once it exists); without them
 the table says so and shows SGBM alone. Timings depend on what else the machine runs.
@@ -42,7 +42,7 @@ import numpy as np
 from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
-from endostereo.matching import Matcher, MatchResult, SttrMatcher, describe_matcher
+from endostereo.matching import Matcher, MatchResult
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
@@ -89,34 +89,27 @@ def _variant(text: str) -> tuple[str, dict]:
 
 
 class SavedMatches:
-    """``inner``'s outputs, each computed once and kept in ``folder``, keyed by the matcher's
-    description, for STTR its weights file (path, size, modification time), and the pair's pixels."""
+    """``inner``'s results, each computed once and kept in ``folder`` (every field, so the
+    multi-scale STTR's spread and sizes reach the refinement and the consensus as computed),
+    keyed by the matcher's description, the weights file the run names (path, size, modification
+    time) and the pair's pixels. ``build_matcher`` wraps SGBM and the multi-scale STTR, before
+    the refinement, so every refine and consensus setting shares their saved results."""
 
     def __init__(self, inner: Matcher, folder: Path, weights: str) -> None:
         self.inner, self.folder, self.name = inner, folder, inner.name
-        self.described = describe_matcher(inner)
-        described = dict(self.described)
-        if isinstance(inner, SttrMatcher):
-            path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
-            described["weights"] = [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]
-        # STTR's saved answers are its sizes' (match_sizes), which come before the refinement, so
-        # every refine setting shares them.
-        described.pop("refine_iterations", None)
-        self.key = json.dumps(described, sort_keys=True, default=str)
+        path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
+        key = {"matcher": inner.describe(),
+               "weights": [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]}
+        self.key = json.dumps(key, sort_keys=True, default=str)
 
     def describe(self) -> dict:
-        return self.described
+        return self.inner.describe()
 
-    def __getattr__(self, name: str):
-        return getattr(self.inner, name)  # e.g. SttrMatcher.scale_factor, which the consensus asks
-
-    def _path(self, left_rect: np.ndarray, right_rect: np.ndarray, size: int | None = None) -> Path:
+    def _path(self, left_rect: np.ndarray, right_rect: np.ndarray) -> Path:
         digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
-        return self.folder / f"{self.name}-{digest[:20]}{'' if size is None else f'-size{size}'}.npz"
+        return self.folder / f"{self.name}-{digest[:20]}.npz"
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        if isinstance(self.inner, SttrMatcher):  # the saved sizes, refined as the matcher would
-            return self.inner.refined(left_rect, right_rect, self.match_sizes(left_rect, right_rect))
         path = self._path(left_rect, right_rect)
         if path.is_file():
             return MatchResult.load(path)
@@ -124,23 +117,12 @@ class SavedMatches:
         result.save(path)
         return result
 
-    def match_sizes(self, left_rect: np.ndarray, right_rect: np.ndarray) -> list[MatchResult]:
-        """SttrMatcher.match_sizes, each size's answer kept (the consensus asks for them)."""
-        count = len(self.inner.sizes(left_rect.shape[1], left_rect.shape[0]))
-        paths = [self._path(left_rect, right_rect, i) for i in range(count)]
-        if all(p.is_file() for p in paths):
-            return [MatchResult.load(p) for p in paths]
-        answers = self.inner.match_sizes(left_rect, right_rect)
-        for path, answer in zip(paths, answers):
-            answer.save(path)
-        return answers
-
 
 def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float,
              matches: Path | None = None) -> dict:
     settings = ReconstructSettings.load(case, **{"model": model, **overrides}, poses=str(case / "ground_truth" / "poses.txt"),
                                         rerun="off", progress=False, overwrite=True)
-    wrap = None if matches is None else (lambda inner: SavedMatches(inner, matches, settings.model))
+    wrap = None if matches is None else (lambda inner: SavedMatches(inner, matches, settings.matching.model))
     summary = reconstruct(case, out, settings, wrap_matcher=wrap)
     frames = summary.frames_done
     metrics = surface_metrics(read_mesh_ply(out / "mesh.ply"), read_mesh_ply(case / "ground_truth" / "mesh.ply"),
@@ -206,4 +188,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "matchers")

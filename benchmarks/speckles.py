@@ -20,26 +20,31 @@ Runs STTR (stride 3, exact, at the sizes ``--scales`` names, as reconstruct does
 ``--picture`` writes the SCARED depth maps side by side: STTR before and after the speckle step
 (default size), STTR checked by SGBM and SGBM, through the default filters; one colour scale,
 white where dropped.
-``--cache DIR`` keeps the network's outputs between runs (they take minutes on a CPU).
+``--cache DIR`` keeps STTR's (before its refinement) and SGBM's outputs between runs (STTR's take minutes
+on a CPU).
 Not a speed benchmark; it measures what the filter does, which is why it lives here.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from endostereo.depth import (
-    DEFAULT_DEPTH_RANGE_MM, DEFAULT_SPECKLE_PX_PER_MPX, DEFAULT_SPECKLE_RANGE_PX, DepthFilter, disparity_range_px,
+    DEFAULT_DEPTH_RANGE_MM, DEFAULT_MIN_CONFIDENCE, DEFAULT_SPECKLE_PX_PER_MPX, DEFAULT_SPECKLE_RANGE_PX, DepthFilter,
+    disparity_range_px,
 )
-from endostereo.matching import ConsensusMatcher, MatchResult, SgbmMatcher, SttrMatcher
-from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES, check_scales, spread_px
+from endostereo.matching import DEFAULT_STTR_MAX_WIDTH_PX, MatchingSettings, build_matcher, torch_device
+from endostereo.matching.multiscale import DEFAULT_SCALES
+from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
 from endostereo.pipeline.recording import open_recording
-from endostereo.pipeline.settings import DEFAULT_MIN_CONFIDENCE, DEFAULT_STTR_MAX_WIDTH_PX
+from endostereo.sttr import load as load_network
 from endostereo.train.datasets import FolderStereoDataset
 from endostereo.train.evaluate import THRESHOLD_PX, scored_pixels
+from matchers import SavedMatches  # the script beside this one
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 TRUTH_SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"))
@@ -54,27 +59,6 @@ class _Identity:
     @staticmethod
     def depth_from_disparity(disparity_px: np.ndarray) -> np.ndarray:
         return np.where(disparity_px > 0, 100.0, np.nan).astype(np.float32)
-
-
-def _scales_tag(matcher: SttrMatcher) -> str:
-    """Cache names of one size stay those of the runs made before STTR matched at several."""
-    return "" if matcher.scales == (1.0,) else "_scales" + "_".join(f"{f:g}" for f in matcher.scales)
-
-
-def _refine_tag(matcher: SttrMatcher) -> str:
-    """Refined results are kept apart from the unrefined ones (the sizes' answers are shared)."""
-    rounds = matcher.refinement.iterations
-    return f"_refined{rounds}" if rounds else ""
-
-
-def _cached(cache: Path | None, name: str, compute) -> MatchResult:
-    path = cache / f"{name}.npz" if cache else None
-    if path is not None and path.exists():
-        return MatchResult.load(path)
-    result = compute()
-    if path is not None:
-        result.save(path)
-    return result
 
 
 def region_sizes(disparity_px: np.ndarray, keep: np.ndarray, largest_px: int,
@@ -109,12 +93,12 @@ def regions_by_size(disparity_px: np.ndarray, keep: np.ndarray) -> list[int]:
     return [int(((sizes >= low) & (sizes <= high)).sum()) for low, high in REGION_BINS]
 
 
-def truth_rows(matcher, sizes, confidences, cache, range_px: float = DEFAULT_SPECKLE_RANGE_PX):
+def truth_rows(matcher, sizes, confidences, range_px: float = DEFAULT_SPECKLE_RANGE_PX):
     print("| sample | min confidence | speckle px/Mpx | density % | 3 px error of kept % | removed as speckles % | 3 px error of removed % |")
     print("|---|---|---|---|---|---|---|")
     for name, kind in TRUTH_SAMPLES:
         sample = FolderStereoDataset(SHARED / name, kind)[0]
-        match = _cached(cache, kind + _scales_tag(matcher) + _refine_tag(matcher), lambda: matcher.match(sample.left, sample.right))
+        match = matcher.match(sample.left, sample.right)
         scored = scored_pixels(sample) & ~sample.occ_mask
         wrong = np.abs(match.disparity_px - sample.disp) > THRESHOLD_PX
         for conf in confidences:
@@ -129,34 +113,23 @@ def truth_rows(matcher, sizes, confidences, cache, range_px: float = DEFAULT_SPE
                       f"{100 * (wrong & removed).sum() / max(removed.sum(), 1):.1f} |")
 
 
-def scared_rows(matcher, sizes, confidences, cache, picture: Path | None):
+def scared_rows(settings: MatchingSettings, network, wrap, sizes, confidences, picture: Path | None):
     recording = open_recording(SHARED / SCARED_RAW)
     frame = next(iter(recording.source.frames()))
     rect = recording.rectification
     left, right = rect.rectify(frame.left, frame.right)
     valid = rect.valid_left
-    k = matcher.scale_factor(left.shape[1], left.shape[0])
-    tag = "scared_raw" + (f"_1of{k}" if k > 1 else "") + _scales_tag(matcher)
-    count = len(matcher.sizes(left.shape[1], left.shape[0]))
-    paths = [cache / f"{tag if count == 1 else f'{tag}_size{i}'}.npz" for i in range(count)] if cache else []
-    if paths and all(p.exists() for p in paths):
-        answers = [MatchResult.load(p) for p in paths]
-    else:
-        answers = matcher.match_sizes(left, right)
-        for path, answer in zip(paths, answers):
-            answer.save(path)
-    sttr = matcher.refined(left, right, answers)  # as reconstruct refines it
-    low, high = disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM)
-    sgbm_matcher = SgbmMatcher.for_disparity_range(low, high, image_width=left.shape[1])
-    sgbm = _cached(cache, "scared_raw_sgbm", lambda: sgbm_matcher.match(left, right))
+    # The consensus as reconstruct builds it; its two sides are kept for rows of their own.
+    matcher = build_matcher(settings, disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM), image_width=left.shape[1],
+                            network=network, wrap=wrap)
+    sttr, sgbm = matcher.sttr.match(left, right), matcher.sgbm.match(left, right)
     labels = " | ".join(f"regions {a}-{b} px" for a, b in REGION_BINS)
     # No ground truth here: SGBM's kept matches stand in for it (share off by more than 3 px).
     reference, _ = DepthFilter().apply(sgbm, rect, valid)
     print(f"\n| SCARED d1 kf1 ({left.shape[1]}x{left.shape[0]}) | min confidence | speckle px/Mpx | kept % | {labels} "
           "| kept off SGBM % | removed off SGBM % |")
     print("|---|---|---|---|" + "---|" * (len(REGION_BINS) + 2))
-    # Weighted and checked for the sizes' spread as reconstruct does.
-    consensus = ConsensusMatcher(None, None).combine(sttr, sgbm, sttr_scale=k, sttr_spread_px=spread_px(answers))
+    consensus = matcher.combine(sttr, sgbm)
     rows = (("STTR", sttr, confidences), ("STTR+SGBM", consensus, [DEFAULT_MIN_CONFIDENCE["sttr+sgbm"]]),
             ("SGBM", sgbm, confidences[:1]))
     for label, match, row_confidences in rows:
@@ -206,7 +179,7 @@ def main() -> None:
     parser.add_argument("--range", type=float, default=DEFAULT_SPECKLE_RANGE_PX,
                         help="disparity step within one region on the ground-truth samples, px (default 1)")
     parser.add_argument("--picture", type=Path, help="write the SCARED depth maps before / after as this PNG")
-    parser.add_argument("--cache", type=Path, help="keep the network's outputs in this folder")
+    parser.add_argument("--cache", type=Path, help="keep STTR's and SGBM's outputs in this folder")
     parser.add_argument("--scales", default=",".join(f"{f:g}" for f in DEFAULT_SCALES),
                         help="STTR's sizes, fractions of the working size (default: reconstruct's; 1: one size)")
     parser.add_argument("--refine", type=int, default=DEFAULT_REFINE_ITERATIONS,
@@ -216,11 +189,16 @@ def main() -> None:
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
     # As reconstruct runs it: pairs wider than its default are matched at a whole fraction of their size.
-    matcher = SttrMatcher.load(args.model, stride=3, mode="exact", max_width_px=DEFAULT_STTR_MAX_WIDTH_PX,
-                               scales=check_scales(float(v) for v in args.scales.split(",")), refine_iterations=args.refine)
-    truth_rows(matcher, sizes, confidences, args.cache, args.range)
-    scared_rows(matcher, sizes, confidences, args.cache, args.picture)
+    settings = MatchingSettings(model=args.model, stride=3, mode="exact", sttr_max_width=DEFAULT_STTR_MAX_WIDTH_PX,
+                                sttr_scales=args.scales, sttr_refine=args.refine)
+    network = load_network(args.model, device=torch_device("auto"))
+    wrap = None if args.cache is None else (lambda inner: SavedMatches(inner, args.cache, args.model))
+    # STTR alone searches no SGBM window.
+    alone = build_matcher(dataclasses.replace(settings, matcher="sttr"), (0, 0), network=network, wrap=wrap)
+    truth_rows(alone, sizes, confidences, args.range)
+    scared_rows(settings, network, wrap, sizes, confidences, args.picture)
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "speckles")

@@ -2,9 +2,10 @@
 
     python3 benchmarks/sttr_scales.py [--model default|FILE] [--sets 1 0.75 1,0.75,0.5 ...] [--pairs 6] [--refine 3]
 
-Matches every pair once at each size any set names (``SttrMatcher`` with that one scale: the pair
-resized by INTER_AREA, the answer resized back and its disparity scaled), then scores each set's
-per-pixel median (what ``SttrMatcher(scales=SET)`` returns) by the paper's rules (docs/model-card.md):
+Matches every pair once at each size any set names (``build_matcher``'s STTR with that one scale
+and no refinement: the pair resized by INTER_AREA, the answer resized back and its disparity
+scaled), then scores each set's per-pixel median (``median_of_sizes``, what ``MultiScaleMatcher``
+with ``scales=SET`` returns) by the paper's rules (docs/model-card.md):
 
 * the shared samples with ground truth: Middlebury 2014 and Scene Flow (3 px error %, EPE px), SCARED
   (occlusion IoU);
@@ -14,8 +15,9 @@ per-pixel median (what ``SttrMatcher(scales=SET)`` returns) by the paper's rules
 * time: the set's network time per pair relative to one full size (the sum of its sizes' times).
 
 Each set has a second row, "+ refined": the median refined near its depth edges for ``--refine``
-rounds with the sizes' answers as candidates (what ``SttrMatcher(scales=SET)`` returns by default,
-:mod:`endostereo.matching.refine`); its time adds the refinement's to the network's.
+rounds with the sizes' answers as candidates (``refine_result``, what ``build_matcher``'s STTR with
+``sttr_scales=SET`` returns by default, :mod:`endostereo.matching.refine`); its time adds the
+refinement's to the network's.
 
 Then, for the default set, the 3 px error of the median by how far apart the sizes' disparities are
 (largest - smallest, px at the pair's size) on the two samples: what the consensus's --max-spread
@@ -30,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from endostereo import sttr
-from endostereo.matching import MatchResult, SttrMatcher
-from endostereo.matching.refine import RefineConfig, refine_disparity
-from endostereo.matching.sttr import DEFAULT_REFINE_ITERATIONS, DEFAULT_SCALES, check_scales, median_of_sizes, spread_px
+from endostereo.matching import MatchResult, MatchingSettings, build_matcher
+from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales, median_of_sizes
+from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS, RefineConfig, refine_result
 from endostereo.train.datasets import FolderStereoDataset
 from endostereo.train.evaluate import OCCLUDED_ABOVE, THRESHOLD_PX, score, scored_pixels
 
@@ -70,7 +72,9 @@ def main() -> None:
     sets = [check_scales(float(v) for v in text.split(",")) for text in args.sets]
     sizes = sorted({f for s in sets for f in s}, reverse=True)
     model = sttr.load(args.model)
-    one = {f: SttrMatcher(model, scales=(f,), refine_iterations=0) for f in sizes}
+    # STTR alone searches no SGBM window; the pairs are matched at their own size (no max width).
+    one = {f: build_matcher(MatchingSettings(matcher="sttr", model=args.model, sttr_max_width=0, sttr_scales=(f,),
+                                             sttr_refine=0), (0, 0), network=model) for f in sizes}
     seconds = {f: 0.0 for f in sizes}
     refinement = RefineConfig(iterations=args.refine)
     labels = [",".join(f"{f:g}" for f in s) for s in sets]
@@ -83,10 +87,8 @@ def main() -> None:
             chosen = [by_size[f] for f in s]
             median = out[label] = median_of_sizes(chosen)
             start = time.perf_counter()
-            d = refine_disparity(left, right, median.disparity_px, [a.disparity_px for a in chosen] if len(s) > 1 else [],
-                                 refinement)
+            out[label + " + refined"] = refine_result(left, right, median, refinement)
             refine_seconds[label] += time.perf_counter() - start
-            out[label + " + refined"] = MatchResult(d, median.occlusion_prob, median.confidence)
         return out
 
     def answers(left, right) -> dict[float, MatchResult]:
@@ -107,7 +109,8 @@ def main() -> None:
             rows[label].append(f"{m['occ_iou']:.3f}" if kind == "scared" else f"{m['px3_error']:.2f} / {m['epe']:.2f}")
         if kind != "scared" and all(f in by_size for f in DEFAULT_SCALES):
             default = [by_size[f] for f in DEFAULT_SCALES]
-            median, spread = median_of_sizes(default), spread_px(default)
+            median = median_of_sizes(default)
+            spread = median.spread_px
             d = np.where(median.occlusion_prob > OCCLUDED_ABOVE, 0.0, median.disparity_px)
             scored = scored_pixels(sample)
             bad = np.abs(d - sample.disp) > THRESHOLD_PX
@@ -145,4 +148,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from endostereo.benchmarking import record_results
+    record_results(main, "sttr_scales")

@@ -1,9 +1,23 @@
-"""Speed and memory measurements of STTR inference and training steps (used by ``endostereo bench``)."""
+"""Speed and memory measurements of STTR inference and training steps (used by ``endostereo bench``),
+and the results files every benchmark writes (``benchmarks/results/NAME.json``, from which
+``benchmarks/build_docs.py`` generates docs/benchmarks.md)."""
 from __future__ import annotations
 
+import io
+import json
+import math
+import os
+import platform
+import re
 import resource
+import shlex
+import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -170,3 +184,238 @@ def bench_sttr_train_step(size: tuple[int, int] = (512, 128), batch: int = 2, st
     recomputed = net.transformer.checkpoints(batch * rows_sampled, cols_sampled, torch.device(device))
     return SttrTrainStepResult(tuple(size), batch, stride, precision, recomputed, device, torch.get_num_threads(),
                                float(np.median(times)), peak_rss_gb(), len(times), peak_gpu_gb(device))
+
+
+# Results: each benchmark's figures in one file, benchmarks/results/NAME.json, with the machine,
+# CPU, command and date that produced them. docs/benchmarks.md is generated from these files.
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS_DIR = REPO / "benchmarks" / "results"
+#: CPU flags that change which kernels run (and so how fast): /proc/cpuinfo's spelling.
+FLAGS_OF_NOTE = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16",
+                 "amx_int8")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+_NUMBER = re.compile(r"[-+]?\d+(\.\d+)?([eE][-+]?\d+)?")
+_RULE = re.compile(r"\|?(\s*:?-{3,}:?\s*\|?)+")
+
+
+def cpu_description() -> tuple[str, list[str]]:
+    """(the CPU's model name, its flags of note) from /proc/cpuinfo, else lscpu, else platform."""
+    model, flags = "", set()
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        text = ""
+    if "model name" not in text:
+        try:
+            text += subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout.replace(
+                "Model name", "model name").replace("Flags", "flags")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    for line in text.splitlines():
+        key, _, value = (part.strip() for part in line.partition(":"))
+        if key == "model name" and not model:
+            model = value
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    return model or platform.processor() or platform.machine(), [f for f in FLAGS_OF_NOTE if f in flags]
+
+
+def environment() -> dict:
+    """What a result records about where it ran. ``ENDOSTEREO_MACHINE`` names the machine (default:
+    the host name)."""
+    cpu, flags = cpu_description()
+    return {"machine": os.environ.get("ENDOSTEREO_MACHINE") or platform.node(), "cpu": cpu,
+            "cpu_flags_of_note": flags, "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """This process's command line as one would type it (``python3 benchmarks/x.py ...``)."""
+    argv = list(sys.argv if argv is None else argv)
+    if argv and argv[0].endswith(".py"):
+        script = Path(argv[0]).resolve()
+        argv[0] = str(script.relative_to(REPO)) if script.is_relative_to(REPO) else argv[0]
+        argv.insert(0, "python3")
+    return shlex.join(argv)
+
+
+def jsonable(value, where: str = "figures"):
+    """``value`` as plain JSON (numpy scalars become numbers); TypeError naming the figure otherwise."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise TypeError(f"figure {where!r} is {value}, which JSON cannot hold: write None or a string")
+        return value
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        bad = [k for k in value if not isinstance(k, str)]
+        if bad:
+            raise TypeError(f"figure {where!r} has a key {bad[0]!r} that is not a string")
+        return {k: jsonable(v, f"{where}.{k}") for k, v in value.items()}
+    raise TypeError(f"figure {where!r} is a {type(value).__name__} ({value!r:.60}), which JSON cannot hold: "
+                    "use numbers, strings, None, lists or dicts")
+
+
+def write_result(name: str, figures: dict, command: str | None = None, results_dir: Path = RESULTS_DIR,
+                 *, about: str | None = None, **fields) -> Path:
+    """Write ``results_dir/NAME.json`` (atomically) and return its path.
+
+    The file holds ``name``, the machine (:func:`environment`), ``command`` (default: this
+    process's command line), the date (ISO, to the minute), ``about`` if given, and ``figures``: a
+    dict whose values are numbers or strings, lists of them, or lists of dicts (the rows of a
+    table, one key per column). ``fields`` add or replace top-level entries, e.g. ``machine``,
+    ``cpu`` and ``date`` for figures measured elsewhere, ``title``, or ``split`` (which data a
+    figure was tuned on or held out from).
+    """
+    if not _NAME.fullmatch(name):
+        raise ValueError(f"result name {name!r}: use letters, digits, '_', '-' and '.'")
+    if not isinstance(figures, dict):
+        raise TypeError(f"figures must be a dict of named figures, got a {type(figures).__name__}")
+    result = {"name": name, **environment(), "command": command or command_line(),
+              "date": datetime.now().strftime("%Y-%m-%dT%H:%M")}
+    if about:
+        result["about"] = about
+    result.update(jsonable(fields, "fields"))
+    result["figures"] = jsonable(figures)
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    path = results_dir / f"{name}.json"
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(result, indent=1, ensure_ascii=False, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(partial, path)
+    return path
+
+
+def read_results(results_dir: Path = RESULTS_DIR) -> list[dict]:
+    """Every ``results_dir/*.json``, by name."""
+    return [json.loads(p.read_text(encoding="utf-8")) for p in sorted(Path(results_dir).glob("*.json"))]
+
+
+def _cell(text: str):
+    text = text.strip()
+    if not text:
+        return None
+    if _NUMBER.fullmatch(text):
+        return float(text) if any(c in text for c in ".eE") else int(text)
+    return text
+
+
+def _table_line(line: str) -> bool:
+    s = line.strip()
+    return s.startswith("|") or " | " in s
+
+
+def parse_tables(text: str) -> dict:
+    """The tables in a script's printed output, as figures: ``{caption: [row dicts]}``, plus
+    ``notes`` (the other lines from the first table on). A table is a run of lines split by ``|``
+    (markdown, or columns joined by " | "); its caption is the line just above it, else what its
+    header line carries after its last ``|``, else "table N"."""
+    figures: dict = {}
+    notes: list[str] = []
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines):
+        j = i
+        while j < len(lines) and _table_line(lines[j]):
+            j += 1
+        block = [line for line in lines[i:j] if not _RULE.fullmatch(line.strip())]
+        if len(block) < 2:
+            if figures and lines[i].strip() and not lines[i].startswith("wrote "):
+                notes.append(lines[i].strip())
+            i += 1
+            continue
+        header, tail = _split(block[0], header=True)
+        columns = []
+        for k, c in enumerate(header):
+            c = c or f"column {k + 1}"
+            columns.append(c if c not in columns else f"{c} ({k + 1})")
+        rows = []
+        for line in block[1:]:
+            cells, _ = _split(line)
+            rows.append({(columns[k] if k < len(columns) else f"column {k + 1}"): _cell(c) for k, c in enumerate(cells)})
+        above = lines[i - 1].strip() if i and not _table_line(lines[i - 1]) else ""
+        if above and notes and notes[-1] == above:
+            notes.pop()
+        caption = " ".join(filter(None, (above, tail))) or f"table {len(figures) + 1}"
+        while caption in figures:
+            caption += " (again)"
+        figures[caption] = rows
+        i = j
+    if notes:
+        figures["notes"] = notes
+    return figures
+
+
+def _split(line: str, header: bool = False) -> tuple[list[str], str]:
+    s = line.strip()
+    if not s.startswith("|"):
+        return [c.strip() for c in s.split("|")], ""
+    inner, _, tail = s[1:].rpartition("|")
+    if tail.strip() and not header:  # no closing pipe: the tail is the last cell
+        inner, tail = s[1:], ""
+    return [c.strip() for c in inner.split("|")], tail.strip()
+
+
+class _Tee:
+    """``stream`` that also keeps a copy of what is written to it."""
+
+    def __init__(self, stream) -> None:
+        self.stream, self.copy = stream, io.StringIO()
+
+    def write(self, text: str) -> int:
+        self.copy.write(text)
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
+def record_results(main: Callable[[], None], name: str, results_dir: Path = RESULTS_DIR) -> Path | None:
+    """Run a benchmark script's ``main`` and write the tables it printed to ``results_dir/NAME.json``.
+
+    ``--results-name NAME`` on the command line (taken out before ``main`` parses it) names the
+    file instead; ``--results-name ''`` writes none. Nothing is written when ``main`` fails or
+    prints no table. ``about`` is the first line of the script's docstring."""
+    argv = sys.argv[1:]
+    for k, arg in enumerate(argv):
+        if arg == "--results-name" and k + 1 < len(argv):
+            name = argv[k + 1]
+            del argv[k:k + 2]
+            break
+        if arg.startswith("--results-name="):
+            name = arg.partition("=")[2]
+            del argv[k]
+            break
+    command = command_line()
+    sys.argv[1:] = argv
+    tee = _Tee(sys.stdout)
+    sys.stdout = tee
+    try:
+        main()
+    finally:
+        sys.stdout = tee.stream
+    figures = parse_tables(tee.copy.getvalue())
+    if not name or not any(isinstance(v, list) and v and isinstance(v[0], dict) for v in figures.values()):
+        return None
+    doc = (getattr(sys.modules.get(getattr(main, "__module__", "")), "__doc__", None) or "").strip()
+    path = write_result(name, figures, command, results_dir, about=doc.splitlines()[0] if doc else None,
+                        **_kept_fields(Path(results_dir) / f"{name}.json"))
+    print(f"results: {path}", file=sys.stderr)
+    return path
+
+
+def _kept_fields(path: Path) -> dict:
+    """``title`` and ``split`` of an earlier result of the same name, which a rerun keeps."""
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return {k: old[k] for k in ("title", "split") if k in old}

@@ -27,8 +27,7 @@ class ResBlock(nn.Module):
 def cat_channels(tensors: list[Tensor]) -> Tensor:
     """``torch.cat(tensors, dim=1)`` in channels-last memory (NCHW while a gradient is recorded:
     :func:`activation_format`). ``torch.cat`` of a 1-channel map with others returns NCHW, where
-    the full-resolution forward convolutions here run over 2x slower (a whole context adjustment
-    layer at 640 x 512: docs/benchmarks.md)."""
+    the full-resolution forward convolutions here run several times slower."""
     n, _, h, w = tensors[0].shape
     first = tensors[0]
     out = torch.empty(n, sum(t.shape[1] for t in tensors), h, w, dtype=first.dtype, device=first.device,

@@ -7,9 +7,8 @@ convolution (131 -> 128). Nothing non-linear lies between them, so for every out
 (row parity, column parity) their composition is one ordinary convolution of the half-resolution
 ``x`` with a 2 x 2, 2 x 3, 3 x 2 or 3 x 3 kernel: 25 taps per 2 x 2 outputs instead of the 9 of
 the transposed convolution plus 36 of the convolution, and no full-resolution 128-channel
-intermediate. PyTorch runs its CPU transposed convolution at about a third of an ordinary
-convolution's rate (0.76 s for its 48 GFLOP at 640 x 512 on an AMD EPYC); the frame took 9.39 -
-10.05 s before the fold and 8.28 - 9.41 s after it (docs/benchmarks.md).
+intermediate. PyTorch runs its CPU transposed convolution at a fraction of an ordinary
+convolution's rate, so the fold pays (docs/sttr.md, "What each choice is worth").
 
 Exact up to float32 rounding: ``conv1`` zero-pads the cropped up-sampled map, while the folded
 kernels see the transposed convolution's values (and its bias) just outside the crop; those

@@ -1,24 +1,27 @@
 """STTR's attention with its relative position terms in one compiled CPU pass, and its backward.
 
-torch's operators need the two relative terms of every attention as a heads x W x W bias: two
-table products, their bands copied into one buffer and read back by the fused softmax. The
-kernel in ``fused_attention.c`` builds each row of logits from the keys and both tables in
-registers instead, so the bias never reaches memory, and needs no W x W maps at all, so the
-transformer runs on larger chunks of rows (640 x 512, stride 3, AMD EPYC with AVX2: 11.55 - 11.66 s
--> 7.30 - 8.42 s per frame; docs/benchmarks.md, "What made it faster").
+For B lines of W positions and E = heads x d channels (d a multiple of 8) the kernel computes,
+per line and head, ``out_i = sum_j softmax_j(q_i . (k_j + k_r[m]) + k_j . q_r[m]) v_j`` with
+``m = W-1-i+j`` indexing the (2W - 1) relative distances, in float32, q and q_r already scaled: the
+attention of the paper's Eq. 1 with both relative terms. torch's operators need those terms as a
+heads x W x W bias (two table products, their bands copied into one buffer and read back by the
+fused softmax). The kernel in ``fused_attention.c`` builds each row of logits from the keys and
+both tables (stored channel-major, :func:`channel_major_table`) in registers instead, so the bias
+never reaches memory and no W x W map exists: the transformer can run on larger chunks of rows.
 
 In training, :class:`RelativeAttention` runs the same forward pass and a backward kernel that
-recomputes each line's logits from q, k and the tables, so autograd keeps no W x W bias, logits
-or probabilities (torch's operators keep all three for every attention) and no band is copied:
-512 x 128, batch 2, published configuration, 17.1 - 25.7 s -> 11.4 - 15.6 s per step and a peak
-of 8.6 - 8.8 -> 4.0 - 4.3 GB on the AMX machine (docs/benchmarks.md, "Training step time").
+recomputes each line's logits from q, k and the tables, so autograd keeps q, k, v and the two
+tables (W x E and (2W - 1) x d per head) instead of the W x W bias, logits and probabilities of
+every attention, and no band is copied. Results equal torch's operators' within float32 rounding
+and the explicit W x W formula in float64 (tests); the speed and memory this buys: docs/sttr.md,
+"What each choice is worth".
 
 The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
-(well under a second) and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``). It runs on
-torch's own OpenMP threads: the library links the libgomp torch loaded. Where no compiler is
-found, the CPU lacks AVX2/FMA, torch uses another OpenMP runtime, or
-``ENDOSTEREO_FUSED_ATTENTION=0`` is set, attention runs on torch's operators with the same
-results (within float32 rounding).
+and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``, keyed by source, flags and the
+OpenMP library). It runs on torch's own OpenMP threads: the library links the libgomp torch
+loaded, since a second thread pool would fight torch's spinning threads for the cores. Where no
+compiler is found, the CPU lacks AVX2/FMA, torch uses another OpenMP runtime, or
+``ENDOSTEREO_FUSED_ATTENTION=0`` is set, attention runs on torch's operators.
 """
 from __future__ import annotations
 

@@ -1,18 +1,16 @@
-"""Process-level settings that make STTR inference and training fast on CPUs.
+"""Process-level allocator settings for STTR inference and training on CPUs (glibc only).
 
 STTR allocates and frees tensors of tens of MB in every layer. glibc serves allocations above
 its mmap threshold (at most 32 MB by default) with fresh pages from the kernel and returns them
-on free, so every layer pays page faults on memory it just released; keeping freed memory in the
-heap removes that (about 30 % of the transformer's time at 640 x 512 on the development machine,
-docs/benchmarks.md). Freed blocks are reused, not accumulated, as long as every thread allocates
-from the same heap: with glibc's default of one arena per thread, memory freed in one thread's
-arena is invisible to another's, and the peak at 640 x 512 varied between 1.6 and 2.8 GB from run
-to run (one arena: 1.5 - 2.0 GB). The largest tensors (full-resolution feature maps: 128 channels
-at 640 x 512 are 168 MB) still come from the kernel: there are few of them per frame, so their page
-faults cost little, and blocks that large left in the heap fragment it (peak at 640 x 512 with an
-mmap threshold of 1 GB: 1.52 - 1.77 GB; of 96 MB: 1.35 - 1.43 GB, the time within the noise).
-Training is the other way round: it frees and reallocates its full-resolution activations in every
-step, so there all blocks stay in the heap (:data:`TRAINING_MMAP_THRESHOLD_BYTES`).
+on free, so every layer would pay page faults on memory it just released. :func:`keep_freed_memory`
+raises the threshold, turns trimming off and gives every thread the same heap (one arena), so
+freed blocks are reused, not accumulated (with an arena per thread, memory freed in one thread's
+arena would be invisible to another's). At inference the largest tensors (full-resolution feature maps: 128 float32
+channels of one 640 x 512 image are 168 MB) stay above the threshold and come from the kernel:
+there are few of them per frame, so their page faults cost little, and blocks that large left in
+the heap fragment it. Training frees and reallocates its full-resolution activations in every
+step, so there every block stays in the heap (:data:`TRAINING_MMAP_THRESHOLD_BYTES`).
+What each setting is worth, with machine and date: docs/sttr.md, "What each choice is worth".
 """
 from __future__ import annotations
 
@@ -30,11 +28,9 @@ _NEVER_TRIM = -1
 #: Inference: blocks below this come from the heap, the few full-resolution maps above it from the kernel.
 MMAP_THRESHOLD_BYTES = 96 << 20
 #: Training: every block comes from the heap. A training step allocates and frees its
-#: full-resolution activations and their gradients (134 MB each at 512 x 128, batch 2) every
-#: step; served by the kernel they cost 0.5 - 1.1 million page faults and 1.2 - 2.5 s of system
-#: time per step, kept in the heap under 0.07 million from the third step on (published
-#: configuration, 512 x 128, batch 2, AMX machine; docs/benchmarks.md, "Training step time"),
-#: for a peak about 0.6 GB higher.
+#: full-resolution activations and their gradients (134 MB each at 512 x 128, batch 2, published
+#: configuration) every step; kept in the heap they cost no page faults after the first steps, for
+#: a higher peak (docs/sttr.md, "What each choice is worth").
 TRAINING_MMAP_THRESHOLD_BYTES = 1 << 30
 _applied_threshold = 0
 
@@ -75,9 +71,7 @@ def activation_format() -> torch.memory_format:
     """Memory layout for the convolutions' activations: channels-last when no gradient is
     being recorded, NCHW when one is.
 
-    oneDNN's forward convolutions are fastest on channels-last input (about 1.8x in float32 and
-    3.5x in bfloat16 for the full-resolution layers), but PyTorch's CPU backward of a
-    channels-last convolution is not: a 131 -> 128 channel 3 x 3 convolution on 4 x 128 x 512
-    took 0.47 s forward and 3.2 s backward in channels-last, 0.63 s and 1.5 s in NCHW
-    (AMD EPYC, 2 threads; docs/benchmarks.md, "Training step time")."""
+    oneDNN's forward convolutions are faster on channels-last input, but PyTorch's CPU backward
+    of a channels-last convolution is slower than that of an NCHW one, so a step that records a
+    gradient runs NCHW throughout (docs/sttr.md, "What each choice is worth")."""
     return torch.contiguous_format if torch.is_grad_enabled() else torch.channels_last

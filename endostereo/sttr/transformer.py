@@ -18,8 +18,8 @@ from endostereo.sttr.attention import RelativeMultiheadAttention, RelativeProjec
 
 #: With ``gradient_checkpointing="auto"``, recompute the attention layers in the backward pass
 #: only when the attention maps they would keep exceed this share of the device's memory.
-#: Recomputing costs about a fifth of a training step (published configuration, 512 x 128 crops,
-#: batch 2: 18.8 s with it, 15.8 s without, peak 4.7 against 7.6 GB; docs/benchmarks.md).
+#: Recomputing costs a fraction of a training step and saves most of its peak memory
+#: (docs/benchmarks.md, "Training step time").
 AUTO_CHECKPOINT_MEMORY_SHARE = 0.25
 
 
