@@ -29,7 +29,7 @@ def _pair(w: int = 256, h: int = 192):
 
 def _by_hand(network, settings: MatchingSettings, image_width: int):
     """The parts the docs name, put together here without build_matcher."""
-    sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width)
+    sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width, block_size=settings.sgbm_block_size)
     sttr = EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
                                                 scales=settings.sttr_scales, max_width_px=settings.sttr_max_width),
                               RefineConfig(iterations=settings.sttr_refine))
@@ -53,7 +53,8 @@ def _assert_same(a, b) -> None:
     MatchingSettings(matcher="sgbm"),
     MatchingSettings(sttr_max_width=200, sttr_refine=1, agreement_px=1.0),  # half size: one size left, k = 2
     MatchingSettings(matcher="sttr", sttr_scales=(1.0,), sttr_refine=0),  # the network alone
-], ids=["default", "sttr", "sgbm", "half-size", "network-alone"])
+    MatchingSettings(sgbm_block_size=9),
+], ids=["default", "sttr", "sgbm", "half-size", "network-alone", "sgbm-block-9"])
 def test_built_matcher_is_the_parts_wired_by_hand_bit_for_bit(settings):
     left, right = _pair(320, 256) if settings.sttr_max_width == 200 else _pair()
     network = sttr_tiny()
@@ -130,3 +131,17 @@ def test_no_part_of_the_matching_package_probes_for_attributes():
                for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
                if re.search(r"\bhasattr\(", line)]
     assert probing == [], "a matcher's parts call the Matcher protocol and read MatchResult fields, never probe"
+
+
+def test_sgbm_block_size_reaches_sgbm_and_the_fingerprint_of_the_runs_that_use_it():
+    left, right = _pair()
+    small, large = (build_matcher(MatchingSettings(matcher="sgbm", sgbm_block_size=b), WINDOW_PX) for b in (3, 11))
+    assert small.describe()["block_size"] == 3 and large.describe()["block_size"] == 11
+    a, b = small.match(left, right).disparity_px, large.match(left, right).disparity_px
+    assert np.count_nonzero(~np.isclose(a, b, equal_nan=True)) > 0.01 * a.size  # a different window matches otherwise
+    assert MatchingSettings(matcher="sgbm", sgbm_block_size=7).relevant()["sgbm_block_size"] == 7
+    assert MatchingSettings(sgbm_block_size=7).relevant()["sgbm_block_size"] == 7
+    assert "sgbm_block_size" not in MatchingSettings(matcher="sttr").relevant()
+    for bad in (4, 0, -3):
+        with pytest.raises(InputError, match="--sgbm-block-size must be an odd number of px"):
+            MatchingSettings(sgbm_block_size=bad).validate()

@@ -103,7 +103,7 @@ def test_the_fingerprint_keeps_what_decides_results_by_group():
     assert default["matching"]["sttr_scales"] == [1.0, 0.75, 0.5] and default["matching"]["max_spread_px"] == 2.0
     assert default["filtering"]["confidence_threshold"] == 0.2
     assert "end" not in default["ingest"] and "calibration" not in default["ingest"]  # a resume may go further
-    assert ReconstructSettings.from_values(matcher="sgbm").fingerprint()["matching"] == {"matcher": "sgbm"}
+    assert ReconstructSettings.from_values(matcher="sgbm").fingerprint()["matching"] == {"matcher": "sgbm", "sgbm_block_size": 5}
     sttr = ReconstructSettings.from_values(matcher="sttr", agreement_px=5.0).fingerprint()["matching"]
     assert "agreement_px" not in sttr and sttr["sttr_max_width"] == 1024
     assert "max_spread_px" not in ReconstructSettings.from_values(sttr_scales=1).fingerprint()["matching"]

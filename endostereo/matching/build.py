@@ -45,7 +45,8 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
     wrap = wrap or (lambda matcher: matcher)
 
     def sgbm() -> Matcher:
-        return wrap(SgbmMatcher.for_disparity_range(*sgbm_disparities_px, image_width=image_width))
+        return wrap(SgbmMatcher.for_disparity_range(*sgbm_disparities_px, image_width=image_width,
+                                                    block_size=settings.sgbm_block_size))
 
     if settings.matcher == "sgbm":
         return sgbm()

@@ -37,7 +37,7 @@ def _rounds_arg(text: str) -> int:
 
 #: The fields of each part (:func:`endostereo.matching.build_matcher`).
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
-_SGBM_FIELDS: tuple[str, ...] = ()
+_SGBM_FIELDS = ("sgbm_block_size",)
 _CONSENSUS_FIELDS = ("agreement_px", "max_roughness_px", "max_spread_px")
 
 
@@ -74,6 +74,10 @@ class MatchingSettings:
         help="refine STTR's disparity near its depth edges for N rounds: a pixel there may take a neighbour's or "
              "another size's disparity where the images match better with it (guided-filter matching cost), "
              "moving an edge by up to 3 px; 0: none (docs/sttr.md, \"Refinement near depth edges\")")
+    sgbm_block_size: int = option(
+        5, "--sgbm-block-size", type=int, metavar="PX",
+        help="SGBM's matching window, px (odd): larger is smoother and fattens depth edges more, smaller "
+             "follows fine structure and is noisier")
     agreement_px: float = option(
         DEFAULT_AGREEMENT_PX, "--agreement", type=float, metavar="PX",
         help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX")
@@ -127,6 +131,8 @@ class MatchingSettings:
             require(False, f"{flag('sttr_scales')}: {e}")
         require(isinstance(self.sttr_refine, int) and not isinstance(self.sttr_refine, bool) and self.sttr_refine >= 0,
                 f"{flag('sttr_refine')} must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
+        require(self.sgbm_block_size >= 1 and self.sgbm_block_size % 2 == 1,
+                f"{flag('sgbm_block_size')} must be an odd number of px, got {self.sgbm_block_size}")
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
