@@ -24,9 +24,9 @@ from endostereo.sttr import fused_attention
 
 
 #: Query positions per block of :func:`banded_relative` in float32: each block needs W + BLOCK - 1
-#: table rows instead of 2W - 1, at the cost of one matrix product per block (transformer at
-#: 640 x 512, stride 3: 6.9 s with one block, 5.5 s with blocks of 64). In bfloat16 the products
-#: are cheap enough that one block is fastest.
+#: table rows instead of 2W - 1, at the cost of one matrix product per block, which pays in
+#: float32 (docs/sttr.md, "What each choice is worth"). In bfloat16 the products are cheap enough
+#: that one block is fastest.
 RELATIVE_BLOCK = 64
 
 

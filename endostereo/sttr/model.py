@@ -30,7 +30,7 @@ from endostereo.sttr.transformer import Transformer
 MIN_SIZE_PX = 128
 LIGHT_STRIDE = 4
 # A few rows per chunk: the attention of a chunk then stays in cache, which is faster than
-# large chunks (6.0 s vs 8.1 s for the transformer at 640 x 512, stride 3) and bounds memory.
+# large chunks and bounds memory (docs/benchmarks.md, "STTR inference speed").
 DEFAULT_ROW_BUDGET_MB = 48
 
 

@@ -101,12 +101,10 @@ class Transformer(nn.Module):
         checkpointing.
 
         On torch's operators, two heads x W x W maps per attention over both images' lines per
-        layer (measured at 512 x 128, batch 2: 2.9 GB of 3.9 GB estimated). With the fused CPU
-        kernel (``fused``), which keeps no W x W map, about six W x C tensors per line and
-        attention: its q, k, v and output, the normalised input and the residual (1.1 GB at
-        512 x 128, batch 2; saved-tensor hooks counted 1.8 GB kept by the transformer and all
-        that follows it: optimal transport, the last causal logits, the context adjustment and the
-        losses)."""
+        layer. With the fused CPU kernel (``fused``), which keeps no W x W map, about six W x C
+        tensors per line and attention: its q, k, v and output, the normalised input and the
+        residual. An upper bound for the attention layers alone: what follows them (optimal
+        transport, the last causal logits, the context adjustment, the losses) keeps more."""
         attentions_per_layer, images = 2, 2
         per_line = 6 * width * self.dim * itemsize if fused else 2 * self.heads * width * width * itemsize
         return per_line * attentions_per_layer * images * rows * len(self.self_attn_layers)

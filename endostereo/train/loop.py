@@ -335,8 +335,8 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     otherwise multiplies bfloat16 in hardware, and fp32 elsewhere; other values pass.
 
     The kernel's training pass is float32 only and beats bfloat16 autocast on torch's operators
-    even with AMX (default model, 512 x 128, batch 2: 5.2 - 5.3 s against 8.7 - 9.1 s per step); emulated
-    bfloat16 made a step 1.4x slower than float32 on a CPU without AMX."""
+    even with AMX, and emulated bfloat16 is slower than float32 on a CPU without AMX
+    (docs/benchmarks.md, "Training step time")."""
     if precision == "auto":
         if device.type == "cpu" and fused_attention.available():
             return "fp32"
