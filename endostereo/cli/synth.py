@@ -9,6 +9,7 @@ from endostereo.synth.motion import MOTIONS
 from endostereo.synth.deformation import PERIOD_RANGE_S
 from endostereo.synth.recording import LAYOUTS, MAX_DEFORM_MM, SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
+from endostereo.synth.world import FAMILIES
 
 EPILOG = """\
 examples:
@@ -18,6 +19,7 @@ examples:
   endostereo synth smoky/ --smoke 0.5 --blur 1.0 --instruments 2     # harder conditions
   endostereo synth clean/ --ideal                                    # no highlights, noise, vignetting
   endostereo synth moving/ --deform 5 --instrument-motion --frames 40 # breathing tissue, working tools
+  endostereo synth report/ --family heldout --size 640x512           # held-out family (reporting only)
 
 OUT_DIR then works like a real recording:
   endostereo rectify OUT_DIR --out rect/   # its rectified views are the ones ground_truth/ describes
@@ -71,6 +73,10 @@ def register(subparsers) -> None:
     p.add_argument("--instrument-motion", action="store_true",
                    help="instruments work in cycles of a few seconds: enter along the shaft, sweep over the "
                         "tissue, grasp it (denting it 2-4 mm), retract out of view (default: they hover)")
+    p.add_argument("--family", choices=FAMILIES, default="default",
+                   help="scene family: default (the renderer the training data comes from) or heldout "
+                        "(analytic shapes, solid noise textures, Cook-Torrance highlights, its own rig ranges: "
+                        "a report set, never for training or tuning); default: default")
     p.add_argument("--smoke", type=float, default=0.0, metavar="D", help="surgical smoke density 0..1 (default 0)")
     p.add_argument("--blur", type=float, default=0.0, metavar="PX", help="defocus blur sigma in px (default 0)")
     p.add_argument("--noise", type=float, default=None, metavar="S",
@@ -91,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     effects = effects.with_(smoke=args.smoke, blur_px=args.blur)
     config = SynthConfig(size=args.size, frames=args.frames, seed=args.seed, fps=args.fps, layout=args.layout,
                          motion=args.motion, instruments=args.instruments, organs=args.organs, effects=effects,
-                         codec=args.codec, deform_mm=args.deform, instrument_motion=args.instrument_motion)
+                         codec=args.codec, deform_mm=args.deform, instrument_motion=args.instrument_motion,
+                         family=args.family)
     start = time.perf_counter()
     summary = write_recording(args.out_dir, config, progress=not args.quiet, overwrite=args.overwrite)
     w, h = config.size

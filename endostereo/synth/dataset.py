@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from torch.utils.data import Dataset
 
+from endostereo.errors import InputError
 from endostereo.synth.sensor import Effects
 from endostereo.synth.world import World, build_world
 
@@ -47,6 +48,8 @@ class SyntheticStereoDataset(Dataset):
         effects: base photometric effects (``Effects.ideal()`` for photometrically equal views).
         augmentation: per-scene random smoke, blur and compression; None for none.
         threads: CPU threads per item (1 suits DataLoader workers).
+        family: only "default": the held-out family (``endostereo synth --family heldout``) is a
+            report set and is refused here, so it can never become training data.
 
     Items are dicts of numpy arrays (``default_collate`` makes them tensors):
         ``left``, ``right``: H x W x 3 uint8 rectified RGB.
@@ -61,7 +64,11 @@ class SyntheticStereoDataset(Dataset):
 
     def __init__(self, size: tuple[int, int] = (320, 256), seed: int = 0, length: int = 10000,
                  pairs_per_scene: int = 8, effects: Effects = Effects(),
-                 augmentation: Augmentation | None = Augmentation(), threads: int = 1) -> None:
+                 augmentation: Augmentation | None = Augmentation(), threads: int = 1,
+                 family: str = "default") -> None:
+        if family != "default":
+            raise InputError(f"SyntheticStereoDataset trains on the default scene family only, got family={family!r}: "
+                             "the held-out family is for reporting, never for training or tuning")
         self.size = (int(size[0]), int(size[1]))
         self.seed = int(seed)
         self.length = int(length)
@@ -85,7 +92,8 @@ class SyntheticStereoDataset(Dataset):
                     effects = effects.with_(smoke=float(rng.uniform(*aug.smoke)))
                 if rng.random() < aug.blur_probability:
                     effects = effects.with_(blur_px=float(rng.uniform(*aug.blur_px)))
-            self._world = build_world((self.seed, scene_index), self.size, "handheld", effects, threads=self.threads)
+            self._world = build_world((self.seed, scene_index), self.size, "handheld", effects, threads=self.threads,
+                                      family="default")
             self._scene_index = scene_index
         return self._world
 

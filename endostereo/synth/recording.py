@@ -27,7 +27,7 @@ from endostereo.synth.motion import MOTIONS
 from endostereo.synth.sensor import Effects
 from endostereo.synth.raycast import Hits
 from endostereo.synth.shading import surface
-from endostereo.synth.world import World, build_world
+from endostereo.synth.world import FAMILIES, World, build_world
 
 LAYOUTS: tuple[str, ...] = ("separate", "top-bottom", "side-by-side", "images")
 VIDEO_NAMES = {"separate": ("left.mp4", "right.mp4"), "top-bottom": ("rgb.mp4",), "side-by-side": ("stereo.mp4",)}
@@ -55,6 +55,8 @@ class SynthConfig:
             3-6 s from the seed); 0 = tissue at rest (unless instruments move and dent it).
         instrument_motion: instruments go through enter / sweep / grasp / retract cycles and dent
             the tissue they grasp; False: they hover and wobble.
+        family: the scene family, one of :data:`endostereo.synth.world.FAMILIES`: "default" (the
+            training renderer) or "heldout" (a report set rendered unlike it; never for training).
     """
 
     size: tuple[int, int] = (320, 256)
@@ -70,6 +72,7 @@ class SynthConfig:
     threads: int = 1
     deform_mm: float = 0.0
     instrument_motion: bool = False
+    family: str = "default"
 
     @property
     def tissue_moves(self) -> bool:
@@ -84,6 +87,8 @@ class SynthConfig:
             raise InputError(f"--frames must be at least 1, got {self.frames}")
         if not self.fps > 0:
             raise InputError(f"--fps must be positive, got {self.fps}")
+        if self.family not in FAMILIES:
+            raise InputError(f"unknown --family {self.family!r}; choose one of {', '.join(FAMILIES)}")
         if self.layout not in LAYOUTS:
             raise InputError(f"unknown layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.motion not in MOTIONS:
@@ -155,6 +160,8 @@ def _manifest(config: SynthConfig) -> dict:
         synthetic["deform_mm"] = float(config.deform_mm)
     if config.instrument_motion:
         synthetic["instrument_motion"] = True
+    if config.family != "default":
+        synthetic["family"] = config.family
     return {
         **files,
         "calibration": formats.SCARED_NAME,
@@ -173,7 +180,11 @@ def _write_mesh(path: Path, world: World, mesh: Mesh) -> None:
     rest = None if mesh is world.scene.tissue else world.scene.tissue.vertices
     verts = Hits(np.zeros(len(mesh.vertices), np.float32), mesh.vertices, mesh.normals, material, rest)
     spacing = np.full(len(mesh.vertices), 1.0, np.float32)  # ~ vertex spacing: no sub-mm texture
-    albedo = surface(verts, slice(None), world.scene.materials, world.scene.noise, spacing).albedo
+    appearance = world.scene.appearance
+    if appearance is not None:
+        albedo = appearance.albedo(mesh.vertices if rest is None else rest, material, spacing)
+    else:
+        albedo = surface(verts, slice(None), world.scene.materials, world.scene.noise, spacing).albedo
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices.astype(np.float64)),
                                        o3d.utility.Vector3iVector(mesh.triangles))
     legacy.vertex_normals = o3d.utility.Vector3dVector(mesh.normals.astype(np.float64))
@@ -247,7 +258,8 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise InputError(f"{out_dir} is not empty; choose a new folder or pass --overwrite (nothing was changed)")
     world = build_world(config.seed, config.size, config.motion, config.effects, config.instruments,
-                        config.organs, config.threads, config.deform_mm, config.instrument_motion)
+                        config.organs, config.threads, config.deform_mm, config.instrument_motion,
+                        config.family)
     gt = out_dir / GROUND_TRUTH
     subs = ["disparity", "depth", "occlusion", "instrument", "depth_raw", "disparity_right", "occlusion_right"]
     subs += ["mesh"] * config.tissue_moves + ["instruments"] * bool(world.scene.instruments)

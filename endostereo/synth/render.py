@@ -106,8 +106,12 @@ class StereoRenderer:
         if self.effects.specular != 1.0:
             materials = replace(materials, specular=materials.specular * self.effects.specular)
         with torch_threads(self.threads):
-            shaded = shade(vh.hits, vh.origin_mm, self.light(world_from_cam), materials, self.scene.noise,
-                           self.rig.rect.focal_px)
+            if self.scene.appearance is not None:  # the held-out family's look
+                shaded = self.scene.appearance.shade(vh.hits, vh.origin_mm, self.light(world_from_cam),
+                                                     self.rig.rect.focal_px, self.effects.specular)
+            else:
+                shaded = shade(vh.hits, vh.origin_mm, self.light(world_from_cam), materials, self.scene.noise,
+                               self.rig.rect.focal_px)
             radiance = shaded.radiance
             if self.effects.smoke > 0:
                 hit = vh.hits.hit

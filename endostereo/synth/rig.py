@@ -116,34 +116,93 @@ def _rotation_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
         @ cv2.Rodrigues(np.array([rx, 0.0, 0.0]))[0]
 
 
-def sample_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> StereoRig:
+@dataclass(frozen=True)
+class RigRanges:
+    """Ranges :func:`sample_rig` draws from (uniform; pairs are (low, high)).
+
+    The defaults are the training family's rig; :data:`endostereo.synth.heldout_scene.HELDOUT_RIG`
+    is the held-out family's.
+
+    Attributes:
+        focal_scale, focal_jitter: focal length ``focal_scale * width * U(focal_jitter)``, px.
+        focal_match: right / left focal ratio per camera; aspect: fy / fx.
+        principal_frac: principal points within this fraction of the size from the centre.
+        k1, k2, k_jitter, tangential: barrel distortion (shared k1, k2, jittered per camera) and
+            the tangential terms' bound.
+        baseline_mm, vergence_deg, assembly_deg: lens spacing, toe-in, assembly error bound.
+        light_offset_mm, spot_exponent: the light's distance from the lenses' midpoint, fall-off.
+        gain, white_balance, vignetting: per-camera gain, per-channel balance, fall-off strength.
+        monotonic_distortion: shrink k1 until the distortion is invertible over the whole sensor
+            (needed for strong distortion with short focal lengths).
+    """
+
+    focal_scale: float = 0.8
+    focal_jitter: tuple[float, float] = (0.9, 1.1)
+    focal_match: tuple[float, float] = (0.99, 1.01)
+    aspect: tuple[float, float] = (0.998, 1.002)
+    principal_frac: float = 0.02
+    k1: tuple[float, float] = (-0.22, -0.04)
+    k2: tuple[float, float] = (0.0, 0.08)
+    k_jitter: tuple[float, float] = (0.9, 1.1)
+    tangential: float = 4e-4
+    baseline_mm: tuple[float, float] = (4.0, 6.0)
+    vergence_deg: tuple[float, float] = (0.3, 2.5)
+    assembly_deg: float = 0.3
+    light_offset_mm: tuple[float, float] = (1.5, 3.0)
+    spot_exponent: tuple[float, float] = (1.5, 3.0)
+    gain: tuple[float, float] = (0.92, 1.08)
+    white_balance: tuple[float, float] = (0.97, 1.03)
+    vignetting: tuple[float, float] = (0.3, 0.8)
+    monotonic_distortion: bool = False
+
+
+def _invertible_k1(k1: float, k2: float, corner: float) -> float:
+    """``k1`` shrunk (by 0.8 per step) until ``r (1 + k1 r^2 + k2 r^4)`` rises monotonically until
+    past ``corner`` (the largest distorted radius on the sensor, normalised): then every pixel has
+    one undistorted ray."""
+    r = np.linspace(0.0, 3.0, 3001)
+    while True:
+        r_d = r * (1.0 + k1 * r ** 2 + k2 * r ** 4)
+        rising = np.concatenate([[True], np.diff(r_d) > 0])
+        first_fall = np.argmin(rising) if not rising.all() else len(r) - 1
+        if r_d[first_fall] > corner or k1 > -1e-3:
+            return k1
+        k1 *= 0.8
+
+
+def sample_rig(rng: np.random.Generator, image_size: tuple[int, int], ranges: RigRanges = RigRanges()) -> StereoRig:
     """Draw a stereo endoscope for ``image_size`` (width, height) px.
 
-    Ranges: baseline 4-6 mm; focal length 0.72-0.88 x width (the two cameras within 1 %);
-    principal points within 2 % of the centre; barrel distortion k1 in [-0.22, -0.04] with small
-    k2 and tangential terms; toe-in vergence 0.3-2.5 deg plus up to 0.3 deg of assembly error
-    about each axis; light 1.5-3 mm off the midpoint of the lenses; per-camera gain 0.92-1.08
-    with per-channel white balance within 3 %; vignetting strength 0.3-0.8.
+    Default ranges (:class:`RigRanges`): baseline 4-6 mm; focal length 0.72-0.88 x width (the two
+    cameras within 1 %); principal points within 2 % of the centre; barrel distortion k1 in
+    [-0.22, -0.04] with small k2 and tangential terms; toe-in vergence 0.3-2.5 deg plus up to
+    0.3 deg of assembly error about each axis; light 1.5-3 mm off the midpoint of the lenses;
+    per-camera gain 0.92-1.08 with per-channel white balance within 3 %; vignetting strength 0.3-0.8.
     """
+    g = ranges
     w, h = (int(v) for v in image_size)
-    f = 0.8 * w * rng.uniform(0.9, 1.1)
+    f = g.focal_scale * w * rng.uniform(*g.focal_jitter)
 
     def camera_matrix() -> np.ndarray:
-        fx = f * rng.uniform(0.99, 1.01)
-        return np.array([[fx, 0.0, w / 2 + rng.uniform(-0.02, 0.02) * w],
-                         [0.0, fx * rng.uniform(0.998, 1.002), h / 2 + rng.uniform(-0.02, 0.02) * h],
+        fx = f * rng.uniform(*g.focal_match)
+        return np.array([[fx, 0.0, w / 2 + rng.uniform(-g.principal_frac, g.principal_frac) * w],
+                         [0.0, fx * rng.uniform(*g.aspect), h / 2 + rng.uniform(-g.principal_frac, g.principal_frac) * h],
                          [0.0, 0.0, 1.0]])
 
-    k1 = rng.uniform(-0.22, -0.04)
-    k2 = rng.uniform(0.0, 0.08)
+    k1 = rng.uniform(*g.k1)
+    k2 = rng.uniform(*g.k2)
+    if g.monotonic_distortion:
+        # Corner radius with margins for the principal point, jitter and the shorter focal length.
+        corner = 1.15 * np.hypot(w, h) / 2 / (f * 0.98) * (1 + 2 * g.principal_frac)
+        k1 = _invertible_k1(k1 * g.k_jitter[1], k2 * g.k_jitter[0], corner) / g.k_jitter[1]
 
     def distortion() -> np.ndarray:
-        return np.array([k1 * rng.uniform(0.9, 1.1), k2 * rng.uniform(0.9, 1.1),
-                         rng.uniform(-4e-4, 4e-4), rng.uniform(-4e-4, 4e-4), 0.0])
+        return np.array([k1 * rng.uniform(*g.k_jitter), k2 * rng.uniform(*g.k_jitter),
+                         rng.uniform(-g.tangential, g.tangential), rng.uniform(-g.tangential, g.tangential), 0.0])
 
-    baseline_mm = rng.uniform(4.0, 6.0)
-    vergence = np.deg2rad(rng.uniform(0.3, 2.5))
-    error = np.deg2rad(rng.uniform(-0.3, 0.3, 3))
+    baseline_mm = rng.uniform(*g.baseline_mm)
+    vergence = np.deg2rad(rng.uniform(*g.vergence_deg))
+    error = np.deg2rad(rng.uniform(-g.assembly_deg, g.assembly_deg, 3))
     # Toe-in: the right camera's optical axis, in camera 1, leans towards the left camera.
     # R maps camera-1 to camera-2 coordinates, so R = (world_from_cam2)^T.
     R = (_rotation_xyz(0.0, -vergence, 0.0) @ _rotation_xyz(*error)).T
@@ -155,11 +214,11 @@ def sample_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> StereoR
         metadata={"source": "endostereo synth"},
     )
     angle = rng.uniform(0, 2 * np.pi)
-    offset = rng.uniform(1.5, 3.0)
+    offset = rng.uniform(*g.light_offset_mm)
     light = np.array([centre_r[0] / 2 + offset * np.cos(angle) * 0.5, offset * np.sin(angle), 0.0])
-    gain = rng.uniform(0.92, 1.08, (2, 1)) * rng.uniform(0.97, 1.03, (2, 3))
+    gain = rng.uniform(*g.gain, (2, 1)) * rng.uniform(*g.white_balance, (2, 3))
     return StereoRig(
         calib=calib, rect=Rectification.from_calibration(calib, DEFAULT_ALPHA), light_mm=light,
-        spot_exponent=float(rng.uniform(1.5, 3.0)), gain_rgb=gain,
-        vignetting_strength=rng.uniform(0.3, 0.8, 2),
+        spot_exponent=float(rng.uniform(*g.spot_exponent)), gain_rgb=gain,
+        vignetting_strength=rng.uniform(*g.vignetting, 2),
     )

@@ -9,6 +9,7 @@ instruments pushing) has a tissue surface per instant, :meth:`Scene.tissue_at`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from endostereo.synth.instruments import Instrument, sample_instrument
 from endostereo.synth.materials import ORGAN, PERITONEUM, MaterialTable, sample_materials
 from endostereo.synth.meshes import Mesh, grid_triangles, uv_sphere
 from endostereo.synth.noise import NoiseField, random_rotation
+
+if TYPE_CHECKING:
+    from endostereo.synth.heldout_shading import SolidAppearance
 
 #: No tissue comes closer to the first camera position than this (mm).
 MIN_TISSUE_DEPTH_MM = 22.0
@@ -110,6 +114,8 @@ class Scene:
         noise: the procedural texture source.
         typical_depth_mm: depth of the tissue at the centre of the first view (sets the exposure).
         tissue_motion: how the tissue moves; None: it is static (``tissue`` at every instant).
+        appearance: the held-out family's texture and reflectance; None: the training family's
+            (:func:`endostereo.synth.shading.shade` with ``materials`` and ``noise``).
     """
 
     tissue: Mesh
@@ -118,6 +124,7 @@ class Scene:
     noise: NoiseField
     typical_depth_mm: float
     tissue_motion: TissueMotion | None = None
+    appearance: SolidAppearance | None = None
 
     def tissue_at(self, time_s: float) -> Mesh:
         """The tissue surface at ``time_s`` (its vertices move; triangles and materials stay)."""

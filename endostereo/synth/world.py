@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from endostereo.synth.deformation import sample_tissue_motion
+from endostereo.synth.heldout_scene import HELDOUT_RIG, sample_heldout_scene
 from endostereo.synth.instrument_motion import cycle_instrument
 from endostereo.synth.motion import camera_poses
 from endostereo.synth.render import StereoRenderer, ViewHits
@@ -22,6 +23,9 @@ from endostereo.synth.truth import StereoTruth, stereo_truth
 #: Streams of SeedSequence(seed).spawn(...), by purpose. Spawned children depend only on their
 #: index, so adding streams at the end leaves the scenes of the first four unchanged.
 _RIG, _SCENE, _MOTION, _SENSOR, _DEFORM, _INSTRUMENT_MOTION = range(6)
+#: Scene families: "default" (the training renderer) and "heldout" (a report set rendered unlike
+#: it, :mod:`endostereo.synth.heldout_scene`; never for training or tuning).
+FAMILIES: tuple[str, ...] = ("default", "heldout")
 
 
 def half_fov(rig: StereoRig) -> np.ndarray:
@@ -59,7 +63,8 @@ class World:
 
 def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld",
                 effects: Effects = Effects(), instruments: int | None = None, organs: int | None = None,
-                threads: int = 1, deform_mm: float = 0.0, instrument_motion: bool = False) -> World:
+                threads: int = 1, deform_mm: float = 0.0, instrument_motion: bool = False,
+                family: str = "default") -> World:
     """Draw a rig and a scene for ``seed`` and set up their renderer.
 
     Args:
@@ -74,13 +79,24 @@ def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion
         instrument_motion: instruments work through enter / sweep / grasp / retract cycles (see
             :mod:`endostereo.synth.instrument_motion`) instead of hovering. Either option makes
             the tissue deformable (instruments dent it where they touch).
+        family: one of :data:`FAMILIES`; the same seed in another family is another world (the
+            camera path and sensor noise streams are shared).
     """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown scene family {family!r}; choose one of {', '.join(FAMILIES)}")
     seed = (int(seed),) if np.isscalar(seed) else tuple(int(s) for s in seed)
     streams = np.random.SeedSequence(list(seed)).spawn(6)
-    rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size)
-    cells = int(np.clip(image_size[0] * 0.5, 120, 320))
-    scene = sample_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig), instruments=instruments,
-                         organs=organs, cells=cells)
+    if family == "heldout":
+        rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size, HELDOUT_RIG)
+        # Finer than the training wall: its waves stay within a few um of their closed form.
+        cells = int(np.clip(image_size[0] * 0.6, 240, 640))
+        scene = sample_heldout_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig),
+                                     instruments=instruments, organs=organs, cells=cells)
+    else:
+        rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size)
+        cells = int(np.clip(image_size[0] * 0.5, 120, 320))
+        scene = sample_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig), instruments=instruments,
+                             organs=organs, cells=cells)
     if instrument_motion and scene.instruments:
         rng = np.random.default_rng(streams[_INSTRUMENT_MOTION])
         fov = half_fov(rig)
