@@ -15,11 +15,14 @@ import numpy as np
 from endostereo.calibration.model import StereoCalibration
 from endostereo.calibration.rectify import Rectification
 from endostereo.matching import MatchResult
+from endostereo.errors import InputError
 from endostereo.options import flag_of, option, require
 
-#: Default working range of a laparoscope, mm: tissue is rarely nearer than 2 cm (out of focus)
-#: and 25 cm is beyond the far wall of an insufflated abdomen.
+#: A fixed working range of a laparoscope, mm, for callers without a calibration at hand; runs
+#: take theirs from the rig (:func:`plausible_depth_range_mm`).
 DEFAULT_DEPTH_RANGE_MM: tuple[float, float] = (20.0, 250.0)
+#: Beyond this no endoscope sees tissue (the far wall of an insufflated abdomen), mm.
+FARTHEST_TISSUE_MM = 250.0
 
 
 #: Speckles: connected regions of at most this many kept pixels, per megapixel of the image, are
@@ -158,30 +161,42 @@ class FilterSettings:
         None, "--min-confidence", type=float, metavar="C", show_default=False,
         help="drop pixels whose confidence is below C (default 0.2 for STTR and sttr+sgbm, 0 for SGBM; sttr+sgbm "
              "at 0 keeps the pixels it does not trust too)")
-    depth_range_mm: tuple[float, float] = option(
-        DEFAULT_DEPTH_RANGE_MM, "--depth-range", type=_mm, metavar=("NEAR", "FAR"), nargs=2,
-        help="keep depths within NEAR..FAR mm; SGBM searches the disparities of this range")
+    depth_range_mm: tuple[float, float] | None = option(
+        None, "--depth-range", type=_mm, metavar=("NEAR", "FAR"), nargs=2, show_default=False,
+        help="keep depths within NEAR..FAR mm (default: what the rig can show, from its focal length, baseline "
+             "and image width: plausible_depth_range_mm); SGBM alone searches the disparities of this range")
     speckle_size: float = option(
         DEFAULT_SPECKLE_PX_PER_MPX, "--speckle-size", type=float, metavar="N",
         help="drop speckles: connected regions of at most N px per megapixel of the image whose disparity breaks "
              "off from their surroundings by more than 1 px; 0 keeps them")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "depth_range_mm", tuple(float(v) for v in self.depth_range_mm))
+        if self.depth_range_mm is not None:
+            given = self.depth_range_mm
+            values = given.replace(",", " ").split() if isinstance(given, str) else given  # "20 250" (a manifest)
+            try:
+                object.__setattr__(self, "depth_range_mm", tuple(float(v) for v in values))
+            except (TypeError, ValueError):
+                raise InputError(f"--depth-range needs two numbers of mm, NEAR FAR, got {given!r}") from None
+
+    def depth_range_for(self, rect: Rectification) -> tuple[float, float]:
+        """(near, far) mm in force for a recording: the one given, else :func:`plausible_depth_range_mm`."""
+        return self.depth_range_mm if self.depth_range_mm is not None else plausible_depth_range_mm(rect)
 
     def confidence_threshold(self, matcher: str) -> float:
         """The minimum confidence in force for ``matcher``: the one given, else its default."""
         return DEFAULT_MIN_CONFIDENCE[matcher] if self.min_confidence is None else float(self.min_confidence)
 
-    def depth_filter(self, matcher: str) -> "DepthFilter":
-        """The filter these settings describe, for ``matcher``'s confidence."""
-        return DepthFilter(self.occlusion_threshold, self.confidence_threshold(matcher), self.depth_range_mm,
+    def depth_filter(self, matcher: str, rect: Rectification) -> "DepthFilter":
+        """The filter these settings describe, for ``matcher``'s confidence and ``rect``'s range."""
+        return DepthFilter(self.occlusion_threshold, self.confidence_threshold(matcher), self.depth_range_for(rect),
                            self.speckle_size)
 
     def relevant(self, matcher: str) -> dict:
         """The fields that decide results, the confidence threshold as it is in force."""
         return {"occlusion_threshold": self.occlusion_threshold, "confidence_threshold": self.confidence_threshold(matcher),
-                "depth_range_mm": list(self.depth_range_mm), "speckle_size": self.speckle_size}
+                "depth_range_mm": "rig" if self.depth_range_mm is None else list(self.depth_range_mm),
+                "speckle_size": self.speckle_size}
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for a value no run can use."""
@@ -191,8 +206,17 @@ class FilterSettings:
         require(self.min_confidence is None or 0.0 <= self.min_confidence <= 1.0,
                 f"{flag('min_confidence')} must lie in [0, 1], got {self.min_confidence}")
         require(self.speckle_size >= 0, f"{flag('speckle_size')} must be >= 0 px per megapixel, got {self.speckle_size}")
-        require(len(self.depth_range_mm) == 2 and 0 < self.depth_range_mm[0] < self.depth_range_mm[1],
-                f"{flag('depth_range_mm')} needs 0 < NEAR < FAR, got {' '.join(f'{v:g}' for v in self.depth_range_mm)}")
+        require(self.depth_range_mm is None or (len(self.depth_range_mm) == 2 and 0 < self.depth_range_mm[0] < self.depth_range_mm[1]),
+                f"{flag('depth_range_mm')} needs 0 < NEAR < FAR, got {' '.join(f'{v:g}' for v in self.depth_range_mm or ())}")
+
+
+def plausible_depth_range_mm(rect: Rectification) -> tuple[float, float]:
+    """(near, far) depth, mm, that a pair of ``rect`` can show: near where the disparity is half
+    the image width (nearer, the two views share less than half of it and no matcher finds the
+    match), far at :data:`FARTHEST_TISSUE_MM`. It follows the rig: a short baseline or a close
+    scope moves ``near`` in, with nothing fixed in mm."""
+    near = float(rect.focal_px * rect.baseline_mm / (rect.image_size[0] / 2.0))
+    return near, max(FARTHEST_TISSUE_MM, 2.0 * near)
 
 
 def disparity_range_px(rect: Rectification, depth_range_mm: tuple[float, float]) -> tuple[float, float]:

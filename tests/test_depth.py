@@ -147,3 +147,19 @@ def test_disparity_and_depth_are_inverse_with_a_principal_point_offset():
     assert np.allclose(d, shifted.focal_px * shifted.baseline_mm / depth - 7.5, rtol=1e-6)
     assert np.allclose(shifted.depth_from_disparity(d), depth, rtol=1e-5)
     assert np.isnan(shifted.disparity_from_depth(np.array([np.nan, 0.0]))).all()
+
+
+def test_the_default_depth_range_follows_the_rig():
+    from endostereo.depth import FARTHEST_TISSUE_MM, FilterSettings, plausible_depth_range_mm
+
+    for width in (160, 320):
+        rect = Rectification.from_calibration(rig(width, width * 4 // 5))
+        near, far = plausible_depth_range_mm(rect)
+        # Nearer than this the disparity exceeds half the width: f B / (W / 2).
+        assert near == pytest.approx(rect.focal_px * rect.baseline_mm / (width / 2), rel=1e-9)
+        assert rect.disparity_from_depth(np.array([near]))[0] == pytest.approx(width / 2, rel=1e-6)
+        assert far == FARTHEST_TISSUE_MM
+        assert FilterSettings().depth_range_for(rect) == (near, far)
+        assert FilterSettings(depth_range_mm=(30, 90)).depth_range_for(rect) == (30.0, 90.0)  # a flag overrides
+    assert FilterSettings(depth_range_mm="30 90").depth_range_mm == (30.0, 90.0)  # as a manifest may write it
+    assert FilterSettings().relevant("sttr")["depth_range_mm"] == "rig"

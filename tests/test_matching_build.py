@@ -35,7 +35,8 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
                               RefineConfig(iterations=settings.sttr_refine))
     return {"sgbm": sgbm, "sttr": sttr, "sttr+sgbm": ConsensusMatcher(
         sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
-        max_spread_px=settings.max_spread_px)}[settings.matcher]
+        max_spread_px=settings.max_spread_px, agreed=settings.agreed,
+        sgbm_window=settings.sgbm_window)}[settings.matcher]
 
 
 def _assert_same(a, b) -> None:
@@ -91,6 +92,9 @@ class Tagged:
 
     def describe(self) -> dict:
         return self.inner.describe()
+
+    def within(self, smallest_px: float, largest_px: float) -> "Tagged":
+        return Tagged(self.inner.within(smallest_px, largest_px))
 
     def match(self, left_rect, right_rect):
         return self.inner.match(left_rect, right_rect)

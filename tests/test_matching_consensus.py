@@ -12,6 +12,7 @@ from endostereo.matching import (
     MATCHERS, ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MatchResult, MultiScaleMatcher,
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
+from endostereo.matching.consensus import sttr_window_px
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
 
@@ -77,6 +78,9 @@ class Given:
 
     def __init__(self, result: MatchResult, name: str = "given") -> None:
         self.result, self.name = result, name
+
+    def within(self, smallest_px: float, largest_px: float) -> "Given":
+        return self  # the same answer whatever the window
 
     def describe(self) -> dict:
         return {"name": self.name}
@@ -376,3 +380,60 @@ def test_sttr_matches_wide_pairs_at_a_whole_fraction_of_their_size():
     visible = out.occlusion_prob[inner] < 0.5
     assert visible.mean() > 0.8
     assert abs(np.median(out.disparity_px[inner][visible]) - 24.0) < 1.5
+
+
+def test_agreed_sgbm_keeps_sgbms_sub_pixel_value_where_the_two_agree():
+    h, w = 12, 12
+    xs = np.mgrid[0:h, 0:w][1].astype(np.float32)
+    truth = 30.0 + 0.25 * xs
+    sttr_d = truth + 1.5  # roughly right: within the 2 px agreement, off by 1.5 px
+    sgbm_d = truth + 0.125
+    sgbm_d[:, :3] = np.nan  # SGBM silent: STTR's value there, whatever the rule
+    mean = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    kept = ConsensusMatcher(None, None, agreed="sgbm").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    np.testing.assert_array_equal(kept[:, 3:], sgbm_d[:, 3:])
+    np.testing.assert_allclose(mean[:, 3:], truth[:, 3:] + (1.5 + 0.125) / 2, atol=1e-5)
+    np.testing.assert_array_equal(kept[:, :3], sttr_d[:, :3])
+    np.testing.assert_array_equal(mean[:, :3], sttr_d[:, :3])
+    with pytest.raises(ValueError, match="agreed must be one of mean, sgbm"):
+        ConsensusMatcher(None, None, agreed="median")
+
+
+def test_sgbm_searches_the_disparities_sttr_finds_widened():
+    d = np.linspace(40.0, 80.0, 400, dtype=np.float32).reshape(20, 20)
+    low, high = sttr_window_px(_result(d))
+    p_low, p_high = np.percentile(d, (0.5, 99.5))
+    assert low == pytest.approx(p_low - (0.25 * p_high + 8.0)) and high == pytest.approx(p_high * 1.25 + 8.0)
+    assert sttr_window_px(_result(np.full((4, 4), np.nan))) is None
+    near = _result(np.full((8, 8), 3.0, np.float32))
+    assert sttr_window_px(near)[0] == 0.0  # never below zero
+    # SGBM within STTR's window: the same matcher, narrowed, within its own window.
+    sgbm = SgbmMatcher(min_disparity_px=0, num_disparities=320, block_size=5)
+    narrowed = sgbm.within(30.2, 107.9)
+    assert (narrowed.min_disparity_px, narrowed.describe()["block_size"]) == (30, 5)
+    assert narrowed.min_disparity_px + narrowed.num_disparities - 1 >= 108
+    assert narrowed.num_disparities < sgbm.num_disparities
+    assert sgbm.within(-50, 1000) is sgbm
+    with pytest.raises(ValueError, match="outside SGBM's window"):
+        sgbm.within(400, 500)
+
+
+def test_the_consensus_finds_near_tissue_beyond_a_fixed_window():
+    """A textured plane at 150 px: SGBM over a fixed 0..63 window cannot match it; guided by an
+    STTR that says about 150 px, it can, and the consensus keeps SGBM's sub-pixel answers."""
+    rng = np.random.default_rng(3)
+    h, w, shift = 96, 400, 150
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (h, w + shift, 3)).astype(np.uint8), (3, 3), 0)
+    left, right = texture[:, :w], texture[:, shift:]  # left(x) = right(x - shift)
+    sttr = _result(np.full((h, w), shift + 0.8, np.float32))  # roughly right, as the network would be
+    wide = SgbmMatcher(min_disparity_px=0, num_disparities=w // 2, block_size=5)
+    guided = ConsensusMatcher(Given(sttr), wide).match(left, right)
+    fixed = ConsensusMatcher(Given(sttr), wide.within(0, 63), sgbm_window="range").match(left, right)
+    inside = np.s_[:, shift + 20:-20]  # pixels whose match lies in the right view
+    np.testing.assert_allclose(np.nanmedian(guided.disparity_px[inside]), shift + 0.4, atol=0.25)  # the mean of the two
+    assert np.mean(guided.confidence[inside] > 0) > 0.9
+    # Over a fixed window that misses the plane SGBM contributes nothing: STTR's rough value stays.
+    assert np.mean(fixed.disparity_px[inside] == np.float32(shift + 0.8)) > 0.9
+    assert np.mean(guided.disparity_px[inside] == np.float32(shift + 0.8)) < 0.1
+    with pytest.raises(ValueError, match="sgbm_window"):
+        ConsensusMatcher(None, None, sgbm_window="fixed")

@@ -60,12 +60,17 @@ def test_outputs_units_and_report(static_run, static_case):
     assert report["frames"]["done"] == 4 and report["frames"]["skipped"] == {}
     assert report["settings"]["matching"]["matcher"] == "sgbm" and report["input"]["layout"] == "separate"
     assert report["input"]["fps"] == 25.0 and report["versions"]["open3d"]
+    # The depth range follows the rig: nearest where the disparity is half the width.
+    rectification = report["rectification"]
+    near, far = rectification["depth_range_mm"]
+    assert near == pytest.approx(rectification["focal_px"] * rectification["baseline_mm"] / (320 / 2), rel=1e-9)
+    assert far == 250.0 and report["settings"]["filtering"]["depth_range_mm"] is None
     for i in range(4):
         depth = read_exr(out / "depth" / f"{i:06d}.exr")
         conf = read_exr(out / "confidence" / f"{i:06d}.exr")
         occ = cv2.imread(str(out / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
         assert depth.shape == conf.shape == occ.shape == (256, 320) and occ.dtype == np.uint8
-        assert np.isnan(depth).any() and np.nanmin(depth) >= 20 and np.nanmax(depth) <= 250
+        assert np.isnan(depth).any() and np.nanmin(depth) >= near and np.nanmax(depth) <= far
         assert 0 <= conf.min() and conf.max() <= 1
     # The trajectory of a static camera is the identity at the frame times.
     traj = read_poses(out / "trajectory.txt")

@@ -24,7 +24,8 @@ def add_group(parser: argparse.ArgumentParser, settings_cls: type, title: str, *
             continue
         meta = f.metadata
         default = (defaults or {}).get(f.name, f.default)
-        shown = " ".join(format_default(v) for v in default) if meta["nargs"] else format_default(default)
+        shown = " ".join(format_default(v) for v in default) if meta["nargs"] and default is not None \
+            else format_default(default)
         text = meta["help"] + (f" (default {shown})" if meta["show_default"] else "")
         kwargs: dict[str, Any] = {"dest": f.name, "help": text.replace("%", "%%"),
                                   "default": argparse.SUPPRESS if suppress else default}

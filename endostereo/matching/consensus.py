@@ -35,7 +35,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from endostereo.matching.result import Matcher, MatchResult
+from endostereo.matching.result import Matcher, MatchResult, WindowedMatcher
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -49,6 +49,17 @@ DEFAULT_ROUGHNESS_WINDOW = 5
 #: px: where they spread further it counts as rough (docs/reconstruct.md, "Decisions"). With one
 #: size the rule has nothing to compare.
 DEFAULT_MAX_SPREAD_PX = 2.0
+#: What the consensus keeps where STTR and SGBM agree (:class:`ConsensusMatcher` ``agreed``).
+AGREED_VALUES = ("mean", "sgbm")
+DEFAULT_AGREED = "mean"
+#: Where SGBM searches in the consensus (:class:`ConsensusMatcher` ``sgbm_window``): "sttr", the
+#: disparities STTR finds in the pair, widened (:func:`sttr_window_px`); "range", SGBM's whole window.
+SGBM_WINDOWS = ("sttr", "range")
+DEFAULT_SGBM_WINDOW = "sttr"
+#: STTR's disparities that set SGBM's window: these percentiles of its finite ones, ...
+_WINDOW_PERCENTILES = (0.5, 99.5)
+#: ... widened by this share of the largest and this many px on each side.
+_WINDOW_MARGIN = (0.25, 8.0)
 #: A plane fit needs at least this many finite disparities in the window.
 _MIN_FIT_PIXELS = 6
 
@@ -100,6 +111,21 @@ def plane_fit_residual_px(disparity_px: np.ndarray, window: int = DEFAULT_ROUGHN
     return np.where(ok, rms, np.nan).astype(np.float32)
 
 
+def sttr_window_px(sttr: MatchResult) -> tuple[float, float] | None:
+    """(smallest, largest) disparity, px, that SGBM searches for a pair STTR answered with
+    ``sttr``: the 0.5 and 99.5 percentiles of its finite disparities, widened by a quarter of the
+    largest and 8 px on each side (STTR has no fixed range; a wrong island of STTR's beyond them
+    is left to SGBM's silence, which the consensus does not trust). None when STTR has no finite
+    disparity."""
+    finite = sttr.disparity_px[np.isfinite(sttr.disparity_px)]
+    if finite.size == 0:
+        return None
+    low, high = np.percentile(finite, _WINDOW_PERCENTILES)
+    share, px = _WINDOW_MARGIN
+    margin = share * max(float(high), 0.0) + px
+    return max(0.0, float(low) - margin), float(high) + margin
+
+
 class ConsensusMatcher:
     """STTR and SGBM on the same pair, combined as the module docstring says.
 
@@ -115,14 +141,24 @@ class ConsensusMatcher:
         roughness_window: side of that plane fit's neighbourhood, px (odd).
         max_spread_px: where STTR matched at several sizes, the largest spread of their
             disparities at which it still counts as smooth, px at STTR's working size.
+        agreed: the disparity kept where the two agree: "mean" (their inverse-variance
+            weighted mean) or "sgbm" (SGBM's sub-pixel value, STTR only vouching for it).
+        sgbm_window: where SGBM searches: "sttr", the disparities STTR found in the same pair
+            (:func:`sttr_window_px`, within SGBM's own window: ``sgbm.within``), so no range is
+            fixed in advance and SGBM searches no more than it must; "range", its whole window.
     """
 
     name = "sttr+sgbm"
 
-    def __init__(self, sttr: Matcher, sgbm: Matcher, agreement_px: float = DEFAULT_AGREEMENT_PX,
+    def __init__(self, sttr: Matcher, sgbm: WindowedMatcher, agreement_px: float = DEFAULT_AGREEMENT_PX,
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
-                 max_spread_px: float = DEFAULT_MAX_SPREAD_PX) -> None:
+                 max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
+                 sgbm_window: str = DEFAULT_SGBM_WINDOW) -> None:
+        if sgbm_window not in SGBM_WINDOWS:
+            raise ValueError(f"sgbm_window must be one of {', '.join(SGBM_WINDOWS)}, got {sgbm_window!r}")
+        if agreed not in AGREED_VALUES:
+            raise ValueError(f"agreed must be one of {', '.join(AGREED_VALUES)}, got {agreed!r}")
         if agreement_px <= 0:
             raise ValueError(f"agreement_px must be positive, got {agreement_px}")
         if max_roughness_px < 0:
@@ -136,11 +172,13 @@ class ConsensusMatcher:
         self.max_roughness_px = float(max_roughness_px)
         self.roughness_window = int(roughness_window)
         self.max_spread_px = float(max_spread_px)
+        self.agreed = agreed
+        self.sgbm_window = sgbm_window
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
-                "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
+                "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
     def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns), H x W
@@ -161,14 +199,23 @@ class ConsensusMatcher:
             if sttr.spread_px is not None:
                 smooth &= sttr.spread_px <= self.max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
-        # SGBM's value wherever it answers, else STTR's; then the mean where the two agree.
+        # SGBM's value wherever it answers, else STTR's; then, with "mean", the mean where the two agree.
         disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)
-        w_sttr = np.float32(1.0 / (1.0 + k * k))
-        disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
+        if self.agreed == "mean":
+            w_sttr = np.float32(1.0 / (1.0 + k * k))
+            disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
         confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        return self.combine(self.sttr.match(left_rect, right_rect), self.sgbm.match(left_rect, right_rect))
+        sttr = self.sttr.match(left_rect, right_rect)
+        sgbm = self.sgbm
+        window = sttr_window_px(sttr) if self.sgbm_window == "sttr" else None
+        if window is not None:
+            try:
+                sgbm = sgbm.within(*window)
+            except ValueError:  # STTR's disparities lie outside SGBM's window: its whole window
+                pass
+        return self.combine(sttr, sgbm.match(left_rect, right_rect))

@@ -94,3 +94,12 @@ class Matcher(Protocol):
 
     def describe(self) -> dict:
         ...
+
+
+@runtime_checkable
+class WindowedMatcher(Matcher, Protocol):
+    """A :class:`Matcher` with a disparity window that can be narrowed per pair (SGBM):
+    ``within(smallest_px, largest_px)`` is the same matcher searching only that part of it."""
+
+    def within(self, smallest_px: float, largest_px: float) -> "WindowedMatcher":
+        ...

@@ -5,7 +5,10 @@ import argparse
 import dataclasses
 from dataclasses import dataclass
 
-from endostereo.matching.consensus import DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX
+from endostereo.matching.consensus import (
+    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
+    DEFAULT_SGBM_WINDOW, SGBM_WINDOWS,
+)
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
 from endostereo.options import flag_of, option, require
@@ -38,7 +41,7 @@ def _rounds_arg(text: str) -> int:
 #: The fields of each part (:func:`endostereo.matching.build_matcher`).
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size",)
-_CONSENSUS_FIELDS = ("agreement_px", "max_roughness_px", "max_spread_px")
+_CONSENSUS_FIELDS = ("agreement_px", "agreed", "max_roughness_px", "max_spread_px", "sgbm_window")
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,10 @@ class MatchingSettings:
     agreement_px: float = option(
         DEFAULT_AGREEMENT_PX, "--agreement", type=float, metavar="PX",
         help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX")
+    agreed: str = option(
+        DEFAULT_AGREED, "--agreed", choices=AGREED_VALUES,
+        help="sttr+sgbm: the disparity kept where the two agree: mean (their mean, weighted by inverse variance "
+             "where STTR ran at a fraction of the size) or sgbm (SGBM's sub-pixel value)")
     max_roughness_px: float = option(
         DEFAULT_MAX_ROUGHNESS_PX, "--max-roughness", type=float, metavar="PX",
         help="sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies within PX (RMS) "
@@ -89,6 +96,12 @@ class MatchingSettings:
         DEFAULT_MAX_SPREAD_PX, "--max-spread", type=float, metavar="PX",
         help="sttr+sgbm: STTR counts as smooth only where its answers at its sizes (--sttr-scales) lie within PX "
              "of each other")
+
+    sgbm_window: str = option(
+        DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
+        help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
+             "quarter and 8 px, within the depth range's: no range fixed in advance) or range (the depth range's "
+             "disparities, at most half the image width)")
 
     def __post_init__(self) -> None:
         # Text or numbers (endostereo.yaml) in one order, so equal sets fingerprint alike; what
@@ -133,6 +146,9 @@ class MatchingSettings:
                 f"{flag('sttr_refine')} must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
         require(self.sgbm_block_size >= 1 and self.sgbm_block_size % 2 == 1,
                 f"{flag('sgbm_block_size')} must be an odd number of px, got {self.sgbm_block_size}")
+        require(self.sgbm_window in SGBM_WINDOWS,
+                f"{flag('sgbm_window')} must be one of {', '.join(SGBM_WINDOWS)}, got {self.sgbm_window!r}")
+        require(self.agreed in AGREED_VALUES, f"{flag('agreed')} must be one of {', '.join(AGREED_VALUES)}, got {self.agreed!r}")
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")

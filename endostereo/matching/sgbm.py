@@ -93,6 +93,8 @@ class SgbmMatcher:
         self.confidence_window = int(confidence_window)
         self.edge_band_px = block_size // 2 if edge_band_px is None else int(edge_band_px)
         self.edge_jump_px = float(edge_jump_px)
+        self._options = dict(block_size=block_size, lr_tolerance_px=lr_tolerance_px, confidence_window=confidence_window,
+                             edge_band_px=edge_band_px, edge_jump_px=edge_jump_px)
         channels = 3
         self._params = dict(
             minDisparity=self.min_disparity_px, numDisparities=num_disparities, blockSize=block_size,
@@ -113,6 +115,27 @@ class SgbmMatcher:
         if image_width is not None:
             count = min(count, max(16, (image_width // 2) // 16 * 16))
         return cls(min_disparity_px=d_min, num_disparities=count, **kwargs)
+
+    @property
+    def largest_px(self) -> int:
+        """The largest disparity searched, px."""
+        return self.min_disparity_px + self.num_disparities - 1
+
+    def within(self, smallest_px: float, largest_px: float) -> "SgbmMatcher":
+        """This matcher searching only ``smallest_px .. largest_px`` of its own window (the same
+        block, checks and confidence); itself when that is its whole window.
+
+        Raises:
+            ValueError: the range lies outside this matcher's window or is empty.
+        """
+        low = max(self.min_disparity_px, int(np.floor(smallest_px)))
+        high = min(self.largest_px, int(np.ceil(largest_px)))
+        if high < low:
+            raise ValueError(f"disparities {smallest_px:g}..{largest_px:g} px lie outside SGBM's window "
+                             f"{self.min_disparity_px}..{self.largest_px} px")
+        if (low, high - low + 1) == (self.min_disparity_px, self.num_disparities) or high - low + 1 >= self.num_disparities:
+            return self
+        return SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, **self._options)
 
     def describe(self) -> dict:
         return {"name": self.name, "min_disparity_px": self.min_disparity_px,

@@ -52,7 +52,8 @@ def start_report(video_dir: Path, out: Path, settings: ReconstructSettings, run:
                         "distortion_model": rec.calibration.distortion_model},
         "rectification": {"file": RECTIFICATION_NAME, "alpha": rect.alpha, "focal_px": rect.focal_px,
                           "baseline_mm": rect.baseline_mm,
-                          "disparity_range_px": list(disparity_range_px(rect, settings.filtering.depth_range_mm))},
+                          "depth_range_mm": list(run.filter.depth_range_mm),
+                          "disparity_range_px": list(disparity_range_px(rect, run.filter.depth_range_mm))},
         "matcher": run.matcher.describe(),
         "instruments": ({"masks": "off"} if run.instruments is None else
                         {"masks": settings.instruments.instrument_masks,
@@ -68,8 +69,8 @@ def start_report(video_dir: Path, out: Path, settings: ReconstructSettings, run:
 
 def sink_meta(report: dict, video_dir: Path, run: Run) -> dict:
     """What every sink's ``on_start`` receives."""
-    rect, settings = run.rect, run.settings
-    near_far = settings.filtering.depth_range_mm
+    rect = run.rect
+    near_far = run.filter.depth_range_mm
     return {
         "report": report, "settings": report["settings"], "image_size": rect.image_size, "K_rect": rect.K,
         "fps": run.rec.source.fps, "baseline_mm": rect.baseline_mm, "depth_range_mm": near_far,

@@ -40,7 +40,7 @@ def build_matcher(settings: ReconstructSettings, rect: Rectification,
     """The matcher the settings name for this recording: SGBM searches the disparities of the
     depth range (:func:`endostereo.depth.disparity_range_px`), STTR's weights are loaded here (a
     missing file fails before any frame). ``wrap``: see :func:`endostereo.matching.build_matcher`."""
-    return build_matching(settings.matching, disparity_range_px(rect, settings.filtering.depth_range_mm),
+    return build_matching(settings.matching, disparity_range_px(rect, settings.filtering.depth_range_for(rect)),
                           image_width=rect.image_size[0], device=settings.run.device, wrap=wrap)
 
 

@@ -212,7 +212,8 @@ class ReconstructSettings:
         """Every setting, by group (what report.json records), plus the confidence threshold in force."""
         data = {name: dataclasses.asdict(getattr(self, name)) for name in GROUPS}
         data["matching"]["sttr_scales"] = list(self.matching.sttr_scales)
-        data["filtering"]["depth_range_mm"] = list(self.filtering.depth_range_mm)
+        if self.filtering.depth_range_mm is not None:
+            data["filtering"]["depth_range_mm"] = list(self.filtering.depth_range_mm)
         data["filtering"]["confidence_threshold"] = self.confidence_threshold  # what ran, whoever chose it
         return data
 

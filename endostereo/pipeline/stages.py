@@ -37,7 +37,7 @@ def make_poses(settings: ReconstructSettings, rect: Rectification, fusion: TsdfF
     if kind == "static":
         return StaticPoses(rect.raw_from_rect)
     if kind == "estimate":
-        return ModelTracker(fusion, rect.K, rect.image_size, settings.filtering.depth_range_mm, rect.raw_from_rect)
+        return ModelTracker(fusion, rect.K, rect.image_size, settings.filtering.depth_range_for(rect), rect.raw_from_rect)
     return FilePoses(read_poses(kind, settings.fusion.pose_unit), rect.raw_from_rect, tolerance_s=0.5 / fps)
 
 
@@ -102,9 +102,9 @@ class Run:
         self.matcher = matcher
         self.done_before = done
         self.wanted = wanted
-        self.filter = settings.filtering.depth_filter(settings.matching.matcher)
+        self.filter = settings.filtering.depth_filter(settings.matching.matcher, self.rect)
         fu, device = settings.fusion, settings.run.device
-        volume = VolumeSettings(fu.voxel_size_mm, fu.truncation_mm, settings.filtering.depth_range_mm[1], fu.mesh_min_weight)
+        volume = VolumeSettings(fu.voxel_size_mm, fu.truncation_mm, self.filter.depth_range_mm[1], fu.mesh_min_weight)
         self.fusion = FadingTsdfFusion(volume, fu.memory_s, device) if fu.scene == "dynamic" else TsdfFusion(volume, device)
         self.position = {index: p for p, index in enumerate(wanted)}  # keyframes count selected frames
         self.keyframes: list[int] = []
