@@ -35,6 +35,7 @@ SECTIONS: list[tuple[str, list[str]]] = [
     ("Speckles and the confidence threshold", ["speckles", "speckles*"]),
     ("Matchers: STTR checked by SGBM", ["matchers", "matchers_evaluate", "matchers_settings", "matchers_spread",
                                         "matchers_1280", "matchers*"]),
+    ("Report set: data no default was chosen on", ["report_*"]),
     ("Multi-scale STTR", ["sttr_scales_*"]),
     ("Refinement near depth edges", ["sttr_scales"]),
     ("Adaptation", ["adapt", "adapt*"]),
@@ -65,6 +66,11 @@ rewrites its file). `PUBLISHED_CHECKOUT` is a checkout of mli0603/stereo-transfo
 scratch folder. Figures of other commands (`endostereo bench`, `evaluate`, `reconstruct`, `torch.profiler`) were
 recorded with `endostereo.benchmarking.write_result`. Commands ran with the defaults of their date: STTR now matches
 at three sizes and refines near depth edges, and a result measured before that names the flags that repeat it.
+
+Tuning and report: defaults are chosen on `endostereo synth`'s default family (the renderer the network was trained
+on) and the shared samples; "Report set" holds data no default was chosen on (`synth --family heldout`, rendered
+unlike the training data), which `python3 benchmarks/report_set.py` measures against SGBM in one command. A choice
+that helps only where it was tuned shows there.
 """
 
 CUDA = """\
@@ -161,14 +167,15 @@ def _result(result: dict, heading: bool) -> list[str]:
     about = result.get("about", "")
     if not tables:
         return lines + [" ".join(filter(None, (about, tail))), ""]
-    lines += [about, ""] if about else [""] if lines else []
+    # What it is and where it was measured first, then its tables: one paragraph, then the rows.
+    lines += [" ".join(filter(None, (about, tail))), ""]
     for caption, rows in tables.items():
         if len(tables) > 1:
             lines += [f"*{caption}:*", ""]
         lines += _table(rows) + [""]
     if result.get("picture"):
         lines += [f"![{result.get('picture_caption', result['name'])}]({result['picture']})", ""]
-    return lines + [tail, ""]
+    return lines
 
 
 def _section_of(name: str) -> str:

@@ -96,7 +96,7 @@ class SavedMatches:
     the refinement, so every refine and consensus setting shares their saved results."""
 
     def __init__(self, inner: Matcher, folder: Path, weights: str) -> None:
-        self.inner, self.folder, self.name = inner, folder, inner.name
+        self.inner, self.folder, self.name, self.weights = inner, folder, inner.name, weights
         path = DEFAULT_WEIGHTS if weights == "default" else Path(weights)
         key = {"matcher": inner.describe(),
                "weights": [weights, *((path.stat().st_size, path.stat().st_mtime_ns) if path.is_file() else ())]}
@@ -104,6 +104,11 @@ class SavedMatches:
 
     def describe(self) -> dict:
         return self.inner.describe()
+
+    def within(self, smallest_px: float, largest_px: float) -> "SavedMatches":
+        """SGBM's narrowed window, saved under its own key."""
+        narrowed = self.inner.within(smallest_px, largest_px)
+        return self if narrowed is self.inner else SavedMatches(narrowed, self.folder, self.weights)
 
     def _path(self, left_rect: np.ndarray, right_rect: np.ndarray) -> Path:
         digest = hashlib.sha1(self.key.encode() + left_rect.tobytes() + right_rect.tobytes()).hexdigest()
@@ -137,6 +142,10 @@ def main() -> None:
     parser.add_argument("--cases", type=int, default=3, help="synthetic cases (seeds 0..N-1)")
     parser.add_argument("--size", type=_size, default=(320, 256), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=6)
+    parser.add_argument("--seeds", default=None, metavar="S,S,...",
+                        help="the cases' seeds (default 0 .. --cases - 1)")
+    parser.add_argument("--family", default="default", choices=("default", "heldout"),
+                        help="the synthetic scene family (heldout: rendered unlike the training data, for reporting)")
     parser.add_argument("--motion", default="handheld", help="camera motion of the cases (poses come from ground truth)")
     parser.add_argument("--ideal", action="store_true", help="no photometric differences between the views")
     parser.add_argument("--model", default="default", help="STTR weights: default or a checkpoint file")
@@ -145,6 +154,8 @@ def main() -> None:
     parser.add_argument("--variant", action="append", type=_variant, default=None,
                         help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: every matcher)")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
+    parser.add_argument("--summary", action="store_true",
+                        help="print one row per variant, its mean over the cases (default: every case, then the means)")
     parser.add_argument("--reuse-matches", action="store_true",
                         help="keep STTR's and SGBM's outputs in OUT/matches and reuse them across rows and runs")
     args = parser.parse_args()
@@ -153,12 +164,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
         rows, notes = [], []
-        for seed in range(args.cases):
+        seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else list(range(args.cases))
+        for seed in seeds:
             case = root / f"case{seed}"
             if not (case / "ground_truth").is_dir():
                 effects = Effects.ideal() if args.ideal else Effects()
                 write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, motion=args.motion,
-                                                  instruments=args.instruments, effects=effects), progress=False)
+                                                  instruments=args.instruments, effects=effects, family=args.family),
+                                progress=False)
             for k, (label, overrides) in enumerate(variants):
                 try:
                     rows.append((f"case{seed}", label, run_case(case, root / f"case{seed}_run{k}", overrides,
@@ -168,11 +181,11 @@ def main() -> None:
                     notes.append(f"{label} on case{seed}: {exc}")
 
         w, h = args.size
-        print(f"\nMatchers through the same fusion; {args.cases} synthetic cases {w}x{h}, {args.frames} frames, "
+        print(f"\nMatchers through the same fusion; synthetic cases of the {args.family} family, {w}x{h} (seeds {', '.join(map(str, seeds))}), {args.frames} frames, "
               f"motion {args.motion}, {args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
         header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm", "fps", "matcher fps")
         print(" | ".join(f"{c:>12}" for c in header))
-        for case, matcher, r in rows:
+        for case, matcher, r in ([] if args.summary else rows):
             values = (case, matcher, f"{r['accuracy_median_mm']:.2f}", f"{r['accuracy_p90_mm']:.2f}", f"{r['completeness']:.3f}",
                       f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['fps']:.2f}",
                       f"{r['matcher_fps']:.2f}")

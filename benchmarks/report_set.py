@@ -1,0 +1,75 @@
+"""The report set against SGBM: data no default was chosen on, in one command.
+
+    python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 4] [--quick]
+
+What it runs, each writing its own result (benchmarks/results/report_*.json):
+
+* ``endostereo evaluate`` on the shared real samples (Middlebury 2014, Scene Flow, SCARED), with
+  the default STTR, the default consensus (``sttr+sgbm``, scored dense) and SGBM: 3 px error, EPE,
+  occlusion IoU (``report_shared``);
+* ``benchmarks/matchers.py --family heldout``: endoscope recordings rendered unlike the training
+  data and the tuning set (``endostereo synth --family heldout``: other geometry, solid textures,
+  sharp highlights, baselines 3 - 6 mm), each reconstructed by the default, its variants of the
+  tuning set's table (SGBM's value where the two agree; SGBM over a fixed 20 - 250 mm window), STTR
+  alone and SGBM (``report_heldout``), and the same at 1280 x 1024 (``report_heldout_1280``).
+
+Defaults are chosen on the tuning set (``endostereo synth``'s default family,
+``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
+``--quick`` runs two held-out cases of three frames (a check that everything runs, not figures).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"),
+           ("scared_d1_keyframe1_rectified", "scared"))
+MATCHERS = ("sttr", "sttr+sgbm", "sgbm")
+
+
+def _evaluate(path: Path, dataset: str, matcher: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "endostereo", "evaluate", str(path), "--dataset", dataset,
+                          "--matcher", matcher], capture_output=True, text=True, check=True).stdout
+    return json.loads(out[out.index("{"):])["total"]
+
+
+def shared_samples(shared: Path) -> None:
+    """One row per matcher: each sample's figures, as ``endostereo evaluate`` prints them."""
+    print("\nThe shared real samples (report set), endostereo evaluate with its defaults")
+    print(" | ".join(f"{c:>14}" for c in ("matcher", *(f"{d} 3px %" for _, d in SAMPLES[:2]), "scared occ IoU")))
+    for matcher in MATCHERS:
+        scores = {d: _evaluate(shared / folder, d, matcher) for folder, d in SAMPLES if (shared / folder).is_dir()}
+        cells = [f"{scores[d]['px3_error']:.2f}" if d in scores and "px3_error" in scores[d] else "-" for _, d in SAMPLES[:2]]
+        cells.append(f"{scores['scared']['occ_iou']:.3f}" if "scared" in scores else "-")
+        print(" | ".join(f"{c:>14}" for c in (matcher, *cells)))
+
+
+def heldout(out: Path, cases: int, frames: int, size: str, name: str) -> None:
+    subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout", "--cases", str(cases),
+                    "--size", size, "--frames", str(frames), "--instruments", "1", "--out", str(out / size),
+                    "--reuse-matches", "--summary", "--variant", "sttr+sgbm", "--variant", "sttr+sgbm:agreed=sgbm",
+                    "--variant", "sttr+sgbm:sgbm_window=range,depth_range_mm=20;250", "--variant", "sttr",
+                    "--variant", "sgbm", "--results-name", name], check=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data", help="the shared samples")
+    parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="cases and runs")
+    parser.add_argument("--cases", type=int, default=4, help="held-out recordings per size")
+    parser.add_argument("--quick", action="store_true", help="two cases of three frames: a check, not figures")
+    args = parser.parse_args()
+    cases, frames = (2, 3) if args.quick else (args.cases, 5)
+    suffix = "_quick" if args.quick else ""
+    heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix)
+    heldout(args.out, max(1, cases // 2), frames, "1280x1024", "report_heldout_1280" + suffix)
+    shared_samples(args.shared)
+
+
+if __name__ == "__main__":
+    from endostereo.benchmarking import record_results
+    record_results(main, "report_shared")
