@@ -10,7 +10,8 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 * ``benchmarks/matchers.py --family heldout``: endoscope recordings rendered unlike the training
   data and the tuning set (``endostereo synth --family heldout``: other geometry, solid textures,
   sharp highlights, baselines 3 - 6 mm), each reconstructed by the default, its variants of the
-  tuning set's table (SGBM's value where the two agree; SGBM over a fixed 20 - 250 mm window), STTR
+  tuning set's table (SGBM's value where the two agree; the fixed 20 - 250 mm range of before, for
+  the depth filter and SGBM's window alike), STTR
   alone and SGBM (``report_heldout``), and the same at 1280 x 1024 (``report_heldout_1280``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
@@ -72,4 +73,4 @@ def main() -> None:
 
 if __name__ == "__main__":
     from endostereo.benchmarking import record_results
-    record_results(main, "report_shared")
+    record_results(main, "report_shared_quick" if "--quick" in sys.argv else "report_shared")

@@ -119,7 +119,8 @@ def scared_rows(settings: MatchingSettings, network, wrap, sizes, confidences, p
     rect = recording.rectification
     left, right = rect.rectify(frame.left, frame.right)
     valid = rect.valid_left
-    # The consensus as reconstruct builds it; its two sides are kept for rows of their own.
+    # The consensus as reconstruct built it with the fixed 20 - 250 mm range of the date these figures
+    # were measured; its two sides are kept for rows of their own.
     matcher = build_matcher(settings, disparity_range_px(rect, DEFAULT_DEPTH_RANGE_MM), image_width=left.shape[1],
                             network=network, wrap=wrap)
     sttr, sgbm = matcher.sttr.match(left, right), matcher.sgbm.match(left, right)

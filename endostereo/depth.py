@@ -164,7 +164,7 @@ class FilterSettings:
     depth_range_mm: tuple[float, float] | None = option(
         None, "--depth-range", type=_mm, metavar=("NEAR", "FAR"), nargs=2, show_default=False,
         help="keep depths within NEAR..FAR mm (default: what the rig can show, from its focal length, baseline "
-             "and image width: plausible_depth_range_mm); SGBM alone searches the disparities of this range")
+             "and image width); SGBM searches within the disparities of this range")
     speckle_size: float = option(
         DEFAULT_SPECKLE_PX_PER_MPX, "--speckle-size", type=float, metavar="N",
         help="drop speckles: connected regions of at most N px per megapixel of the image whose disparity breaks "
@@ -177,7 +177,8 @@ class FilterSettings:
             try:
                 object.__setattr__(self, "depth_range_mm", tuple(float(v) for v in values))
             except (TypeError, ValueError):
-                raise InputError(f"--depth-range needs two numbers of mm, NEAR FAR, got {given!r}") from None
+                raise InputError(f"{flag_of(self, 'depth_range_mm')} needs two numbers of mm, NEAR FAR, "
+                                 f"got {given!r}") from None
 
     def depth_range_for(self, rect: Rectification) -> tuple[float, float]:
         """(near, far) mm in force for a recording: the one given, else :func:`plausible_depth_range_mm`."""

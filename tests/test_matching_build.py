@@ -133,7 +133,7 @@ def test_no_part_of_the_matching_package_probes_for_attributes():
     package = REPO / "endostereo" / "matching"
     probing = [f"{path.name}:{n}" for path in sorted(package.rglob("*.py"))
                for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
-               if re.search(r"\bhasattr\(", line)]
+               if re.search(r"\bhasattr\(|\bgetattr\([^)]*,[^)]*,", line)]
     assert probing == [], "a matcher's parts call the Matcher protocol and read MatchResult fields, never probe"
 
 
@@ -149,3 +149,15 @@ def test_sgbm_block_size_reaches_sgbm_and_the_fingerprint_of_the_runs_that_use_i
     for bad in (4, 0, -3):
         with pytest.raises(InputError, match="--sgbm-block-size must be an odd number of px"):
             MatchingSettings(sgbm_block_size=bad).validate()
+
+
+def test_the_default_parts_get_the_windows_and_sizes_the_settings_name():
+    """Independent of the wiring above: the numbers each part must end up with."""
+    built = build_matcher(MatchingSettings(), (10.2, 99.6), image_width=640, network=sttr_tiny())
+    sgbm = built.sgbm
+    assert (sgbm.min_disparity_px, sgbm.num_disparities) == (10, 96)  # 10 .. 100 rounded up to 16s
+    assert built.sttr.inner.scales == (1.0, 0.75, 0.5) and built.sttr.inner.max_width_px == 1024
+    assert built.sttr.config.iterations == 3 and built.sttr.inner.inner.stride == 3
+    assert (built.agreement_px, built.agreed, built.sgbm_window) == (2.0, "mean", "sttr")
+    capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 999), image_width=640)
+    assert capped.num_disparities == 320  # at most half the width

@@ -139,3 +139,30 @@ def test_every_matching_field_belongs_to_exactly_one_part():
 
     parts = ("matcher",) + matching._STTR_FIELDS + matching._SGBM_FIELDS + matching._CONSENSUS_FIELDS
     assert sorted(parts) == sorted(f.name for f in dataclasses.fields(MatchingSettings))
+
+
+def test_poses_given_as_static_or_by_another_path_resume_the_same_run(tmp_path, monkeypatch):
+    assert ReconstructSettings.from_values(poses="static").fingerprint() == ReconstructSettings().fingerprint()
+    assert "pose_unit" not in ReconstructSettings.from_values(pose_unit="m").fingerprint()["fusion"]
+    poses = tmp_path / "poses.txt"
+    monkeypatch.chdir(tmp_path)
+    by_name = ReconstructSettings.from_values(poses="poses.txt", pose_unit="cm").fingerprint()["fusion"]
+    assert by_name["poses"] == str(poses.resolve()) and by_name["pose_unit"] == "cm"
+    assert ReconstructSettings.from_values(poses=str(poses), pose_unit="cm").fingerprint()["fusion"] == by_name
+
+
+def test_the_threshold_in_force_is_named_by_its_flag_when_a_resume_is_refused():
+    lines = changed_settings(ReconstructSettings.from_values(matcher="sgbm").fingerprint(),
+                             ReconstructSettings.from_values(matcher="sgbm", min_confidence=0.5).fingerprint())
+    assert lines == ["--min-confidence (in force): 0.0 -> 0.5"]
+
+
+def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings.from_values(matcher="sttr", sgbm_block_size=7, agreed="sgbm").validate()
+        ReconstructSettings.from_values(matcher="sgbm", sttr_refine=0).validate()
+        ReconstructSettings.from_values(sgbm_block_size=7).validate()  # the consensus uses it: no warning
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert warned == ["--matcher sttr ignores --sgbm-block-size, --agreed", "--matcher sgbm ignores --sttr-refine"]

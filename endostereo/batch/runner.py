@@ -33,8 +33,8 @@ log = logging.getLogger(__name__)
 
 BATCH_NAME = "batch.json"
 #: Settings that name files: made absolute here, since workers do not share the driver's folder.
-_PATH_SETTINGS = ("calibration", "model", "poses")
-_NOT_PATHS = ("default", "static", "estimate")
+_PATH_SETTINGS = ("calibration", "model", "poses", "instrument_masks", "instrument_segmenter")
+_NOT_PATHS = ("default", "static", "estimate", "auto", "off")
 
 
 @dataclass
@@ -133,7 +133,7 @@ def prepare_overrides(overrides: dict | None) -> dict:
 
 def _completed_report(case: Case, overrides: dict) -> dict | None:
     """The case's report.json when an earlier run finished it with the same settings."""
-    from endostereo.pipeline import ReconstructSettings, is_complete, read_report
+    from endostereo.pipeline import REPORT_FORMAT_VERSION, ReconstructSettings, is_complete, read_report
 
     if not is_complete(case.out_dir):
         return None
@@ -143,7 +143,8 @@ def _completed_report(case: Case, overrides: dict) -> dict | None:
     except Exception:  # noqa: BLE001 - the task reports it properly
         return None
     # Through JSON, as report.json stores it (tuples become lists).
-    if report.get("settings_fingerprint") != json.loads(json.dumps(settings.fingerprint())):
+    if report.get("version") != REPORT_FORMAT_VERSION or \
+            report.get("settings_fingerprint") != json.loads(json.dumps(settings.fingerprint())):
         return None  # the task resumes it and says which setting differs
     return report
 

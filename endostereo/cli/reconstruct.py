@@ -96,7 +96,7 @@ def settings_from_args(args: argparse.Namespace) -> ReconstructSettings:
 def _adapted(args: argparse.Namespace, settings: ReconstructSettings) -> ReconstructSettings:
     """The settings with STTR adapted to the recording first (``--adapt``): its weights in
     OUT/adapted_sttr.pt, which ``--resume`` reuses instead of adapting again."""
-    from endostereo.pipeline.journal import has_previous_run, read_report
+    from endostereo.pipeline.journal import check_format, has_previous_run, read_report
     from endostereo.train.adapt import adapt_recording
 
     if not settings.matching.uses_sttr:
@@ -107,7 +107,10 @@ def _adapted(args: argparse.Namespace, settings: ReconstructSettings) -> Reconst
     # Refuse before spending minutes on a run that cannot start: a resume must continue a run
     # made with these very weights, or frames of two networks would be fused together.
     if has_previous_run(out, settings) and settings.run.resume:
-        before = (read_report(out) or {}).get("settings_fingerprint", {}).get("matching", {}).get("model")
+        report = read_report(out) or {}
+        if report:
+            check_format(out, report)
+        before = report.get("settings_fingerprint", {}).get("matching", {}).get("model")
         if before != str(weights) or not weights.is_file():
             raise InputError(f"cannot resume {out} with --adapt: the previous run used "
                              f"{before or 'other weights'}{'' if weights.is_file() else f' and {weights} is gone'}; "

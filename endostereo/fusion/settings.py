@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 
 from endostereo.fusion.fading import DEFAULT_KEYFRAME_EVERY, DEFAULT_MEMORY_S
 from endostereo.fusion.tsdf import DEFAULT_TRUNCATION_MM, DEFAULT_VOXEL_SIZE_MM
@@ -40,6 +41,12 @@ class FusionSettings:
     def relevant(self) -> dict:
         """The fields that decide results (a static scene has no memory or keyframes)."""
         values = dataclasses.asdict(self)
+        # No poses given and "static" are the same run; a file is named absolutely (the same file
+        # by another relative path is the same run), and its unit matters only with a file.
+        poses = self.poses or "static"
+        values["poses"] = poses if poses in ("static", "estimate") else str(Path(poses).resolve())
+        if values["poses"] in ("static", "estimate"):
+            values.pop("pose_unit")
         if self.scene == "static":
             values.pop("memory_s")
             values.pop("keyframe_every")

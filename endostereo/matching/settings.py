@@ -131,6 +131,12 @@ class MatchingSettings:
             keep += [k for k in _CONSENSUS_FIELDS if not (k == "max_spread_px" and len(self.sttr_scales) == 1)]
         return {k: values[k] for k in keep}
 
+    def unused(self) -> list[str]:
+        """The flags set away from their defaults that this matcher does not use (for a warning)."""
+        used = set(self.relevant())
+        return [flag_of(self, k) for k in (*_STTR_FIELDS, *_SGBM_FIELDS, *_CONSENSUS_FIELDS)
+                if k not in used and k != "max_spread_px" and getattr(self, k) != getattr(MatchingSettings, k)]
+
     def validate(self) -> None:
         """Raise InputError, naming the flag, for a value no run can use."""
         flag = lambda name: flag_of(self, name)  # noqa: E731

@@ -57,9 +57,7 @@ class SttrMatcher:
         return cls(sttr.load(source, device=torch_device(device)), stride=stride, mode=mode)
 
     def describe(self) -> dict:
-        config = getattr(self.model, "config", None)
-        return {"name": self.name, "stride": self.stride, "mode": self.mode,
-                "config": config.to_dict() if config is not None else None,
+        return {"name": self.name, "stride": self.stride, "mode": self.mode, "config": self.model.config.to_dict(),
                 "device": str(next(self.model.parameters()).device)}
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:

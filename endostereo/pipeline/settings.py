@@ -181,7 +181,7 @@ class ReconstructSettings:
         values.update(overrides)
         try:
             return cls.from_values(**values)
-        except TypeError as exc:  # a manifest value of the wrong kind for a group's field
+        except (TypeError, InputError) as exc:  # a manifest value of the wrong kind for a group's field
             raise InputError(f"{manifest.path or video_dir}: {exc}") from None
 
     def validate(self) -> None:
@@ -190,10 +190,9 @@ class ReconstructSettings:
         for name in GROUPS:
             getattr(self, name).validate()
         m = self.matching
-        consensus = ("agreement_px", "max_roughness_px", "max_spread_px")
-        if m.matcher != "sttr+sgbm" and any(getattr(m, k) != getattr(MatchingSettings, k) for k in consensus):
-            log.warning("%s are for --matcher sttr+sgbm; --matcher %s ignores them",
-                        ", ".join(flag_of(m, k) for k in consensus), m.matcher)
+        unused = m.unused()
+        if unused:
+            log.warning("--matcher %s ignores %s", m.matcher, ", ".join(unused))
         elif len(m.sttr_scales) == 1 and m.max_spread_px != MatchingSettings.max_spread_px:
             log.warning("--max-spread compares STTR's sizes; with --sttr-scales %g there is one, so it does nothing",
                         m.sttr_scales[0])
@@ -235,7 +234,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
         cls = GROUPS.get(group)
         for key in sorted(set(old) | set(new)):
             if old.get(key, "-") != new.get(key, "-"):
-                name = flag_of(cls, key) if cls is not None and key in GROUP_OF else key
+                name = flag_of(cls, key) if cls is not None and key in GROUP_OF else \
+                    "--min-confidence (in force)" if key == "confidence_threshold" else key
                 changed.append(f"{name}: {old.get(key, '-')!r} -> {new.get(key, '-')!r}")
     return changed
 
