@@ -166,3 +166,23 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
         ReconstructSettings.from_values(sgbm_block_size=7).validate()  # the consensus uses it: no warning
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert warned == ["--matcher sttr ignores --sgbm-block-size, --agreed", "--matcher sgbm ignores --sttr-refine"]
+
+
+def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):
+    import json
+
+    from endostereo.pipeline import REPORT_FORMAT_VERSION
+    from endostereo.pipeline.journal import finished_report
+
+    settings = ReconstructSettings.from_values(matcher="sgbm")
+    report = {"status": "complete", "version": REPORT_FORMAT_VERSION, "settings_fingerprint": settings.fingerprint(),
+              "frames": {"selected": 5}}
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    assert finished_report(tmp_path, settings, 5) == report
+    assert finished_report(tmp_path, settings) == report
+    assert finished_report(tmp_path, settings, 6) is None  # other frames
+    assert finished_report(tmp_path, settings.replace(voxel_size_mm=1.0), 5) is None  # other settings
+    assert finished_report(tmp_path, settings.replace(prefetch=9), 5) == report  # run control only
+    for other in ({"version": REPORT_FORMAT_VERSION - 1}, {"status": "interrupted"}):
+        (tmp_path / "report.json").write_text(json.dumps({**report, **other}))
+        assert finished_report(tmp_path, settings, 5) is None

@@ -15,7 +15,6 @@ Fault handling:
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -133,20 +132,16 @@ def prepare_overrides(overrides: dict | None) -> dict:
 
 def _completed_report(case: Case, overrides: dict) -> dict | None:
     """The case's report.json when an earlier run finished it with the same settings."""
-    from endostereo.pipeline import REPORT_FORMAT_VERSION, ReconstructSettings, is_complete, read_report
+    from endostereo.pipeline import ReconstructSettings, is_complete
+    from endostereo.pipeline.journal import finished_report
 
     if not is_complete(case.out_dir):
         return None
-    report = read_report(case.out_dir)
     try:
         settings = ReconstructSettings.load(case.video_dir, **{**overrides, "resume": True, "overwrite": False})
     except Exception:  # noqa: BLE001 - the task reports it properly
         return None
-    # Through JSON, as report.json stores it (tuples become lists).
-    if report.get("version") != REPORT_FORMAT_VERSION or \
-            report.get("settings_fingerprint") != json.loads(json.dumps(settings.fingerprint())):
-        return None  # the task resumes it and says which setting differs
-    return report
+    return finished_report(case.out_dir, settings)  # None: the task resumes it and says which setting differs
 
 
 def _short(exc: BaseException) -> str:

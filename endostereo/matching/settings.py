@@ -135,7 +135,8 @@ class MatchingSettings:
         """The flags set away from their defaults that this matcher does not use (for a warning)."""
         used = set(self.relevant())
         return [flag_of(self, k) for k in (*_STTR_FIELDS, *_SGBM_FIELDS, *_CONSENSUS_FIELDS)
-                if k not in used and k != "max_spread_px" and getattr(self, k) != getattr(MatchingSettings, k)]
+                if k not in used and getattr(self, k) != getattr(MatchingSettings, k)
+                and not (k == "max_spread_px" and self.matcher == "sttr+sgbm")]  # one size: its own warning
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for a value no run can use."""

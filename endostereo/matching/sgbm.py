@@ -133,7 +133,7 @@ class SgbmMatcher:
         if high < low:
             raise ValueError(f"disparities {smallest_px:g}..{largest_px:g} px lie outside SGBM's window "
                              f"{self.min_disparity_px}..{self.largest_px} px")
-        if (low, high - low + 1) == (self.min_disparity_px, self.num_disparities) or high - low + 1 >= self.num_disparities:
+        if high - low + 1 >= self.num_disparities:  # no narrower than its own window
             return self
         return SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, **self._options)
 

@@ -72,6 +72,18 @@ def check_format(out: Path, report: dict) -> None:
                          f"{made_by}, or start over here with --overwrite")
 
 
+def finished_report(out: Path, settings: ReconstructSettings, selected: int | None = None) -> dict | None:
+    """OUT's report.json when it holds a complete run of this report format made with these
+    settings (and, given ``selected``, as many selected frames), else None."""
+    report = read_report(out)
+    if not report or report.get("status") != "complete" or report.get("version") != REPORT_FORMAT_VERSION \
+            or report.get("settings_fingerprint") != settings.fingerprint():
+        return None
+    if selected is not None and report.get("frames", {}).get("selected") != selected:
+        return None
+    return report
+
+
 def is_complete(out_dir: str | Path) -> bool:
     """Whether ``out_dir`` holds a finished run (report.json ``"status": "complete"``)."""
     report = read_report(out_dir)
@@ -122,7 +134,7 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
     if report:
         check_format(out, report)
         before = report.get("settings_fingerprint") or {}
-        changed = changed_settings(before, json.loads(json.dumps(settings.fingerprint())))
+        changed = changed_settings(before, settings.fingerprint())
         if changed:
             raise InputError(f"cannot resume {out}: settings differ from the previous run ({'; '.join(changed)}); "
                              "use the same settings, or --overwrite")

@@ -2,7 +2,6 @@
 ``rectify_recording()`` for ``endostereo rectify``."""
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Callable, Iterable
@@ -20,10 +19,10 @@ from endostereo.io.ply import read_mesh_ply
 from endostereo.matching import Matcher, torch_device
 from endostereo.matching import build_matcher as build_matching
 from endostereo.pipeline.journal import (
-    JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, is_complete, previous_run, read_report,
+    JOURNAL_NAME, RECORDING_NAME, RECTIFICATION_NAME, Journal, finished_report, previous_run,
 )
 from endostereo.pipeline.recording import open_recording
-from endostereo.pipeline.settings import REPORT_FORMAT_VERSION, ReconstructSettings
+from endostereo.pipeline.settings import ReconstructSettings
 from endostereo.pipeline.report import finish_report, sink_meta, start_report
 from endostereo.pipeline.stages import Run
 from endostereo.results import RunSummary
@@ -150,12 +149,8 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
 def _finished(out: Path, settings: ReconstructSettings, selected: int) -> RunSummary | None:
     """The summary of the finished run in ``out`` when ``--resume`` asks for one made with these
     settings and frames, else None."""
-    if not (settings.run.resume and is_complete(out)):
-        return None
-    report = read_report(out)
-    if report.get("version") != REPORT_FORMAT_VERSION or \
-            report.get("settings_fingerprint") != json.loads(json.dumps(settings.fingerprint())) or \
-            report.get("frames", {}).get("selected") != selected:
+    report = finished_report(out, settings, selected) if settings.run.resume else None
+    if report is None:
         return None
     log.info("%s is already complete", out)
     return _finished_summary(out, report)

@@ -21,6 +21,7 @@ and the report format version (:data:`REPORT_FORMAT_VERSION`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,11 +219,12 @@ class ReconstructSettings:
 
     def fingerprint(self) -> dict:
         """The settings that determine results (compared on resume): every group but run
-        control, each with the fields that decide its results for this run."""
-        return {"ingest": self.ingest.relevant(), "matching": self.matching.relevant(),
+        control, each with the fields that decide its results for this run; as report.json holds
+        it (builtin JSON types: tuples are lists), so the two compare directly."""
+        return json.loads(json.dumps({"ingest": self.ingest.relevant(), "matching": self.matching.relevant(),
                 "filtering": self.filtering.relevant(self.matching.matcher),
                 "instruments": self.instruments.relevant(), "fusion": self.fusion.relevant(),
-                "outputs": self.outputs.relevant()}
+                "outputs": self.outputs.relevant()}))
 
 
 def changed_settings(before: dict, now: dict) -> list[str]:
