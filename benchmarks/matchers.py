@@ -15,6 +15,9 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 * depth err: median |depth - true depth| of the kept pixels, mm;
 * fps: frames per second of the whole pipeline, and of the matcher alone.
 
+With an ``sgbm`` row, the recordings where each other row's mesh beats SGBM's on each measure,
+and on all three, are counted (a last column with ``--summary``, else a second table).
+
 ``--variant`` replaces the three default rows (``sttr+sgbm``, ``sttr`` and ``sgbm``, each with
 the default settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
 sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such, lists with
@@ -69,6 +72,14 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
     occluded, visible, errors = (np.concatenate(x) for x in (occluded, visible, errors))
     return {"occ_drop": float(occluded.mean()) if occluded.size else float("nan"),
             "vis_drop": float(visible.mean()), "depth_err_mm": float(np.median(errors)) if errors.size else float("nan")}
+
+
+def beats_sgbm(pairs: list[tuple[dict, dict]]) -> tuple[int, int, int, int]:
+    """Of (row, SGBM's row on the same recording) pairs: how many rows have the lower median
+    error, the lower p90 error, the higher completeness, and all three."""
+    wins = [(r["accuracy_median_mm"] < g["accuracy_median_mm"], r["accuracy_p90_mm"] < g["accuracy_p90_mm"],
+             r["completeness"] > g["completeness"]) for r, g in pairs]
+    return (*(sum(w[k] for w in wins) for k in range(3)), sum(all(w) for w in wins))
 
 
 def _variant(text: str) -> tuple[str, dict]:
@@ -183,7 +194,15 @@ def main() -> None:
         w, h = args.size
         print(f"\nMatchers through the same fusion; synthetic cases of the {args.family} family, {w}x{h} (seeds {', '.join(map(str, seeds))}), {args.frames} frames, "
               f"motion {args.motion}, {args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
-        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm", "fps", "matcher fps")
+        sgbm = {case: r for case, m, r in rows if m == "sgbm"}
+        wins = {label: beats_sgbm([(r, sgbm[case]) for case, m, r in rows if m == label and case in sgbm])
+                for label, _ in variants if sgbm and label != "sgbm"}
+        scored = ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm")
+        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm")
+        if args.summary:
+            header += ((f"beats sgbm of {len(sgbm)}: med / p90 / compl / all",) if wins else ())
+        else:
+            header += ("fps", "matcher fps")
         print(" | ".join(f"{c:>12}" for c in header))
         for case, matcher, r in ([] if args.summary else rows):
             values = (case, matcher, f"{r['accuracy_median_mm']:.2f}", f"{r['accuracy_p90_mm']:.2f}", f"{r['completeness']:.3f}",
@@ -193,9 +212,16 @@ def main() -> None:
         for label, _ in variants:
             mine = [r for _, m, r in rows if m == label]
             if mine:
-                print(f"{'mean':>12} | {label:>12} | " + " | ".join(
-                    f"{np.mean([r[k] for r in mine]):>12.3f}" for k in
-                    ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm")))
+                cells = [f"{np.mean([r[k] for r in mine]):>12.3f}" for k in scored]
+                if args.summary and wins:
+                    cells.append(" / ".join(map(str, wins[label])) if label in wins else "-")
+                print(f"{'mean':>12} | {label:>12} | " + " | ".join(cells))
+        if wins and not args.summary:
+            print(f"\nRecordings (of {len(sgbm)}) where each matcher's mesh beats sgbm's: lower median and p90 "
+                  "error, higher completeness, all three")
+            print(" | ".join(f"{c:>12}" for c in ("matcher", "acc med", "acc p90", "compl", "all three")))
+            for label, counts in wins.items():
+                print(" | ".join(f"{v:>12}" for v in (label, *counts)))
         for note in dict.fromkeys(notes):
             print("note:", note)
 

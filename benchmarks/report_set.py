@@ -1,6 +1,6 @@
 """The report set against SGBM: data no default was chosen on, in one command.
 
-    python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 4] [--quick]
+    python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
 
@@ -10,9 +10,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 * ``benchmarks/matchers.py --family heldout``: endoscope recordings rendered unlike the training
   data and the tuning set (``endostereo synth --family heldout``: other geometry, solid textures,
   sharp highlights, baselines 3 - 6 mm), each reconstructed by the default, its variants of the
-  tuning set's table (SGBM's value where the two agree; the fixed 20 - 250 mm range of before, for
-  the depth filter and SGBM's window alike), STTR
-  alone and SGBM (``report_heldout``), and the same at 1280 x 1024 (``report_heldout_1280``).
+  tuning set's tables (SGBM's value where the two agree; STTR not shifted onto SGBM), STTR alone
+  and SGBM, with the count of recordings where each beats SGBM (``report_heldout``), and the same
+  at 1280 x 1024 on half as many recordings (``report_heldout_1280``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
@@ -53,7 +53,7 @@ def heldout(out: Path, cases: int, frames: int, size: str, name: str) -> None:
     subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout", "--cases", str(cases),
                     "--size", size, "--frames", str(frames), "--instruments", "1", "--out", str(out / size),
                     "--reuse-matches", "--summary", "--variant", "sttr+sgbm", "--variant", "sttr+sgbm:agreed=sgbm",
-                    "--variant", "sttr+sgbm:sgbm_window=range,depth_range_mm=20;250", "--variant", "sttr",
+                    "--variant", "sttr+sgbm:sttr_offset=none", "--variant", "sttr",
                     "--variant", "sgbm", "--results-name", name], check=True)
 
 
@@ -61,7 +61,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data", help="the shared samples")
     parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="cases and runs")
-    parser.add_argument("--cases", type=int, default=4, help="held-out recordings per size")
+    parser.add_argument("--cases", type=int, default=8, help="held-out recordings at 640 x 512 (half as many at 1280 x 1024)")
     parser.add_argument("--quick", action="store_true", help="two cases of three frames: a check, not figures")
     args = parser.parse_args()
     cases, frames = (2, 3) if args.quick else (args.cases, 5)

@@ -12,7 +12,7 @@ from endostereo.matching import (
     MATCHERS, ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MatchResult, MultiScaleMatcher,
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
-from endostereo.matching.consensus import sttr_window_px
+from endostereo.matching.consensus import sttr_offset_px, sttr_window_px
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
 
@@ -104,7 +104,7 @@ def test_consensus_rules_pixel_by_pixel():
     sgbm_d[2, 8:14] = np.nan  # no answer around the island
     sttr_occ = np.full((h, w), 0.1, np.float32)
     sttr_conf = np.full((h, w), 0.6, np.float32)
-    out = ConsensusMatcher(None, None).combine(_result(sttr_d, sttr_occ, sttr_conf), _result(sgbm_d, sgbm_occ))
+    out = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, sttr_occ, sttr_conf), _result(sgbm_d, sgbm_occ))
     d = out.disparity_px
 
     smooth_rows = slice(0, 11)  # windows of rows 11 and 12 reach the rough rows
@@ -188,14 +188,14 @@ def test_consensus_reads_the_working_size_and_the_spread_from_sttrs_result():
     left = right = np.zeros((8, 8, 3), np.uint8)
     for k in (1, 2):
         sttr = _result(sttr_d, spread_px=spread, downscale=k)
-        out = ConsensusMatcher(Given(sttr), Given(_result(sgbm_d))).match(left, right)
+        out = ConsensusMatcher(Given(sttr), Given(_result(sgbm_d)), sttr_offset="none").match(left, right)
         w = 1.0 / (1.0 + k * k)
         np.testing.assert_allclose(out.disparity_px[:, 4:], w * 10.0 + (1 - w) * 11.0, atol=1e-6)
         np.testing.assert_array_equal(out.disparity_px[:, :4], 10.0)
         rough = out.confidence[:4, :4] == 0  # STTR alone where its sizes spread
         assert rough.all() if k == 1 else not rough.any()
         assert (out.confidence[4:, :4] == np.float32(0.7)).all()
-    plain = ConsensusMatcher(Given(_result(sttr_d)), Given(_result(sgbm_d))).match(left, right)
+    plain = ConsensusMatcher(Given(_result(sttr_d)), Given(_result(sgbm_d)), sttr_offset="none").match(left, right)
     assert (plain.confidence == np.float32(0.7)).all()
 
 
@@ -228,8 +228,8 @@ def test_consensus_thresholds_are_what_decides():
     sgbm_d[:, :4] = np.nan
     ys, xs = np.mgrid[0:8, 0:8]
     sttr_noisy = sttr_d + np.where((xs + ys) % 2 == 0, 0.5, -0.5).astype(np.float32)  # no plane fits a checkerboard
-    strict = ConsensusMatcher(None, None).combine(_result(sttr_noisy), _result(sgbm_d))
-    loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0).combine(
+    strict = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_noisy), _result(sgbm_d))
+    loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0, sttr_offset="none").combine(
         _result(sttr_noisy), _result(sgbm_d))
     # 2.4 - 3.4 px apart and STTR too rough for 0.2 px: SGBM's answer, trusted; where SGBM has
     # none, STTR's rough one, untrusted.
@@ -244,7 +244,7 @@ def test_consensus_thresholds_are_what_decides():
     with pytest.raises(ValueError, match="roughness_window"):
         ConsensusMatcher(None, None, roughness_window=4)
     with pytest.raises(ValueError, match="differ in shape"):
-        ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d[:4]))
+        ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d[:4]))
 
 
 def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
@@ -357,8 +357,8 @@ def test_sttr_scales_setting_reads_a_list_or_text_and_refuses_what_no_run_can_us
 def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
     sttr_d = np.full((8, 8), 10.0, np.float32)
     sgbm_d = np.full((8, 8), 11.0, np.float32)
-    full = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
-    half = ConsensusMatcher(None, None).combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
+    full = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    half = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
     np.testing.assert_allclose(full, 10.5, atol=1e-6)  # equal weights
     np.testing.assert_allclose(half, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # inverse variances 1 : 4
 
@@ -389,8 +389,8 @@ def test_agreed_sgbm_keeps_sgbms_sub_pixel_value_where_the_two_agree():
     sttr_d = truth + 1.5  # roughly right: within the 2 px agreement, off by 1.5 px
     sgbm_d = truth + 0.125
     sgbm_d[:, :3] = np.nan  # SGBM silent: STTR's value there, whatever the rule
-    mean = ConsensusMatcher(None, None).combine(_result(sttr_d), _result(sgbm_d)).disparity_px
-    kept = ConsensusMatcher(None, None, agreed="sgbm").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    mean = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    kept = ConsensusMatcher(None, None, agreed="sgbm", sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
     np.testing.assert_array_equal(kept[:, 3:], sgbm_d[:, 3:])
     np.testing.assert_allclose(mean[:, 3:], truth[:, 3:] + (1.5 + 0.125) / 2, atol=1e-5)
     np.testing.assert_array_equal(kept[:, :3], sttr_d[:, :3])
@@ -420,7 +420,8 @@ def test_sgbm_searches_the_disparities_sttr_finds_widened():
 
 def test_the_consensus_finds_near_tissue_beyond_a_fixed_window():
     """A textured plane at 150 px: SGBM over a fixed 0..63 window cannot match it; guided by an
-    STTR that says about 150 px, it can, and the consensus keeps SGBM's sub-pixel answers."""
+    STTR that says about 150 px, it can, and the consensus keeps SGBM's sub-pixel answers (STTR,
+    0.8 px off everywhere, is shifted onto SGBM first, so the kept mean is SGBM's value)."""
     rng = np.random.default_rng(3)
     h, w, shift = 96, 400, 150
     texture = cv2.GaussianBlur(rng.integers(0, 255, (h, w + shift, 3)).astype(np.uint8), (3, 3), 0)
@@ -430,10 +431,54 @@ def test_the_consensus_finds_near_tissue_beyond_a_fixed_window():
     guided = ConsensusMatcher(Given(sttr), wide).match(left, right)
     fixed = ConsensusMatcher(Given(sttr), wide.within(0, 63), sgbm_window="range").match(left, right)
     inside = np.s_[:, shift + 20:-20]  # pixels whose match lies in the right view
-    np.testing.assert_allclose(np.nanmedian(guided.disparity_px[inside]), shift + 0.4, atol=0.25)  # the mean of the two
+    np.testing.assert_allclose(np.nanmedian(guided.disparity_px[inside]), shift, atol=0.25)
     assert np.mean(guided.confidence[inside] > 0) > 0.9
     # Over a fixed window that misses the plane SGBM contributes nothing: STTR's rough value stays.
     assert np.mean(fixed.disparity_px[inside] == np.float32(shift + 0.8)) > 0.9
     assert np.mean(guided.disparity_px[inside] == np.float32(shift + 0.8)) < 0.1
     with pytest.raises(ValueError, match="sgbm_window"):
         ConsensusMatcher(None, None, sgbm_window="fixed")
+
+
+def test_sttr_offset_is_the_median_difference_where_the_two_agree():
+    # 100 pixels: 70 where STTR is 0.6 px too large, 10 at 1.9 px too large (still agreeing),
+    # 15 wrong matches 25 px off and 5 where SGBM is silent; the median of the 80 agreeing is -0.6.
+    sgbm = np.full(100, 40.0, np.float32)
+    sttr = sgbm + np.float32(0.6)
+    sttr[70:80] = 41.9
+    sttr[80:95] = 15.0
+    sgbm[95:] = np.nan
+    assert sttr_offset_px(sttr.reshape(10, 10), sgbm.reshape(10, 10)) == pytest.approx(-0.6, abs=1e-5)
+
+
+def test_sttr_offset_near_the_agreement_limit_is_measured_whole():
+    # STTR 1.9 px too large, +-0.1 and +-0.3 px around it: a single pass within 2 px drops the
+    # -2.2 px quarter and reads -1.8; the second pass, centred there, takes all four: -1.9.
+    sgbm = np.full((4, 25), 50.0, np.float32)
+    sttr = sgbm + np.array([2.2, 2.0, 1.8, 1.6], np.float32)[:, None]
+    assert sttr_offset_px(sttr, sgbm) == pytest.approx(-1.9, abs=1e-5)
+
+
+def test_sttr_offset_is_zero_where_too_few_pixels_agree():
+    sgbm = np.full((20, 20), np.nan, np.float32)
+    sgbm[0, :3] = 30.0  # 3 of 400 agreeing pixels: under 1 %
+    assert sttr_offset_px(np.full((20, 20), 30.5, np.float32), sgbm) == 0.0
+    assert sttr_offset_px(np.full((20, 20), np.nan, np.float32), np.full((20, 20), 30.0, np.float32)) == 0.0
+
+
+def test_consensus_shifts_a_biased_sttr_onto_sgbm_where_sgbm_is_silent():
+    """STTR 0.75 px too large on a slanted plane; SGBM exact on its right half, silent on the left:
+    shifted, STTR fills the left half with the true disparity; unshifted, it is 0.75 px off there."""
+    xs = np.mgrid[0:16, 0:32][1].astype(np.float32)
+    truth = 60.0 + 0.5 * xs
+    sgbm_d = truth.copy()
+    sgbm_d[:, :16] = np.nan
+    sttr = _result(truth + np.float32(0.75))
+    shifted = ConsensusMatcher(None, None).combine(sttr, _result(sgbm_d))
+    plain = ConsensusMatcher(None, None, sttr_offset="none").combine(sttr, _result(sgbm_d))
+    np.testing.assert_allclose(shifted.disparity_px, truth, atol=1e-5)
+    np.testing.assert_allclose(plain.disparity_px[:, :16], truth[:, :16] + 0.75, atol=1e-5)
+    np.testing.assert_allclose(plain.disparity_px[:, 16:], truth[:, 16:] + 0.375, atol=1e-5)  # the mean of the two
+    assert (shifted.confidence == np.float32(0.7)).all()
+    with pytest.raises(ValueError, match="sttr_offset must be one of sgbm, none"):
+        ConsensusMatcher(None, None, sttr_offset="mean")

@@ -60,4 +60,5 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
     if settings.matcher == "sttr":
         return stm
     return ConsensusMatcher(stm, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
-                            max_spread_px=settings.max_spread_px, agreed=settings.agreed, sgbm_window=settings.sgbm_window)
+                            max_spread_px=settings.max_spread_px, agreed=settings.agreed, sgbm_window=settings.sgbm_window,
+                            sttr_offset=settings.sttr_offset)

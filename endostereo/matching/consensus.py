@@ -28,7 +28,14 @@ STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`
 it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels at any
 positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
 the two conflict and STTR is smooth, SGBM was wrong less often than STTR, hence SGBM's value
-there. The measurements behind these rules are in docs/reconstruct.md, "Decisions".
+there.
+
+The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
+everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
+pixel STTR fills. SGBM's sub-pixel disparity carries no such bias, so with ``sttr_offset="sgbm"``
+STTR's disparity is first shifted, per pair, by the median of SGBM's minus STTR's over the pixels
+where the two agree (:func:`sttr_offset_px`). The measurements behind these rules are in
+docs/reconstruct.md, "Decisions".
 """
 from __future__ import annotations
 
@@ -56,6 +63,13 @@ DEFAULT_AGREED = "mean"
 #: disparities STTR finds in the pair, widened (:func:`sttr_window_px`); "range", SGBM's whole window.
 SGBM_WINDOWS = ("sttr", "range")
 DEFAULT_SGBM_WINDOW = "sttr"
+#: How STTR's disparity is shifted before the two are combined (:class:`ConsensusMatcher`
+#: ``sttr_offset``): "sgbm", by its median offset to SGBM where they agree (:func:`sttr_offset_px`);
+#: "none", not at all.
+STTR_OFFSETS = ("sgbm", "none")
+DEFAULT_STTR_OFFSET = "sgbm"
+#: The offset is measured only when at least this share of the pixels agree (fewer say too little).
+_MIN_OFFSET_SHARE = 0.01
 #: STTR's disparities that set SGBM's window: these percentiles of its finite ones, ...
 _WINDOW_PERCENTILES = (0.5, 99.5)
 #: ... widened by this share of the largest and this many px on each side.
@@ -126,6 +140,31 @@ def sttr_window_px(sttr: MatchResult) -> tuple[float, float] | None:
     return max(0.0, float(low) - margin), float(high) + margin
 
 
+def sttr_offset_px(sttr_px: np.ndarray, sgbm_px: np.ndarray, agreement_px: float = DEFAULT_AGREEMENT_PX) -> float:
+    """The shift that brings STTR's disparity onto SGBM's, px: the median of ``sgbm - sttr`` over
+    the pixels where the two differ by at most ``agreement_px``, taken twice, the second time over
+    the pixels within ``agreement_px`` of the first median (a bias near the agreement limit would
+    otherwise be cut off on one side and underestimated). 0 when fewer than 1 % of the pixels agree.
+
+    Args:
+        sttr_px, sgbm_px: H x W float disparities of the same pair, px; NaN where a matcher has no
+            (trustworthy) answer.
+        agreement_px: the agreement limit, px.
+    Returns:
+        The offset, px, at most ``2 * agreement_px`` in magnitude.
+    """
+    with np.errstate(invalid="ignore"):
+        difference = (sgbm_px - sttr_px).ravel()
+        difference = difference[np.isfinite(difference)]
+    offset, needed = 0.0, _MIN_OFFSET_SHARE * sttr_px.size
+    for _ in range(2):
+        near = difference[np.abs(difference - offset) <= agreement_px]
+        if near.size < needed:
+            break
+        offset = float(np.median(near))
+    return offset
+
+
 class ConsensusMatcher:
     """STTR and SGBM on the same pair, combined as the module docstring says.
 
@@ -146,6 +185,8 @@ class ConsensusMatcher:
         sgbm_window: where SGBM searches: "sttr", the disparities STTR found in the same pair
             (:func:`sttr_window_px`, within SGBM's own window: ``sgbm.within``), so no range is
             fixed in advance and SGBM searches no more than it must; "range", its whole window.
+        sttr_offset: "sgbm": STTR's disparity is first shifted by its offset to SGBM
+            (:func:`sttr_offset_px`, the same shift at every pixel of the pair); "none": as given.
     """
 
     name = "sttr+sgbm"
@@ -154,7 +195,9 @@ class ConsensusMatcher:
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
                  max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
-                 sgbm_window: str = DEFAULT_SGBM_WINDOW) -> None:
+                 sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET) -> None:
+        if sttr_offset not in STTR_OFFSETS:
+            raise ValueError(f"sttr_offset must be one of {', '.join(STTR_OFFSETS)}, got {sttr_offset!r}")
         if sgbm_window not in SGBM_WINDOWS:
             raise ValueError(f"sgbm_window must be one of {', '.join(SGBM_WINDOWS)}, got {sgbm_window!r}")
         if agreed not in AGREED_VALUES:
@@ -174,11 +217,12 @@ class ConsensusMatcher:
         self.max_spread_px = float(max_spread_px)
         self.agreed = agreed
         self.sgbm_window = sgbm_window
+        self.sttr_offset = sttr_offset
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
-                "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
+                "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset, "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
     def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns), H x W
@@ -188,12 +232,17 @@ class ConsensusMatcher:
         k times as large; where the two agree they are weighted by their inverse variances,
         1 : k^2 (the plain mean at k = 1). ``sttr.spread_px``: how far apart STTR's answers at
         its several sizes lie, px of the pair (None: one size, no spread rule);
-        ``max_spread_px`` applies to it at STTR's working size (spread / k)."""
+        ``max_spread_px`` applies to it at STTR's working size (spread / k). With
+        ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
+        every rule (and the value kept) sees the shifted disparity."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
+            if self.sttr_offset == "sgbm":
+                d_sttr = d_sttr + np.float32(sttr_offset_px(d_sttr, np.where(sgbm_answers, d_sgbm, np.nan),
+                                                            self.agreement_px))
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
             if sttr.spread_px is not None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_SGBM_WINDOW, SGBM_WINDOWS,
+    DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, STTR_OFFSETS, SGBM_WINDOWS,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
@@ -46,7 +46,7 @@ CONSENSUS_REFINE_ROUNDS = 1
 #: The fields of each part (:func:`endostereo.matching.build_matcher`).
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size",)
-_CONSENSUS_FIELDS = ("agreement_px", "agreed", "max_roughness_px", "max_spread_px", "sgbm_window")
+_CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "max_roughness_px", "max_spread_px", "sgbm_window")
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,11 @@ class MatchingSettings:
         DEFAULT_AGREED, "--agreed", choices=AGREED_VALUES,
         help="sttr+sgbm: the disparity kept where the two agree: mean (their mean, weighted by inverse variance "
              "where STTR ran at a fraction of the size) or sgbm (SGBM's sub-pixel value)")
+    sttr_offset: str = option(
+        DEFAULT_STTR_OFFSET, "--sttr-offset", choices=STTR_OFFSETS,
+        help="sttr+sgbm: sgbm shifts STTR's disparity, per frame, by its median offset to SGBM where the two "
+             "agree, before they are combined (the network can be biased by a fraction of a pixel on scenes unlike "
+             "its training data, SGBM is not); none: STTR's disparity as the network gives it")
     max_roughness_px: float = option(
         DEFAULT_MAX_ROUGHNESS_PX, "--max-roughness", type=float, metavar="PX",
         help="sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies within PX (RMS) "
@@ -172,6 +177,8 @@ class MatchingSettings:
         require(self.sgbm_window in SGBM_WINDOWS,
                 f"{flag('sgbm_window')} must be one of {', '.join(SGBM_WINDOWS)}, got {self.sgbm_window!r}")
         require(self.agreed in AGREED_VALUES, f"{flag('agreed')} must be one of {', '.join(AGREED_VALUES)}, got {self.agreed!r}")
+        require(self.sttr_offset in STTR_OFFSETS,
+                f"{flag('sttr_offset')} must be one of {', '.join(STTR_OFFSETS)}, got {self.sttr_offset!r}")
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
