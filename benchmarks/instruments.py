@@ -4,7 +4,8 @@ fused tissue mesh lies where an instrument was, with masking and without.
     python3 benchmarks/instruments.py [--seeds 900 901 902] [--size 640x512] [--frames 12]
                                       [--matcher sgbm|sttr|sttr+sgbm] [--instrument-motion] [--deform MM] [--fps F]
                                       [--out DIR]
-                                      [--segmenter default|FILE] [--margins 4]
+                                      [--segmenter default|FILE] [--segmenter-prior PRIOR ...] [--family default|heldout]
+                                      [--margins 4]
 
 For every seed, ``endostereo synth`` writes a recording (2 instruments; the seeds are single
 integers, which the segmenter's training worlds, (seed, scene) pairs, never are), then:
@@ -33,6 +34,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS
 from endostereo.instruments.segmenter import InstrumentSegmenter
 from endostereo.io.frames import StereoFrame
 from endostereo.io.ply import read_mesh_ply
@@ -54,10 +56,11 @@ def _size(text: str) -> tuple[int, int]:
 def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
     """IoU pooled over the frames (summed intersections over summed unions), the mean and least
     per-frame IoU over frames that show an instrument, the share of pixels called instrument in
-    frames that show none, and seconds per frame, on the recording's decoded frames."""
+    frames that show none, the share of all frames' other pixels called instrument, and seconds
+    per frame, on the recording's decoded frames."""
     recording = open_recording(case)
     scores, seconds, empty = [], [], []
-    inter = union = 0
+    inter = union = wrong = tissue = 0
     for item in recording.source.frames():
         if not isinstance(item, StereoFrame):
             continue
@@ -68,6 +71,8 @@ def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
         truth = cv2.imread(str(case / "ground_truth" / "instrument" / f"{item.index:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
         inter += int(np.count_nonzero(mask & truth))
         union += int(np.count_nonzero(mask | truth))
+        wrong += int(np.count_nonzero(mask & ~truth))
+        tissue += int(np.count_nonzero(~truth))
         if truth.any():
             scores.append(iou(mask, truth))
         else:
@@ -75,6 +80,7 @@ def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
     return {"iou": inter / max(union, 1), "iou_mean": float(np.mean(scores)) if scores else float("nan"),
             "iou_min": float(np.min(scores)) if scores else float("nan"),
             "false_share": float(np.mean(empty)) if empty else float("nan"), "empty_frames": len(empty),
+            "tissue_wrong": wrong / max(tissue, 1),
             "s_per_frame": float(np.median(seconds))}
 
 
@@ -111,6 +117,11 @@ def main() -> None:
                     help="frame rate; a lower one spreads the frames over more of the instruments' cycle")
     ap.add_argument("--matcher", default="sgbm", choices=MATCHERS)
     ap.add_argument("--segmenter", default="default")
+    ap.add_argument("--segmenter-prior", default=None, choices=PRIORS, nargs="+",
+                    help="the segmenter's prior for its unsure pixels (default: the segmenter's default); with "
+                         "several, each is scored and the first one's masks are fused")
+    ap.add_argument("--family", default="default", choices=("default", "heldout"),
+                    help="the synthetic scene family (heldout: rendered unlike the training data)")
     ap.add_argument("--margins", type=int, nargs="+", default=[4], help="--instrument-margin values to run")
     ap.add_argument("--masks", nargs="+", default=["off", "auto"], choices=("off", "auto"), help="runs to make")
     ap.add_argument("--reuse", action="store_true", help="with --out: read finished runs instead of redoing them")
@@ -118,16 +129,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="keep recordings and runs here")
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="endostereo-instruments-"))
-    segmenter = InstrumentSegmenter.load(args.segmenter)
+    segmenters = [InstrumentSegmenter.load(args.segmenter, prior=p) for p in args.segmenter_prior or [DEFAULT_PRIOR]]
+    segmenter = segmenters[0]
     extra = {"instrument_motion": args.instrument_motion, "deform_mm": args.deform}
     rows, seg_rows = [], []
     for seed in args.seeds:
         case = root / f"seed{seed}"
         if not (case / "endostereo.yaml").is_file():
             write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, fps=args.fps,
-                                              instruments=args.instruments, **extra), progress=False)
-        scores = segmenter_scores(case, segmenter)
-        seg_rows.append((seed, scores))
+                                              instruments=args.instruments, family=args.family, **extra),
+                            progress=False)
+        for other in segmenters:
+            seg_rows.append((other.prior, seed, segmenter_scores(case, other)))
+        scores = seg_rows[-len(segmenters)][2]
         print(f"seed {seed}: IoU {scores['iou']:.3f} (per frame mean {scores['iou_mean']:.3f}, min "
               f"{scores['iou_min']:.3f}), {1.0 / scores['s_per_frame']:.1f} frames/s", flush=True)
         if args.no_reconstruct:
@@ -142,7 +156,8 @@ def main() -> None:
             out = case / f"run-{args.matcher}-{masks}-{margin}"
             control = {"resume": True} if args.reuse else {"overwrite": True}
             settings = ReconstructSettings.load(case, matcher=args.matcher, instrument_masks=masks,
-                                                instrument_segmenter=args.segmenter, instrument_margin_px=margin,
+                                                instrument_segmenter=args.segmenter, instrument_prior=segmenter.prior,
+                                                instrument_margin_px=margin,
                                                 poses=str(case / "ground_truth" / "poses.txt"),
                                                 rerun="off", progress=False, **control)
             reconstruct(case, out, settings)
@@ -151,17 +166,23 @@ def main() -> None:
             rows.append((seed, label, near_instrument_share(mesh, scene), metrics))
             print(f"  {label}: near instrument {100 * rows[-1][2]:.2f} %, acc {metrics.accuracy_median_mm:.2f}/"
                   f"{metrics.accuracy_p90_mm:.2f} mm, compl {metrics.completeness:.3f}", flush=True)
-    print(f"\nsegmenter {args.segmenter}, {args.size[0]}x{args.size[1]}, {args.frames} frames, "
-          f"instrument motion {'on' if args.instrument_motion else 'off'}, deform {args.deform:g} mm")
-    print("| seed | IoU (pooled) | per-frame mean | per-frame min | frames without instruments: share called "
-          "instrument | frames/s |\n|---|---|---|---|---|---|")
-    for seed, s in seg_rows:
-        empty = f"{100 * s['false_share']:.2f} % ({s['empty_frames']})" if s["empty_frames"] else "-"
-        print(f"| {seed} | {s['iou']:.3f} | {s['iou_mean']:.3f} | {s['iou_min']:.3f} | {empty} | "
-              f"{1.0 / s['s_per_frame']:.1f} |")
-    print(f"| mean | {np.mean([s['iou'] for _, s in seg_rows]):.3f} | {np.nanmean([s['iou_mean'] for _, s in seg_rows]):.3f} | "
-          f"{np.nanmin([s['iou_min'] for _, s in seg_rows]):.3f} | | "
-          f"{1.0 / np.median([s['s_per_frame'] for _, s in seg_rows]):.1f} |")
+    priors = ", ".join(o.prior for o in segmenters)
+    print(f"\nsegmenter {args.segmenter} (prior {priors}), {args.family} family, {args.size[0]}x{args.size[1]}, "
+          f"{args.frames} frames, instrument motion {'on' if args.instrument_motion else 'off'}, deform {args.deform:g} mm")
+    lead = "| prior " if len(segmenters) > 1 else ""
+    print(f"{lead}| seed | IoU (pooled) | per-frame mean | per-frame min | frames without instruments: share called "
+          "instrument | tissue called instrument | frames/s |\n" + "|---" * (7 + bool(lead)) + "|")
+    for other in segmenters:
+        mine = [(seed, sc) for prior, seed, sc in seg_rows if prior == other.prior]
+        cell = f"| {other.prior} " if lead else ""
+        for seed, sc in mine:
+            empty = f"{100 * sc['false_share']:.2f} % ({sc['empty_frames']})" if sc["empty_frames"] else "-"
+            print(f"{cell}| {seed} | {sc['iou']:.3f} | {sc['iou_mean']:.3f} | {sc['iou_min']:.3f} | {empty} | "
+                  f"{100 * sc['tissue_wrong']:.2f} % | {1.0 / sc['s_per_frame']:.1f} |")
+        print(f"{cell}| mean | {np.mean([sc['iou'] for _, sc in mine]):.3f} | "
+              f"{np.nanmean([sc['iou_mean'] for _, sc in mine]):.3f} | {np.nanmin([sc['iou_min'] for _, sc in mine]):.3f} | | "
+              f"{100 * np.mean([sc['tissue_wrong'] for _, sc in mine]):.2f} % | "
+              f"{1.0 / np.median([sc['s_per_frame'] for _, sc in mine]):.1f} |")
     if rows:
         print(f"\nmatcher {args.matcher}: share of mesh area within {NEAR_INSTRUMENT_MM:g} mm of an instrument")
         print("| seed | masks | near instrument | acc med (mm) | acc p90 (mm) | compl |\n|---|---|---|---|---|---|")

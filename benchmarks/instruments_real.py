@@ -1,8 +1,8 @@
 """The instrument segmenter on real da Vinci frames, against instrument outlines drawn by hand.
 
     python3 benchmarks/instruments_real.py FRAMES_DIR [--labels benchmarks/instruments_real_labels.json]
-        [--segmenter default|FILE] [--prior segmenter|saturation|segmenter+saturation] [--picture OUT.jpg]
-        [--results-name instruments_real]
+        [--segmenter default|FILE] [--segmenter-prior none|saturation|saturation+regions]
+        [--prior segmenter|saturation|segmenter+saturation] [--picture OUT.jpg] [--results-name instruments_real]
 
 FRAMES_DIR holds the frames the labels name: the 1280 x 960 left JPEGs of
 github.com/LauraCruciani/DaVinci_project, ``Offline/frame_decenti/frame/left/``, not shipped with
@@ -18,18 +18,24 @@ the other pixels masked).
 
 Two cheap priors, with one threshold t on the HSV saturation (OpenCV's 0-255) chosen for the best
 pooled IoU on the tuning half of the frames (sorted by name, every second one from the first), are
-scored on the other, held-out half beside the segmenter (with and without its rule of keeping only
-regions that reach the image border): ``saturation``, saturation < t (metal, black shafts and grey
+scored on the other, held-out half beside the segmenter without a prior (with and without its rule of
+keeping only regions that reach the image border); these build on that mask: ``saturation``, saturation < t (metal, black shafts and grey
 plastic are far less saturated than tissue), also with the border rule; ``segmenter+saturation``, with
 L the regions of saturation < t that reach the border: the segmenter's mask restricted to L, grown by
 the regions of L it touches (the ``--prior`` mask), and those regions alone. ``--prior`` picks the mask
 of the per-frame table and of ``--picture`` (a row per PICTURE_FRAMES frame: the frame, the mask with
 the labelled outline in green, the mask over the frame in blue).
+
+The segmenter's own priors for its unsure pixels (:mod:`endostereo.instruments.priors`), their
+parameters chosen on the tuning half over PRIOR_GRID (the best pooled IoU, and the best among those
+masking at most MAX_TISSUE_WRONG of its tissue), and the defaults, are scored on the tuning half, the
+held-out half (the honest figure) and all frames. ``--segmenter-prior`` sets the prior of the
+per-frame table (default: the segmenter's, DEFAULT_PRIOR).
 """
 from __future__ import annotations
 
 import argparse
-import json
+import itertools
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,10 +44,12 @@ import cv2
 import numpy as np
 
 from endostereo.errors import InputError
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior, border_regions
+from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
+                                                tuning_half)
 from endostereo.io.images import read_rgb
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_LABELS = REPO / "benchmarks" / "instruments_real_labels.json"
 PICTURE_FRAMES = ("021300.jpg", "024500.jpg", "031500.jpg", "094100.jpg")
 #: Saturation thresholds the priors are tuned over (OpenCV HSV, 0-255).
 THRESHOLDS = tuple(range(16, 256, 8))
@@ -93,81 +101,9 @@ def score(mask: np.ndarray, truth: np.ndarray, ignore: np.ndarray | None = None)
                   int(np.count_nonzero(mask & tissue)), int(np.count_nonzero(tissue)))
 
 
-def rasterise(polygons: list, image_size: tuple[int, int]) -> np.ndarray:
-    """H x W bool mask of ``polygons`` (each [[x, y], ...], vertices at pixel centres, x right, y down)
-    in an image of ``image_size`` (w, h). A polygon covers its outline's pixels and what they enclose;
-    polygons are filled one by one, so overlapping ones add up (a keyhole slit inside one cuts a hole)."""
-    w, h = image_size
-    canvas = np.zeros((h, w), np.uint8)
-    for polygon in polygons:
-        cv2.fillPoly(canvas, [np.asarray(polygon, np.int32).reshape(-1, 1, 2)], 1)
-    return canvas > 0
-
-
-def _polygon_problem(polygon, size: list[int]) -> str | None:
-    try:
-        points = np.asarray(polygon, dtype=float)
-    except (TypeError, ValueError):
-        points = np.zeros((0, 0))
-    if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
-        return "needs 3 or more [x, y] vertices (numbers)"
-    if points.min() < 0 or points[:, 0].max() > size[0] or points[:, 1].max() > size[1]:
-        return f"a vertex lies outside the {size[0]} x {size[1]} image"
-    return None
-
-
-def load_labels(path: Path) -> dict:
-    """The labels file, checked: ``image_size`` [w, h] and ``frames`` {name: {"instruments": [polygons],
-    "ignore": [polygons] (optional)}}, every polygon 3 or more [x, y] vertices inside the image."""
-    try:
-        labels = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable labels file ({exc}); give --labels a JSON file such as "
-                         f"{DEFAULT_LABELS.relative_to(REPO)}") from exc
-    size = labels.get("image_size") if isinstance(labels, dict) else None
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-        raise InputError(f"{path}: 'image_size' must be [width, height] in pixels")
-    frames = labels.get("frames")
-    if not isinstance(frames, dict) or not frames:
-        raise InputError(f"{path}: 'frames' must map frame file names to their polygons")
-    for name, entry in frames.items():
-        for key in ("instruments", "ignore"):
-            polygons = entry.get(key, []) if isinstance(entry, dict) else None
-            if not isinstance(polygons, list) or (key == "instruments" and key not in entry):
-                raise InputError(f"{path}: frame {name}: '{key}' must be a list of polygons")
-            for k, polygon in enumerate(polygons):
-                problem = _polygon_problem(polygon, size)
-                if problem:
-                    raise InputError(f"{path}: frame {name}, {key} polygon {k}: {problem}")
-    return labels
-
-
-def find_frames(folder: Path, names: list[str]) -> tuple[dict[str, Path], list[str]]:
-    """The labelled frames in ``folder`` ({name: path}) and the names of those not there."""
-    present = {name: Path(folder) / name for name in names if (Path(folder) / name).is_file()}
-    return present, [name for name in names if name not in present]
-
-
-def tuning_half(names: list[str]) -> set[str]:
-    """The frames priors are tuned on: sorted by name, every second one from the first."""
-    return set(sorted(names)[::2])
-
-
 def low_saturation(image_rgb: np.ndarray) -> np.ndarray:
     """H x W uint8 HSV saturation (0-255) of an H x W x 3 uint8 RGB frame."""
     return cv2.cvtColor(image_rgb, cv2.COLOR_RGB2HSV)[..., 1]
-
-
-def border_regions(mask: np.ndarray, touching: np.ndarray | None = None) -> np.ndarray:
-    """The 8-connected regions of ``mask`` that reach the image border (and overlap ``touching``)."""
-    if not mask.any():
-        return mask.copy()
-    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    keep = edge[edge > 0]
-    if touching is not None:
-        keep = np.intersect1d(keep, np.unique(labels[touching & mask]))
-    return np.isin(labels, keep)
 
 
 def prior_masks(saturation: np.ndarray, segmented: np.ndarray, threshold: int) -> dict[str, np.ndarray]:
@@ -190,6 +126,39 @@ def tune(frames: dict[str, dict]) -> dict[str, int]:
                 by_t = totals.setdefault(row, {})
                 by_t[t] = by_t.get(t, Counts()) + score(mask, frame["truth"], frame["ignore"])
     return {row: max(by_t, key=lambda t: by_t[t].iou or 0.0) for row, by_t in totals.items()}
+
+
+#: The grid the segmenter's priors are tuned over (PriorParameters fields).
+PRIOR_GRID = {"unsure_probability": (0.02, 0.05, 0.1, 0.2, 0.3), "saturation_max": (32, 48, 64, 80, 96, 128),
+              "region_saturation_max": (32, 48, 64, 80)}
+
+
+def segmenter_mask(frame: dict, prior: str, params: PriorParameters, threshold: float = 0.5) -> np.ndarray:
+    """The segmenter's mask of ``frame`` ({"probability", "rgb", ...}) with ``prior``: the prior,
+    then the border rule, as :meth:`InstrumentSegmenter.segment` does."""
+    return border_regions(apply_prior(prior, frame["probability"], frame["rgb"], threshold, params))
+
+
+#: Most tissue a prior's parameters may mask on the tuning half for the constrained choice (the
+#: defaults of PriorParameters are that choice).
+MAX_TISSUE_WRONG = 0.02
+
+
+def tune_segmenter_priors(frames: list[dict], max_tissue_wrong: float | None = None) -> dict[str, PriorParameters]:
+    """Per prior of PRIORS, the parameters of PRIOR_GRID with the best IoU pooled over ``frames``
+    (with ``max_tissue_wrong``: among those masking at most that share of their tissue; the best IoU
+    when none does)."""
+    best: dict[str, PriorParameters] = {"none": PriorParameters()}
+    for prior in PRIORS[1:]:
+        keys = [k for k in PRIOR_GRID if prior == "saturation+regions" or k != "region_saturation_max"]
+        scored = []
+        for values in itertools.product(*(PRIOR_GRID[k] for k in keys)):
+            params = PriorParameters(**dict(zip(keys, values)))
+            total = sum((score(segmenter_mask(f, prior, params), f["truth"], f["ignore"]) for f in frames), Counts())
+            scored.append((total.iou or 0.0, (total.tissue_wrong or 0.0) <= (max_tissue_wrong or 1.0), params))
+        allowed = [item for item in scored if item[1]] or scored
+        best[prior] = max(allowed, key=lambda item: item[0])[2]
+    return best
 
 
 def _fmt(value: float | None, percent: bool = False) -> str:
@@ -233,10 +202,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--segmenter", default="default", metavar="default|FILE")
     ap.add_argument("--prior", default="segmenter", choices=("segmenter", *PRIOR_ROW),
                     help="the mask of the per-frame table and of the picture")
+    ap.add_argument("--segmenter-prior", default=None, choices=PRIORS,
+                    help="the segmenter's prior for its unsure pixels (default: the segmenter's default)")
     ap.add_argument("--picture", type=Path, default=None, metavar="OUT.jpg")
     ap.add_argument("--results-name", default="instruments_real", help="benchmarks/results/NAME.json; '' writes none")
     args = ap.parse_args(argv)
-    from endostereo.instruments.segmenter import InstrumentSegmenter  # torch only once the arguments are good
+    # torch only once the arguments are good
+    from endostereo.instruments.segmenter import InstrumentSegmenter
 
     labels = load_labels(args.labels)
     size = tuple(labels["image_size"])
@@ -246,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
     if not present:
         raise InputError(f"{args.frames_dir}: none of the {len(missing)} labelled frames is there (fetch "
                          f"{labels.get('source', 'the labelled frames')}, see docs/instruments.md)")
-    segmenter = InstrumentSegmenter.load(args.segmenter)
+    segmenter = InstrumentSegmenter.load(args.segmenter, prior=args.segmenter_prior or DEFAULT_PRIOR)
     frames: dict[str, dict] = {}
     for name, path in present.items():
         rgb = read_rgb(path)
@@ -254,19 +226,23 @@ def main(argv: list[str] | None = None) -> None:
             raise InputError(f"{path} is {rgb.shape[1]}x{rgb.shape[0]} px but {args.labels} labels "
                              f"{size[0]}x{size[1]} px frames")
         entry = labels["frames"][name]
-        frames[name] = {"segmented": segmenter.segment(rgb), "saturation": low_saturation(rgb),
-                        "unfiltered": segmenter.probability(rgb) > segmenter.threshold,
+        probability = segmenter.probability(rgb)
+        frames[name] = {"segmented": segmenter.segment(rgb), "saturation": low_saturation(rgb), "rgb": rgb,
+                        "probability": probability, "unfiltered": probability > segmenter.threshold,
+                        "network": border_regions(probability > segmenter.threshold),
                         "truth": rasterise(entry["instruments"], size),
                         "ignore": rasterise(entry.get("ignore", []), size)}
     tuning = tuning_half(list(present))
-    thresholds = tune({n: f for n, f in frames.items() if n in tuning})
+    # The saturation masks of before the segmenter's priors build on the network's mask alone.
+    thresholds = tune({n: {**f, "segmented": f["network"]} for n, f in frames.items() if n in tuning})
     chosen = PRIOR_ROW.get(args.prior)
 
     def mask_of(frame: dict) -> np.ndarray:
         return frame["segmented"] if chosen is None else prior_masks(
-            frame["saturation"], frame["segmented"], thresholds[chosen])[chosen]
+            frame["saturation"], frame["network"], thresholds[chosen])[chosen]
 
-    label = "segmenter" if chosen is None else f"{chosen} (t = {thresholds[chosen]})"
+    label = (f"segmenter (prior {segmenter.prior})" if chosen is None
+             else f"{chosen} (t = {thresholds[chosen]})")
     print(f"{label} on {len(frames)} real frames ({len(missing)} missing)")
     print("| frame | half | IoU | recall | tissue wrong |\n|---|---|---|---|---|")
     per_frame, total = [], Counts()
@@ -279,17 +255,45 @@ def main(argv: list[str] | None = None) -> None:
     print(_row("all (pooled) | ", total))
 
     held = [f for n, f in frames.items() if n not in tuning]
-    rows = {"segmenter": sum((score(f["segmented"], f["truth"], f["ignore"]) for f in held), Counts()),
-            "segmenter without its border rule": sum((score(f["unfiltered"], f["truth"], f["ignore"]) for f in held),
-                                                     Counts())}
+    rows = {"segmenter, no prior": sum((score(f["network"], f["truth"], f["ignore"]) for f in held), Counts()),
+            "segmenter, no prior, without its border rule": sum(
+                (score(f["unfiltered"], f["truth"], f["ignore"]) for f in held), Counts())}
     for row, t in thresholds.items():
-        rows[row] = sum((score(prior_masks(f["saturation"], f["segmented"], t)[row], f["truth"], f["ignore"])
+        rows[row] = sum((score(prior_masks(f["saturation"], f["network"], t)[row], f["truth"], f["ignore"])
                          for f in held), Counts())
     print(f"\nheld-out half ({len(held)} frames; thresholds t chosen on the other {len(tuning)}; L: regions of "
           "saturation < t that reach the border)")
     print("| mask | t | IoU | recall | tissue wrong |\n|---|---|---|---|---|")
     print(*(_row(f"{row} | {thresholds.get(row, '-')}", counts) for row, counts in rows.items()), sep="\n")
     held_rows = [{"mask": row, "t": thresholds.get(row), **counts.figures()} for row, counts in rows.items()]
+
+    halves = {"tuning half": [f for n, f in frames.items() if n in tuning], "held-out half": held,
+              "all frames": list(frames.values())}
+    choices = [("-", "none", PriorParameters())]
+    for rule, limit in (("best IoU", None), (f"best IoU, tissue wrong <= {100 * MAX_TISSUE_WRONG:g} %", MAX_TISSUE_WRONG)):
+        tuned = tune_segmenter_priors(halves["tuning half"], limit)
+        choices += [(rule, prior, tuned[prior]) for prior in PRIORS[1:]]
+    same = [k for k, (_, prior, params) in enumerate(choices) if (prior, params) == (DEFAULT_PRIOR, PriorParameters())]
+    if same:
+        choices[same[0]] = (f"{choices[same[0]][0]} (the defaults)", *choices[same[0]][1:])
+    else:
+        choices.append(("the defaults", DEFAULT_PRIOR, PriorParameters()))
+    print(f"\nthe segmenter's priors ({segmenter.meta.get('weights')}), parameters chosen on the tuning half")
+    print("| prior | chosen by | parameters | frames | IoU | recall | tissue wrong |\n|---|---|---|---|---|---|---|")
+    prior_rows = []
+    for rule, prior, chosen_params in choices:
+        text = "-" if prior == "none" else ", ".join(
+            f"{k} {getattr(chosen_params, k)}" for k in PRIOR_GRID
+            if prior == "saturation+regions" or k != "region_saturation_max")
+        row = {"prior": prior, "chosen by": rule, "parameters": text}
+        for half, subset in halves.items():
+            counts = sum((score(segmenter_mask(f, prior, chosen_params), f["truth"], f["ignore"]) for f in subset),
+                         Counts())
+            print(_row(f"{prior} | {rule} | {text} | {half}", counts))
+            # One result row per choice: the held-out half in full, the other two by their IoU.
+            figures = counts.figures()
+            row.update({f"{half}: {k}": v for k, v in figures.items() if half == "held-out half" or k == "IoU"})
+        prior_rows.append(row)
 
     absent = [n for n in PICTURE_FRAMES if n not in frames]
     if args.picture is not None and absent:
@@ -307,6 +311,7 @@ def main(argv: list[str] | None = None) -> None:
                          for r in per_frame)
         path = write_result(args.results_name, {"all frames, pooled": [{"mask": label, **total.figures()}],
                                                 "held-out half": held_rows,
+                                                "the segmenter's priors, by half": prior_rows,
                                                 f"{label}, IoU per frame": ious},
                             about=f"Instrument masks on {len(frames)} real da Vinci frames ({labels.get('source')}) "
                                   "against outlines drawn by hand: the shipped segmenter, and saturation priors "

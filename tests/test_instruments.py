@@ -115,7 +115,7 @@ def test_training_learns_instruments_from_rendered_frames(tmp_path):
     torch.manual_seed(0)
     before = validation_iou(InstrumentNet(), frames)
     # Enough for every CPU kind: 60 steps reached IoU 0.45 on an AVX-512 Xeon (over 0.5 on AVX2), 100 reach 0.69.
-    config = SegmenterTraining(crop=(160, 128), steps=100, batch_size=4, lr=3e-3)
+    config = SegmenterTraining(crop=(160, 128), steps=100, batch_size=4, lr=3e-3, surgical=0.0)
     result = train_segmenter(tmp_path / "w.pt", config, frames=frames, val=frames, progress=False)
     # Fitting its own frames: an untrained net scores about what a constant guess does.
     assert result["best_iou"] > max(0.5, before + 0.2), (before, result)
@@ -136,3 +136,86 @@ def test_training_settings_are_checked_before_any_rendering(tmp_path):
     blocker.write_text("x")
     with pytest.raises(InputError, match="cannot write there"):
         train_segmenter(blocker / "w.pt", SegmenterTraining(), progress=False)
+
+
+def test_priors_turn_only_unsure_unsaturated_pixels():
+    from endostereo.instruments.priors import PriorParameters, apply_prior
+
+    image = np.zeros((4, 6, 3), np.uint8)
+    image[:, :3] = (120, 120, 118)  # grey: saturation 4
+    image[:, 3:] = (200, 60, 50)  # tissue red: saturation 191
+    prob = np.array([[0.9, 0.3, 0.05, 0.9, 0.3, 0.05]] * 4, np.float32)
+    params = PriorParameters(unsure_probability=0.1, saturation_max=64)
+    assert np.array_equal(apply_prior("none", prob, image, 0.5, params), prob > 0.5)
+    mask = apply_prior("saturation", prob, image, 0.5, params)
+    # confident pixels stay, the unsure grey one joins, the unsure red one and the sure-not grey one do not
+    assert mask[0].tolist() == [True, True, False, True, False, False]
+    with pytest.raises(ValueError, match="unknown instrument prior"):
+        apply_prior("depth", prob, image, 0.5, params)
+
+
+def test_the_regions_prior_adds_grey_border_regions_the_mask_touches():
+    from endostereo.instruments.priors import PriorParameters, apply_prior
+
+    image = np.full((20, 20, 3), (200, 60, 50), np.uint8)
+    image[0:10, 0:3] = 100  # grey, from the border, touched by the mask below
+    image[12:20, 17:20] = 100  # grey, from the border, not touched
+    image[8:12, 8:12] = 100  # grey, inside, touched
+    prob = np.zeros((20, 20), np.float32)
+    prob[5, 2] = prob[9, 9] = 0.9
+    mask = apply_prior("saturation+regions", prob, image, 0.5, PriorParameters(region_saturation_max=48))
+    assert mask[0:10, 0:3].all() and not mask[12:20, 17:20].any()
+    assert mask[9, 9] and mask.sum() == 30 + 1  # the inside grey square is not a border region
+
+
+def test_a_wrist_joined_to_the_border_through_an_unsure_grey_shaft_is_kept(monkeypatch):
+    image = np.full((48, 64, 3), (190, 70, 60), np.uint8)
+    image[20:26, 0:40] = 90  # the grey shaft from the left border
+    prob = np.zeros((48, 64), np.float32)
+    prob[20:26, 0:40] = 0.3  # unsure on the shaft
+    prob[18:28, 36:46] = 0.95  # sure on the wrist
+    for prior, kept in (("none", False), ("saturation", True)):
+        seg = InstrumentSegmenter(InstrumentNet(), prior=prior)
+        monkeypatch.setattr(seg, "probability", lambda _: prob)
+        mask = seg.segment(image)
+        assert bool(mask[22, 40]) is kept and bool(mask[22, 5]) is kept
+        assert seg.describe()["prior"] == prior
+    with pytest.raises(InputError, match="unknown instrument prior 'depth'"):
+        InstrumentSegmenter(InstrumentNet(), prior="depth")
+
+
+def test_the_prior_setting_names_its_flag_and_keeps_old_fingerprints():
+    from endostereo.instruments.settings import InstrumentSettings
+
+    assert InstrumentSettings().relevant()["instrument_prior"] == "saturation+regions"
+    assert "instrument_prior" not in InstrumentSettings(instrument_prior="none").relevant()
+    assert InstrumentSettings(instrument_prior="saturation").relevant()["instrument_prior"] == "saturation"
+    assert "instrument_prior" not in InstrumentSettings(instrument_masks="off", instrument_prior="saturation").relevant()
+    with pytest.raises(InputError, match="--instrument-prior must be one of none, saturation"):
+        InstrumentSettings(instrument_prior="depth").validate()
+
+
+def test_surgical_augmentation_adds_glints_and_red_but_keeps_the_size():
+    from endostereo.train.instrument_augment import _photometric
+
+    grey = np.full((48, 64, 3), 110, np.uint8)
+    outs = [_photometric(np.random.default_rng(k), grey, surgical=2.0) for k in range(40)]
+    assert all(o.shape == grey.shape and o.dtype == np.uint8 for o in outs)
+    plain = [_photometric(np.random.default_rng(k), grey, surgical=0.0) for k in range(40)]
+    # Saturating glints: a few pixels far above the frame's median.
+    glints = lambda o: int((o.mean(axis=2) > np.median(o) + 80).sum())  # noqa: E731
+    assert sum(glints(o) > 0 for o in outs) >= 5 and sum(glints(o) > 0 for o in plain) == 0
+    assert max(float(o[..., 0].mean() - o[..., 1].mean()) for o in outs) > 30
+
+
+def test_new_training_options_are_checked(tmp_path):
+    from endostereo.train.instruments import SegmenterTraining
+
+    with pytest.raises(InputError, match="--instrument-style must be one of grasper, endowrist, mixed"):
+        SegmenterTraining(instrument_style="robot")
+    with pytest.raises(InputError, match="--surgical must be in"):
+        SegmenterTraining(surgical=-1)
+    with pytest.raises(InputError, match="--init .*no such weights file"):
+        SegmenterTraining(init=str(tmp_path / "none.pt"))
+    with pytest.raises(InputError, match="--real-frames .*not a folder"):
+        SegmenterTraining(real_frames=str(tmp_path / "none"))

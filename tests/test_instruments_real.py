@@ -167,3 +167,37 @@ def test_picture_has_three_panels_per_frame_and_stays_small(tmp_path):
     image = cv2.imread(str(out))
     assert image.shape == (2 * bench.PANEL[1], 3 * bench.PANEL[0], 3)
     assert out.stat().st_size < 300_000
+
+
+def test_the_segmenters_priors_are_tuned_to_join_an_unsure_grey_shaft():
+    bench = _bench()
+    rgb = np.full((24, 32, 3), (190, 70, 60), np.uint8)
+    rgb[10:14, 0:20] = 110  # a grey shaft from the left border
+    truth = np.zeros((24, 32), bool)
+    truth[10:14, 0:20] = True
+    probability = np.zeros((24, 32), np.float32)
+    probability[10:14, 0:20] = 0.15  # unsure on the shaft: alone the segmenter misses it
+    frame = {"rgb": rgb, "probability": probability, "truth": truth, "ignore": np.zeros_like(truth)}
+    params = bench.tune_segmenter_priors([frame])
+    assert set(params) == {"none", "saturation", "saturation+regions"}
+    assert params["saturation"].unsure_probability <= 0.1  # 0.2 and 0.3 leave the shaft out
+    whole = bench.score(bench.segmenter_mask(frame, "saturation", params["saturation"]), truth)
+    assert whole.iou == 1.0
+    assert bench.score(bench.segmenter_mask(frame, "none", params["none"]), truth).iou == 0.0
+
+
+def test_labelled_frames_are_read_by_half(tmp_path):
+    from endostereo.instruments.real_labels import read_labelled_frames
+
+    frames_dir = tmp_path / "frames"
+    frames_dir.mkdir()
+    for name in ("000100.jpg", "000200.jpg", "000300.jpg"):
+        assert cv2.imwrite(str(frames_dir / name), np.zeros((48, 64, 3), np.uint8))
+    box = [[0, 0], [9, 0], [9, 9], [0, 9]]
+    labels = _labels(tmp_path, {n: {"instruments": [box]} for n in ("000100.jpg", "000200.jpg", "000300.jpg")})
+    tuning = read_labelled_frames(frames_dir, labels, only="tuning")
+    held = read_labelled_frames(frames_dir, labels, only="held out")
+    assert [f.name for f in tuning] == ["000100.jpg", "000300.jpg"] and [f.name for f in held] == ["000200.jpg"]
+    assert tuning[0].truth.sum() == 100 and not tuning[0].ignore.any()
+    with pytest.raises(InputError, match="none of the 3 frames"):
+        read_labelled_frames(tmp_path, labels)

@@ -7,6 +7,7 @@ import time
 from endostereo.cli._args import size_wxh
 from endostereo.synth.motion import MOTIONS
 from endostereo.synth.deformation import PERIOD_RANGE_S
+from endostereo.synth.endowrist import INSTRUMENT_STYLES
 from endostereo.synth.recording import LAYOUTS, MAX_DEFORM_MM, SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 from endostereo.synth.world import FAMILIES
@@ -80,6 +81,10 @@ def register(subparsers) -> None:
                    help="scene family: default (the renderer the training data comes from) or heldout "
                         "(analytic shapes, solid noise textures, Cook-Torrance highlights, its own rig ranges: "
                         "a report set, never for training or tuning); default: default")
+    p.add_argument("--instrument-style", choices=INSTRUMENT_STYLES, default="grasper",
+                   help="grasper: grey clevis and jaws on a black shaft; endowrist: robotic tools with a bending "
+                        "wrist, printed shafts from black plastic to metal, cream sleeves, polished jaws, blood; "
+                        "mixed: each tool either (default grasper)")
     p.add_argument("--smoke", type=float, default=0.0, metavar="D", help="surgical smoke density 0..1 (default 0)")
     p.add_argument("--blur", type=float, default=0.0, metavar="PX", help="defocus blur sigma in px (default 0)")
     p.add_argument("--noise", type=float, default=None, metavar="S",
@@ -101,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     config = SynthConfig(size=args.size, frames=args.frames, seed=args.seed, fps=args.fps, layout=args.layout,
                          motion=args.motion, instruments=args.instruments, organs=args.organs, effects=effects,
                          codec=args.codec, deform_mm=args.deform, instrument_motion=args.instrument_motion,
-                         family=args.family)
+                         family=args.family, instrument_style=args.instrument_style)
     start = time.perf_counter()
     summary = write_recording(args.out_dir, config, progress=not args.quiet, overwrite=args.overwrite)
     w, h = config.size

@@ -8,8 +8,11 @@ from endostereo.cli._args import size_wxh
 
 EPILOG = """\
 examples:
-  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (about 40 min on one CPU core)
+  endostereo train-instruments --out runs/instruments.pt                 # the shipped recipe (15-40 min on one CPU core)
   endostereo train-instruments --out quick.pt --scenes 40 --steps 300     # a quick check
+  endostereo train-instruments --out runs/robotic.pt --init endostereo/weights/instruments.pt
+      --instrument-style mixed --surgical 1 --lr 1.5e-3 --ema 0.995 --val-every 125
+      --real-frames /tmp/dv_frames     # robotic tools, real-footage augmentation (not shipped)
   endostereo reconstruct case/ --instrument-segmenter runs/instruments.pt
 
 The frames are rendered by endostereo synth's scene generator (random rigs, tissue, 0-3 graspers,
@@ -37,6 +40,21 @@ def register(subparsers) -> None:
     p.add_argument("--steps", type=int, default=4000, help="optimisation steps (default 4000)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-3, help="AdamW learning rate, cosine decay (default 3e-3)")
+    p.add_argument("--instrument-style", choices=("grasper", "endowrist", "mixed"), default="grasper",
+                   help="how the rendered tools look: the original graspers (the shipped weights), EndoWrist-like "
+                        "robotic tools, or each tool either (default grasper)")
+    p.add_argument("--surgical", type=float, default=0.0, metavar="S",
+                   help="strength of the real-footage augmentation (pale tissue patches, specular blobs, blood "
+                        "stains, red cast, motion blur, dark exposure, desaturation), 0-2; 0 = none (default)")
+    p.add_argument("--init", default=None, metavar="FILE", help="start from these weights (default: random)")
+    p.add_argument("--real-frames", default=None, metavar="DIR",
+                   help="the labelled real da Vinci frames (docs/instruments.md): keep the step with the best sum of "
+                        "the IoU on their tuning half and the synthetic validation IoU")
+    p.add_argument("--real-labels", default=None, metavar="FILE",
+                   help="their labels (default benchmarks/instruments_real_labels.json of the checkout)")
+    p.add_argument("--val-every", type=int, default=250, metavar="N", help="steps between validations (default 250)")
+    p.add_argument("--ema", type=float, default=0.0, metavar="D",
+                   help="validate and keep a moving average of the weights, decay D per step (default 0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -46,7 +64,10 @@ def run(args: argparse.Namespace) -> int:
 
     config = SegmenterTraining(seed=args.seed, scenes=args.scenes, moving_scenes=args.moving_scenes,
                                val_scenes=args.val_scenes, val_moving_scenes=args.val_moving_scenes, size=args.size,
-                               crop=args.crop, steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+                               crop=args.crop, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                               instrument_style=args.instrument_style, surgical=args.surgical, init=args.init,
+                               real_frames=args.real_frames, val_every=args.val_every, ema=args.ema,
+                               **({"real_labels": args.real_labels} if args.real_labels else {}))
     result = train_segmenter(args.out, config, progress=not args.quiet)
     print(json.dumps(result, indent=2))
     return 0

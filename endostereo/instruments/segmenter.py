@@ -15,6 +15,7 @@ import torch
 
 from endostereo.errors import InputError
 from endostereo.instruments.network import CHANNELS, InstrumentNet
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +53,16 @@ class InstrumentSegmenter:
         threshold: probability above which a pixel is an instrument.
         device: torch device.
         border_only: keep only regions that reach the image border (see :meth:`segment`).
+        prior: one of :data:`~endostereo.instruments.priors.PRIORS`, applied where the network is
+            unsure, before the border rule.
     """
 
     def __init__(self, net: InstrumentNet, threshold: float = 0.5, device: str = "cpu", meta: dict | None = None,
-                 border_only: bool = True) -> None:
+                 border_only: bool = True, prior: str = DEFAULT_PRIOR,
+                 prior_parameters: PriorParameters = PriorParameters()) -> None:
+        if prior not in PRIORS:
+            raise InputError(f"unknown instrument prior {prior!r}; choose one of {', '.join(PRIORS)}")
+        self.prior, self.prior_parameters = prior, prior_parameters
         self.device = torch.device(device)
         self.net = net.eval().to(self.device, memory_format=torch.channels_last)
         self.threshold = float(threshold)
@@ -63,8 +70,9 @@ class InstrumentSegmenter:
         self.meta = meta or {}
 
     @classmethod
-    def load(cls, weights: str | Path = "default", device: str = "cpu") -> "InstrumentSegmenter":
-        """The segmenter of ``weights`` ("default": the shipped weights, or a checkpoint file)."""
+    def load(cls, weights: str | Path = "default", device: str = "cpu", prior: str = DEFAULT_PRIOR) -> "InstrumentSegmenter":
+        """The segmenter of ``weights`` ("default": the shipped weights, or a checkpoint file)
+        with ``prior``."""
         path = DEFAULT_WEIGHTS if str(weights) == "default" else Path(weights)
         if not path.is_file():
             raise InputError(f"{path}: no instrument segmenter weights there"
@@ -78,10 +86,11 @@ class InstrumentSegmenter:
                              "`endostereo train-instruments`); STTR weights go to --model")
         net = InstrumentNet(tuple(ckpt.get("channels", CHANNELS)))
         net.load_state_dict(ckpt["state_dict"])
-        return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})})
+        return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})}, prior=prior)
 
     def describe(self) -> dict:
         return {"weights": self.meta.get("weights"), "threshold": self.threshold, "border_only": self.border_only,
+                "prior": self.prior,
                 **{k: self.meta[k] for k in ("trained", "validation") if k in self.meta}}
 
     @torch.inference_mode()
@@ -106,8 +115,9 @@ class InstrumentSegmenter:
         With ``border_only`` only regions that reach the image border are kept: a laparoscopic
         instrument enters through a trocar outside the view, so its shaft crosses the border,
         while a pale or glossy patch of tissue the network mistakes for metal lies anywhere.
+        The prior (if any) decides the unsure pixels first.
         """
-        mask = self.probability(image_rgb) > self.threshold
+        mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters)
         if not self.border_only or not mask.any():
             return mask
         count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS
 from endostereo.instruments.source import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.options import flag_of, option, require
 
@@ -21,6 +22,11 @@ class InstrumentSettings:
     instrument_segmenter: str = option(
         "default", "--instrument-segmenter", metavar="default|FILE",
         help="weights for --instrument-masks auto (endostereo train-instruments makes them)")
+    instrument_prior: str = option(
+        DEFAULT_PRIOR, "--instrument-prior", metavar="|".join(PRIORS),
+        help="for --instrument-masks auto, what decides the pixels the segmenter is unsure of: none (its mask "
+             "alone), saturation (unsure and unsaturated pixels are instrument), saturation+regions (also "
+             "unsaturated regions from the border that the mask touches; the default); docs/instruments.md")
     instrument_margin_px: int = option(
         DEFAULT_INSTRUMENT_MARGIN_PX, "--instrument-margin", type=int, metavar="PX",
         help="also drop PX pixels around each instrument, where depth edges bleed")
@@ -36,6 +42,9 @@ class InstrumentSettings:
         """The fields that decide results: none but the choice with masks off, the segmenter only
         with ``auto``."""
         values = dataclasses.asdict(self)
+        # "none" was the only behaviour before the priors: leaving it out keeps such runs resumable.
+        if self.instrument_masks != "auto" or self.instrument_prior == "none":
+            values.pop("instrument_prior")
         if self.instrument_masks != "auto":
             values.pop("instrument_segmenter")
         if self.instrument_masks == "off":
@@ -46,5 +55,7 @@ class InstrumentSettings:
         """Raise InputError, naming the flag, for a value no run can use."""
         require(bool(self.instrument_masks.strip()), f"{flag_of(self, 'instrument_masks')} must be auto, off or a "
                                                      "folder of masks")
+        require(self.instrument_prior in PRIORS, f"{flag_of(self, 'instrument_prior')} must be one of "
+                                                  f"{', '.join(PRIORS)}, got {self.instrument_prior!r}")
         require(self.instrument_margin_px >= 0,
                 f"{flag_of(self, 'instrument_margin_px')} must be >= 0 px, got {self.instrument_margin_px}")

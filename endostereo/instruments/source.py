@@ -34,22 +34,24 @@ class InstrumentMasks:
         device: torch device of the segmenter.
         segmenter: its weights ("default": the shipped ones, or a file written by
             ``endostereo train-instruments``).
+        prior: the segmenter's prior for unsure pixels (:mod:`endostereo.instruments.priors`);
+            None: the segmenter's default.
     Raises:
         InputError: a folder that is missing, empty, incomplete for ``frames``, or whose masks do
             not match the raw frames (checked on the first frame, named by file).
     """
 
     def __init__(self, setting: str, rect: Rectification, frames: list[int], device: str = "cpu",
-                 segmenter: str = "default") -> None:
+                 segmenter: str = "default", prior: str | None = None) -> None:
         self.setting = str(setting)
         self.rect = rect
         self.folder: MaskFolder | None = None
         self.segmenter = None
         if self.setting == "auto":
             # torch only where the segmenter runs: a run with mask folders or "off" never needs it.
-            from endostereo.instruments.segmenter import InstrumentSegmenter
+            from endostereo.instruments.segmenter import DEFAULT_PRIOR, InstrumentSegmenter
 
-            self.segmenter = InstrumentSegmenter.load(segmenter, device=device)
+            self.segmenter = InstrumentSegmenter.load(segmenter, device=device, prior=prior or DEFAULT_PRIOR)
         else:
             self.folder = MaskFolder(Path(self.setting))
             self.folder.check_covers(frames)
@@ -57,9 +59,9 @@ class InstrumentMasks:
 
     @classmethod
     def from_setting(cls, setting: str, rect: Rectification, frames: list[int], device: str = "cpu",
-                     segmenter: str = "default") -> "InstrumentMasks | None":
+                     segmenter: str = "default", prior: str | None = None) -> "InstrumentMasks | None":
         """The masks ``--instrument-masks`` names (None for "off")."""
-        return None if str(setting) == "off" else cls(setting, rect, frames, device, segmenter)
+        return None if str(setting) == "off" else cls(setting, rect, frames, device, segmenter, prior)
 
     def rectified(self, index: int, left_rect: np.ndarray) -> np.ndarray:
         """H x W bool instrument mask of frame ``index`` in the rectified left view."""

@@ -117,7 +117,7 @@ def reconstruct(video_dir: str | Path, out_dir: str | Path | None = None,
     ins = settings.instruments
     instruments = InstrumentMasks.from_setting(
         ins.instrument_masks, rect, wanted, torch_device(settings.run.device) if ins.instrument_masks == "auto" else "cpu",
-        ins.instrument_segmenter)
+        ins.instrument_segmenter, prior=ins.instrument_prior)
     done = {i: r for i, r in previous_run(out, settings, rect).items() if i in set(wanted)}
 
     # The stages: decode + rectify (earlier frames replayed) -> match -> filter -> fuse -> sinks.

@@ -22,6 +22,7 @@ from endostereo.calibration import formats, writing
 from endostereo.errors import InputError
 from endostereo.io.exr import write_exr
 from endostereo.io.images import write_rgb
+from endostereo.synth.endowrist import INSTRUMENT_STYLES
 from endostereo.synth.meshes import Mesh
 from endostereo.synth.motion import MOTIONS
 from endostereo.synth.sensor import Effects
@@ -59,6 +60,8 @@ class SynthConfig:
             the tissue they grasp; False: they hover and wobble.
         family: the scene family, one of :data:`endostereo.synth.world.FAMILIES`: "default" (the
             training renderer) or "heldout" (a report set rendered unlike it; never for training).
+        instrument_style: how the instruments look, one of
+            :data:`endostereo.synth.endowrist.INSTRUMENT_STYLES` (default "grasper").
     """
 
     size: tuple[int, int] = (320, 256)
@@ -75,6 +78,7 @@ class SynthConfig:
     deform_mm: float = 0.0
     instrument_motion: bool = False
     family: str = "default"
+    instrument_style: str = "grasper"
 
     @property
     def tissue_moves(self) -> bool:
@@ -91,6 +95,12 @@ class SynthConfig:
             raise InputError(f"--fps must be positive, got {self.fps}")
         if self.family not in FAMILIES:
             raise InputError(f"unknown --family {self.family!r}; choose one of {', '.join(FAMILIES)}")
+        if self.instrument_style not in INSTRUMENT_STYLES:
+            raise InputError(f"unknown --instrument-style {self.instrument_style!r}; choose one of "
+                             f"{', '.join(INSTRUMENT_STYLES)}")
+        if self.family != "default" and self.instrument_style != "grasper":
+            raise InputError(f"--instrument-style {self.instrument_style} needs --family default (the {self.family} "
+                             "family has graspers only)")
         if self.layout not in LAYOUTS:
             raise InputError(f"unknown layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.motion not in MOTIONS:
@@ -164,6 +174,8 @@ def _manifest(config: SynthConfig) -> dict:
         synthetic["instrument_motion"] = True
     if config.family != "default":
         synthetic["family"] = config.family
+    if config.instrument_style != "grasper":
+        synthetic["instrument_style"] = config.instrument_style
     return {
         **files,
         "calibration": formats.SCARED_NAME,
@@ -263,7 +275,7 @@ def write_recording(out_dir: str | Path, config: SynthConfig = SynthConfig(), pr
         raise InputError(f"{out_dir} is not empty; choose a new folder or pass --overwrite (nothing was changed)")
     world = build_world(config.seed, config.size, config.motion, config.effects, config.instruments,
                         config.organs, config.threads, config.deform_mm, config.instrument_motion,
-                        config.family)
+                        config.family, config.instrument_style)
     gt = out_dir / GROUND_TRUTH
     subs = ["disparity", "depth", "occlusion", "instrument", "depth_raw", "disparity_right", "occlusion_right"]
     subs += ["mesh"] * config.tissue_moves + ["instruments"] * bool(world.scene.instruments)

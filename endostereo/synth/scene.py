@@ -14,9 +14,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from endostereo.synth.deformation import TissueMotion
+from endostereo.synth.endowrist import INSTRUMENT_STYLES, MIXED_ENDOWRIST, sample_endowrist
 from endostereo.synth.instrument_motion import CycledInstrument
 from endostereo.synth.instruments import Instrument, sample_instrument
-from endostereo.synth.materials import ORGAN, PERITONEUM, MaterialTable, sample_materials
+from endostereo.synth.materials import ORGAN, PERITONEUM, MaterialTable, sample_materials, with_endowrist_materials
 from endostereo.synth.meshes import Mesh, grid_triangles, uv_sphere
 from endostereo.synth.noise import NoiseField, random_rotation
 
@@ -141,7 +142,8 @@ class Scene:
 
 
 def sample_scene(rng: np.random.Generator, half_fov: np.ndarray, instruments: int | None = None,
-                 organs: int | None = None, cells: int = 160, margin_mm: float = 30.0) -> Scene:
+                 organs: int | None = None, cells: int = 160, margin_mm: float = 30.0,
+                 instrument_style: str = "grasper") -> Scene:
     """Draw a scene for a camera at the origin looking along +z.
 
     Args:
@@ -152,7 +154,11 @@ def sample_scene(rng: np.random.Generator, half_fov: np.ndarray, instruments: in
         organs: number of organs in front of the wall; None draws 1 or 2.
         cells: grid cells per side of the wall (detail of its relief).
         margin_mm: extra wall around the first view, room for the camera to move.
+        instrument_style: one of :data:`~endostereo.synth.endowrist.INSTRUMENT_STYLES`; "grasper"
+            draws exactly what it drew before the other styles existed.
     """
+    if instrument_style not in INSTRUMENT_STYLES:
+        raise ValueError(f"unknown instrument style {instrument_style!r}; choose one of {', '.join(INSTRUMENT_STYLES)}")
     noise = NoiseField(rng)
     wall = sample_wall(rng, noise, half_fov)
     deepest = wall.base_mm * (1.0 + 0.5 * 1.5)  # the tilt may push the wall back this far at the edges
@@ -178,5 +184,10 @@ def sample_scene(rng: np.random.Generator, half_fov: np.ndarray, instruments: in
         depth = max(depth, MIN_TISSUE_DEPTH_MM + 4.0)
         # The first instrument is in view from the start, later ones may enter.
         inserted = k == 0 or rng.random() < 0.5
-        tools.append(sample_instrument(rng, np.array([xz * depth, yz * depth, depth]), centre_depth, inserted))
-    return Scene(tissue, tuple(tools), sample_materials(rng), noise, float(centre_depth))
+        endowrist = instrument_style == "endowrist" or (instrument_style == "mixed" and rng.random() < MIXED_ENDOWRIST)
+        sample = sample_endowrist if endowrist else sample_instrument
+        tools.append(sample(rng, np.array([xz * depth, yz * depth, depth]), centre_depth, inserted))
+    materials = sample_materials(rng)
+    if instrument_style != "grasper":
+        materials = with_endowrist_materials(materials, rng)
+    return Scene(tissue, tuple(tools), materials, noise, float(centre_depth))

@@ -64,7 +64,7 @@ class World:
 def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion: str = "handheld",
                 effects: Effects = Effects(), instruments: int | None = None, organs: int | None = None,
                 threads: int = 1, deform_mm: float = 0.0, instrument_motion: bool = False,
-                family: str = "default") -> World:
+                family: str = "default", instrument_style: str = "grasper") -> World:
     """Draw a rig and a scene for ``seed`` and set up their renderer.
 
     Args:
@@ -81,11 +81,15 @@ def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion
             the tissue deformable (instruments dent it where they touch).
         family: one of :data:`FAMILIES`; the same seed in another family is another world (the
             camera path and sensor noise streams are shared).
+        instrument_style: how the instruments look, one of
+            :data:`~endostereo.synth.endowrist.INSTRUMENT_STYLES` (default family only).
     """
     if family not in FAMILIES:
         raise ValueError(f"unknown scene family {family!r}; choose one of {', '.join(FAMILIES)}")
     seed = (int(seed),) if np.isscalar(seed) else tuple(int(s) for s in seed)
     streams = np.random.SeedSequence(list(seed)).spawn(6)
+    if family == "heldout" and instrument_style != "grasper":
+        raise ValueError("the heldout family has graspers only; instrument styles are the default family's")
     if family == "heldout":
         rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size, HELDOUT_RIG)
         # Finer than the training wall: its waves stay within a few um of their closed form.
@@ -96,7 +100,7 @@ def build_world(seed: int | tuple[int, ...], image_size: tuple[int, int], motion
         rig = sample_rig(np.random.default_rng(streams[_RIG]), image_size)
         cells = int(np.clip(image_size[0] * 0.5, 120, 320))
         scene = sample_scene(np.random.default_rng(streams[_SCENE]), half_fov(rig), instruments=instruments,
-                             organs=organs, cells=cells)
+                             organs=organs, cells=cells, instrument_style=instrument_style)
     if instrument_motion and scene.instruments:
         rng = np.random.default_rng(streams[_INSTRUMENT_MOTION])
         fov = half_fov(rig)

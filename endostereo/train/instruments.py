@@ -1,19 +1,21 @@
 """Training the instrument segmenter on synthetic laparoscopy frames (docs/instruments.md).
 
-Frames come from :mod:`endostereo.synth` scenes (random rigs, tissue, 0-3 graspers, smoke, blur,
-specular highlights), rendered once into an in-memory set. Every training image is then altered
-strongly (colour, exposure, gamma, noise, blur, JPEG, flips, scale) so the network keys on what
-makes an instrument, not on one renderer's colours. Evaluation uses other seeds than training
+Frames come from :mod:`endostereo.synth` scenes (random rigs, tissue, 0-3 instruments of the
+chosen style, smoke, blur, specular highlights), rendered once into an in-memory set. Every training
+image is then altered strongly (colour, exposure, gamma, noise, blur, JPEG, flips, scale; optionally
+what real surgical footage adds: pale tissue, glints, blood, motion blur) so the network keys on what
+makes an instrument, not on one renderer's colours. The step kept is chosen on synthetic validation
+frames, or on those and the tuning half of labelled real frames. Evaluation uses other seeds than training
 (the world seeds of training are ``(seed, scene)`` pairs; ``endostereo synth`` uses single ints).
 """
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -21,10 +23,13 @@ from tqdm import tqdm
 
 from endostereo.errors import InputError
 from endostereo.instruments.network import InstrumentNet
-from endostereo.instruments.segmenter import NETWORK_WIDTH_PX, save_segmenter
+from endostereo.instruments.real_labels import DEFAULT_LABELS, LabelledFrame, read_labelled_frames
+from endostereo.instruments.segmenter import NETWORK_WIDTH_PX, InstrumentSegmenter, save_segmenter
+from endostereo.synth.endowrist import INSTRUMENT_STYLES
 from endostereo.synth.materials import INSTRUMENT_MATERIALS
 from endostereo.synth.sensor import Effects
 from endostereo.synth.world import build_world
+from endostereo.train.instrument_augment import augmented_batch
 
 log = logging.getLogger(__name__)
 
@@ -38,14 +43,15 @@ class FrameSet:
 
 
 def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, int] = (320, 256),
-                  progress: bool = True, moving: bool = False) -> FrameSet:
+                  progress: bool = True, moving: bool = False, instrument_style: str = "grasper") -> FrameSet:
     """Rectified left views of ``scenes`` synthetic scenes, ``per_scene`` instants each.
 
     Scene k is world ``(seed, k)`` with 0-3 instruments (none in one scene of ten), random smoke,
     defocus and highlight strength; instants are spread over 0-10 s, so instruments are seen
     entering, wobbling and opening their jaws. ``moving``: instruments work through their
     enter / sweep / grasp / retract cycle over breathing tissue (1-6 mm), so they are also seen
-    half out of view and pressing into the tissue.
+    half out of view and pressing into the tissue. ``instrument_style``: how the tools look
+    (:data:`endostereo.synth.endowrist.INSTRUMENT_STYLES`).
     """
     images, masks = [], []
     for k in tqdm(range(scenes), desc="render", unit="scene", disable=not progress):
@@ -55,7 +61,8 @@ def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, i
                           smoke=float(rng.uniform(0.1, 0.5)) if rng.random() < 0.2 else 0.0,
                           blur_px=float(rng.uniform(0.3, 1.5)) if rng.random() < 0.25 else 0.0)
         motion = {"deform_mm": float(rng.uniform(1.0, 6.0)), "instrument_motion": True} if moving else {}
-        world = build_world((seed, k), size, "handheld", effects, instruments=n_instruments, **motion)
+        world = build_world((seed, k), size, "handheld", effects, instruments=n_instruments,
+                            instrument_style=instrument_style, **motion)
         times = rng.uniform(0.0, 10.0, per_scene)
         poses = world.poses(times)
         for j, (t, pose) in enumerate(zip(times, poses)):
@@ -65,65 +72,6 @@ def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, i
             images.append(image)
             masks.append(np.isin(hits.hits.material, INSTRUMENT_MATERIALS).reshape(size[1], size[0]))
     return FrameSet(np.stack(images), np.stack(masks))
-
-
-# -- augmentation ---------------------------------------------------------------------------------
-def _geometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray,
-               size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Random scale (0.7-2.5: up to the close-ups of a shaft passing near the scope), crop or pad
-    back to ``size``, flips."""
-    w, h = size
-    scale = float(np.exp(rng.uniform(np.log(0.7), np.log(2.5))))
-    sw, sh = max(8, int(round(image.shape[1] * scale))), max(8, int(round(image.shape[0] * scale)))
-    image = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    mask = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
-    if sw < w or sh < h:  # pad with the image's own border, as a wider view would continue it
-        image = cv2.copyMakeBorder(image, 0, max(0, h - sh), 0, max(0, w - sw), cv2.BORDER_REFLECT)
-        mask = cv2.copyMakeBorder(mask, 0, max(0, h - sh), 0, max(0, w - sw), cv2.BORDER_REFLECT)
-    y0 = int(rng.integers(0, image.shape[0] - h + 1))
-    x0 = int(rng.integers(0, image.shape[1] - w + 1))
-    image, mask = image[y0:y0 + h, x0:x0 + w], mask[y0:y0 + h, x0:x0 + w]
-    if rng.random() < 0.5:
-        image, mask = image[:, ::-1], mask[:, ::-1]
-    if rng.random() < 0.3:
-        image, mask = image[::-1], mask[::-1]
-    return np.ascontiguousarray(image), np.ascontiguousarray(mask > 0)
-
-
-def _photometric(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
-    """Exposure, contrast, white balance, saturation, hue, gamma, blur, noise and JPEG, all random."""
-    x = image.astype(np.float32) / 255.0
-    x = x * rng.uniform(0.5, 1.6) * rng.uniform(0.8, 1.25, 3).astype(np.float32)
-    grey = x.mean(axis=2, keepdims=True)
-    x = grey + rng.uniform(0.5, 1.5) * (x - grey)  # saturation
-    angle = np.deg2rad(rng.uniform(-25, 25))  # hue: rotate the chroma plane (YIQ)
-    yiq = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], np.float32)
-    rot = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]], np.float32)
-    x = x @ (np.linalg.inv(yiq) @ rot @ yiq).T.astype(np.float32)
-    mean = x.mean()
-    x = mean + rng.uniform(0.7, 1.3) * (x - mean)  # contrast
-    x = np.clip(x, 0.0, 1.0) ** rng.uniform(0.6, 1.6)
-    if rng.random() < 0.3:
-        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.5, 2.0)))
-    x = x + rng.normal(0.0, rng.uniform(0.0, 0.04), x.shape).astype(np.float32)
-    out = np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)
-    if rng.random() < 0.5:
-        ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(35, 96))])
-        out = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if ok else out
-    return out
-
-
-def augmented_batch(frames: FrameSet, indices: np.ndarray, rng: np.random.Generator,
-                    size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N x 3 x H x W float images in [0, 1], N x 1 x H x W float masks) of the frames at ``indices``."""
-    images, masks = [], []
-    for i in indices:
-        image, mask = _geometric(rng, frames.images[i], frames.masks[i], size)
-        images.append(_photometric(rng, image))
-        masks.append(mask)
-    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
-    y = torch.from_numpy(np.stack(masks)).float()[:, None]
-    return x, y
 
 
 # -- training -------------------------------------------------------------------------------------
@@ -155,6 +103,16 @@ class SegmenterTraining:
         size: render size, px: the network's input size for 5:4 frames (``NETWORK_WIDTH_PX`` wide).
         crop: training crop, px (the network is fully convolutional; validation runs on whole frames).
         steps, batch_size, lr: optimisation (AdamW, cosine decay to 5 % of ``lr``).
+        instrument_style: how the rendered tools look (training and synthetic validation worlds).
+        surgical: strength of the real-footage changes of :func:`_surgical` (0: none).
+        init: weights to start from (a segmenter checkpoint); None: random.
+        real_frames: folder of the labelled real frames; when given, the step kept is the one with
+            the best sum of the pooled IoU on their tuning half
+            (:func:`~endostereo.instruments.real_labels.tuning_half`) and the synthetic validation IoU.
+        real_labels: their labels file.
+        val_every: steps between validations (and the last step).
+        ema: decay per step of an exponential moving average of the weights, which is what is
+            validated and saved (0: the weights themselves).
     """
 
     seed: int = 7000
@@ -168,9 +126,24 @@ class SegmenterTraining:
     steps: int = 4000
     batch_size: int = 8
     lr: float = 3e-3
+    instrument_style: str = "grasper"
+    surgical: float = 0.0
+    init: str | None = None
+    real_frames: str | None = None
+    real_labels: str = str(DEFAULT_LABELS)
+    val_every: int = 250
+    ema: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("scenes", "per_scene", "val_scenes", "steps", "batch_size"):
+        if self.instrument_style not in INSTRUMENT_STYLES:
+            raise InputError(f"--instrument-style must be one of {', '.join(INSTRUMENT_STYLES)}, got {self.instrument_style!r}")
+        if not 0 <= self.surgical <= 2:
+            raise InputError(f"--surgical must be in [0, 2] (0: no real-footage augmentation), got {self.surgical:g}")
+        if self.init is not None and not Path(self.init).is_file():
+            raise InputError(f"--init {self.init}: no such weights file (a checkpoint of train-instruments)")
+        if self.real_frames is not None and not Path(self.real_frames).is_dir():
+            raise InputError(f"--real-frames {self.real_frames}: not a folder (the labelled real frames)")
+        for name in ("scenes", "per_scene", "val_scenes", "steps", "batch_size", "val_every"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         for name in ("moving_scenes", "val_moving_scenes"):
@@ -181,6 +154,8 @@ class SegmenterTraining:
                              f"frame to, got {self.size[0]}x{self.size[1]}")
         if self.crop[0] > self.size[0] or self.crop[1] > self.size[1]:
             raise InputError(f"--crop {self.crop[0]}x{self.crop[1]} is larger than --size {self.size[0]}x{self.size[1]}")
+        if not 0 <= self.ema < 1:
+            raise InputError(f"--ema must be in [0, 1) (0: no averaging), got {self.ema:g}")
         if not self.lr > 0:
             raise InputError(f"--lr must be positive, got {self.lr}")
 
@@ -200,6 +175,23 @@ def validation_iou(net: InstrumentNet, frames: FrameSet) -> float:
     return 1.0 if union == 0 else inter / union
 
 
+#: What the kept step is chosen on, without and with the labelled real frames.
+SELECTED_ON = ("synthetic validation IoU", "real tuning half IoU + synthetic validation IoU")
+
+
+def real_iou(net: InstrumentNet, frames: list[LabelledFrame]) -> float:
+    """IoU pooled over labelled real frames of the network's masks as the segmenter gives them
+    (full-size frames, its border rule, no prior), ignore regions left out."""
+    segmenter = InstrumentSegmenter(copy.deepcopy(net), prior="none")
+    inter = union = 0
+    for frame in frames:
+        mask = segmenter.segment(frame.rgb) & ~frame.ignore
+        truth = frame.truth & ~frame.ignore
+        inter += int(np.count_nonzero(mask & truth))
+        union += int(np.count_nonzero(mask | truth))
+    return 1.0 if union == 0 else inter / union
+
+
 def concatenate(*sets: FrameSet) -> FrameSet:
     return FrameSet(np.concatenate([s.images for s in sets]), np.concatenate([s.masks for s in sets]))
 
@@ -208,8 +200,11 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
                     frames: FrameSet | None = None, val: FrameSet | None = None, progress: bool = True) -> dict:
     """Render the data (unless given), train, and save the weights with the best validation IoU.
 
+    The step kept is the one with the best synthetic validation IoU, or with ``config.real_frames``
+    the best sum of that and the IoU on the real tuning half; both are logged.
+
     Returns:
-        {"best_iou", "best_step", "steps", "seconds", "out"}.
+        {"best_iou", "best_step", "selected_on", "steps", "seconds", "out", ...}.
     """
     out = Path(out)
     try:  # an unwritable --out fails now, not after the rendering
@@ -221,33 +216,68 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
         raise InputError(f"--out {out}: cannot write there ({exc})") from exc
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
+    started_all = time.perf_counter()
+    real = None if config.real_frames is None else read_labelled_frames(config.real_frames, config.real_labels,
+                                                                         only="tuning")
+    style = config.instrument_style
     if frames is None:
-        frames = concatenate(render_frames(config.seed, config.scenes, config.per_scene, config.size, progress),
+        frames = concatenate(render_frames(config.seed, config.scenes, config.per_scene, config.size, progress,
+                                           instrument_style=style),
                              render_frames(config.seed + 2, config.moving_scenes, config.per_scene, config.size,
-                                           progress, moving=True))
+                                           progress, moving=True, instrument_style=style))
     if val is None:
-        val = concatenate(render_frames(config.seed + 1, config.val_scenes, 4, config.size, progress),
-                          render_frames(config.seed + 3, config.val_moving_scenes, 4, config.size, progress, moving=True))
+        val = concatenate(render_frames(config.seed + 1, config.val_scenes, 4, config.size, progress,
+                                        instrument_style=style),
+                          render_frames(config.seed + 3, config.val_moving_scenes, 4, config.size, progress,
+                                        moving=True, instrument_style=style))
+    rendered_s = round(time.perf_counter() - started_all, 1)
     net = InstrumentNet()
+    if config.init is not None:
+        net.load_state_dict(InstrumentSegmenter.load(config.init).net.state_dict())
+        net = net.to(memory_format=torch.contiguous_format)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s, config.steps) / config.steps)))
+    kept = copy.deepcopy(net) if config.ema > 0 else net
     best = {"iou": -1.0, "step": 0}
+    history = []
     started = time.perf_counter()
     bar = tqdm(range(config.steps), desc="train-instruments", unit="step", disable=not progress)
     for step in bar:
-        x, y = augmented_batch(frames, rng.integers(0, len(frames.images), config.batch_size), rng, config.crop)
+        x, y = augmented_batch(frames, rng.integers(0, len(frames.images), config.batch_size), rng, config.crop,
+                               config.surgical)
         loss = segmentation_loss(net(x), y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
-        if (step + 1) % 250 == 0 or step + 1 == config.steps:
-            score = validation_iou(net, val)
+        if kept is not net:
+            with torch.no_grad():
+                for average, current in zip(kept.state_dict().values(), net.state_dict().values()):
+                    if average.dtype.is_floating_point:
+                        average.mul_(config.ema).add_(current, alpha=1.0 - config.ema)
+                    else:
+                        average.copy_(current)
+        if (step + 1) % config.val_every == 0 or step + 1 == config.steps:
+            synthetic = validation_iou(kept, val)
+            tuning = None if real is None else real_iou(kept, real)
+            net.train()
+            # The real half alone (11 frames) is noisy and blind to false positives on synthetic
+            # tissue: a step it alone picked lost half the moving recordings' IoU.
+            score = synthetic if tuning is None else tuning + synthetic
+            history.append({"step": step + 1, "synthetic_iou": round(synthetic, 4),
+                            "real_tuning_iou": None if tuning is None else round(tuning, 4)})
+            log.info("step %d: synthetic validation IoU %.4f, real tuning IoU %s", step + 1, synthetic, tuning)
             if score > best["iou"]:
                 best = {"iou": score, "step": step + 1}
-                save_segmenter(net, out, {"trained": {**config.__dict__, "size": list(config.size), "crop": list(config.crop), "step": step + 1},
-                                          "validation": {"iou": round(score, 4), "frames": len(val.images)}})
-            bar.set_postfix(loss=f"{loss.item():.3f}", val_iou=f"{score:.3f}", best=f"{best['iou']:.3f}")
-    return {"best_iou": best["iou"], "best_step": best["step"], "steps": config.steps,
-            "seconds": round(time.perf_counter() - started, 1), "out": str(out), "network_width_px": NETWORK_WIDTH_PX}
+                validation = {"iou": round(score, 4), "selected_on": SELECTED_ON[real is not None],
+                              "frames": len(val.images) if real is None else len(real),
+                              "synthetic_iou": round(synthetic, 4), "synthetic_frames": len(val.images)}
+                save_segmenter(kept, out, {"trained": {**config.__dict__, "size": list(config.size),
+                                                      "crop": list(config.crop), "step": step + 1},
+                                          "validation": validation})
+            bar.set_postfix(loss=f"{loss.item():.3f}", val=f"{score:.3f}", best=f"{best['iou']:.3f}")
+    return {"best_iou": best["iou"], "best_step": best["step"],
+            "selected_on": SELECTED_ON[real is not None], "steps": config.steps,
+            "render_seconds": rendered_s, "seconds": round(time.perf_counter() - started, 1), "out": str(out),
+            "network_width_px": NETWORK_WIDTH_PX, "history": history}
