@@ -31,6 +31,8 @@ class FrameResult:
             depth was kept, and file sinks must not write it again.
         instrument: H x W bool, pixels showing an instrument (never fused), or None when the
             run does not mask instruments.
+        sttr_offset_px: the shift the consensus gave STTR's disparity to bring it onto SGBM's, px
+            (``--sttr-offset sgbm``), or None (another matcher, or a replayed frame).
     """
 
     index: int
@@ -47,6 +49,7 @@ class FrameResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     replayed: bool = False
     instrument: np.ndarray | None = None
+    sttr_offset_px: float | None = None
 
     @property
     def kept_fraction(self) -> float:

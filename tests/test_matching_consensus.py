@@ -477,6 +477,7 @@ def test_consensus_shifts_a_biased_sttr_onto_sgbm_where_sgbm_is_silent():
     shifted = ConsensusMatcher(None, None).combine(sttr, _result(sgbm_d))
     plain = ConsensusMatcher(None, None, sttr_offset="none").combine(sttr, _result(sgbm_d))
     np.testing.assert_allclose(shifted.disparity_px, truth, atol=1e-5)
+    assert shifted.sttr_offset_px == pytest.approx(-0.75, abs=1e-5) and plain.sttr_offset_px is None
     np.testing.assert_allclose(plain.disparity_px[:, :16], truth[:, :16] + 0.75, atol=1e-5)
     np.testing.assert_allclose(plain.disparity_px[:, 16:], truth[:, 16:] + 0.375, atol=1e-5)  # the mean of the two
     assert (shifted.confidence == np.float32(0.7)).all()

@@ -185,6 +185,10 @@ def test_sttr_through_the_pipeline_with_a_checkpoint(tmp_path):
     assert report["matcher"]["sttr"]["stride"] == 2 and report["matcher"]["sgbm"]["name"] == "sgbm"
     assert report["frames"]["done"] == 2
     assert read_exr(tmp_path / "out" / "confidence" / "000001.exr").shape == (128, 160)
+    # Each frame's journal line says how far STTR was shifted onto SGBM: at most twice the agreement.
+    lines = [json.loads(line) for line in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    assert [line["index"] for line in lines] == [0, 1]
+    assert all(abs(line["sttr_offset_px"]) <= 3.0 for line in lines)
 
 
 def test_default_sttr_weights_missing_is_a_clear_error(tmp_path, capsys):

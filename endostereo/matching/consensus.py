@@ -234,15 +234,17 @@ class ConsensusMatcher:
         its several sizes lie, px of the pair (None: one size, no spread rule);
         ``max_spread_px`` applies to it at STTR's working size (spread / k). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
-        every rule (and the value kept) sees the shifted disparity."""
+        every rule (and the value kept) sees the shifted disparity; the result's
+        ``sttr_offset_px`` is that shift (None with ``"none"``)."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
+            offset = None
             if self.sttr_offset == "sgbm":
-                d_sttr = d_sttr + np.float32(sttr_offset_px(d_sttr, np.where(sgbm_answers, d_sgbm, np.nan),
-                                                            self.agreement_px))
+                offset = sttr_offset_px(d_sttr, np.where(sgbm_answers, d_sgbm, np.nan), self.agreement_px)
+                d_sttr = d_sttr + np.float32(offset)
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
             if sttr.spread_px is not None:
@@ -256,7 +258,8 @@ class ConsensusMatcher:
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
         confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
-        return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence)
+        return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence,
+                           sttr_offset_px=offset)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         sttr = self.sttr.match(left_rect, right_rect)

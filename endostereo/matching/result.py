@@ -33,6 +33,8 @@ class MatchResult:
         downscale: k >= 1: the matcher worked at 1/k of the pair's size, so its disparity errors
             are k times those at the working size (the consensus weighs its agreement with SGBM
             1 : k^2, the edge refinement runs at that working size).
+        sttr_offset_px: the shift the consensus gave STTR's disparity to bring it onto SGBM's, px
+            (:func:`~endostereo.matching.consensus.sttr_offset_px`); None where none was measured.
     """
 
     disparity_px: np.ndarray
@@ -41,6 +43,7 @@ class MatchResult:
     spread_px: np.ndarray | None = None
     candidates_px: tuple[np.ndarray, ...] = ()
     downscale: int = 1
+    sttr_offset_px: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates_px", tuple(self.candidates_px))
@@ -65,6 +68,8 @@ class MatchResult:
         h, w = np.shape(self.disparity_px)
         candidates = np.stack(self.candidates_px) if self.candidates_px else np.empty((0, h, w), np.float32)
         spread = {} if self.spread_px is None else {"spread_px": self.spread_px}
+        if self.sttr_offset_px is not None:
+            spread["sttr_offset_px"] = np.float64(self.sttr_offset_px)
         np.savez(partial, disparity_px=self.disparity_px, occlusion_prob=self.occlusion_prob,
                  confidence=self.confidence, candidates_px=candidates, downscale=np.int64(self.downscale), **spread)
         partial.replace(path)
@@ -78,7 +83,8 @@ class MatchResult:
             return cls(saved["disparity_px"], saved["occlusion_prob"], saved["confidence"],
                        spread_px=saved["spread_px"] if "spread_px" in names else None,
                        candidates_px=tuple(saved["candidates_px"]) if "candidates_px" in names else (),
-                       downscale=int(saved["downscale"]) if "downscale" in names else 1)
+                       downscale=int(saved["downscale"]) if "downscale" in names else 1,
+                       sttr_offset_px=float(saved["sttr_offset_px"]) if "sttr_offset_px" in names else None)
 
 
 @runtime_checkable

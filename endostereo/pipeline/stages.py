@@ -254,6 +254,7 @@ class Run:
             disparity_px=match.disparity_px, occlusion_prob=match.occlusion_prob, confidence=match.confidence,
             keep=item.keep, depth_mm=item.depth_mm, K_rect=self.rect.K, world_from_rect=world_from_rect,
             timings_s=timings, replayed=item.replayed, instrument=decoded.instrument,
+            sttr_offset_px=match.sttr_offset_px,
         )
 
     # writer thread: files, journal, progress; then hand the frame to the other sinks
@@ -331,6 +332,8 @@ class Run:
             record["tracking_fitness"] = round(fitness, 4)
         if result.index in self.dropouts.shares:
             record["instrument_share"] = round(self.dropouts.shares[result.index], 6)
+        if result.sttr_offset_px is not None:
+            record["sttr_offset_px"] = round(result.sttr_offset_px, 4)
         return record
 
     # calling thread: the matcher
