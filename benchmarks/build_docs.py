@@ -67,8 +67,7 @@ holds data no default was chosen on (`synth --family heldout`), measured against
 """
 
 CUDA = """\
-On a GPU machine, run `bash benchmarks/cuda_check.sh PUBLISHED_CHECKOUT`: STTR against the published code on one card
-(inference, training), the samples' scores, the default pipeline at 1280 x 1024; `results/cuda_*.json`.{none}
+On a GPU machine run `bash benchmarks/cuda_check.sh PUBLISHED_CHECKOUT`: STTR against the published code on one card (inference, training), the samples' scores, the default pipeline at 1280 x 1024; `results/cuda_*.json`.{none}
 """
 
 

@@ -12,7 +12,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
   sharp highlights, baselines 3 - 6 mm), each reconstructed by the default, its variants of the
   tuning set's tables (SGBM's value where the two agree; STTR not shifted onto SGBM), STTR alone
   and SGBM, with the count of recordings where each beats SGBM (``report_heldout``), and the same
-  at 1280 x 1024 on half as many recordings (``report_heldout_1280``).
+  at 1280 x 1024 on half as many recordings (``report_heldout_1280``);
+* near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
+  default beside its fixed working size and SGBM (``report_near_1280``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
@@ -30,6 +32,9 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"),
            ("scared_d1_keyframe1_rectified", "scared"))
 MATCHERS = ("sttr", "sttr+sgbm", "sgbm")
+#: The four held-out seeds of 4 - 39 with the largest disparities (95th percentile over a fifth of
+#: the image width in their first frame), nearest tissue first.
+NEAR_SEEDS = (12, 37, 10, 17)
 
 
 def _evaluate(path: Path, dataset: str, matcher: str) -> dict:
@@ -57,6 +62,14 @@ def heldout(out: Path, cases: int, frames: int, size: str, name: str) -> None:
                     "--variant", "sgbm", "--results-name", name], check=True)
 
 
+def near(out: Path, frames: int, name: str) -> None:
+    subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout",
+                    "--seeds", ",".join(map(str, NEAR_SEEDS)), "--size", "1280x1024", "--frames", str(frames),
+                    "--out", str(out / "near_1280x1024"), "--reuse-matches", "--summary", "--variant", "sttr+sgbm",
+                    "--variant", "sttr+sgbm:sttr_working_size=fixed", "--variant", "sgbm", "--results-name", name],
+                   check=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data", help="the shared samples")
@@ -68,6 +81,7 @@ def main() -> None:
     suffix = "_quick" if args.quick else ""
     heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix)
     heldout(args.out, max(1, cases // 2), frames, "1280x1024", "report_heldout_1280" + suffix)
+    near(args.out, 3 if args.quick else 4, "report_near_1280" + suffix)
     shared_samples(args.shared)
 
 

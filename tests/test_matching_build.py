@@ -30,15 +30,20 @@ def _pair(w: int = 256, h: int = 192):
 def _by_hand(network, settings: MatchingSettings, image_width: int):
     """The parts the docs name, put together here without build_matcher."""
     sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width, block_size=settings.sgbm_block_size)
-    sttr = EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
-                                                scales=settings.sttr_scales, max_width_px=settings.sttr_max_width),
-                              # The documented defaults: one round beside SGBM, three for STTR alone.
-                              RefineConfig(iterations=settings.sttr_refine if settings.sttr_refine is not None
-                                           else {"sttr+sgbm": 1}.get(settings.matcher, 3)))
-    return {"sgbm": sgbm, "sttr": sttr, "sttr+sgbm": ConsensusMatcher(
-        sttr, sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
+    # The documented defaults: one round beside SGBM, three for STTR alone.
+    rounds = RefineConfig(iterations=settings.sttr_refine if settings.sttr_refine is not None
+                          else {"sttr+sgbm": 1}.get(settings.matcher, 3))
+
+    def sttr_at(coarser_by: int) -> EdgeRefinedMatcher:
+        return EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
+                                                    scales=settings.sttr_scales, max_width_px=settings.sttr_max_width,
+                                                    coarser_by=coarser_by), rounds)
+
+    coarser = sttr_at(1) if settings.sttr_working_size == "auto" else None
+    return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
+        sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, agreed=settings.agreed,
-        sgbm_window=settings.sgbm_window)}[settings.matcher]
+        sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser)}[settings.matcher]
 
 
 def _assert_same(a, b) -> None:

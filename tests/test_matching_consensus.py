@@ -483,3 +483,67 @@ def test_consensus_shifts_a_biased_sttr_onto_sgbm_where_sgbm_is_silent():
     assert (shifted.confidence == np.float32(0.7)).all()
     with pytest.raises(ValueError, match="sttr_offset must be one of sgbm, none"):
         ConsensusMatcher(None, None, sttr_offset="mean")
+
+
+class Counted(Given):
+    """A given answer, counting the pairs it was asked for."""
+
+    def __init__(self, result: MatchResult) -> None:
+        super().__init__(result)
+        self.calls = 0
+
+    def match(self, left_rect, right_rect):
+        self.calls += 1
+        return super().match(left_rect, right_rect)
+
+
+def _choice(base_spread: float, base_downscale: int = 2):
+    """A consensus whose SGBM is silent everywhere, with STTR at 1/base_downscale (its sizes
+    ``base_spread`` px apart) and at one size smaller (sizes in agreement), on a slanted plane."""
+    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
+    plane = 30.0 + 0.5 * xs
+    base = Counted(_result(plane, spread_px=np.full(plane.shape, base_spread, np.float32), downscale=base_downscale))
+    coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32),
+                              downscale=base_downscale + 1))
+    silent = Given(_result(np.full(plane.shape, np.nan, np.float32)))
+    return ConsensusMatcher(base, silent, sttr_coarser=coarser), base, coarser, plane
+
+
+def test_the_consensus_keeps_the_smaller_working_size_where_it_trusts_more_of_the_frame():
+    # At 1/2 the sizes spread 10 px (beyond 2 px x 2): nothing SGBM leaves is trusted. At 1/3 they
+    # agree and the plane is smooth: the whole frame is trusted, so 1/3 is kept for every frame.
+    matcher, base, coarser, plane = _choice(base_spread=10.0)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    first = matcher.match(pair, pair)
+    assert matcher.chose_coarser is True and (first.confidence > 0).all()
+    np.testing.assert_allclose(first.disparity_px, plane + 0.25, atol=1e-6)
+    second = matcher.match(pair, pair)
+    np.testing.assert_allclose(second.disparity_px, plane + 0.25, atol=1e-6)
+    assert (base.calls, coarser.calls) == (1, 2)
+    assert matcher.describe()["chose_coarser"] is True
+
+
+def test_the_consensus_keeps_its_working_size_unless_the_smaller_one_gains_the_margin():
+    # Both sizes trusted everywhere: no gain, so the first size stays and the smaller one is tried once.
+    matcher, base, coarser, plane = _choice(base_spread=0.0)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    for _ in range(3):
+        out = matcher.match(pair, pair)
+    np.testing.assert_allclose(out.disparity_px, plane, atol=1e-6)
+    assert matcher.chose_coarser is False and (base.calls, coarser.calls) == (3, 1)
+
+
+def test_a_pair_matched_at_its_own_size_never_tries_a_smaller_one():
+    matcher, base, coarser, plane = _choice(base_spread=10.0, base_downscale=1)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    matcher.match(pair, pair)
+    matcher.match(pair, pair)
+    assert matcher.chose_coarser is None and coarser.calls == 0 and base.calls == 2
+
+
+def test_the_coarser_multi_scale_matcher_is_one_working_size_smaller_where_pairs_are_downscaled():
+    sizes = MultiScaleMatcher(Given(_result(np.zeros((2, 2)))), scales=(1.0, 0.5), max_width_px=1024)
+    assert (sizes.scale_factor(1280, 1024), sizes.coarser().scale_factor(1280, 1024)) == (2, 3)
+    assert sizes.coarser().sizes(1280, 1024) == [(427, 341), (213, 171)]
+    assert (sizes.scale_factor(800, 600), sizes.coarser().scale_factor(800, 600)) == (1, 1)
+    assert sizes.coarser().describe()["coarser_by"] == 1 and "coarser_by" not in sizes.describe()

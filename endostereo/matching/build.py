@@ -7,7 +7,8 @@ The parts, each a matcher of its own:
 * ``sttr``: ``EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network), sttr_scales,
   sttr_max_width), RefineConfig(iterations=sttr_refine))``: the network at each size, their
   per-pixel median, its depth edges refined;
-* ``sttr+sgbm``: ``ConsensusMatcher(sttr, sgbm)`` of the two above.
+* ``sttr+sgbm``: ``ConsensusMatcher(sttr, sgbm)`` of the two above, with ``sttr`` one working
+  size smaller beside it where ``sttr_working_size`` is "auto".
 """
 from __future__ import annotations
 
@@ -54,11 +55,14 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
         from endostereo import sttr
 
         network = sttr.load(settings.model, device=torch_device(device))
-    sizes = wrap(MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
-                                   scales=settings.sttr_scales, max_width_px=settings.sttr_max_width))
-    stm = EdgeRefinedMatcher(sizes, RefineConfig(iterations=settings.refine_rounds))
+    sizes = MultiScaleMatcher(SttrMatcher(network, stride=settings.stride, mode=settings.mode),
+                              scales=settings.sttr_scales, max_width_px=settings.sttr_max_width)
+    stm = EdgeRefinedMatcher(wrap(sizes), RefineConfig(iterations=settings.refine_rounds))
     if settings.matcher == "sttr":
         return stm
+    coarser = None
+    if settings.sttr_working_size == "auto":
+        coarser = EdgeRefinedMatcher(wrap(sizes.coarser()), RefineConfig(iterations=settings.refine_rounds))
     return ConsensusMatcher(stm, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
                             max_spread_px=settings.max_spread_px, agreed=settings.agreed, sgbm_window=settings.sgbm_window,
-                            sttr_offset=settings.sttr_offset)
+                            sttr_offset=settings.sttr_offset, sttr_coarser=coarser)

@@ -39,10 +39,14 @@ docs/reconstruct.md, "Decisions".
 """
 from __future__ import annotations
 
+import logging
+
 import cv2
 import numpy as np
 
 from endostereo.matching.result import Matcher, MatchResult, WindowedMatcher
+
+log = logging.getLogger(__name__)
 
 #: Two disparities agree when they differ by at most this, px.
 DEFAULT_AGREEMENT_PX = 2.0
@@ -70,6 +74,14 @@ STTR_OFFSETS = ("sgbm", "none")
 DEFAULT_STTR_OFFSET = "sgbm"
 #: The offset is measured only when at least this share of the pixels agree (fewer say too little).
 _MIN_OFFSET_SHARE = 0.01
+#: How STTR's working size is chosen (:class:`ConsensusMatcher` ``sttr_coarser``): "auto", on the
+#: first downscaled pair, the size one step smaller is tried too (:attr:`ConsensusMatcher.size_margin`);
+#: "fixed", the size ``--sttr-max-width`` gives.
+STTR_WORKING_SIZES = ("auto", "fixed")
+DEFAULT_STTR_WORKING_SIZE = "auto"
+#: The smaller working size is kept when the consensus trusts at least this much more of the
+#: frame with it (share of the pixels).
+DEFAULT_SIZE_MARGIN = 0.05
 #: STTR's disparities that set SGBM's window: these percentiles of its finite ones, ...
 _WINDOW_PERCENTILES = (0.5, 99.5)
 #: ... widened by this share of the largest and this many px on each side.
@@ -187,6 +199,13 @@ class ConsensusMatcher:
             fixed in advance and SGBM searches no more than it must; "range", its whole window.
         sttr_offset: "sgbm": STTR's disparity is first shifted by its offset to SGBM
             (:func:`sttr_offset_px`, the same shift at every pixel of the pair); "none": as given.
+        sttr_coarser: ``sttr`` with its working size one step smaller (``k + 1``), or None. On the
+            first pair that ``sttr`` matches downscaled (k > 1), both are combined with SGBM's answer
+            and, when the coarser one leaves at least ``size_margin`` more of the frame trusted,
+            it matches that pair and every later one (:attr:`chose_coarser`): near tissue puts
+            disparities beyond what the network matches well at the larger size, where its sizes
+            disagree and the consensus trusts little; one step smaller they agree again.
+        size_margin: that margin, a share of the frame's pixels.
     """
 
     name = "sttr+sgbm"
@@ -195,7 +214,8 @@ class ConsensusMatcher:
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
                  max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
-                 sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET) -> None:
+                 sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
+                 sttr_coarser: Matcher | None = None, size_margin: float = DEFAULT_SIZE_MARGIN) -> None:
         if sttr_offset not in STTR_OFFSETS:
             raise ValueError(f"sttr_offset must be one of {', '.join(STTR_OFFSETS)}, got {sttr_offset!r}")
         if sgbm_window not in SGBM_WINDOWS:
@@ -218,11 +238,19 @@ class ConsensusMatcher:
         self.agreed = agreed
         self.sgbm_window = sgbm_window
         self.sttr_offset = sttr_offset
+        self.sttr_coarser, self.size_margin = sttr_coarser, float(size_margin)
+        #: None until the working size is decided (or with no ``sttr_coarser``), then whether the
+        #: coarser STTR was kept.
+        self.chose_coarser: bool | None = None
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
-                "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset, "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
+                "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset,
+                "sttr_working_size": "fixed" if self.sttr_coarser is None else "auto",
+                **({} if self.sttr_coarser is None else {"size_margin": self.size_margin,
+                                                        "chose_coarser": self.chose_coarser}),
+                "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
     def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns), H x W
@@ -262,7 +290,7 @@ class ConsensusMatcher:
                            sttr_offset_px=offset)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        sttr = self.sttr.match(left_rect, right_rect)
+        sttr = (self.sttr_coarser if self.chose_coarser else self.sttr).match(left_rect, right_rect)
         sgbm = self.sgbm
         window = sttr_window_px(sttr) if self.sgbm_window == "sttr" else None
         if window is not None:
@@ -270,4 +298,20 @@ class ConsensusMatcher:
                 sgbm = sgbm.within(*window)
             except ValueError:  # STTR's disparities lie outside SGBM's window: its whole window
                 pass
-        return self.combine(sttr, sgbm.match(left_rect, right_rect))
+        sgbm_result = sgbm.match(left_rect, right_rect)
+        result = self.combine(sttr, sgbm_result)
+        if self.sttr_coarser is not None and self.chose_coarser is None and sttr.downscale > 1:
+            coarse = self.sttr_coarser.match(left_rect, right_rect)
+            other = self.combine(coarse, sgbm_result) if coarse.downscale > sttr.downscale else result
+            self.chose_coarser = trusted_share(other) >= trusted_share(result) + self.size_margin
+            if self.chose_coarser:
+                log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
+                         "trusted, at 1/%d %.0f %%", coarse.downscale, sttr.downscale, 100 * trusted_share(result),
+                         coarse.downscale, 100 * trusted_share(other))
+                result = other
+        return result
+
+
+def trusted_share(result: MatchResult) -> float:
+    """Share of the pixels the consensus trusts (positive confidence)."""
+    return float(np.count_nonzero(result.confidence > 0)) / max(result.confidence.size, 1)

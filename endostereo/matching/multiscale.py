@@ -90,25 +90,36 @@ class MultiScaleMatcher:
             when all are).
         max_width_px: pairs wider than this are matched at 1/k of their size; 0 or None: always
             at full size.
+        coarser_by: added to k for the pairs that ``max_width_px`` downscales (:meth:`coarser`).
     """
 
-    def __init__(self, inner: Matcher, scales=DEFAULT_SCALES, max_width_px: int | None = None) -> None:
+    def __init__(self, inner: Matcher, scales=DEFAULT_SCALES, max_width_px: int | None = None,
+                 coarser_by: int = 0) -> None:
         if max_width_px is not None and max_width_px < 0:
             raise ValueError(f"max_width_px must be >= 0 (0: always at full size), got {max_width_px}")
+        if coarser_by < 0:
+            raise ValueError(f"coarser_by must be >= 0, got {coarser_by}")
         self.inner = inner
         self.name = inner.name
         self.scales = check_scales(scales)
         self.max_width_px = int(max_width_px or 0)
+        self.coarser_by = int(coarser_by)
 
     def describe(self) -> dict:
-        return {**self.inner.describe(), "max_width_px": self.max_width_px, "scales": list(self.scales)}
+        coarser = {"coarser_by": self.coarser_by} if self.coarser_by else {}
+        return {**self.inner.describe(), "max_width_px": self.max_width_px, "scales": list(self.scales), **coarser}
+
+    def coarser(self) -> "MultiScaleMatcher":
+        """The same matcher with the working size one step smaller (k + 1) for the pairs that
+        ``max_width_px`` downscales; pairs matched at their own size stay at it."""
+        return MultiScaleMatcher(self.inner, self.scales, self.max_width_px, self.coarser_by + 1)
 
     def scale_factor(self, width_px: int, height_px: int | None = None) -> int:
         """k: a pair ``width_px`` x ``height_px`` is matched at 1/k of its size (never below
         :data:`MIN_SIDE_PX` a side)."""
         if not self.max_width_px or width_px <= self.max_width_px:
             return 1
-        k = -(-width_px // self.max_width_px)
+        k = -(-width_px // self.max_width_px) + self.coarser_by
         return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
 
     def sizes(self, width_px: int, height_px: int) -> list[tuple[int, int]]:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, STTR_OFFSETS, SGBM_WINDOWS,
+    DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE, STTR_OFFSETS, STTR_WORKING_SIZES, SGBM_WINDOWS,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
@@ -46,7 +46,8 @@ CONSENSUS_REFINE_ROUNDS = 1
 #: The fields of each part (:func:`endostereo.matching.build_matcher`).
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size",)
-_CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "max_roughness_px", "max_spread_px", "sgbm_window")
+_CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
+                     "sgbm_window")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,12 @@ class MatchingSettings:
         help="sttr+sgbm: sgbm shifts STTR's disparity, per frame, by its median offset to SGBM where the two "
              "agree, before they are combined (the network can be biased by a fraction of a pixel on scenes unlike "
              "its training data, SGBM is not); none: STTR's disparity as the network gives it")
+    sttr_working_size: str = option(
+        DEFAULT_STTR_WORKING_SIZE, "--sttr-working-size", choices=STTR_WORKING_SIZES,
+        help="sttr+sgbm, pairs wider than --sttr-max-width: auto also matches the first such frame one working "
+             "size smaller and keeps that size for the run when the consensus trusts at least 5 %% more of the "
+             "frame with it (near tissue, whose large disparities the network matches better smaller); fixed: the "
+             "size --sttr-max-width gives")
     max_roughness_px: float = option(
         DEFAULT_MAX_ROUGHNESS_PX, "--max-roughness", type=float, metavar="PX",
         help="sttr+sgbm: STTR's disparity is smooth around a pixel when the 5x5 around it lies within PX (RMS) "
@@ -179,6 +186,8 @@ class MatchingSettings:
         require(self.agreed in AGREED_VALUES, f"{flag('agreed')} must be one of {', '.join(AGREED_VALUES)}, got {self.agreed!r}")
         require(self.sttr_offset in STTR_OFFSETS,
                 f"{flag('sttr_offset')} must be one of {', '.join(STTR_OFFSETS)}, got {self.sttr_offset!r}")
+        require(self.sttr_working_size in STTR_WORKING_SIZES, f"{flag('sttr_working_size')} must be one of "
+                f"{', '.join(STTR_WORKING_SIZES)}, got {self.sttr_working_size!r}")
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")

@@ -122,7 +122,7 @@ def finish_report(report: dict, run: Run, status: str, mesh: Mesh | None, with_r
     dynamic = settings.fusion.scene == "dynamic"
     frames_done = sorted(run.world_from_rect)
     report.update({
-        "status": status, "finished": _now(),
+        "status": status, "finished": _now(), "matcher": run.matcher.describe(),  # now with what it chose
         "frames": {**report["frames"], "done": len(frames_done), "done_this_run": len(run.new_done),
                    "skipped": {str(k): v for k, v in sorted(run.skipped.items())},
                    "missing": len(set(run.wanted) - set(frames_done) - set(run.skipped))},
