@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from endostereo.benchmarking import write_result
+from endostereo.cli._args import size_wxh
 from endostereo.datasets.evaluate import evaluate_datasets
 from endostereo.io.ply import read_mesh_ply
 from endostereo.matching.settings import MatchingSettings
@@ -32,10 +33,6 @@ from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def _mesh_scores(case: Path, out: Path, poses: str, matcher: str, threshold_mm: float) -> dict:
@@ -59,7 +56,7 @@ def _mean_row(rows: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="20,21", metavar="S,S,...", help="seeds (default 20,21: none a default was tuned on)")
-    parser.add_argument("--size", type=_size, default=(640, 512), help="WxH of each view")
+    parser.add_argument("--size", type=size_wxh, default=(640, 512), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--motion", default="handheld", help="camera motion of the moving recordings")
     parser.add_argument("--matcher", default="sttr+sgbm")

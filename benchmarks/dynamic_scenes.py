@@ -39,6 +39,7 @@ import numpy as np
 import open3d as o3d
 import yaml
 
+from endostereo.cli._args import size_wxh
 from endostereo.depth import backproject
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
@@ -52,10 +53,6 @@ PHANTOM_MM = 5.0
 #: Colour scale of the picture: distance to the true surface, mm (green 0 .. red at this).
 PICTURE_ERROR_MM = 2.5
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def true_surface(case: Path, frame: int) -> Mesh:
@@ -188,7 +185,7 @@ def aggregate(scores: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--size", type=_size, default=(640, 512), help="WxH of each view")
+    parser.add_argument("--size", type=size_wxh, default=(640, 512), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--motion", default="handheld", help="camera motion (poses come from ground truth)")
     parser.add_argument("--matcher", default=MATCHERS[0], choices=MATCHERS,

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from endostereo.cli._args import size_wxh
 from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS
 from endostereo.instruments.segmenter import InstrumentSegmenter
 from endostereo.io.frames import StereoFrame
@@ -47,10 +48,6 @@ from endostereo.train.instruments import iou
 
 NEAR_INSTRUMENT_MM = 1.0
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def segmenter_scores(case: Path, segmenter: InstrumentSegmenter) -> dict:
@@ -108,7 +105,7 @@ def near_instrument_share(mesh: Mesh, scene: o3d.t.geometry.RaycastingScene) -> 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=[900, 901, 902])
-    ap.add_argument("--size", type=_size, default=(640, 512))
+    ap.add_argument("--size", type=size_wxh, default=(640, 512))
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--instruments", type=int, default=2)
     ap.add_argument("--instrument-motion", action="store_true", help="instruments enter, sweep, grasp and retract")

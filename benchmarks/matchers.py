@@ -42,6 +42,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from endostereo.cli._args import size_wxh
 from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
@@ -52,10 +53,6 @@ from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
 from endostereo.synth.recording import SynthConfig, write_recording
 from endostereo.synth.sensor import Effects
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
@@ -151,7 +148,7 @@ def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: f
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", type=int, default=3, help="synthetic cases (seeds 0..N-1)")
-    parser.add_argument("--size", type=_size, default=(320, 256), help="WxH of each view")
+    parser.add_argument("--size", type=size_wxh, default=(320, 256), help="WxH of each view")
     parser.add_argument("--frames", type=int, default=6)
     parser.add_argument("--seeds", default=None, metavar="S,S,...",
                         help="the cases' seeds (default 0 .. --cases - 1)")

@@ -16,6 +16,7 @@ import tempfile
 from pathlib import Path
 
 from endostereo.benchmarking import write_result
+from endostereo.cli._args import size_wxh
 from endostereo.pipeline import ReconstructSettings, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
 
@@ -24,15 +25,11 @@ KINDS = (("still camera", "static", 0.0, "auto"), ("handheld camera", "handheld"
          ("still camera, instrument masks off", "static", 0.0, "off"))
 
 
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", default="0,1,2,3,4,5", metavar="S,S,...")
-    parser.add_argument("--size", type=_size, default=(320, 256))
+    parser.add_argument("--size", type=size_wxh, default=(320, 256))
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--out", default=None, help="keep the recordings and runs here (default: a temporary folder)")
     args = parser.parse_args()

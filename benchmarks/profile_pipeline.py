@@ -31,6 +31,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from endostereo.benchmarking import write_result
+from endostereo.cli._args import size_wxh
 from endostereo.io.ply import read_mesh_ply
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, reconstruct
@@ -55,10 +56,6 @@ class Timed:
         self.seconds[self.label] += time.perf_counter() - start
         return result
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def mesh_scores(case: Path, out: Path, frames: list[int]) -> dict:
@@ -122,7 +119,7 @@ def main() -> None:
     rows, walls = [], []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
-        for size in (_size(s) for s in args.sizes.split(",")):
+        for size in (size_wxh(s) for s in args.sizes.split(",")):
             label = f"{size[0]}x{size[1]}"
             case = root / f"heldout_{label}"
             if not (case / "ground_truth").is_dir():

@@ -19,13 +19,10 @@ import time
 
 import torch
 
+from endostereo.cli._args import size_wxh
 from endostereo.synth.dataset import SyntheticStereoDataset
 from endostereo.synth.recording import SynthConfig, write_recording
 
-
-def _size(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.split("x"))
-    return w, h
 
 
 def _dataset_in_process(size: tuple[int, int], pairs: int) -> tuple[float, float]:
@@ -77,7 +74,7 @@ def main() -> None:
         print(header)
         print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
     for text in ([] if args.moving_only else args.sizes.split(",")):
-        size = _size(text)
+        size = size_wxh(text)
         rate, cpu = _dataset_in_process(size, args.pairs)
         loader_rate = _dataset_loader(size, args.pairs, args.workers)
         synth_rate = _recording(size, args.frames)
@@ -88,7 +85,7 @@ def main() -> None:
     for text in args.sizes.split(","):
         for label, deform, moving in (("still", 0.0, False), (f"--deform {args.deform:g}", args.deform, False),
                                       (f"--deform {args.deform:g} --instrument-motion", args.deform, True)):
-            wall, cpu = _moving(_size(text), args.frames, deform, moving)
+            wall, cpu = _moving(size_wxh(text), args.frames, deform, moving)
             print(f"| {text} | {label} | {wall * 1000:.0f} | {cpu * 1000:.0f} |", flush=True)
 
 

@@ -15,7 +15,7 @@ import torch
 
 from endostereo.errors import InputError
 from endostereo.instruments.network import CHANNELS, InstrumentNet
-from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior, border_regions
 
 log = logging.getLogger(__name__)
 
@@ -118,8 +118,4 @@ class InstrumentSegmenter:
         The prior (if any) decides the unsure pixels first.
         """
         mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters)
-        if not self.border_only or not mask.any():
-            return mask
-        count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-        edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-        return np.isin(labels, np.unique(edge[edge > 0]))
+        return border_regions(mask) if self.border_only else mask
