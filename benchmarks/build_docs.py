@@ -24,8 +24,7 @@ PAGE = REPO / "docs" / "benchmarks.md"
 MAX_LINES = 400
 
 SECTIONS: list[tuple[str, list[str]]] = [
-    ("STTR inference speed", ["sttr_vs_published", "sttr_vs_published_epyc", "sttr_vs_published_epyc_avx512", "sttr_vs_published_fast", "sttr_speed",
-                              "sttr_profile", "sttr_entry_points", "sharing_cores"]),
+    ("STTR inference speed", ["sttr_vs_published_epyc_avx512", "sttr_choices", "sttr_speed"]),
     ("Fast mode (bfloat16) accuracy", ["fast_mode_accuracy"]),
     ("bfloat16 matmul: bfloat16 or float32", ["bf16_matmul"]),
     ("Training step time", ["sttr_vs_published_train", "sttr_vs_published_train*", "fused_attention", "sttr_train_*"]),

@@ -4,6 +4,7 @@ disparity difference to exact mode on the shared real samples.
     python benchmarks/sttr_speed.py                 # the table of docs/benchmarks.md
     python benchmarks/sttr_speed.py --quick         # 640x512 only
     python benchmarks/sttr_speed.py --accuracy-only --model default
+    python benchmarks/sttr_speed.py --modes exact --speed-only --runs 2   # the speed table alone
 
 Prints markdown tables.
 """
@@ -72,10 +73,13 @@ def main() -> None:
     ap.add_argument("--accuracy-only", action="store_true")
     ap.add_argument("--model", default=None, help="checkpoint or 'default' (default: published config, random weights)")
     ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--modes", default="exact,fast", help="comma-separated precisions to time")
+    ap.add_argument("--speed-only", action="store_true", help="no fast-mode accuracy rows")
     args = ap.parse_args()
     if not args.accuracy_only:
-        speed_rows(CASES[:1] if args.quick else CASES, ("exact", "fast"), args.model, args.runs)
-    accuracy_rows(args.model, 3)
+        speed_rows(CASES[:1] if args.quick else CASES, tuple(args.modes.split(",")), args.model, args.runs)
+    if not args.speed_only:
+        accuracy_rows(args.model, 3)
 
 
 if __name__ == "__main__":

@@ -51,11 +51,27 @@ def _explicit_attention(q, k, v, k_r, q_r, heads, dtype=torch.float64):
     return (logits.softmax(-1) @ v).transpose(1, 2).reshape(b, w, e)
 
 
+def test_the_avx512_build_exists_where_the_cpu_has_avx512():
+    if not CAN_BUILD or "avx512f" not in _cpu_flags():
+        pytest.skip("no AVX-512 here: only the 8-lane kernel runs")
+    assert fused_attention.builds() == [8, 16]
+    assert fused_attention.lanes_for(16) == 16 and fused_attention.lanes_for(8) == 8
+
+
+def _skip_unless_built(lanes: int, head_dim: int) -> None:
+    if lanes not in fused_attention.builds():
+        pytest.skip(f"no {lanes}-lane kernel on this CPU")
+    if head_dim % lanes:
+        pytest.skip(f"the {lanes}-lane kernel takes heads of a multiple of {lanes} channels")
+
+
 @needs_kernel
+@pytest.mark.parametrize("lanes", [8, 16])
 @pytest.mark.parametrize(("width", "heads", "head_dim"), [(1, 2, 8), (5, 8, 16), (8, 2, 8), (16, 2, 8), (17, 4, 16),
-                                                          (70, 2, 32), (131, 8, 16)])
-def test_kernel_equals_the_explicit_attention(width, heads, head_dim):
-    # Widths below, at and between the kernel's 8-wide vectors, 4-query blocks and 8 table shifts.
+                                                          (33, 2, 16), (70, 2, 32), (131, 8, 16)])
+def test_kernel_equals_the_explicit_attention(width, heads, head_dim, lanes):
+    # Widths below, at and between the kernel's vectors, query blocks and key blocks.
+    _skip_unless_built(lanes, head_dim)
     torch.manual_seed(width)
     b, e = 3, heads * head_dim
     q = torch.randn(b, width, e) * head_dim ** -0.5
@@ -63,7 +79,7 @@ def test_kernel_equals_the_explicit_attention(width, heads, head_dim):
     k_r, q_r = torch.randn(heads, 2 * width - 1, head_dim), torch.randn(heads, 2 * width - 1, head_dim) * 0.3
     with torch.no_grad():
         out = fused_attention.relative_attention(q, k, v, fused_attention.channel_major_table(k_r),
-                                                 fused_attention.channel_major_table(q_r), heads)
+                                                 fused_attention.channel_major_table(q_r), heads, lanes=lanes)
     expected = _explicit_attention(q, k, v, k_r, q_r, heads)
     assert out.dtype == torch.float32 and out.shape == (b, width, e)
     assert (out.double() - expected).abs().max() < 2e-5
@@ -134,6 +150,26 @@ def test_kernel_gradients_equal_those_of_the_explicit_attention(width, heads, he
     for name, got, want in zip(names, grads, expected):
         assert got.dtype == torch.float32 and got.shape == want.shape, name
     assert_as_accurate(dict(zip(names, grads)), dict(zip(names, plain)), dict(zip(names, expected)))
+
+
+@needs_kernel
+@pytest.mark.parametrize("lanes", [8, 16])
+@pytest.mark.parametrize(("width", "heads", "head_dim"), [(3, 2, 16), (37, 2, 16), (70, 1, 32)])
+def test_each_build_recomputes_the_gradients_of_the_explicit_attention(width, heads, head_dim, lanes):
+    # The backward pass recomputes the logits with the build's own forward kernel.
+    _skip_unless_built(lanes, head_dim)
+    torch.manual_seed(width)
+    b, e = 2, heads * head_dim
+    inputs = [torch.randn(b, width, e) * head_dim ** -0.5, torch.randn(b, width, e), torch.randn(b, width, e),
+              torch.randn(heads, 2 * width - 1, head_dim), torch.randn(heads, 2 * width - 1, head_dim) * 0.3]
+    grad_out = torch.randn(b, width, e)
+    got = fused_attention.relative_attention_backward(*inputs, grad_out, heads, lanes=lanes)
+    inputs64 = [t.double().requires_grad_() for t in inputs]
+    expected = torch.autograd.grad(_explicit_attention(*inputs64, heads), inputs64, grad_out.double())
+    inputs32 = [t.clone().requires_grad_() for t in inputs]
+    plain = torch.autograd.grad(_explicit_attention(*inputs32, heads, dtype=torch.float32), inputs32, grad_out)
+    names = ("q", "k", "v", "k_r", "q_r")
+    assert_as_accurate(dict(zip(names, got)), dict(zip(names, plain)), dict(zip(names, expected)))
 
 
 @needs_kernel
@@ -274,9 +310,14 @@ def test_heads_whose_dimension_the_kernel_cannot_take_run_on_torch_operators():
 def test_channel_major_table_layout():
     table = torch.arange(2 * 7 * 8, dtype=torch.float32).view(2, 7, 8)  # heads x (2W-1) x d, W = 4
     out = fused_attention.channel_major_table(table)
-    assert out.shape == (2, 8, 24) and out.is_contiguous()  # T = 2W + 16 rounded up to 8
-    assert torch.equal(out[:, :, :7], table.transpose(1, 2))
-    assert not out[:, :, 7:].any()
+    front = fused_attention.table_front(4)
+    assert front == 28 and (front + 4 - 1) % 16 == 15  # row W - 1 at 15 mod 16
+    assert out.shape == (2, 8, 96) and out.is_contiguous()  # T = 28 + 4 + 32 + 32 rounded up to 16
+    assert out.data_ptr() % 64 == 0
+    assert torch.equal(out[:, :, front:front + 7], table.transpose(1, 2))
+    assert not out[:, :, :front].any() and not out[:, :, front + 7:].any()
+    for width in range(1, 40):
+        assert (fused_attention.table_front(width) + width - 1) % 16 == 15 and fused_attention.table_front(width) >= 16
 
 
 @needs_kernel
@@ -303,7 +344,8 @@ def test_kernel_rejects_what_it_cannot_compute():
     with pytest.raises(ValueError, match="multiple of 8"):
         fused_attention.relative_attention(q, q, q, tables, tables, heads=3)
     q = torch.randn(1, 4, 16)
-    wrong = fused_attention.channel_major_table(torch.randn(2, 9, 8))  # a table for W = 5
+    wrong = fused_attention.channel_major_table(torch.randn(2, 41, 8))  # a table for W = 21
+    assert fused_attention.table_length(21) != fused_attention.table_length(4)
     with pytest.raises(ValueError, match="channel_major_table of 7 rows"):
         fused_attention.relative_attention(q, q, q, wrong, wrong, heads=2)
     tables = fused_attention.channel_major_table(torch.randn(2, 7, 8))
@@ -350,6 +392,9 @@ def test_kernel_is_compiled_into_the_cache_and_can_be_switched_off(tmp_path):
     off = subprocess.run([sys.executable, "-c", code], env={**env, fused_attention.DISABLE_ENV: "0"},
                          capture_output=True, text=True, check=True)
     assert off.stdout.startswith("False")
+    narrow = subprocess.run([sys.executable, "-c", "from endostereo.sttr import fused_attention as f; print(f.builds())"],
+                            env={**env, fused_attention.DISABLE_ENV: "avx2"}, capture_output=True, text=True, check=True)
+    assert narrow.stdout.strip() == "[8]"
 
 
 def test_torch_path_matches_sdpa_reference_without_kernel():

@@ -100,6 +100,39 @@ def test_sinkhorn_marginals():
     assert (plan >= 0).all()
 
 
+def test_sinkhorn_product_form_equals_log_space_and_falls_back_per_line():
+    # Inference runs the iterations on the product form; against the log-space iterations in
+    # float64 it is as accurate as they are in float32. Line 1's scores span 2000 nats: its
+    # scalings leave the float32 range, so that line alone is recomputed in log space.
+    from endostereo.sttr import regression
+
+    torch.manual_seed(5)
+    w = 40
+    attn = torch.randn(3, w, w) * 8
+    attn[1] *= 250
+    attn[2, :, 30:] = float("-inf")  # masked keys, as the last causal layer has
+    phi = torch.tensor(0.4)
+    marginal = torch.cat([torch.ones(w), torch.tensor([float(w)])]) / (2 * w)
+    scores = regression._with_dustbins(attn, phi)
+    _, ok = regression._sinkhorn_scaled(scores.clone(), marginal, 10)
+    assert ok.tolist() == [True, False, True]
+    with torch.no_grad():
+        got = optimal_transport(attn, phi)
+    log32 = regression._sinkhorn_log(scores, marginal, 10)
+    log64 = regression._sinkhorn_log(scores.double(), marginal.double(), 10)
+    assert torch.isfinite(got).all() and not got[2, :w, 30:w].any()
+    assert_as_accurate({"plan": got}, {"plan": log32}, {"plan": log64})
+
+
+def test_sinkhorn_records_its_gradient_in_log_space():
+    torch.manual_seed(6)
+    attn = (torch.randn(2, 7, 7) * 3).requires_grad_()
+    phi = torch.tensor(0.3, requires_grad=True)
+    plan = optimal_transport(attn, phi)
+    plan[:, :7, :7].square().sum().backward()
+    assert attn.grad is not None and torch.isfinite(attn.grad).all() and phi.grad is not None
+
+
 def test_window_at_the_image_border():
     w = 5
     match = torch.zeros(1, w, w)
@@ -335,3 +368,20 @@ def test_a_direct_forward_applies_the_allocator_settings_once():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     from endostereo.sttr.runtime import MMAP_THRESHOLD_BYTES, TRAINING_MMAP_THRESHOLD_BYTES
     assert out == ["0", str(MMAP_THRESHOLD_BYTES), str(TRAINING_MMAP_THRESHOLD_BYTES)]
+
+
+def test_projection_on_onednn_equals_linear():
+    # Inference rows through oneDNN's 1 x 1 convolution, against F.linear in float64; with a
+    # gradient it is F.linear itself.
+    from endostereo.sttr.runtime import ONEDNN_MIN_ROWS, project
+
+    torch.manual_seed(3)
+    x = torch.randn(3, ONEDNN_MIN_ROWS, 24)[:, ::2]  # rows of a strided view
+    weight, bias = torch.randn(40, 24), torch.randn(40)
+    with torch.no_grad():
+        got = project(x, weight, bias)
+    expected = torch.nn.functional.linear(x.double(), weight.double(), bias.double())
+    plain = torch.nn.functional.linear(x, weight, bias)
+    assert got.shape == (3, ONEDNN_MIN_ROWS // 2, 40) and got.dtype == torch.float32
+    assert_as_accurate({"y": got}, {"y": plain}, {"y": expected})
+    assert torch.equal(project(x, weight.requires_grad_(), bias), plain)

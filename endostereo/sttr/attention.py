@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from endostereo.sttr import fused_attention
+from endostereo.sttr.runtime import project
 
 
 #: Query positions per block of :func:`banded_relative` in float32: each block needs W + BLOCK - 1
@@ -264,21 +265,21 @@ class RelativeMultiheadAttention(nn.Module):
             # Inference on the CPU: one product for the projections the input shares, and the
             # relative terms never leave the kernel's registers.
             if key is None:
-                q_all, k_all, v_all = F.linear(query, self.in_proj_weight, self.in_proj_bias).split(e, -1)
+                q_all, k_all, v_all = project(query, self.in_proj_weight, self.in_proj_bias).split(e, -1)
             else:
-                q_all = F.linear(query, self.in_proj_weight[:e], self.in_proj_bias[:e])
-                k_all, v_all = F.linear(key, self.in_proj_weight[e:], self.in_proj_bias[e:]).split(e, -1)
+                q_all = project(query, self.in_proj_weight[:e], self.in_proj_bias[:e])
+                k_all, v_all = project(key, self.in_proj_weight[e:], self.in_proj_bias[e:]).split(e, -1)
             out = fused_attention.relative_attention(q_all, k_all, v_all, rel.k_r_t, rel.q_r_t, self.num_heads,
                                                      scale=self.scaling)
-            return self.out_proj(out)
+            return project(out, self.out_proj.weight, self.out_proj.bias)
         w_q, w_k, w_v = self.in_proj_weight.split(e)
         b_q, b_k, b_v = self.in_proj_bias.split(e)
         source = query if key is None else key
-        q_all = F.linear(query, w_q, b_q) * self.scaling
-        k_all = F.linear(source, w_k, b_k)
+        q_all = project(query, w_q, b_q) * self.scaling
+        k_all = project(source, w_k, b_k)
         if logits_only:
             return self._summed_logits(q_all, k_all, rel, causal)
-        v_all = F.linear(source, w_v, b_v)
+        v_all = project(source, w_v, b_v)
         if rel is not None and not causal and torch.is_grad_enabled() and fused_attention.trainable(query, self.head_dim):
             # Training on the CPU: the kernel and its own backward keep q, k, v instead of the
             # heads x W x W bias, logits and probabilities torch's operators would keep.

@@ -18,7 +18,9 @@ and the explicit W x W formula in float64 (tests); the speed and memory this buy
 
 The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
 and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``, keyed by source, flags and the
-OpenMP library). It runs on torch's own OpenMP threads: the library links the libgomp torch
+OpenMP library), in two builds (:data:`WIDTHS`): 8-lane vectors for AVX2 and, on CPUs with
+AVX-512, 16-lane ones for heads of a multiple of 16 channels (``ENDOSTEREO_FUSED_ATTENTION=avx2``
+keeps to the first). It runs on torch's own OpenMP threads: the library links the libgomp torch
 loaded, since a second thread pool would fight torch's spinning threads for the cores. Where no
 compiler is found, the CPU lacks AVX2/FMA, torch uses another OpenMP runtime, or
 ``ENDOSTEREO_FUSED_ATTENTION=0`` is set, attention runs on torch's operators.
@@ -45,16 +47,20 @@ from torch import Tensor
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("fused_attention.c")
-#: Queries per block of the kernel (``QB`` in the C source, passed at build time); its scratch
-#: holds that many rows.
-QUERY_BLOCK = 4
-CFLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno",
-          f"-DQB={QUERY_BLOCK}")
+CFLAGS = ("-O3", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno")
+#: The builds, by float lanes of the forward pass's vectors (``VL`` in the C source): the CPU flags
+#: each needs, its compiler flags and its queries per block (``QB``: the key run is loaded once
+#: for all of them; AVX-512's 32 vector registers hold 16 logit vectors, AVX2's 16 hold 8: 16
+#: queries of one vector, 4 of two) and its keys per block (``KB``).
+#: The 16-lane build takes heads whose dimension is a multiple of 16.
+WIDTHS = {8: (("avx2", "fma"), ("-mavx2", "-mfma", "-DVL=8"), 4, 16),
+          16: (("avx512f", "avx2", "fma"), ("-mavx512f", "-mavx2", "-mfma", "-DVL=16"), 16, 16)}
+#: "0" runs attention on torch's operators; "avx2" keeps the kernel to its 8-lane build.
 DISABLE_ENV = "ENDOSTEREO_FUSED_ATTENTION"
 COMPILE_TIMEOUT_S = 120
 
 _lock = threading.Lock()
-_state: dict[str, object] = {}
+_state: dict[object, object] = {}
 _switched_on: ContextVar[bool] = ContextVar("endostereo_fused_attention", default=True)
 
 
@@ -62,12 +68,11 @@ def cache_dir() -> Path:
     return Path(os.environ.get("ENDOSTEREO_CACHE") or Path.home() / ".cache" / "endostereo")
 
 
-def _cpu_has_avx2_fma() -> bool:
+def _cpu_flags() -> set[str]:
     try:
-        flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
+        return set(next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split())
     except OSError:
-        return False
-    return "avx2" in flags and "fma" in flags
+        return set()
 
 
 def loaded_libgomp() -> Path | None:
@@ -87,7 +92,7 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
-def _compile(target: Path, libgomp: Path) -> None:
+def _compile(target: Path, libgomp: Path, flags: tuple[str, ...]) -> None:
     compiler_path = compiler()
     if compiler_path is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
@@ -96,7 +101,7 @@ def _compile(target: Path, libgomp: Path) -> None:
         partial = Path(tmp.name)
     try:
         # Linked to torch's own libgomp: its parallel regions run on torch's threads.
-        cmd = [compiler_path, *CFLAGS, "-o", str(partial), str(SOURCE), str(libgomp)]
+        cmd = [compiler_path, *flags, "-o", str(partial), str(SOURCE), str(libgomp)]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if run.returncode != 0:
             raise RuntimeError(f"{compiler_path} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
@@ -105,55 +110,110 @@ def _compile(target: Path, libgomp: Path) -> None:
         partial.unlink(missing_ok=True)
 
 
-def library():
-    """The compiled kernel (ctypes function), building it on first use; None where it cannot
-    run here (the reason is logged once)."""
+def library(lanes: int = 8):
+    """The kernel built for vectors of ``lanes`` floats (8: AVX2, 16: AVX-512), a pair of ctypes
+    functions (forward, backward), building it on first use; None where it cannot run here (the
+    reason is logged once)."""
     with _lock:
-        if "fn" in _state:
-            return _state["fn"]
-        fn = None
+        if lanes in _state:
+            return _state[lanes]
+        fns = None
         try:
-            if os.environ.get(DISABLE_ENV, "1") == "0":
+            switch = os.environ.get(DISABLE_ENV, "1")
+            if switch == "0":
                 raise RuntimeError(f"{DISABLE_ENV}=0")
-            if not _cpu_has_avx2_fma():
-                raise RuntimeError("this CPU lacks AVX2/FMA")
+            if lanes != 8 and switch == "avx2":
+                raise RuntimeError(f"{DISABLE_ENV}=avx2")
+            needs, flags, block, _ = WIDTHS[lanes]
+            missing = set(needs) - _cpu_flags()
+            if missing:
+                raise RuntimeError(f"this CPU lacks {', '.join(sorted(missing))} for the {lanes}-lane build")
             libgomp = loaded_libgomp()
             if libgomp is None:
                 raise RuntimeError("torch does not run on GNU OpenMP here")
-            key = SOURCE.read_bytes() + " ".join(CFLAGS).encode() + str(libgomp.resolve()).encode()
+            flags = CFLAGS + flags + (f"-DQB={block}",)
+            key = SOURCE.read_bytes() + " ".join(flags).encode() + str(libgomp.resolve()).encode()
             target = cache_dir() / f"fused_attention-{hashlib.sha256(key).hexdigest()[:16]}.so"
             if not target.exists():
-                _compile(target, libgomp)
+                _compile(target, libgomp, flags)
             lib = ctypes.CDLL(str(target))
             i64, ptr = ctypes.c_longlong, ctypes.c_void_p
-            fn = lib.relative_attention
-            fn.restype = None
-            fn.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
+            forward = lib.relative_attention
+            forward.restype = None
+            forward.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
             backward = lib.relative_attention_backward
             backward.restype = None
             backward.argtypes = [ptr] * 13 + [i64] * 8 + [ptr, i64]
-            _state["backward"] = backward
+            fns = (forward, backward)
         except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
-            log.info("STTR attention runs on torch operators: %s", exc)
-            fn = None
-        _state["fn"] = fn
-        return fn
+            # A CPU without the wider build's flags is no news; a failed build on one with them is.
+            quiet = lanes != 8 and not set(WIDTHS[lanes][0]) <= _cpu_flags()
+            (log.debug if quiet else log.info)("STTR attention: no %d-lane kernel: %s", lanes, exc)
+            fns = None
+        _state[lanes] = fns
+        return fns
+
+
+def lanes_for(head_dim: int) -> int:
+    """The widest build that runs heads of ``head_dim`` channels here (16 lanes needs AVX-512 and
+    a multiple of 16, else 8); the kernel must be :func:`available`."""
+    return 16 if head_dim % 16 == 0 and library(16) is not None else 8
+
+
+def builds() -> list[int]:
+    """The lane counts whose kernel runs here (tests compare them): [] without the kernel, [8]
+    on AVX2 CPUs, [8, 16] with AVX-512."""
+    return [lanes for lanes in WIDTHS if library(lanes) is not None]
+
+
+def _build_for(head_dim: int, lanes: int | None) -> int:
+    if lanes is None:
+        return lanes_for(head_dim)
+    if library(lanes) is None or head_dim % lanes:
+        raise ValueError(f"no {lanes}-lane kernel for heads of {head_dim} channels here (builds: {builds()})")
+    return lanes
+
+
+def query_block(lanes: int) -> int:
+    """Queries per block of the ``lanes`` build (its scratch holds that many rows)."""
+    return WIDTHS[lanes][2]
+
+
+def padded_width(width: int, lanes: int) -> int:
+    """Logit rows of the ``lanes`` build hold ``width`` keys rounded up to its key block."""
+    block = WIDTHS[lanes][3]
+    return (width + block - 1) // block * block
 
 
 def available() -> bool:
-    return library() is not None
+    return library(8) is not None
+
+
+def table_front(width: int) -> int:
+    """Zeros before each channel's table rows (``table_front`` in the C source): 16 to 31, so that
+    a block's last queries may read up to 15 rows before row 0 and row ``width - 1`` sits at 15
+    mod 16, where the 16-lane build's aligned loads expect it."""
+    return 16 + (16 - width) % 16
 
 
 def channel_major_table(table: Tensor) -> Tensor:
-    """heads x (2W-1) x d projected encodings -> the kernel's layout, heads x d x T channel-major,
-    zero-padded to T = 2W + 16 rounded up to 8 (the last key vectors read past row 2W - 2)."""
+    """heads x (2W-1) x d projected encodings -> the kernel's layout, heads x d x T channel-major:
+    per channel :func:`table_front` zeros, the 2W - 1 rows, zeros up to T (:func:`table_length`,
+    a multiple of 16: the last key vectors of either build read past row 2W - 2), 64-byte aligned."""
     heads, rows, d = table.shape
     width = (rows + 1) // 2
-    return F.pad(table.transpose(1, 2), (0, table_length(width) - rows)).contiguous()
+    front = table_front(width)
+    out = torch.zeros(heads * d * table_length(width) + 16, dtype=table.dtype, device=table.device)
+    offset = (-out.data_ptr() // out.element_size()) % 16  # the 16-lane build loads 64-byte vectors
+    out = out[offset:offset + heads * d * table_length(width)].view(heads, d, table_length(width))
+    out[:, :, front:front + rows] = table.transpose(1, 2)
+    return out
 
 
 def table_length(width: int) -> int:
-    return (2 * width + 16 + 7) // 8 * 8
+    """Floats per channel of :func:`channel_major_table`: front, 2W - 1 rows and the reads of the
+    last key block past them (W rounded up to 32, plus 32), rounded up to 16."""
+    return (table_front(width) + width + (width + 31) // 32 * 32 + 32 + 15) // 16 * 16
 
 
 #: Largest head dimension the backward kernel keeps in registers (the published 128 / 8 is 16).
@@ -212,7 +272,7 @@ def _rows(x: Tensor) -> Tensor:
 
 
 def relative_attention(q: Tensor, k: Tensor, v: Tensor, k_r_t: Tensor, q_r_t: Tensor, heads: int,
-                       scale: float = 1.0) -> Tensor:
+                       scale: float = 1.0, lanes: int | None = None) -> Tensor:
     """softmax(scale q k^T + relative terms) v per head, the attended values before ``out_proj``.
 
     Args:
@@ -223,12 +283,12 @@ def relative_attention(q: Tensor, k: Tensor, v: Tensor, k_r_t: Tensor, q_r_t: Te
         q_r_t: the same of the scaled query projections ``RelativeProjections.q_r``.
         heads: number of heads; d = E / heads must be a multiple of 8.
         scale: factor on q (head_dim ** -0.5 for unscaled queries).
+        lanes: the build to run (:func:`builds`); None: the widest that takes these heads.
 
     Returns:
         B x W x E float32.
     """
-    fn = library()
-    if fn is None:
+    if library(8) is None:
         raise RuntimeError("the fused attention kernel is not available on this machine")
     b, w, e = q.shape
     d = e // heads
@@ -249,10 +309,12 @@ def relative_attention(q: Tensor, k: Tensor, v: Tensor, k_r_t: Tensor, q_r_t: Te
         k, v = k.contiguous(), v.contiguous()
     k_r_t, q_r_t = k_r_t.contiguous(), q_r_t.contiguous()
     out = torch.empty(b, w, e, dtype=torch.float32)
-    wp = (w + 15) // 16 * 16
-    per_thread = d * wp + w * d + QUERY_BLOCK * wp
+    lanes = _build_for(d, lanes)
+    wp = padded_width(w, lanes)
+    qb = query_block(lanes)
+    per_thread = d * wp + w * d + qb * wp + d * qb
     threads, scratch = _threads_and_scratch(per_thread)
-    fn(q.data_ptr(), k.data_ptr(), v.data_ptr(), k_r_t.data_ptr(), q_r_t.data_ptr(), out.data_ptr(),
+    library(lanes)[0](q.data_ptr(), k.data_ptr(), v.data_ptr(), k_r_t.data_ptr(), q_r_t.data_ptr(), out.data_ptr(),
        w, e, heads, k_r_t.shape[-1], q.stride(1), k.stride(1), scale, b * heads, threads,
        scratch.data_ptr(), per_thread)
     return out
@@ -265,7 +327,7 @@ def _threads_and_scratch(per_thread: int) -> tuple[int, Tensor]:
 
 
 def relative_attention_backward(q: Tensor, k: Tensor, v: Tensor, k_r: Tensor, q_r: Tensor, grad_out: Tensor,
-                                heads: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+                                heads: int, lanes: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of ``relative_attention(q, k, v, channel_major_table(k_r), channel_major_table(q_r),
     heads, scale=1)`` for ``grad_out`` = d loss / d out (B x W x E).
 
@@ -274,10 +336,11 @@ def relative_attention_backward(q: Tensor, k: Tensor, v: Tensor, k_r: Tensor, q_
     Args:
         q, k, v: B x W x E float32 (q already scaled).
         k_r, q_r: heads x (2W - 1) x d projected encodings in table order.
+        lanes: the build whose logits to recompute (:func:`builds`); None: the widest.
     Returns:
         (dq, dk, dv) B x W x E and (dk_r, dq_r) heads x (2W - 1) x d.
     """
-    if library() is None:
+    if library(8) is None:
         raise RuntimeError("the fused attention kernel is not available on this machine")
     b, w, e = q.shape
     d = e // heads
@@ -293,11 +356,14 @@ def relative_attention_backward(q: Tensor, k: Tensor, v: Tensor, k_r: Tensor, q_
     k_r_t, q_r_t = channel_major_table(k_r), channel_major_table(q_r)
     grad_out = grad_out.float().contiguous()
     dq, dk, dv = (torch.empty(b, w, e, dtype=torch.float32) for _ in range(3))
-    wp = (w + 15) // 16 * 16
-    threads, scratch = _threads_and_scratch(2 * d * wp + 2 * w * wp + 2 * w * d)
+    lanes = _build_for(d, lanes)
+    wp = padded_width(w, lanes)
+    qb = query_block(lanes)
+    wq = (w + qb - 1) // qb * qb
+    threads, scratch = _threads_and_scratch(2 * d * wp + (wq + w) * wp + 2 * w * d + d * qb)
     dk_r = torch.zeros(threads, heads, 2 * w - 1, d, dtype=torch.float32)
     dq_r = torch.zeros_like(dk_r)
-    _state["backward"](q.data_ptr(), k.data_ptr(), v.data_ptr(), grad_out.data_ptr(), k_r_t.data_ptr(),
+    library(lanes)[1](q.data_ptr(), k.data_ptr(), v.data_ptr(), grad_out.data_ptr(), k_r_t.data_ptr(),
                        q_r_t.data_ptr(), k_r.data_ptr(), q_r.data_ptr(), dq.data_ptr(), dk.data_ptr(), dv.data_ptr(),
                        dk_r.data_ptr(), dq_r.data_ptr(), w, e, heads, k_r_t.shape[-1], q.stride(1), k.stride(1),
                        b * heads, threads, scratch.data_ptr(), scratch.shape[1])

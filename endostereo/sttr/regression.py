@@ -24,11 +24,22 @@ def _with_dustbins(attn: Tensor, phi: Tensor) -> Tensor:
     return torch.cat([out, phi.expand(b, 1, w + 1)], dim=-2)
 
 
+#: Bounds on the scaling vectors of :func:`optimal_transport`'s product form; a line whose
+#: scalings leave them is computed in log space instead (float32 keeps about 1e-38 ... 3e38).
+SCALING_BOUND = 1e20
+
+
 def optimal_transport(attn: Tensor, phi: Tensor, iterations: int = SINKHORN_ITERATIONS) -> Tensor:
-    """Entropy-regularised optimal transport with a dustbin, in log space.
+    """Entropy-regularised optimal transport with a dustbin.
 
     Marginals are ``1/(2W)`` for each real row/column and ``W/(2W)`` for the dustbin; Sinkhorn
-    updates the column potentials first. The plan is scaled by 2W so that each real row sums to 1.
+    updates the column potentials first, from zero potentials. The plan is scaled by 2W so that
+    each real row sums to 1.
+
+    While a gradient is recorded the iterations run in log space, as published. At inference
+    they run on the product form (:func:`_sinkhorn_scaled`), the same iterations with one
+    exponential instead of two per entry and iteration, about six times faster; a line whose
+    scalings leave :data:`SCALING_BOUND` is recomputed in log space.
 
     Args:
         attn: B x W x W raw attention (logits; -inf where masked).
@@ -40,13 +51,51 @@ def optimal_transport(attn: Tensor, phi: Tensor, iterations: int = SINKHORN_ITER
     b, w, _ = attn.shape
     scores = _with_dustbins(attn, phi)
     marginal = torch.cat([torch.ones(w), torch.tensor([float(w)])]) / (2 * w)
-    log_marginal = marginal.log().to(device=attn.device, dtype=scores.dtype).expand(b, w + 1)
+    marginal = marginal.to(device=attn.device, dtype=scores.dtype)
+    if torch.is_grad_enabled() and scores.requires_grad:
+        return _sinkhorn_log(scores, marginal, iterations)
+    plan, ok = _sinkhorn_scaled(scores, marginal, iterations)
+    if not bool(ok.all()):
+        redo = ~ok
+        plan[redo] = _sinkhorn_log(scores[redo], marginal, iterations)
+    return plan
+
+
+def _sinkhorn_log(scores: Tensor, marginal: Tensor, iterations: int) -> Tensor:
+    """Sinkhorn in log space: scores B x (W+1) x (W+1), marginal (W+1,); the plan times 2W."""
+    b, n, _ = scores.shape
+    log_marginal = marginal.log().expand(b, n)
     u = torch.zeros_like(log_marginal)
     v = torch.zeros_like(log_marginal)
     for _ in range(iterations):
         v = log_marginal - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
         u = log_marginal - torch.logsumexp(scores + v.unsqueeze(1), dim=2)
-    return (scores + u.unsqueeze(2) + v.unsqueeze(1) + math.log(2.0 * w)).exp()
+    return (scores + u.unsqueeze(2) + v.unsqueeze(1) + math.log(2.0 * (n - 1))).exp()
+
+
+def _sinkhorn_scaled(scores: Tensor, marginal: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
+    """The iterations of :func:`_sinkhorn_log` on the product form P = diag(a) K diag(b).
+
+    K = exp(scores - r) with r each row's largest score, so every row of K peaks at 1 and no
+    entry overflows; zero potentials are a_i = exp(r_i), taken relative to the line's largest
+    r (the plan does not change when a is multiplied and b divided by one factor). Each update
+    is then a vector-matrix product and a division; both products take the scalings as row
+    vectors (1 x (W+1) per line), which torch's batched product runs several times faster than
+    a matrix times a column. Returns the plan times 2W (B x (W+1) x (W+1), written over K) and,
+    per line, whether every scaling stayed within :data:`SCALING_BOUND` (where one did not, the
+    plan of that line is not to be used).
+    """
+    b, n, _ = scores.shape
+    r = scores.amax(dim=2, keepdim=True)
+    kernel = (scores - r).exp_()
+    rows = (r - r.amax(dim=1, keepdim=True)).exp_().transpose(1, 2)  # a: B x 1 x (W+1)
+    cols = rows
+    for _ in range(iterations):
+        cols = marginal / torch.bmm(rows, kernel)                    # b_j = mu_j / sum_i a_i K_ij
+        rows = marginal / torch.bmm(cols, kernel.transpose(1, 2))    # a_i = mu_i / sum_j K_ij b_j
+    within = lambda x: ((x > 1 / SCALING_BOUND) & (x < SCALING_BOUND)).all(dim=2).squeeze(1)  # noqa: E731
+    ok = within(rows) & within(cols)
+    return kernel.mul_(rows.transpose(1, 2)).mul_(cols).mul_(2.0 * (n - 1)), ok
 
 
 def dustbin_softmax(attn: Tensor, phi: Tensor) -> Tensor:

@@ -19,6 +19,8 @@ import ctypes.util
 import sys
 
 import torch
+import torch.nn.functional as F
+from torch import Tensor
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -75,3 +77,30 @@ def activation_format() -> torch.memory_format:
     of a channels-last convolution is slower than that of an NCHW one, so a step that records a
     gradient runs NCHW throughout (docs/sttr.md, "What each choice is worth")."""
     return torch.contiguous_format if torch.is_grad_enabled() else torch.channels_last
+
+
+#: Rows of a projection below which it stays on torch's matrix product (oneDNN's setup costs
+#: more than it saves there).
+ONEDNN_MIN_ROWS = 1024
+
+
+def project(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``F.linear(x, weight, bias)``: x ... x C_in, weight C_out x C_in, bias C_out; returns
+    ... x C_out.
+
+    At float32 inference on the CPU the rows run as oneDNN's 1 x 1 convolution over a
+    channels-last view. torch's CPU linear runs on MKL's matrix product, which on AMD CPUs takes
+    a path at under half the rate oneDNN reaches on the same rows (the figures: docs/sttr.md,
+    "What each choice is worth"). The products are the same; only the summation
+    order differs, so results agree within float32 rounding. With a gradient, on other devices
+    or dtypes, under autocast, or for few rows, this is ``F.linear``.
+    """
+    rows = x.numel() // max(1, x.shape[-1])
+    if (torch.is_grad_enabled() or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != x.dtype
+            or torch.is_autocast_enabled("cpu") or rows < ONEDNN_MIN_ROWS or not torch.backends.mkldnn.is_available()):
+        return F.linear(x, weight, bias)
+    c_in, c_out = x.shape[-1], weight.shape[0]
+    pixels = x.reshape(1, 1, rows, c_in).permute(0, 3, 1, 2)  # N x C x 1 x rows, channels-last strides
+    # Straight to oneDNN: with one thread, F.conv2d would pick torch's own slow convolution.
+    out = torch.mkldnn_convolution(pixels, weight.view(c_out, c_in, 1, 1), bias, [0, 0], [1, 1], [1, 1], 1)
+    return out.permute(0, 2, 3, 1).reshape(*x.shape[:-1], c_out)
