@@ -1,7 +1,8 @@
 """The instrument segmenter on real da Vinci frames, against instrument outlines drawn by hand.
 
-    python3 benchmarks/instruments_real.py FRAMES_DIR [--labels benchmarks/instruments_real_labels.json]
-        [--segmenter default|FILE] [--segmenter-prior none|saturation|saturation+regions]
+    python3 benchmarks/instruments_real.py FRAMES_DIR [--right-frames DIR]
+        [--labels benchmarks/instruments_real_labels.json] [--segmenter default|FILE]
+        [--segmenter-prior none|saturation|saturation+regions|depth|saturation+regions+depth]
         [--prior segmenter|saturation|segmenter+saturation] [--picture OUT.jpg] [--results-name instruments_real]
 
 FRAMES_DIR holds the frames the labels name: the 1280 x 960 left JPEGs of
@@ -31,20 +32,32 @@ parameters chosen on the tuning half over PRIOR_GRID (the best pooled IoU, and t
 masking at most MAX_TISSUE_WRONG of its tissue), and the defaults, are scored on the tuning half, the
 held-out half (the honest figure) and all frames. ``--segmenter-prior`` sets the prior of the
 per-frame table (default: the segmenter's, DEFAULT_PRIOR).
+
+``--right-frames DIR`` (the right views, ``Offline/frame_decenti/frame/right/``; a frame pairs with the
+file of the same name, or with STEM_r.jpg as the repository names one of them) adds the depth priors
+(DEPTH_PRIORS), tuned over DEPTH_GRID by the same rules. Each pair is matched by SGBM as stored: the
+repository's calibration (``CalibrationParameters.xml``, for the 1920 x 1080 frames these are cut from)
+puts matching features 3.2 px apart vertically (median) where the stored pair has them 1.7 px apart, so
+it is not used; SGBM matches the pair at half size (SGBM_SCALE), where the rows are 0.85 px apart, and
+its disparity is brought back to the frame's size and pixels. The principal points of the two views
+differ by about 97 px, so disparities are negative on far tissue; the depth priors use differences only.
+The result then keeps only what depth adds (:func:`result_figures`): the rest is the run without it.
 """
 from __future__ import annotations
 
 import argparse
 import itertools
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from endostereo.errors import InputError
-from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior, border_regions
+from endostereo.instruments.depth_prior import relative_disparity
+from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, IMAGE_PART, PRIORS, PriorParameters,
+                                           apply_prior, border_regions, default_parameters, depth_step, image_prior)
 from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
                                                 tuning_half)
 from endostereo.io.images import read_rgb
@@ -134,9 +147,10 @@ PRIOR_GRID = {"unsure_probability": (0.02, 0.05, 0.1, 0.2, 0.3), "saturation_max
 
 
 def segmenter_mask(frame: dict, prior: str, params: PriorParameters, threshold: float = 0.5) -> np.ndarray:
-    """The segmenter's mask of ``frame`` ({"probability", "rgb", ...}) with ``prior``: the prior,
-    then the border rule, as :meth:`InstrumentSegmenter.segment` does."""
-    return border_regions(apply_prior(prior, frame["probability"], frame["rgb"], threshold, params))
+    """The segmenter's mask of ``frame`` ({"probability", "rgb", "disparity" (depth priors), ...}) with
+    ``prior``: the prior, then the border rule, as :meth:`InstrumentSegmenter.segment` does."""
+    return border_regions(apply_prior(prior, frame["probability"], frame["rgb"], threshold, params,
+                                      disparity_px=frame.get("disparity")))
 
 
 #: Most tissue a prior's parameters may mask on the tuning half for the constrained choice (the
@@ -159,6 +173,83 @@ def tune_segmenter_priors(frames: list[dict], max_tissue_wrong: float | None = N
         allowed = [item for item in scored if item[1]] or scored
         best[prior] = max(allowed, key=lambda item: item[0])[2]
     return best
+
+
+#: The depth priors' own parameters (PriorParameters fields).
+DEPTH_KEYS = ("near_disparity_px", "near_saturation_max", "tissue_window", "tissue_percentile")
+#: The grid the depth priors are tuned over: the saturation part of ``saturation+regions+depth`` on
+#: fewer values than PRIOR_GRID (each is tried with every depth setting), the depth part in full.
+DEPTH_GRID = {"unsure_probability": (0.02, 0.05, 0.3), "saturation_max": (64, 128),
+              "region_saturation_max": (32, 48, 64), "near_disparity_px": (15, 20, 25, 30),
+              "near_saturation_max": (0, 48, 64, 96), "tissue_window": (0.25, 0.5), "tissue_percentile": (10, 25)}
+
+
+def parameter_keys(prior: str) -> tuple[str, ...]:
+    """The PriorParameters fields ``prior`` uses."""
+    image = {"none": (), "saturation": ("unsure_probability", "saturation_max"),
+             "saturation+regions": ("unsure_probability", "saturation_max", "region_saturation_max")}
+    return image[prior] if prior in image else image[IMAGE_PART[prior]] + DEPTH_KEYS
+
+
+def _relative(frame: dict, params: PriorParameters) -> np.ndarray:
+    """The frame's relative disparity for ``params``' tissue window and percentile, kept in the frame."""
+    key = (params.tissue_window, params.tissue_percentile)
+    cache = frame.setdefault("relative", {})
+    if key not in cache:
+        cache[key] = relative_disparity(frame["disparity"], *key)
+    return cache[key]
+
+
+def _depth_choice(frames: list[dict], prior: str, max_tissue_wrong: float | None) -> PriorParameters:
+    """The parameters of DEPTH_GRID for depth prior ``prior`` by the rule of :func:`tune_segmenter_priors`.
+    Each image-part mask and relative disparity is computed once: the grid is large."""
+    image_keys = parameter_keys(IMAGE_PART[prior])
+    scored = []
+    for image_values in itertools.product(*(DEPTH_GRID[k] for k in image_keys)):
+        base = PriorParameters(**dict(zip(image_keys, image_values)))
+        masks = [image_prior(IMAGE_PART[prior], f["probability"], f["saturation"], 0.5, base) for f in frames]
+        for depth_values in itertools.product(*(DEPTH_GRID[k] for k in DEPTH_KEYS)):
+            params = replace(base, **dict(zip(DEPTH_KEYS, depth_values)))
+            total = sum((score(border_regions(depth_step(m, _relative(f, params), f["saturation"], params)),
+                               f["truth"], f["ignore"]) for f, m in zip(frames, masks)), Counts())
+            scored.append((total.iou or 0.0, (total.tissue_wrong or 0.0) <= (max_tissue_wrong or 1.0), params))
+    allowed = [item for item in scored if item[1]] or scored
+    return max(allowed, key=lambda item: item[0])[2]
+
+
+def tune_depth_priors(frames: list[dict], max_tissue_wrong: float | None = None) -> dict[str, PriorParameters]:
+    """Per prior of DEPTH_PRIORS, the parameters of DEPTH_GRID with the best IoU pooled over ``frames``
+    (each with "disparity" and "saturation"), as :func:`tune_segmenter_priors` chooses."""
+    return {prior: _depth_choice(frames, prior, max_tissue_wrong) for prior in DEPTH_PRIORS}
+
+
+#: SGBM matches each pair at this fraction of its size: the stored rows are 1.7 px apart at full size.
+SGBM_SCALE = 0.5
+#: Disparities SGBM searches, px of the full-size frames: far tissue lies at about -70 px, the nearest
+#: instruments at up to about +130 px (feature matches of the 30 pairs).
+SGBM_DISPARITIES_PX = (-96, 254)
+
+
+def right_frame(folder: Path, name: str) -> Path | None:
+    """The right view of left frame ``name`` in ``folder``: the same name, or STEM_r with its suffix."""
+    for candidate in (Path(folder) / name, Path(folder) / f"{Path(name).stem}_r{Path(name).suffix}"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def pair_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray) -> np.ndarray:
+    """H x W float32 disparity of the left frame, px of the frame (NaN where SGBM has none or its
+    left-right check fails), matched at SGBM_SCALE and brought back to the frame's size."""
+    from endostereo.matching.sgbm import SgbmMatcher
+
+    h, w = left_rgb.shape[:2]
+    small = (int(round(w * SGBM_SCALE)), int(round(h * SGBM_SCALE)))
+    pair = [cv2.resize(image, small, interpolation=cv2.INTER_AREA) for image in (left_rgb, right_rgb)]
+    low, high = (v * SGBM_SCALE for v in SGBM_DISPARITIES_PX)
+    result = SgbmMatcher(min_disparity_px=int(low), num_disparities=int(high - low) + 1).match(*pair)
+    disparity = np.where(result.occlusion_prob > 0.5, np.nan, result.disparity_px)
+    return cv2.resize(disparity, (w, h), interpolation=cv2.INTER_NEAREST) / SGBM_SCALE
 
 
 def _fmt(value: float | None, percent: bool = False) -> str:
@@ -195,6 +286,59 @@ def picture(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, float | No
     return out
 
 
+def read_disparity(left_rgb: np.ndarray, right_dir: Path, name: str) -> np.ndarray:
+    """H x W disparity of left frame ``name`` against its right view in ``right_dir`` (:func:`pair_disparity`)."""
+    path = right_frame(right_dir, name)
+    if path is None:
+        raise InputError(f"{right_dir}: no right view of {name} (looked for {name} and "
+                         f"{Path(name).stem}_r{Path(name).suffix})")
+    right = read_rgb(path)
+    if right.shape != left_rgb.shape:
+        raise InputError(f"{path} is {right.shape[1]}x{right.shape[0]} px, its left view "
+                         f"{left_rgb.shape[1]}x{left_rgb.shape[0]} px")
+    return pair_disparity(left_rgb, right)
+
+
+def prior_choices(tuning: list[dict], with_depth: bool) -> list[tuple[str, str, PriorParameters]]:
+    """(rule, prior, parameters) of every scored choice: no prior, each prior by each rule tuned on
+    ``tuning`` (the depth priors too ``with_depth``), and the defaults of DEFAULT_PRIOR and the depth
+    priors where no rule chose them."""
+    choices = [("-", "none", PriorParameters())]
+    constrained = f"best IoU, tissue wrong <= {100 * MAX_TISSUE_WRONG:g} %"
+    for rule, limit in (("best IoU", None), (constrained, MAX_TISSUE_WRONG)):
+        tuned = {**tune_segmenter_priors(tuning, limit), **(tune_depth_priors(tuning, limit) if with_depth else {})}
+        choices += [(rule, prior, tuned[prior]) for prior in ALL_PRIORS[1:] if prior in tuned]
+    for prior in (DEFAULT_PRIOR, *(DEPTH_PRIORS if with_depth else ())):
+        same = [k for k, (_, p, params) in enumerate(choices) if (p, params) == (prior, default_parameters(prior))]
+        if same:
+            choices[same[0]] = (f"{choices[same[0]][0]} (the defaults)", *choices[same[0]][1:])
+        else:
+            choices.append(("the defaults", prior, default_parameters(prior)))
+    return choices
+
+
+def result_figures(frames: dict[str, dict], label: str, total: Counts, per_frame: list[dict], held_rows: list[dict],
+                   prior_rows: list[dict], with_depth: bool) -> dict:
+    """The figures the result keeps. Without depth: the per-frame mask pooled and per frame, the
+    held-out table and every prior's choice. With depth only what depth adds (the rest repeats the
+    result without it): the default prior's row beside the depth priors' rows, and each frame's IoU
+    with ``saturation+regions+depth`` at its defaults."""
+    if not with_depth:
+        ious = ", ".join(f"{r['frame'].split('.')[0]} {r['IoU']:.2f}" if r["IoU"] is not None else f"{r['frame']} -"
+                         for r in per_frame)
+        return {"all frames, pooled": [{"mask": label, **total.figures()}], "held-out half": held_rows,
+                "the segmenter's priors, by half": prior_rows, f"{label}, IoU per frame": ious}
+    prior = "saturation+regions+depth"
+    rows = [r for r in prior_rows if r["prior"] in DEPTH_PRIORS
+            or (r["prior"] == DEFAULT_PRIOR and "the defaults" in r["chosen by"])]
+    ious = []
+    for name, frame in frames.items():
+        iou = score(segmenter_mask(frame, prior, default_parameters(prior)), frame["truth"], frame["ignore"]).iou
+        ious.append(f"{Path(name).stem} " + ("-" if iou is None else f"{iou:.2f}"))
+    return {"the default prior and the depth priors, by half": rows,
+            f"{prior} (its defaults), IoU per frame": ", ".join(ious)}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("frames_dir", type=Path, metavar="FRAMES_DIR")
@@ -202,11 +346,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--segmenter", default="default", metavar="default|FILE")
     ap.add_argument("--prior", default="segmenter", choices=("segmenter", *PRIOR_ROW),
                     help="the mask of the per-frame table and of the picture")
-    ap.add_argument("--segmenter-prior", default=None, choices=PRIORS,
-                    help="the segmenter's prior for its unsure pixels (default: the segmenter's default)")
+    ap.add_argument("--segmenter-prior", default=None, choices=ALL_PRIORS,
+                    help="the segmenter's prior for its unsure pixels (default: the segmenter's default; the depth "
+                         "priors need --right-frames)")
+    ap.add_argument("--right-frames", type=Path, default=None, metavar="DIR",
+                    help="the right views, paired by file name: adds the depth priors")
     ap.add_argument("--picture", type=Path, default=None, metavar="OUT.jpg")
     ap.add_argument("--results-name", default="instruments_real", help="benchmarks/results/NAME.json; '' writes none")
     args = ap.parse_args(argv)
+    if args.segmenter_prior in DEPTH_PRIORS and args.right_frames is None:
+        raise InputError(f"--segmenter-prior {args.segmenter_prior} needs each frame's disparity: "
+                         "give --right-frames")
     # torch only once the arguments are good
     from endostereo.instruments.segmenter import InstrumentSegmenter
 
@@ -227,11 +377,13 @@ def main(argv: list[str] | None = None) -> None:
                              f"{size[0]}x{size[1]} px frames")
         entry = labels["frames"][name]
         probability = segmenter.probability(rgb)
-        frames[name] = {"segmented": segmenter.segment(rgb), "saturation": low_saturation(rgb), "rgb": rgb,
-                        "probability": probability, "unfiltered": probability > segmenter.threshold,
+        disparity = None if args.right_frames is None else read_disparity(rgb, args.right_frames, name)
+        frames[name] = {"segmented": segmenter.segment(rgb, disparity), "saturation": low_saturation(rgb),
+                        "rgb": rgb, "probability": probability, "unfiltered": probability > segmenter.threshold,
                         "network": border_regions(probability > segmenter.threshold),
                         "truth": rasterise(entry["instruments"], size),
-                        "ignore": rasterise(entry.get("ignore", []), size)}
+                        "ignore": rasterise(entry.get("ignore", []), size),
+                        **({} if disparity is None else {"disparity": disparity})}
     tuning = tuning_half(list(present))
     # The saturation masks of before the segmenter's priors build on the network's mask alone.
     thresholds = tune({n: {**f, "segmented": f["network"]} for n, f in frames.items() if n in tuning})
@@ -269,22 +421,12 @@ def main(argv: list[str] | None = None) -> None:
 
     halves = {"tuning half": [f for n, f in frames.items() if n in tuning], "held-out half": held,
               "all frames": list(frames.values())}
-    choices = [("-", "none", PriorParameters())]
-    for rule, limit in (("best IoU", None), (f"best IoU, tissue wrong <= {100 * MAX_TISSUE_WRONG:g} %", MAX_TISSUE_WRONG)):
-        tuned = tune_segmenter_priors(halves["tuning half"], limit)
-        choices += [(rule, prior, tuned[prior]) for prior in PRIORS[1:]]
-    same = [k for k, (_, prior, params) in enumerate(choices) if (prior, params) == (DEFAULT_PRIOR, PriorParameters())]
-    if same:
-        choices[same[0]] = (f"{choices[same[0]][0]} (the defaults)", *choices[same[0]][1:])
-    else:
-        choices.append(("the defaults", DEFAULT_PRIOR, PriorParameters()))
+    choices = prior_choices(halves["tuning half"], with_depth=args.right_frames is not None)
     print(f"\nthe segmenter's priors ({segmenter.meta.get('weights')}), parameters chosen on the tuning half")
     print("| prior | chosen by | parameters | frames | IoU | recall | tissue wrong |\n|---|---|---|---|---|---|---|")
     prior_rows = []
     for rule, prior, chosen_params in choices:
-        text = "-" if prior == "none" else ", ".join(
-            f"{k} {getattr(chosen_params, k)}" for k in PRIOR_GRID
-            if prior == "saturation+regions" or k != "region_saturation_max")
+        text = ", ".join(f"{k} {getattr(chosen_params, k)}" for k in parameter_keys(prior)) or "-"
         row = {"prior": prior, "chosen by": rule, "parameters": text}
         for half, subset in halves.items():
             counts = sum((score(segmenter_mask(f, prior, chosen_params), f["truth"], f["ignore"]) for f in subset),
@@ -306,20 +448,18 @@ def main(argv: list[str] | None = None) -> None:
     if args.results_name:
         from endostereo.benchmarking import write_result
 
-        # The per-frame table is printed; the result keeps each frame's IoU on one line.
-        ious = ", ".join(f"{r['frame'].split('.')[0]} {r['IoU']:.2f}" if r["IoU"] is not None else f"{r['frame']} -"
-                         for r in per_frame)
-        path = write_result(args.results_name, {"all frames, pooled": [{"mask": label, **total.figures()}],
-                                                "held-out half": held_rows,
-                                                "the segmenter's priors, by half": prior_rows,
-                                                f"{label}, IoU per frame": ious},
+        with_depth = args.right_frames is not None
+        path = write_result(args.results_name, result_figures(frames, label, total, per_frame, held_rows, prior_rows,
+                                                              with_depth),
                             about=f"Instrument masks on {len(frames)} real da Vinci frames ({labels.get('source')}) "
-                                  "against outlines drawn by hand: the shipped segmenter, and saturation priors "
-                                  "tuned on half the frames and scored on the other half.",
-                            title="Instrument masks on real da Vinci frames",
+                                  "against outlines drawn by hand: the shipped segmenter, and "
+                                  + ("the depth priors (SGBM disparity of the stored pairs) beside the default prior, "
+                                     if with_depth else "saturation priors ")
+                                  + "tuned on half the frames and scored on the other half.",
+                            title="Instrument masks on real da Vinci frames"
+                                  + (", with stereo depth" if with_depth else ""),
                             split="priors: threshold tuned on half the frames, scored on the held-out half")
         print(f"results: {path}", file=sys.stderr)
-
 
 if __name__ == "__main__":
     try:

@@ -150,8 +150,8 @@ def test_priors_turn_only_unsure_unsaturated_pixels():
     mask = apply_prior("saturation", prob, image, 0.5, params)
     # confident pixels stay, the unsure grey one joins, the unsure red one and the sure-not grey one do not
     assert mask[0].tolist() == [True, True, False, True, False, False]
-    with pytest.raises(ValueError, match="unknown instrument prior"):
-        apply_prior("depth", prob, image, 0.5, params)
+    with pytest.raises(ValueError, match="unknown instrument prior 'colour'; choose one of none, saturation"):
+        apply_prior("colour", prob, image, 0.5, params)
 
 
 def test_the_regions_prior_adds_grey_border_regions_the_mask_touches():
@@ -180,8 +180,8 @@ def test_a_wrist_joined_to_the_border_through_an_unsure_grey_shaft_is_kept(monke
         mask = seg.segment(image)
         assert bool(mask[22, 40]) is kept and bool(mask[22, 5]) is kept
         assert seg.describe()["prior"] == prior
-    with pytest.raises(InputError, match="unknown instrument prior 'depth'"):
-        InstrumentSegmenter(InstrumentNet(), prior="depth")
+    with pytest.raises(InputError, match="unknown instrument prior 'colour'"):
+        InstrumentSegmenter(InstrumentNet(), prior="colour")
 
 
 def test_the_prior_setting_names_its_flag_and_keeps_old_fingerprints():
@@ -192,7 +192,107 @@ def test_the_prior_setting_names_its_flag_and_keeps_old_fingerprints():
     assert InstrumentSettings(instrument_prior="saturation").relevant()["instrument_prior"] == "saturation"
     assert "instrument_prior" not in InstrumentSettings(instrument_masks="off", instrument_prior="saturation").relevant()
     with pytest.raises(InputError, match="--instrument-prior must be one of none, saturation"):
+        InstrumentSettings(instrument_prior="colour").validate()
+    # reconstruct has no disparity before the masks: the depth priors are refused, saying why
+    with pytest.raises(InputError, match="got 'depth' .a depth prior: it needs each frame's disparity"):
         InstrumentSettings(instrument_prior="depth").validate()
+
+
+def _near_bar_scene():
+    """A 120 x 160 frame: textured red tissue on a sloping far plane (disparity 10-18 px), a grey bar
+    from the right border 40 px nearer (rows 50-65), a red tissue bump from the top border as near
+    (rows 0-19, columns 20-43) and a pale patch from the bottom border at tissue depth (rows 96-119,
+    columns 10-49). Returns (rgb, disparity_px, bar, bump, patch)."""
+    rng = np.random.default_rng(3)
+    shade = rng.uniform(0.7, 1.0, (120, 160, 1))
+    rgb = (np.array([200, 70, 60]) * shade).astype(np.uint8)  # saturation about 180 everywhere
+    disparity = np.tile(10 + 0.05 * np.arange(160, dtype=np.float32), (120, 1))
+    bar, bump, patch = (np.zeros((120, 160), bool) for _ in range(3))
+    bar[50:66, 70:] = True
+    bump[0:20, 20:44] = True
+    patch[96:, 10:50] = True
+    rgb[bar] = 110
+    rgb[patch] = (200, 195, 198)
+    disparity[bar | bump] += 40
+    disparity[56:59, 100:103] = np.nan  # a specular hole on the bar
+    return rgb, disparity, bar, bump, patch
+
+
+def test_relative_disparity_is_zero_on_sloping_tissue_and_high_on_what_is_nearer():
+    from endostereo.instruments.depth_prior import relative_disparity
+
+    _, disparity, bar, bump, _ = _near_bar_scene()
+    relative = relative_disparity(disparity, window_width=0.25, percentile=10)
+    assert relative.shape == (120, 160) and relative.dtype == np.float32
+    tissue = ~(bar | bump)
+    assert np.abs(relative[tissue]).max() < 3  # the window's tissue level follows the slope
+    assert relative[bar].min() > 30 and relative[bump].min() > 30
+    assert np.isfinite(relative[56:59, 100:103]).all()  # the hole takes its cell's median
+    assert np.isnan(relative_disparity(np.full((20, 40), np.nan, np.float32), 0.25, 10)).all()
+
+
+def test_the_depth_prior_takes_a_near_grey_bar_not_a_near_tissue_bump():
+    from endostereo.instruments.priors import apply_prior, border_regions
+
+    rgb, disparity, bar, bump, _ = _near_bar_scene()
+    prob = np.zeros((120, 160), np.float32)  # the network sees nothing
+    mask = border_regions(apply_prior("depth", prob, rgb, 0.5, disparity_px=disparity))
+    assert np.array_equal(mask, bar)  # the hole too; the bump is tissue-coloured, the far tissue far
+    assert not apply_prior("saturation+regions", prob, rgb, 0.5).any()  # colour alone sees none of it
+
+
+def test_depth_removes_pale_tissue_the_saturation_prior_took_and_keeps_the_bar():
+    from endostereo.instruments.priors import PriorParameters, apply_prior, border_regions
+
+    rgb, disparity, bar, _, patch = _near_bar_scene()
+    prob = np.zeros((120, 160), np.float32)
+    prob[110, 20] = prob[58, 140] = 0.9  # the network is sure of a pixel of the patch and of the bar
+    params = PriorParameters(region_saturation_max=48)
+    pale = border_regions(apply_prior("saturation+regions", prob, rgb, 0.5, params))
+    assert pale[patch].all() and pale[bar].all()
+    both = border_regions(apply_prior("saturation+regions+depth", prob, rgb, 0.5, params, disparity_px=disparity))
+    assert np.array_equal(both, bar)  # the patch lies at tissue depth: it goes, sure pixel and all
+    # without any disparity (SGBM found nothing) the depth part leaves the mask as colour made it
+    unknown = np.full((120, 160), np.nan, np.float32)
+    assert np.array_equal(border_regions(apply_prior("saturation+regions+depth", prob, rgb, 0.5, params,
+                                                     disparity_px=unknown)), pale)
+
+
+def test_depth_priors_need_a_disparity_of_the_frames_size(monkeypatch):
+    from endostereo.instruments.priors import apply_prior
+
+    rgb, disparity, bar, _, _ = _near_bar_scene()
+    prob = np.zeros((120, 160), np.float32)
+    with pytest.raises(ValueError, match="'depth' needs the frame's disparity .* without one use 'none'"):
+        apply_prior("depth", prob, rgb, 0.5)
+    with pytest.raises(ValueError, match="disparity_px is 80 x 60 px but the frame is 160 x 120 px"):
+        apply_prior("saturation+regions+depth", prob, rgb, 0.5, disparity_px=disparity[:60, :80])
+    # the image priors ignore a disparity
+    assert np.array_equal(apply_prior("saturation", prob, rgb, 0.5, disparity_px=disparity),
+                          apply_prior("saturation", prob, rgb, 0.5))
+    seg = InstrumentSegmenter(InstrumentNet(), prior="depth")
+    monkeypatch.setattr(seg, "probability", lambda _: prob)
+    assert seg.needs_disparity and not InstrumentSegmenter(InstrumentNet()).needs_disparity
+    with pytest.raises(ValueError, match="call segment.rgb, disparity_px=...."):
+        seg.segment(rgb)
+    assert np.array_equal(seg.segment(rgb, disparity_px=disparity), bar)
+
+
+def test_prior_parameters_name_what_is_wrong():
+    from endostereo.instruments.priors import PriorParameters, default_parameters
+
+    for field, value, message in (("near_disparity_px", 0, "near_disparity_px must be a finite number of px > 0"),
+                                  ("near_disparity_px", float("nan"), "near_disparity_px"),
+                                  ("tissue_window", 1.5, r"tissue_window must be a fraction .* \(0, 1\], got 1.5"),
+                                  ("tissue_percentile", -1, r"tissue_percentile must be a number in \[0.0, 100.0\]"),
+                                  ("unsure_probability", 2, "unsure_probability"),
+                                  ("near_saturation_max", "64", "near_saturation_max .* got '64'")):
+        with pytest.raises(ValueError, match=message):
+            PriorParameters(**{field: value})
+    # each depth prior has its own defaults; the image priors share PriorParameters'
+    assert default_parameters("saturation+regions") == PriorParameters()
+    assert default_parameters("saturation+regions+depth").region_saturation_max == 48
+    assert default_parameters("depth").near_disparity_px == 15
 
 
 def test_surgical_augmentation_adds_glints_and_red_but_keeps_the_size():

@@ -201,3 +201,68 @@ def test_labelled_frames_are_read_by_half(tmp_path):
     assert tuning[0].truth.sum() == 100 and not tuning[0].ignore.any()
     with pytest.raises(InputError, match="none of the 3 frames"):
         read_labelled_frames(tmp_path, labels)
+
+
+def test_right_views_pair_by_name_or_with_an_r_suffix(tmp_path):
+    bench = _bench()
+    for name in ("000100.jpg", "000200_r.jpg"):
+        (tmp_path / name).write_bytes(b"")
+    assert bench.right_frame(tmp_path, "000100.jpg") == tmp_path / "000100.jpg"
+    assert bench.right_frame(tmp_path, "000200.jpg") == tmp_path / "000200_r.jpg"
+    assert bench.right_frame(tmp_path, "000300.jpg") is None
+    with pytest.raises(InputError, match=r"no right view of 000300\.jpg \(looked for 000300\.jpg and 000300_r\.jpg\)"):
+        bench.read_disparity(np.zeros((4, 4, 3), np.uint8), tmp_path, "000300.jpg")
+
+
+def test_the_pairs_disparity_comes_back_at_the_frames_size_and_pixels():
+    bench = _bench()
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (192, 360, 3)).astype(np.uint8), (0, 0), 1.5)
+    left, right = texture[:, 20:340].copy(), texture[:, 32:352].copy()  # the right view 12 px to the left
+    disparity = bench.pair_disparity(left, right)
+    assert disparity.shape == (192, 320) and disparity.dtype == np.float32
+    assert np.isfinite(disparity).mean() > 0.2
+    assert np.nanmedian(disparity) == pytest.approx(12.0, abs=0.5)  # matched at half size, in full-size px
+
+
+def test_the_depth_priors_are_tuned_to_take_a_near_grey_bar(monkeypatch):
+    bench = _bench()
+    rgb = np.full((60, 80, 3), (190, 70, 60), np.uint8)
+    rgb[20:30, 30:] = 110  # a grey bar from the right border
+    truth = np.zeros((60, 80), bool)
+    truth[20:30, 30:] = True
+    disparity = np.full((60, 80), 10.0, np.float32)
+    disparity[truth] += 30  # 30 px nearer than the tissue
+    frame = {"rgb": rgb, "saturation": bench.low_saturation(rgb), "probability": np.zeros((60, 80), np.float32),
+             "truth": truth, "ignore": np.zeros_like(truth), "disparity": disparity}
+    # 40 px is more than the bar stands out; 0 lets no near region join
+    monkeypatch.setattr(bench, "DEPTH_GRID", {**bench.DEPTH_GRID, "unsure_probability": (0.3,), "saturation_max": (64,),
+                                              "region_saturation_max": (32,), "near_disparity_px": (15, 40),
+                                              "near_saturation_max": (0, 64), "tissue_window": (0.5,),
+                                              "tissue_percentile": (10,)})
+    tuned = bench.tune_depth_priors([frame], max_tissue_wrong=0.02)
+    assert set(tuned) == {"depth", "saturation+regions+depth"}
+    assert (tuned["depth"].near_disparity_px, tuned["depth"].near_saturation_max) == (15, 64)
+    assert bench.score(bench.segmenter_mask(frame, "depth", tuned["depth"]), truth).iou == 1.0
+    assert bench.score(bench.segmenter_mask(frame, "saturation+regions", bench.PriorParameters()), truth).iou == 0.0
+
+
+def test_a_depth_prior_without_right_frames_is_refused(tmp_path):
+    with pytest.raises(InputError, match="--segmenter-prior depth needs each frame's disparity: give --right-frames"):
+        _bench().main([str(tmp_path), "--segmenter-prior", "depth", "--results-name", ""])
+
+
+def test_right_frames_add_the_depth_priors_rows(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (192, 360, 3)).astype(np.uint8), (0, 0), 1.5)
+    left_dir, right_dir = tmp_path / "left", tmp_path / "right"
+    left_dir.mkdir()
+    right_dir.mkdir()
+    assert cv2.imwrite(str(left_dir / "000100.png"), texture[:, 20:340])
+    assert cv2.imwrite(str(right_dir / "000100_r.png"), texture[:, 32:352])
+    labels = _labels(tmp_path, {"000100.png": {"instruments": [[[0, 0], [19, 0], [19, 47], [0, 47]]]}}, size=(320, 192))
+    _bench().main([str(left_dir), "--right-frames", str(right_dir), "--labels", str(labels), "--results-name", ""])
+    out = capsys.readouterr().out
+    for prior in ("depth", "saturation+regions+depth"):
+        assert f"| {prior} | best IoU, tissue wrong <= 2 % " in out
+    assert "(the defaults) | near_disparity_px 15" in out or "| depth | the defaults | near_disparity_px 15.0" in out

@@ -7,37 +7,102 @@ region that reaches the image border, as a shaft through a trocar does, and that
 touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
 a wrist joined to the border through its shaft is kept.
 
+Instruments are also the nearest surfaces. The depth priors (:data:`DEPTH_PRIORS`) need the frame's
+disparity and measure how much nearer than the tissue around it each pixel is
+(:mod:`endostereo.instruments.depth_prior`): after the image part (the network's mask for ``depth``,
+``saturation+regions`` for ``saturation+regions+depth``), unsaturated regions from the border that
+are nearer than the tissue by ``near_disparity_px`` join, and every masked pixel that is not that
+much nearer leaves. Pixels without a disparity are left as the image part decides them.
+
 Saturation is OpenCV's HSV saturation, 0-255 (``255 * (max - min) / max`` of the RGB channels).
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-#: The priors a segmenter can use ("none": the network's mask alone).
+from endostereo.instruments.depth_prior import relative_disparity
+
+#: The priors that need the frame alone ("none": the network's mask alone); ``reconstruct`` offers these.
 PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions")
+#: The priors that also need the frame's disparity (``InstrumentSegmenter.segment(rgb, disparity_px)``).
+DEPTH_PRIORS: tuple[str, ...] = ("depth", "saturation+regions+depth")
+ALL_PRIORS: tuple[str, ...] = PRIORS + DEPTH_PRIORS
+#: The image prior each depth prior starts from.
+IMAGE_PART = {"depth": "none", "saturation+regions+depth": "saturation+regions"}
 #: The prior a segmenter uses unless told otherwise (docs/instruments.md, "Priors").
 DEFAULT_PRIOR = "saturation+regions"
 
 
 @dataclass(frozen=True)
 class PriorParameters:
-    """Thresholds of the priors: the best pooled IoU on the tuning half of the labelled real frames
-    among the settings that mask at most 2 % of its tissue (``benchmarks/instruments_real.py``).
+    """Thresholds of the priors. Each prior's defaults (:func:`default_parameters`) are the best
+    pooled IoU on the tuning half of the labelled real frames among the settings that mask at most
+    2 % of its tissue (``benchmarks/instruments_real.py``).
 
     Attributes:
         unsure_probability: pixels with a network probability at or above this (and below the
-            segmenter's threshold) are the unsure ones the saturation prior may turn.
+            segmenter's threshold) are the unsure ones the saturation prior may turn; 0-1.
         saturation_max: HSV saturation (0-255) below which an unsure pixel is instrument.
         region_saturation_max: HSV saturation below which a pixel belongs to a low-saturation
             region (``saturation+regions``).
+        near_disparity_px: disparity (px of the frame) by which a pixel must be nearer than the
+            tissue around it to be an instrument (depth priors); > 0.
+        near_saturation_max: HSV saturation below which near pixels form the regions that join the
+            mask (depth priors); 0: none join, the depth prior only removes.
+        tissue_window: width of the window the tissue disparity is taken over, fraction of the
+            frame's width; in (0, 1].
+        tissue_percentile: percentile (0-100) of the disparities in that window taken as the tissue's.
     """
 
     unsure_probability: float = 0.3
     saturation_max: int = 128
     region_saturation_max: int = 32
+    near_disparity_px: float = 20.0
+    near_saturation_max: int = 64
+    tissue_window: float = 0.25
+    tissue_percentile: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name, low, high in (("unsure_probability", 0.0, 1.0), ("saturation_max", 0, 256),
+                                ("region_saturation_max", 0, 256), ("near_saturation_max", 0, 256),
+                                ("tissue_percentile", 0.0, 100.0)):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and low <= value <= high):
+                raise ValueError(f"PriorParameters.{name} must be a number in [{low}, {high}], got {value!r}")
+        if not (isinstance(self.near_disparity_px, numbers.Real) and math.isfinite(self.near_disparity_px)
+                and self.near_disparity_px > 0):
+            raise ValueError(f"PriorParameters.near_disparity_px must be a finite number of px > 0, "
+                             f"got {self.near_disparity_px!r}")
+        if not (isinstance(self.tissue_window, numbers.Real) and 0 < self.tissue_window <= 1):
+            raise ValueError(f"PriorParameters.tissue_window must be a fraction of the frame's width in (0, 1], "
+                             f"got {self.tissue_window!r}")
+
+
+#: Per prior, its defaults where they are not :class:`PriorParameters`' own: the depth prior
+#: lets the saturation part take more pale pixels, as it removes those at tissue depth.
+_DEFAULTS = {
+    "depth": PriorParameters(near_disparity_px=15.0, near_saturation_max=64, tissue_window=0.25,
+                             tissue_percentile=10.0),
+    "saturation+regions+depth": PriorParameters(unsure_probability=0.02, saturation_max=64, region_saturation_max=48,
+                                                near_disparity_px=20.0, near_saturation_max=64, tissue_window=0.25,
+                                                tissue_percentile=10.0),
+}
+
+
+def default_parameters(prior: str) -> PriorParameters:
+    """The parameters ``prior`` uses unless given others (docs/instruments.md, "Priors")."""
+    return _DEFAULTS.get(prior, PriorParameters())
+
+
+def check_prior(prior: str) -> None:
+    """Raise ValueError naming the choices when ``prior`` is not one of :data:`ALL_PRIORS`."""
+    if prior not in ALL_PRIORS:
+        raise ValueError(f"unknown instrument prior {prior!r}; choose one of {', '.join(ALL_PRIORS)}")
 
 
 def saturation(image_rgb: np.ndarray) -> np.ndarray:
@@ -58,20 +123,68 @@ def border_regions(mask: np.ndarray, touching: np.ndarray | None = None) -> np.n
     return np.isin(labels, keep)
 
 
-def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, threshold: float,
-                params: PriorParameters = PriorParameters()) -> np.ndarray:
-    """H x W bool mask from H x W float ``probability`` and the H x W x 3 uint8 RGB frame.
-
-    ``prior`` is one of :data:`PRIORS`; "none" gives ``probability > threshold``.
-    """
-    if prior not in PRIORS:
-        raise ValueError(f"unknown instrument prior {prior!r}; choose one of {', '.join(PRIORS)}")
+def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray, threshold: float,
+                params: PriorParameters) -> np.ndarray:
+    """H x W bool mask of an image prior (one of :data:`PRIORS`) from H x W float ``probability``
+    and H x W uint8 saturation ``sat``."""
     mask = probability > threshold
     if prior == "none":
         return mask
-    sat = saturation(image_rgb)
     unsure = (probability >= params.unsure_probability) & ~mask
     mask = mask | (unsure & (sat < params.saturation_max))
     if prior == "saturation+regions":
         mask = mask | border_regions(sat < params.region_saturation_max, touching=mask)
     return mask
+
+
+def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters) -> np.ndarray:
+    """H x W bool ``mask`` decided again by depth: the unsaturated border regions nearer than the
+    tissue by ``near_disparity_px`` join, masked pixels that are not that much nearer leave.
+
+    Args:
+        relative_px: H x W relative disparity (:func:`~endostereo.instruments.depth_prior.relative_disparity`),
+            NaN where unknown: such pixels keep what ``mask`` says.
+        sat: H x W uint8 HSV saturation.
+    """
+    with np.errstate(invalid="ignore"):  # NaN compares False both ways: unknown pixels are left alone
+        near = relative_px > params.near_disparity_px
+        at_tissue = relative_px <= params.near_disparity_px
+    if params.near_saturation_max:
+        mask = mask | border_regions(near & (sat < params.near_saturation_max))
+    return mask & ~at_tissue
+
+
+def check_disparity(prior: str, disparity_px: np.ndarray | None, shape: tuple[int, int]) -> None:
+    """Raise ValueError when depth prior ``prior`` has no H x W ``disparity_px`` for a frame of ``shape``."""
+    if disparity_px is None:
+        raise ValueError(f"instrument prior {prior!r} needs the frame's disparity (disparity_px, H x W px); "
+                         f"without one use {IMAGE_PART[prior]!r}")
+    if disparity_px.shape != tuple(shape):
+        raise ValueError(f"disparity_px is {disparity_px.shape[1]} x {disparity_px.shape[0]} px but the frame is "
+                         f"{shape[1]} x {shape[0]} px: give the disparity of this frame, at its size")
+
+
+def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, threshold: float,
+                params: PriorParameters | None = None, disparity_px: np.ndarray | None = None) -> np.ndarray:
+    """H x W bool mask from H x W float ``probability`` and the H x W x 3 uint8 RGB frame.
+
+    ``prior`` is one of :data:`ALL_PRIORS`; "none" gives ``probability > threshold``. ``params``
+    default to the prior's own (:func:`default_parameters`). The depth priors need
+    ``disparity_px`` (H x W px of the left frame, NaN where there is none; a map without any
+    disparity leaves the image part's mask as it is); the others ignore it.
+
+    Raises:
+        ValueError: an unknown prior, or a depth prior without a disparity of the frame's size.
+    """
+    check_prior(prior)
+    if prior == "none":
+        return probability > threshold
+    params = default_parameters(prior) if params is None else params
+    if prior in DEPTH_PRIORS:
+        check_disparity(prior, disparity_px, probability.shape)
+    sat = saturation(image_rgb)
+    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params)
+    if prior not in DEPTH_PRIORS:
+        return mask
+    relative = relative_disparity(disparity_px, params.tissue_window, params.tissue_percentile)
+    return depth_step(mask, relative, sat, params)

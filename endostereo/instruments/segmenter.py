@@ -15,7 +15,8 @@ import torch
 
 from endostereo.errors import InputError
 from endostereo.instruments.network import CHANNELS, InstrumentNet
-from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS, PriorParameters, apply_prior, border_regions
+from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, PriorParameters, apply_prior,
+                                           border_regions, default_parameters)
 
 log = logging.getLogger(__name__)
 
@@ -53,16 +54,20 @@ class InstrumentSegmenter:
         threshold: probability above which a pixel is an instrument.
         device: torch device.
         border_only: keep only regions that reach the image border (see :meth:`segment`).
-        prior: one of :data:`~endostereo.instruments.priors.PRIORS`, applied where the network is
-            unsure, before the border rule.
+        prior: one of :data:`~endostereo.instruments.priors.ALL_PRIORS`, applied where the network is
+            unsure, before the border rule; a depth prior (``DEPTH_PRIORS``) needs each frame's
+            disparity (:meth:`segment`).
+        prior_parameters: its thresholds (None: the prior's defaults,
+            :func:`~endostereo.instruments.priors.default_parameters`).
     """
 
     def __init__(self, net: InstrumentNet, threshold: float = 0.5, device: str = "cpu", meta: dict | None = None,
                  border_only: bool = True, prior: str = DEFAULT_PRIOR,
-                 prior_parameters: PriorParameters = PriorParameters()) -> None:
-        if prior not in PRIORS:
-            raise InputError(f"unknown instrument prior {prior!r}; choose one of {', '.join(PRIORS)}")
-        self.prior, self.prior_parameters = prior, prior_parameters
+                 prior_parameters: PriorParameters | None = None) -> None:
+        if prior not in ALL_PRIORS:
+            raise InputError(f"unknown instrument prior {prior!r}; choose one of {', '.join(ALL_PRIORS)}")
+        self.prior = prior
+        self.prior_parameters = default_parameters(prior) if prior_parameters is None else prior_parameters
         self.device = torch.device(device)
         self.net = net.eval().to(self.device, memory_format=torch.channels_last)
         self.threshold = float(threshold)
@@ -88,6 +93,11 @@ class InstrumentSegmenter:
         net.load_state_dict(ckpt["state_dict"])
         return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})}, prior=prior)
 
+    @property
+    def needs_disparity(self) -> bool:
+        """Whether :meth:`segment` must be given each frame's disparity (a depth prior)."""
+        return self.prior in DEPTH_PRIORS
+
     def describe(self) -> dict:
         return {"weights": self.meta.get("weights"), "threshold": self.threshold, "border_only": self.border_only,
                 "prior": self.prior,
@@ -109,13 +119,24 @@ class InstrumentSegmenter:
             logits = cv2.resize(logits, (w, h), interpolation=cv2.INTER_LINEAR)
         return (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
 
-    def segment(self, image_rgb: np.ndarray) -> np.ndarray:
+    def segment(self, image_rgb: np.ndarray, disparity_px: np.ndarray | None = None) -> np.ndarray:
         """H x W bool instrument mask of an H x W x 3 uint8 RGB frame.
 
         With ``border_only`` only regions that reach the image border are kept: a laparoscopic
         instrument enters through a trocar outside the view, so its shaft crosses the border,
         while a pale or glossy patch of tissue the network mistakes for metal lies anywhere.
         The prior (if any) decides the unsure pixels first.
+
+        Args:
+            disparity_px: H x W float disparity of the frame against its right view, px (NaN where
+                there is none). A depth prior needs it; the other priors ignore it.
+        Raises:
+            ValueError: a depth prior without ``disparity_px``, or one of another size than the
+                frame (a silent fallback would give masks other than the ones measured).
         """
-        mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters)
+        if self.needs_disparity and disparity_px is None:
+            raise ValueError(f"the segmenter's prior {self.prior!r} needs the frame's disparity: "
+                             "call segment(rgb, disparity_px=...)")
+        mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters,
+                           disparity_px=disparity_px)
         return border_regions(mask) if self.border_only else mask

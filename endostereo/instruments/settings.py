@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS
+from endostereo.instruments.priors import DEFAULT_PRIOR, DEPTH_PRIORS, PRIORS
 from endostereo.instruments.source import DEFAULT_INSTRUMENT_MARGIN_PX
 from endostereo.options import flag_of, option, require
 
@@ -55,7 +55,9 @@ class InstrumentSettings:
         """Raise InputError, naming the flag, for a value no run can use."""
         require(bool(self.instrument_masks.strip()), f"{flag_of(self, 'instrument_masks')} must be auto, off or a "
                                                      "folder of masks")
+        hint = (" (a depth prior: it needs each frame's disparity before its mask, which reconstruct does not "
+                "have; docs/instruments.md, \"Priors\")" if self.instrument_prior in DEPTH_PRIORS else "")
         require(self.instrument_prior in PRIORS, f"{flag_of(self, 'instrument_prior')} must be one of "
-                                                  f"{', '.join(PRIORS)}, got {self.instrument_prior!r}")
+                                                  f"{', '.join(PRIORS)}, got {self.instrument_prior!r}{hint}")
         require(self.instrument_margin_px >= 0,
                 f"{flag_of(self, 'instrument_margin_px')} must be >= 0 px, got {self.instrument_margin_px}")
