@@ -194,7 +194,7 @@ def test_the_prior_setting_names_its_flag_and_keeps_old_fingerprints():
     with pytest.raises(InputError, match="--instrument-prior must be one of none, saturation"):
         InstrumentSettings(instrument_prior="colour").validate()
     # reconstruct has no disparity before the masks: the depth priors are refused, saying why
-    with pytest.raises(InputError, match="got 'depth' .a depth prior: it needs each frame's disparity"):
+    with pytest.raises(InputError, match="got 'depth' .a depth prior: its disparity threshold holds for one rig"):
         InstrumentSettings(instrument_prior="depth").validate()
 
 

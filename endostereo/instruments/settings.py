@@ -55,8 +55,9 @@ class InstrumentSettings:
         """Raise InputError, naming the flag, for a value no run can use."""
         require(bool(self.instrument_masks.strip()), f"{flag_of(self, 'instrument_masks')} must be auto, off or a "
                                                      "folder of masks")
-        hint = (" (a depth prior: it needs each frame's disparity before its mask, which reconstruct does not "
-                "have; docs/instruments.md, \"Priors\")" if self.instrument_prior in DEPTH_PRIORS else "")
+        hint = (" (a depth prior: its disparity threshold holds for one rig and scene depth, and reconstruct "
+                "makes masks before matching; docs/instruments.md, \"Priors\")"
+                if self.instrument_prior in DEPTH_PRIORS else "")
         require(self.instrument_prior in PRIORS, f"{flag_of(self, 'instrument_prior')} must be one of "
                                                   f"{', '.join(PRIORS)}, got {self.instrument_prior!r}{hint}")
         require(self.instrument_margin_px >= 0,
