@@ -414,16 +414,18 @@ def record_results(main: Callable[[], None], name: str, results_dir: Path = RESU
     if not name or not any(isinstance(v, list) and v and isinstance(v[0], dict) for v in figures.values()):
         return None
     doc = (getattr(sys.modules.get(getattr(main, "__module__", "")), "__doc__", None) or "").strip()
-    path = write_result(name, figures, command, results_dir, about=doc.splitlines()[0] if doc else None,
-                        **_kept_fields(Path(results_dir) / f"{name}.json"))
+    kept = _kept_fields(Path(results_dir) / f"{name}.json")
+    about = kept.pop("about", None) or (doc.splitlines()[0] if doc else None)
+    path = write_result(name, figures, command, results_dir, about=about, **kept)
     print(f"results: {path}", file=sys.stderr)
     return path
 
 
 def _kept_fields(path: Path) -> dict:
-    """``title`` and ``split`` of an earlier result of the same name, which a rerun keeps."""
+    """``title``, ``split`` and ``about`` of an earlier result of the same name, which a rerun
+    keeps (they describe what was measured, often in more words than the script's first line)."""
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-    return {k: old[k] for k in ("title", "split") if k in old}
+    return {k: old[k] for k in ("title", "split", "about") if k in old}

@@ -84,6 +84,18 @@ def test_record_results_writes_what_main_printed(tmp_path, monkeypatch, capsys):
     assert [p.name for p in tmp_path.iterdir()] == ["demo_run.json"]
 
 
+def test_a_rerun_keeps_the_earlier_results_title_and_description(tmp_path, monkeypatch):
+    def main():
+        print("| N | s |\n|---|---|\n| 512 | 0.0030 |")
+
+    write_result("demo", {"t": [{"N": 512, "s": 0.0024}]}, "python3 benchmarks/demo.py", tmp_path,
+                 about="640 x 512, 2 threads, fresh processes", title="Every size")
+    monkeypatch.setattr(sys, "argv", ["benchmarks/demo.py"])
+    result = json.loads(record_results(main, "demo", tmp_path).read_text(encoding="utf-8"))
+    assert (result["title"], result["about"]) == ("Every size", "640 x 512, 2 threads, fresh processes")
+    assert result["figures"] == {"table 1": [{"N": 512, "s": 0.003}]}
+
+
 def test_record_results_writes_nothing_when_main_fails(tmp_path, monkeypatch):
     def main():
         print("| N | s |\n|---|---|\n| 512 | 0.0024 |")
