@@ -11,7 +11,7 @@
  * torch's operators need it, and the row stays in L1 for the softmax and the value product.
  *
  * Plain C with GCC vector extensions and OpenMP, compiled at first use in two widths
- * (endostereo/sttr/fused_attention.py): VL = 8 lanes for AVX2 + FMA and, where the CPU has it,
+ * (endostereo/sttr/kernel_build.py): VL = 8 lanes for AVX2 + FMA and, where the CPU has it,
  * VL = 16 for AVX-512 (which also uses a GCC builtin for valignd; where the compiler lacks it, the
  * 8-lane build runs). No libc: buffers come from the caller.
  */
@@ -21,7 +21,7 @@ typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4)));
 typedef int v8i __attribute__((vector_size(32)));
 
-/* VL: float lanes of the forward pass's vectors, 8 (AVX2) or 16 (AVX-512); fused_attention.py
+/* VL: float lanes of the forward pass's vectors, 8 (AVX2) or 16 (AVX-512); kernel_build.py
  * builds one library per width. The forward kernels below run on vf (VL lanes), the backward
  * on v8. Keys are taken KB at a time (two vectors at 8 lanes, for two independent sums per
  * query; one at 16, whose blocks of 16 queries fill the registers), and rows of logits are
@@ -39,10 +39,10 @@ typedef float vfu __attribute__((vector_size(4 * VL), aligned(4)));
 typedef int vfi __attribute__((vector_size(4 * VL)));
 static inline i64 padded_width(i64 W) { return (W + KB - 1) & ~(i64)(KB - 1); }
 
-/* QB: queries per block (the key run is loaded once for all of them); fused_attention.py passes
+/* QB: queries per block (the key run is loaded once for all of them); kernel_build.py passes
  * it per build (-DQB=N, WIDTHS) and sizes the scratch with the same number. */
 #ifndef QB
-#error "build with -DQB=N (fused_attention.py, WIDTHS)"
+#error "build with -DQB=N (kernel_build.py, WIDTHS)"
 #endif
 
 static inline v8 splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
