@@ -39,7 +39,7 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
                                                     scales=settings.sttr_scales, max_width_px=settings.sttr_max_width,
                                                     coarser_by=coarser_by), rounds)
 
-    coarser = sttr_at(1) if settings.sttr_working_size == "auto" else None
+    coarser = (sttr_at(1), sttr_at(2)) if settings.sttr_working_size == "auto" else None
     return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, agreed=settings.agreed,

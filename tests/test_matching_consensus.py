@@ -533,6 +533,30 @@ def test_the_consensus_keeps_its_working_size_unless_the_smaller_one_gains_the_m
     assert matcher.chose_coarser is False and (base.calls, coarser.calls) == (3, 1)
 
 
+def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
+    # 1/2: nothing trusted (sizes 10 px apart); 1/3: the left half trusted; 1/4: all of it. Each
+    # step gains more than 5 % of the frame, so 1/4 is kept; with 1/3 already trusted everywhere,
+    # 1/4 gains nothing and 1/3 stays.
+    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
+    plane = 30.0 + 0.5 * xs
+    half = np.where(xs < 12, 0.0, 10.0).astype(np.float32)
+    silent = Given(_result(np.full(plane.shape, np.nan, np.float32)))
+    pair = np.zeros((16, 24, 3), np.uint8)
+    for step1_spread, kept_steps in ((half, 2), (np.zeros_like(plane), 1)):
+        base = Counted(_result(plane, spread_px=np.full(plane.shape, 10.0, np.float32), downscale=2))
+        step1 = Counted(_result(plane + np.float32(0.25), spread_px=step1_spread, downscale=3))
+        step2 = Counted(_result(plane + np.float32(0.5), spread_px=np.zeros_like(plane), downscale=4))
+        matcher = ConsensusMatcher(base, silent, sttr_coarser=(step1, step2))
+        first = matcher.match(pair, pair)
+        second = matcher.match(pair, pair)
+        assert matcher.coarser_steps == kept_steps and matcher.chose_coarser is True
+        assert matcher.describe()["coarser_steps"] == kept_steps
+        shift = np.float32(0.25 * kept_steps)
+        np.testing.assert_allclose(first.disparity_px, plane + shift, atol=1e-6)
+        np.testing.assert_allclose(second.disparity_px, plane + shift, atol=1e-6)
+        assert (base.calls, step1.calls, step2.calls) == ((1, 1, 2) if kept_steps == 2 else (1, 2, 1))
+
+
 def test_a_pair_matched_at_its_own_size_never_tries_a_smaller_one():
     matcher, base, coarser, plane = _choice(base_spread=10.0, base_downscale=1)
     pair = np.zeros((16, 24, 3), np.uint8)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from endostereo.matching.consensus import ConsensusMatcher
+from endostereo.matching.consensus import COARSER_STEPS, ConsensusMatcher
 from endostereo.matching.multiscale import MultiScaleMatcher
 from endostereo.matching.refine import EdgeRefinedMatcher, RefineConfig
 from endostereo.matching.result import Matcher
@@ -60,9 +60,12 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
     stm = EdgeRefinedMatcher(wrap(sizes), RefineConfig(iterations=settings.refine_rounds))
     if settings.matcher == "sttr":
         return stm
-    coarser = None
+    coarser = []
     if settings.sttr_working_size == "auto":
-        coarser = EdgeRefinedMatcher(wrap(sizes.coarser()), RefineConfig(iterations=settings.refine_rounds))
+        smaller = sizes
+        for _ in range(COARSER_STEPS):
+            smaller = smaller.coarser()
+            coarser.append(EdgeRefinedMatcher(wrap(smaller), RefineConfig(iterations=settings.refine_rounds)))
     return ConsensusMatcher(stm, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
                             max_spread_px=settings.max_spread_px, agreed=settings.agreed, sgbm_window=settings.sgbm_window,
                             sttr_offset=settings.sttr_offset, sttr_coarser=coarser)

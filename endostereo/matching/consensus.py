@@ -40,6 +40,7 @@ docs/reconstruct.md, "Decisions".
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -82,6 +83,9 @@ DEFAULT_STTR_WORKING_SIZE = "auto"
 #: The smaller working size is kept when the consensus trusts at least this much more of the
 #: frame with it (share of the pixels).
 DEFAULT_SIZE_MARGIN = 0.05
+#: Working sizes tried below the first ("auto"), one step (k + 1) at a time while each gains the
+#: margin (docs/reconstruct.md, "Decisions").
+COARSER_STEPS = 2
 #: STTR's disparities that set SGBM's window: these percentiles of its finite ones, ...
 _WINDOW_PERCENTILES = (0.5, 99.5)
 #: ... widened by this share of the largest and this many px on each side.
@@ -199,12 +203,14 @@ class ConsensusMatcher:
             fixed in advance and SGBM searches no more than it must; "range", its whole window.
         sttr_offset: "sgbm": STTR's disparity is first shifted by its offset to SGBM
             (:func:`sttr_offset_px`, the same shift at every pixel of the pair); "none": as given.
-        sttr_coarser: ``sttr`` with its working size one step smaller (``k + 1``), or None. On the
-            first pair that ``sttr`` matches downscaled (k > 1), both are combined with SGBM's answer
-            and, when the coarser one leaves at least ``size_margin`` more of the frame trusted,
-            it matches that pair and every later one (:attr:`chose_coarser`): near tissue puts
-            disparities beyond what the network matches well at the larger size, where its sizes
-            disagree and the consensus trusts little; one step smaller they agree again.
+        sttr_coarser: ``sttr`` with its working size one step smaller (``k + 1``), or several,
+            each one step smaller than the one before (k + 1, k + 2, ...); None or empty: the size
+            stays. On the first pair that ``sttr`` matches downscaled (k > 1), each is combined
+            with SGBM's answer in turn; while one leaves at least ``size_margin`` more of the frame
+            trusted than the size before it, it is kept and the next is tried. The size kept
+            matches that pair and every later one (:attr:`chose_coarser`, :attr:`coarser_steps`):
+            near tissue puts disparities beyond what the network matches well at the larger size,
+            where its sizes disagree and the consensus trusts little; smaller they agree again.
         size_margin: that margin, a share of the frame's pixels.
     """
 
@@ -215,7 +221,8 @@ class ConsensusMatcher:
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
                  max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
-                 sttr_coarser: Matcher | None = None, size_margin: float = DEFAULT_SIZE_MARGIN) -> None:
+                 sttr_coarser: Matcher | Sequence[Matcher] | None = None,
+                 size_margin: float = DEFAULT_SIZE_MARGIN) -> None:
         if sttr_offset not in STTR_OFFSETS:
             raise ValueError(f"sttr_offset must be one of {', '.join(STTR_OFFSETS)}, got {sttr_offset!r}")
         if sgbm_window not in SGBM_WINDOWS:
@@ -238,18 +245,23 @@ class ConsensusMatcher:
         self.agreed = agreed
         self.sgbm_window = sgbm_window
         self.sttr_offset = sttr_offset
-        self.sttr_coarser, self.size_margin = sttr_coarser, float(size_margin)
-        #: None until the working size is decided (or with no ``sttr_coarser``), then whether the
-        #: coarser STTR was kept.
+        if sttr_coarser is None:
+            sttr_coarser = ()
+        self.sttr_coarser = tuple(sttr_coarser) if isinstance(sttr_coarser, (list, tuple)) else (sttr_coarser,)
+        self.size_margin = float(size_margin)
+        #: None until the working size is decided (or with no ``sttr_coarser``), then whether a
+        #: coarser STTR was kept, and how many steps smaller (0: the first size).
         self.chose_coarser: bool | None = None
+        self.coarser_steps: int | None = None
+        self._working = sttr
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
                 "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset,
-                "sttr_working_size": "fixed" if self.sttr_coarser is None else "auto",
-                **({} if self.sttr_coarser is None else {"size_margin": self.size_margin,
-                                                        "chose_coarser": self.chose_coarser}),
+                "sttr_working_size": "auto" if self.sttr_coarser else "fixed",
+                **({"size_margin": self.size_margin, "chose_coarser": self.chose_coarser,
+                    "coarser_steps": self.coarser_steps} if self.sttr_coarser else {}),
                 "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
     def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
@@ -290,7 +302,7 @@ class ConsensusMatcher:
                            sttr_offset_px=offset)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
-        sttr = (self.sttr_coarser if self.chose_coarser else self.sttr).match(left_rect, right_rect)
+        sttr = self._working.match(left_rect, right_rect)
         sgbm = self.sgbm
         window = sttr_window_px(sttr) if self.sgbm_window == "sttr" else None
         if window is not None:
@@ -300,15 +312,29 @@ class ConsensusMatcher:
                 pass
         sgbm_result = sgbm.match(left_rect, right_rect)
         result = self.combine(sttr, sgbm_result)
-        if self.sttr_coarser is not None and self.chose_coarser is None and sttr.downscale > 1:
-            coarse = self.sttr_coarser.match(left_rect, right_rect)
-            other = self.combine(coarse, sgbm_result) if coarse.downscale > sttr.downscale else result
-            self.chose_coarser = trusted_share(other) >= trusted_share(result) + self.size_margin
-            if self.chose_coarser:
-                log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
-                         "trusted, at 1/%d %.0f %%", coarse.downscale, sttr.downscale, 100 * trusted_share(result),
-                         coarse.downscale, 100 * trusted_share(other))
-                result = other
+        if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
+            result = self._choose_working_size(left_rect, right_rect, sttr, sgbm_result, result)
+        return result
+
+    def _choose_working_size(self, left_rect: np.ndarray, right_rect: np.ndarray, sttr: MatchResult,
+                             sgbm_result: MatchResult, result: MatchResult) -> MatchResult:
+        """The first downscaled pair's consensus at the smallest size of :attr:`sttr_coarser`
+        reached while each step gains ``size_margin`` of the frame trusted; that size matches
+        every later pair."""
+        first_share, share, downscale, steps = trusted_share(result), trusted_share(result), sttr.downscale, 0
+        for step, candidate in enumerate(self.sttr_coarser, 1):
+            coarse = candidate.match(left_rect, right_rect)
+            if coarse.downscale <= downscale:  # no smaller size for this pair
+                break
+            other = self.combine(coarse, sgbm_result)
+            if trusted_share(other) < share + self.size_margin:
+                break
+            result, share, downscale, steps = other, trusted_share(other), coarse.downscale, step
+        self.coarser_steps, self.chose_coarser = steps, steps > 0
+        if steps:
+            self._working = self.sttr_coarser[steps - 1]
+            log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
+                     "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
         return result
 
 
