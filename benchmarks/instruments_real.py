@@ -164,15 +164,21 @@ def tune_segmenter_priors(frames: list[dict], max_tissue_wrong: float | None = N
     when none does)."""
     best: dict[str, PriorParameters] = {"none": PriorParameters()}
     for prior in PRIORS[1:]:
-        keys = [k for k in PRIOR_GRID if prior == "saturation+regions" or k != "region_saturation_max"]
+        keys = parameter_keys(prior)
         scored = []
         for values in itertools.product(*(PRIOR_GRID[k] for k in keys)):
             params = PriorParameters(**dict(zip(keys, values)))
             total = sum((score(segmenter_mask(f, prior, params), f["truth"], f["ignore"]) for f in frames), Counts())
-            scored.append((total.iou or 0.0, (total.tissue_wrong or 0.0) <= (max_tissue_wrong or 1.0), params))
-        allowed = [item for item in scored if item[1]] or scored
-        best[prior] = max(allowed, key=lambda item: item[0])[2]
+            scored.append((total, params))
+        best[prior] = _best(scored, max_tissue_wrong)
     return best
+
+
+def _best(scored: list[tuple[Counts, PriorParameters]], max_tissue_wrong: float | None) -> PriorParameters:
+    """The parameters with the best pooled IoU among those masking at most ``max_tissue_wrong`` of
+    the tissue (None: no limit); the best IoU of all when none keeps to it."""
+    allowed = [item for item in scored if (item[0].tissue_wrong or 0.0) <= (max_tissue_wrong or 1.0)] or scored
+    return max(allowed, key=lambda item: item[0].iou or 0.0)[1]
 
 
 #: The depth priors' own parameters (PriorParameters fields).
@@ -212,9 +218,8 @@ def _depth_choice(frames: list[dict], prior: str, max_tissue_wrong: float | None
             params = replace(base, **dict(zip(DEPTH_KEYS, depth_values)))
             total = sum((score(border_regions(depth_step(m, _relative(f, params), f["saturation"], params)),
                                f["truth"], f["ignore"]) for f, m in zip(frames, masks)), Counts())
-            scored.append((total.iou or 0.0, (total.tissue_wrong or 0.0) <= (max_tissue_wrong or 1.0), params))
-    allowed = [item for item in scored if item[1]] or scored
-    return max(allowed, key=lambda item: item[0])[2]
+            scored.append((total, params))
+    return _best(scored, max_tissue_wrong)
 
 
 def tune_depth_priors(frames: list[dict], max_tissue_wrong: float | None = None) -> dict[str, PriorParameters]:

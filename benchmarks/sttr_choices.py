@@ -31,10 +31,9 @@ from endostereo.cli._args import size_wxh
 VARIANTS = ("all", "8-lane kernel", "MKL projections", "log-space Sinkhorn")
 
 _DRIVER = r"""
-import json, sys, time
+import json, sys
 import torch
-from endostereo import sttr
-from endostereo.benchmarking import random_stereo_pair
+from endostereo.benchmarking import bench_sttr
 variant, w, h, stride, threads, model = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
 if threads > 0:
     torch.set_num_threads(threads)
@@ -49,16 +48,8 @@ elif variant == "log-space Sinkhorn":
         marginal = torch.cat([torch.ones(w), torch.tensor([float(w)])]) / (2 * w)
         return regression._sinkhorn_log(regression._with_dustbins(attn, phi), marginal.to(attn.dtype), iterations)
     model_module.optimal_transport = log_space
-torch.manual_seed(0)
-net = sttr.load(model) if model else sttr.build({}).eval()
-left, right = random_stereo_pair((w, h), 0)
-sttr.predict(net, left, right, stride=stride, mode="exact")
-times = []
-for _ in range(2):
-    t0 = time.perf_counter()
-    sttr.predict(net, left, right, stride=stride, mode="exact")
-    times.append(time.perf_counter() - t0)
-print(json.dumps({"seconds": min(times), "threads": torch.get_num_threads()}))
+result = bench_sttr((w, h), stride, mode="exact", runs=2, model=model or None)
+print(json.dumps({"seconds": result.seconds_per_frame, "threads": result.threads}))
 """
 
 

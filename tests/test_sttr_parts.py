@@ -124,7 +124,14 @@ def test_sinkhorn_product_form_equals_log_space_and_falls_back_per_line():
     assert_as_accurate({"plan": got}, {"plan": log32}, {"plan": log64})
 
 
-def test_sinkhorn_records_its_gradient_in_log_space():
+def test_sinkhorn_records_its_gradient_in_log_space(monkeypatch):
+    # The product form writes over its kernel in place: with a gradient it must never run.
+    from endostereo.sttr import regression
+
+    def refuse(*args):
+        raise AssertionError("the product form ran while a gradient was recorded")
+
+    monkeypatch.setattr(regression, "_sinkhorn_scaled", refuse)
     torch.manual_seed(6)
     attn = (torch.randn(2, 7, 7) * 3).requires_grad_()
     phi = torch.tensor(0.3, requires_grad=True)

@@ -7,8 +7,8 @@ The parts, each a matcher of its own:
 * ``sttr``: ``EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network), sttr_scales,
   sttr_max_width), RefineConfig(iterations=sttr_refine))``: the network at each size, their
   per-pixel median, its depth edges refined;
-* ``sttr+sgbm``: ``ConsensusMatcher(sttr, sgbm)`` of the two above, with ``sttr`` one working
-  size smaller beside it where ``sttr_working_size`` is "auto".
+* ``sttr+sgbm``: ``ConsensusMatcher(sttr, sgbm)`` of the two above, with ``sttr`` one and two
+  (``COARSER_STEPS``) working sizes smaller beside it where ``sttr_working_size`` is "auto".
 """
 from __future__ import annotations
 

@@ -76,8 +76,8 @@ DEFAULT_STTR_OFFSET = "sgbm"
 #: The offset is measured only when at least this share of the pixels agree (fewer say too little).
 _MIN_OFFSET_SHARE = 0.01
 #: How STTR's working size is chosen (:class:`ConsensusMatcher` ``sttr_coarser``): "auto", on the
-#: first downscaled pair, the size one step smaller is tried too (:attr:`ConsensusMatcher.size_margin`);
-#: "fixed", the size ``--sttr-max-width`` gives.
+#: first downscaled pair, sizes up to :data:`COARSER_STEPS` steps smaller are tried too
+#: (:attr:`ConsensusMatcher.size_margin`); "fixed", the size ``--sttr-max-width`` gives.
 STTR_WORKING_SIZES = ("auto", "fixed")
 DEFAULT_STTR_WORKING_SIZE = "auto"
 #: The smaller working size is kept when the consensus trusts at least this much more of the
@@ -249,11 +249,15 @@ class ConsensusMatcher:
             sttr_coarser = ()
         self.sttr_coarser = tuple(sttr_coarser) if isinstance(sttr_coarser, (list, tuple)) else (sttr_coarser,)
         self.size_margin = float(size_margin)
-        #: None until the working size is decided (or with no ``sttr_coarser``), then whether a
-        #: coarser STTR was kept, and how many steps smaller (0: the first size).
-        self.chose_coarser: bool | None = None
+        #: None until the working size is decided (or with no ``sttr_coarser``), then how many
+        #: steps smaller the STTR kept works (0: the first size).
         self.coarser_steps: int | None = None
         self._working = sttr
+
+    @property
+    def chose_coarser(self) -> bool | None:
+        """Whether a smaller working size was kept (None: not decided)."""
+        return None if self.coarser_steps is None else self.coarser_steps > 0
 
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
@@ -321,16 +325,18 @@ class ConsensusMatcher:
         """The first downscaled pair's consensus at the smallest size of :attr:`sttr_coarser`
         reached while each step gains ``size_margin`` of the frame trusted; that size matches
         every later pair."""
-        first_share, share, downscale, steps = trusted_share(result), trusted_share(result), sttr.downscale, 0
+        first_share = share = trusted_share(result)
+        downscale, steps = sttr.downscale, 0
         for step, candidate in enumerate(self.sttr_coarser, 1):
             coarse = candidate.match(left_rect, right_rect)
             if coarse.downscale <= downscale:  # no smaller size for this pair
                 break
             other = self.combine(coarse, sgbm_result)
-            if trusted_share(other) < share + self.size_margin:
+            other_share = trusted_share(other)
+            if other_share < share + self.size_margin:
                 break
-            result, share, downscale, steps = other, trusted_share(other), coarse.downscale, step
-        self.coarser_steps, self.chose_coarser = steps, steps > 0
+            result, share, downscale, steps = other, other_share, coarse.downscale, step
+        self.coarser_steps = steps
         if steps:
             self._working = self.sttr_coarser[steps - 1]
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "

@@ -19,7 +19,6 @@
 typedef long long i64;
 typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4)));
-typedef int v8i __attribute__((vector_size(32)));
 
 /* VL: float lanes of the forward pass's vectors, 8 (AVX2) or 16 (AVX-512); kernel_build.py
  * builds one library per width. The forward kernels below run on vf (VL lanes), the backward
@@ -48,11 +47,10 @@ static inline i64 padded_width(i64 W) { return (W + KB - 1) & ~(i64)(KB - 1); }
 static inline v8 splat(float x) { return (v8){x, x, x, x, x, x, x, x}; }
 static inline v8 loadu(const float *p) { return *(const v8u *)p; }
 static inline void storeu(float *p, v8 x) { *(v8u *)p = x; }
-/* mask ? a : b, lane by lane (C has no vector ?:) */
-static inline v8 select(v8i mask, v8 a, v8 b) { return (v8)((mask & (v8i)a) | (~mask & (v8i)b)); }
 static inline vf splatf(float x) { return __builtin_shuffle((vf){x}, (vfi){0}); }
 static inline vf loadf(const float *p) { return *(const vfu *)p; }
 static inline void storef(float *p, vf x) { *(vfu *)p = x; }
+/* mask ? a : b, lane by lane (C has no vector ?:) */
 static inline vf selectf(vfi mask, vf a, vf b) { return (vf)((mask & (vfi)a) | (~mask & (vfi)b)); }
 
 /* exp(x) for x <= 0 (softmax arguments), relative error below 2e-7: x = n ln2 + r with
