@@ -11,7 +11,9 @@ one choice and keeps the others:
 * ``8-lane kernel``: the fused attention's AVX2 build only (``ENDOSTEREO_FUSED_ATTENTION=avx2``;
   on a CPU without AVX-512 this is ``all``);
 * ``MKL projections``: the attention's projections through ``F.linear`` instead of oneDNN;
-* ``log-space Sinkhorn``: optimal transport in log space, not on the product form.
+* ``log-space Sinkhorn``: optimal transport in log space, not on the product form;
+* ``direct convolutions``: the full-resolution convolutions on oneDNN's direct algorithm, not
+  by Winograd's (``endostereo.sttr.winograd``).
 
 The published configuration with random weights by default (``--model default``: the shipped
 weights, whose logits have another range). Prints a markdown table: median seconds per frame
@@ -28,7 +30,7 @@ import sys
 
 from endostereo.cli._args import size_wxh
 
-VARIANTS = ("all", "8-lane kernel", "MKL projections", "log-space Sinkhorn")
+VARIANTS = ("all", "8-lane kernel", "MKL projections", "log-space Sinkhorn", "direct convolutions")
 
 _DRIVER = r"""
 import json, sys
@@ -48,6 +50,9 @@ elif variant == "log-space Sinkhorn":
         marginal = torch.cat([torch.ones(w), torch.tensor([float(w)])]) / (2 * w)
         return regression._sinkhorn_log(regression._with_dustbins(attn, phi), marginal.to(attn.dtype), iterations)
     model_module.optimal_transport = log_space
+elif variant == "direct convolutions":
+    import endostereo.sttr.winograd as winograd
+    winograd.SWITCHED_ON = False
 result = bench_sttr((w, h), stride, mode="exact", runs=2, model=model or None)
 print(json.dumps({"seconds": result.seconds_per_frame, "threads": result.threads}))
 """

@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels
+from endostereo.sttr import winograd
+from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels, winograd_phase_weight
 from endostereo.sttr.norm import BatchStatNorm2d
 from endostereo.sttr.runtime import activation_format
 
@@ -269,16 +270,18 @@ class Tokenizer(nn.Module):
         del out
         return self.dense_block[2].consume(full)
 
-    def _phase_kernels(self, conv_t: nn.ConvTranspose2d, conv: nn.Conv2d) -> dict:
-        """The fold's kernels (:func:`phase_kernels`), built once per state of the weights: an
-        optimiser step or ``load_state_dict`` changes a parameter's version or storage, and
-        then they are built again."""
+    def _phase_kernels(self, conv_t: nn.ConvTranspose2d, conv: nn.Conv2d) -> tuple[dict, Tensor]:
+        """The fold's kernels (:func:`phase_kernels`) and their Winograd transform
+        (:func:`winograd_phase_weight`), built once per state of the weights: an optimiser step
+        or ``load_state_dict`` changes a parameter's version or storage, and then they are built
+        again."""
         stamp = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in (conv_t.weight, conv.weight))
         cached = getattr(self, "_folded_kernels", None)
         if cached is None or cached[0] != stamp:
-            cached = (stamp, phase_kernels(conv.weight[:, :conv_t.weight.shape[1]], conv_t.weight))
+            kernels = phase_kernels(conv.weight[:, :conv_t.weight.shape[1]], conv_t.weight)
+            cached = (stamp, kernels, winograd_phase_weight(kernels))
             self._folded_kernels = cached
-        return cached[1]
+        return cached[1], cached[2]
 
     def _full_resolution_folded(self, out: Tensor, images: Tensor) -> Tensor:
         """The 4x step and the double convolution with the last transposed convolution folded
@@ -290,11 +293,15 @@ class Tokenizer(nn.Module):
             raise ValueError("the folded full-resolution step expects the published bias-free first convolution")
         x = norm(conv_t1(out))
         del out
+        kernels, winograd_weight = self._phase_kernels(conv_t2, conv1)
         y = folded_upsample_conv(x, images, conv_t2.weight, conv_t2.bias, conv1.weight,
-                                 memory_format=activation_format(), kernels=self._phase_kernels(conv_t2, conv1))
+                                 memory_format=activation_format(), kernels=kernels, winograd_weight=winograd_weight)
         del x
         # One full-resolution map alive from here on: normalisation and the second convolution
         # write over it.
         y = norm1.forward_(y).relu_()
-        y = conv3x3_in_place(conv2, y)
+        if conv2.bias is None and winograd.usable(y, conv2.weight.shape[0]) and conv2.weight.shape[1] == y.shape[1]:
+            y = winograd.conv3x3_(y, winograd.cached_weight(conv2))
+        else:
+            y = conv3x3_in_place(conv2, y)
         return norm2.forward_(y).relu_()

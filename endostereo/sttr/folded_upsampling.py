@@ -23,6 +23,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from endostereo.sttr import winograd
+
+#: Half-resolution rows per strip of the phases' Winograd convolution (4 C1 product channels
+#: per block: a strip's products stay near the caches).
+PHASE_STRIP_ROWS = 16
+
 
 def phase_kernels(w_up: Tensor, w_t: Tensor) -> dict[tuple[int, int], Tensor]:
     """The folded kernel of every output phase.
@@ -55,6 +61,51 @@ def phase_kernels(w_up: Tensor, w_t: Tensor) -> dict[tuple[int, int], Tensor]:
                             k[:, :, sy2 // 2 + 1, sx2 // 2 + 1] += w_up[:, :, tau_y + 1, tau_x + 1] @ w_t[:, :, t_y, t_x].T
             kernels[(py, px)] = k
     return kernels
+
+
+def winograd_phase_weight(kernels: dict[tuple[int, int], Tensor]) -> Tensor:
+    """The four phase kernels as one 3 x 3 convolution of the unpadded half-resolution input
+    (C_in -> 4 C1 channels, phase (py, px) at block ``2 py + px``; a 2-tap side's kernel takes
+    taps -1 and 0, its +1 tap zero), Winograd-transformed (:func:`winograd.transformed_weight`)."""
+    blocks = []
+    for py in (0, 1):
+        for px in (0, 1):
+            k = kernels[(py, px)]
+            full = k.new_zeros(*k.shape[:2], 3, 3)
+            full[:, :, :k.shape[2], :k.shape[3]] = k
+            blocks.append(full)
+    return winograd.transformed_weight(torch.cat(blocks))
+
+
+def _phase_layout(py: int, px: int, top: int, left: int, height: int, width: int) -> tuple[int, ...]:
+    """For phase (py, px): the first crop row and column it writes (p0y, p0x), the first
+    half-resolution row and column that reach the crop (r0y, r0x) and how many (ny, nx)."""
+    # crop positions p = 2r + phase - top: the first has parity (phase - top) mod 2
+    p0y, p0x = (py - top) % 2, (px - left) % 2
+    r0y, r0x = (p0y + top - py) // 2, (p0x + left - px) // 2
+    ny, nx = (height - p0y + 1) // 2, (width - p0x + 1) // 2
+    return p0y, p0x, r0y, r0x, ny, nx
+
+
+def _phases_winograd(x: Tensor, u: Tensor, out: Tensor, top: int, left: int, height: int, width: int) -> bool:
+    """Adds the four phases to ``out`` (N x C1 x H x W, channels-last) by one Winograd
+    convolution of x; False, with nothing done, where it cannot run (a phase reading beyond x's
+    last row or column, or the convolution not :func:`winograd.usable` here)."""
+    n, m = x.shape[-2:]
+    c1 = out.shape[1]
+    if not out.is_contiguous(memory_format=torch.channels_last) or u.shape[1] != 4 * c1 \
+            or u.shape[2] != x.shape[1] or not winograd.usable(x, 4 * c1):
+        return False
+    layouts = {(py, px): _phase_layout(py, px, top, left, height, width) for py in (0, 1) for px in (0, 1)}
+    if any(r0y < 0 or r0x < 0 or r0y + ny > n or r0x + nx > m for _, _, r0y, r0x, ny, nx in layouts.values()):
+        return False
+    row, col = width * c1, c1
+    destinations = [
+        winograd.Destination(out, (2 * py + px) * c1, c1, (py - top) * row + (px - left) * col,
+                             (height * row, 2 * row, 2 * col), (r0y, r0y + ny), (r0x, r0x + nx), accumulate=True)
+        for (py, px), (_, _, r0y, r0x, ny, nx) in layouts.items()]
+    winograd.run(x, u, destinations, strip_rows=PHASE_STRIP_ROWS)
+    return True
 
 
 def _transposed_row(x: Tensor, w_t: Tensor, o: int) -> Tensor:
@@ -107,7 +158,8 @@ def _border_correction(ring: tuple[Tensor, ...], w_up: Tensor, height: int, widt
 
 def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_conv: Tensor,
                          memory_format: torch.memory_format = torch.channels_last,
-                         kernels: dict[tuple[int, int], Tensor] | None = None) -> Tensor:
+                         kernels: dict[tuple[int, int], Tensor] | None = None,
+                         winograd_weight: Tensor | None = None) -> Tensor:
     """``conv2d(cat([centre_crop(conv_transpose2d(x, w_t, b_t, stride=2)), images]), w_conv, padding=1)``.
 
     Args:
@@ -118,6 +170,8 @@ def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_
             first, then the image's.
         kernels: ``phase_kernels(w_conv[:, :C], w_t)`` when the caller keeps them (they depend
             on the weights only); None: built here.
+        winograd_weight: ``winograd_phase_weight(kernels)``, kept by the caller: the phases then
+            run as one Winograd convolution where it runs here (:mod:`endostereo.sttr.winograd`).
 
     Returns:
         N x C1 x H x W in ``memory_format``.
@@ -132,15 +186,13 @@ def folded_upsample_conv(x: Tensor, images: Tensor, w_t: Tensor, b_t: Tensor, w_
     # The interior sees all 9 taps of the transposed convolution's bias.
     bias = torch.einsum("oc...,c->o", w_up, b_t)
     out = F.conv2d(images, w_img, bias, padding=1).contiguous(memory_format=memory_format)
-    x_pad = F.pad(x, (1, 1, 1, 1))
-    for (py, px), kernel in (kernels if kernels is not None else phase_kernels(w_up, w_t)).items():
-        # crop positions p = 2r + phase - top: the first has parity (phase - top) mod 2
-        p0y, p0x = (py - top) % 2, (px - left) % 2
-        r0y, r0x = (p0y + top - py) // 2, (p0x + left - px) // 2
-        ny, nx = (height - p0y + 1) // 2, (width - p0x + 1) // 2
-        phase = F.conv2d(x_pad, kernel)
-        out[:, :, p0y::2, p0x::2] += phase[:, :, r0y:r0y + ny, r0x:r0x + nx]
-        del phase
+    if winograd_weight is None or not _phases_winograd(x, winograd_weight, out, top, left, height, width):
+        x_pad = F.pad(x, (1, 1, 1, 1))
+        for (py, px), kernel in (kernels if kernels is not None else phase_kernels(w_up, w_t)).items():
+            p0y, p0x, r0y, r0x, ny, nx = _phase_layout(py, px, top, left, height, width)
+            phase = F.conv2d(x_pad, kernel)
+            out[:, :, p0y::2, p0x::2] += phase[:, :, r0y:r0y + ny, r0x:r0x + nx]
+            del phase
     top_c, bottom_c, left_c, right_c = _border_correction(_ring(x, w_t, b_t, top, left, height, width),
                                                           w_up, height, width)
     out[:, :, 0] -= top_c

@@ -1,7 +1,8 @@
-"""Building and loading the fused attention kernel (``fused_attention.c``): its two widths, the
-compiler and OpenMP runtime it needs, and the cache of compiled libraries.
+"""Building and loading the C kernels: the fused attention (``fused_attention.c``) and the
+Winograd convolution's transforms (``winograd.c``); their two widths, the compiler and OpenMP
+runtime they need, and the cache of compiled libraries.
 
-The kernel is plain C with no dependencies, compiled with the system's C compiler at first use
+Each kernel is plain C with no dependencies, compiled with the system's C compiler at first use
 and cached (``$ENDOSTEREO_CACHE`` or ``~/.cache/endostereo``, keyed by source, flags and the
 OpenMP library), in two builds (:data:`WIDTHS`): 8-lane vectors for AVX2 and, on CPUs with
 AVX-512, 16-lane ones for heads of a multiple of 16 channels (``ENDOSTEREO_FUSED_ATTENTION=avx2``
@@ -28,6 +29,7 @@ import torch
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("fused_attention.c")
+WINOGRAD_SOURCE = Path(__file__).with_name("winograd.c")
 CFLAGS = ("-O3", "-fopenmp", "-fPIC", "-shared", "-ffreestanding", "-nostdlib", "-fno-math-errno")
 #: The builds, by float lanes of the forward pass's vectors (``VL`` in the C source): the CPU flags
 #: each needs, its compiler flags and its queries per block (``QB``: the key run is loaded once
@@ -72,7 +74,7 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
-def _compile(target: Path, libgomp: Path, flags: tuple[str, ...]) -> None:
+def _compile(target: Path, libgomp: Path, flags: tuple[str, ...], source: Path = SOURCE) -> None:
     compiler_path = compiler()
     if compiler_path is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
@@ -81,57 +83,90 @@ def _compile(target: Path, libgomp: Path, flags: tuple[str, ...]) -> None:
         partial = Path(tmp.name)
     try:
         # Linked to torch's own libgomp: its parallel regions run on torch's threads.
-        cmd = [compiler_path, *flags, "-o", str(partial), str(SOURCE), str(libgomp)]
+        cmd = [compiler_path, *flags, "-o", str(partial), str(source), str(libgomp)]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if run.returncode != 0:
-            raise RuntimeError(f"{compiler_path} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
+            raise RuntimeError(f"{compiler_path} failed on {source}: {run.stderr.strip()[-2000:]}")
         partial.replace(target)  # atomic: a concurrent process sees the whole library or none
     finally:
         partial.unlink(missing_ok=True)
 
 
-def library(lanes: int = 8):
-    """The kernel built for vectors of ``lanes`` floats (8: AVX2, 16: AVX-512), a pair of ctypes
-    functions (forward, backward), building it on first use; None where it cannot run here (the
-    reason is logged once)."""
+def _built(source: Path, lanes: int, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL:
+    """``source`` compiled for vectors of ``lanes`` floats and loaded, from the cache when built
+    before; RuntimeError (or OSError) with the reason where it cannot run here."""
+    switch = os.environ.get(DISABLE_ENV, "1")
+    if switch == "0":
+        raise RuntimeError(f"{DISABLE_ENV}=0")
+    if lanes != 8 and switch == "avx2":
+        raise RuntimeError(f"{DISABLE_ENV}=avx2")
+    needs, flags, _, _ = WIDTHS[lanes]
+    missing = set(needs) - _cpu_flags()
+    if missing:
+        raise RuntimeError(f"this CPU lacks {', '.join(sorted(missing))} for the {lanes}-lane build")
+    libgomp = loaded_libgomp()
+    if libgomp is None:
+        raise RuntimeError("torch does not run on GNU OpenMP here")
+    flags = CFLAGS + flags + extra_flags
+    key = source.read_bytes() + " ".join(flags).encode() + str(libgomp.resolve()).encode()
+    target = cache_dir() / f"{source.stem}-{hashlib.sha256(key).hexdigest()[:16]}.so"
+    if not target.exists():
+        _compile(target, libgomp, flags, source)
+    return ctypes.CDLL(str(target))
+
+
+def _loaded(name: str, lanes: int, load):
+    """``load(lanes)`` once per (name, lanes) under the lock; None, with the reason logged once,
+    where it fails."""
     with _lock:
-        if lanes in _state:
-            return _state[lanes]
-        fns = None
+        if (name, lanes) in _state:
+            return _state[name, lanes]
         try:
-            switch = os.environ.get(DISABLE_ENV, "1")
-            if switch == "0":
-                raise RuntimeError(f"{DISABLE_ENV}=0")
-            if lanes != 8 and switch == "avx2":
-                raise RuntimeError(f"{DISABLE_ENV}=avx2")
-            needs, flags, block, _ = WIDTHS[lanes]
-            missing = set(needs) - _cpu_flags()
-            if missing:
-                raise RuntimeError(f"this CPU lacks {', '.join(sorted(missing))} for the {lanes}-lane build")
-            libgomp = loaded_libgomp()
-            if libgomp is None:
-                raise RuntimeError("torch does not run on GNU OpenMP here")
-            flags = CFLAGS + flags + (f"-DQB={block}",)
-            key = SOURCE.read_bytes() + " ".join(flags).encode() + str(libgomp.resolve()).encode()
-            target = cache_dir() / f"fused_attention-{hashlib.sha256(key).hexdigest()[:16]}.so"
-            if not target.exists():
-                _compile(target, libgomp, flags)
-            lib = ctypes.CDLL(str(target))
-            i64, ptr = ctypes.c_longlong, ctypes.c_void_p
-            forward = lib.relative_attention
-            forward.restype = None
-            forward.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
-            backward = lib.relative_attention_backward
-            backward.restype = None
-            backward.argtypes = [ptr] * 13 + [i64] * 8 + [ptr, i64]
-            fns = (forward, backward)
+            fns = load(lanes)
         except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
             # A CPU without the wider build's flags is no news; a failed build on one with them is.
             quiet = lanes != 8 and not set(WIDTHS[lanes][0]) <= _cpu_flags()
-            (log.debug if quiet else log.info)("STTR attention: no %d-lane kernel: %s", lanes, exc)
+            (log.debug if quiet else log.info)("STTR %s: no %d-lane kernel: %s", name, lanes, exc)
             fns = None
-        _state[lanes] = fns
+        _state[name, lanes] = fns
         return fns
+
+
+def _attention(lanes: int):
+    lib = _built(SOURCE, lanes, (f"-DQB={WIDTHS[lanes][2]}",))
+    i64, ptr = ctypes.c_longlong, ctypes.c_void_p
+    forward = lib.relative_attention
+    forward.restype = None
+    forward.argtypes = [ptr] * 6 + [i64] * 6 + [ctypes.c_float, i64, i64, ptr, i64]
+    backward = lib.relative_attention_backward
+    backward.restype = None
+    backward.argtypes = [ptr] * 13 + [i64] * 8 + [ptr, i64]
+    return forward, backward
+
+
+def _winograd(lanes: int):
+    lib = _built(WINOGRAD_SOURCE, lanes)
+    i64, ptr = ctypes.c_longlong, ctypes.c_void_p
+    transform_in = lib.winograd_input
+    transform_in.restype = None
+    transform_in.argtypes = [ptr] * 3 + [i64] * 8
+    transform_out = lib.winograd_output
+    transform_out.restype = None
+    transform_out.argtypes = [ptr, i64, i64, ptr, i64, i64, i64, i64, ptr] + [i64] * 12
+    return transform_in, transform_out
+
+
+def library(lanes: int = 8):
+    """The attention kernel built for vectors of ``lanes`` floats (8: AVX2, 16: AVX-512), a pair
+    of ctypes functions (forward, backward), building it on first use; None where it cannot run
+    here (the reason is logged once)."""
+    return _loaded("attention", lanes, _attention)
+
+
+def winograd_library(lanes: int = 8):
+    """The Winograd transforms (``winograd.c``) built for ``lanes`` floats, a pair of ctypes
+    functions (input, output); None where they cannot run here, as for :func:`library`."""
+    return _loaded("winograd", lanes, _winograd)
 
 
 def lanes_for(head_dim: int) -> int:

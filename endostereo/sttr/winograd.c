@@ -1,0 +1,148 @@
+/* Winograd F(4 x 4, 3 x 3) transforms for a 3 x 3 convolution (stride 1, zero padding 1) over
+ * channels-last float32 maps: each 4 x 4 block of outputs comes from the 6 x 6 block of inputs
+ * around it as
+ *
+ *     Y = A^T [ sum_c (G g_c G^T) * (B^T d_c B) ] A
+ *
+ * with 36 products per channel pair instead of 144. The sum over input channels is 36 matrix
+ * products, one per position of the 6 x 6 transformed block, which the caller runs
+ * (endostereo/sttr/winograd.py); this file holds the two transforms on either side of them.
+ *
+ * Interpolation points 0, 1, -1, 1/2, -2 and infinity: in float32 they round less than the usual
+ * 0, +-1, +-2 (docs/sttr.md); tests/test_sttr_winograd.py checks the matrices below together with
+ * G in winograd.py.
+ *
+ * Plain C with GCC vector extensions and OpenMP, built like fused_attention.c
+ * (endostereo/sttr/kernel_build.py), VL = 8 or 16 float lanes over the channels.
+ */
+
+typedef long long i64;
+#ifndef VL
+#define VL 8
+#endif
+typedef float vf __attribute__((vector_size(4 * VL)));
+typedef float vfu __attribute__((vector_size(4 * VL), aligned(4)));
+typedef int vfi __attribute__((vector_size(4 * VL)));
+static inline vf loadf(const float *p) { return *(const vfu *)p; }
+static inline void storef(float *p, vf x) { *(vfu *)p = x; }
+
+/* B^T d for one line of six inputs (rows of B^T: 1 -3/2 -2 3/2 1 0 | 0 -1 1/2 5/2 1 0 |
+ * 0 1 -5/2 1/2 1 0 | 0 -2 -1 2 1 0 | 0 1/2 -1 -1/2 1 0 | 0 1 -3/2 -2 3/2 1). */
+static inline void input_line(const vf d0, const vf d1, const vf d2, const vf d3, const vf d4, const vf d5,
+                              vf *o) {
+    o[0] = d0 - 1.5f * d1 - 2.0f * d2 + 1.5f * d3 + d4;
+    o[1] = -d1 + 0.5f * d2 + 2.5f * d3 + d4;
+    o[2] = d1 - 2.5f * d2 + 0.5f * d3 + d4;
+    o[3] = -2.0f * d1 - d2 + 2.0f * d3 + d4;
+    o[4] = 0.5f * d1 - d2 - 0.5f * d3 + d4;
+    o[5] = d1 - 1.5f * d2 - 2.0f * d3 + 1.5f * d4 + d5;
+}
+
+/* A^T m for one line of six products (rows of A^T: 1 1 1 1 1 0 | 0 1 -1 1/2 -2 0 |
+ * 0 1 1 1/4 4 0 | 0 1 -1 1/8 -8 1). */
+static inline void output_line(const vf m0, const vf m1, const vf m2, const vf m3, const vf m4, const vf m5,
+                               vf *o) {
+    const vf s = m1 + m2, t = m1 - m2;
+    o[0] = m0 + s + m3 + m4;
+    o[1] = t + 0.5f * m3 - 2.0f * m4;
+    o[2] = s + 0.25f * m3 + 4.0f * m4;
+    o[3] = t + 0.125f * m3 - 8.0f * m4 + m5;
+}
+
+/* A vector of the `k` < VL floats at p, zeros above; and the first `k` lanes of x stored at p. */
+static inline vf load_part(const float *p, i64 k) {
+    vf v = {0};
+    for (i64 i = 0; i < k; i++) v[i] = p[i];
+    return v;
+}
+static inline void store_part(float *p, vf x, i64 k) {
+    for (i64 i = 0; i < k; i++) p[i] = x[i];
+}
+
+/* The transformed input blocks of one strip of output rows [r0, r0 + 4 TR).
+ *
+ * x: N x H x W x C. Block (n, t, j) covers input rows r0 - 1 + 4t ... r0 + 4 + 4t and columns
+ * 4j - 1 ... 4j + 4; rows and columns outside the map read as zeros, and row r0 - 1 is read from
+ * `above` (N x W x C) instead of x when `above` is not null (x's row may already hold output
+ * there; a null `above` reads x's row).
+ * V: 36 x (N TR TC) x C, position-major: V[p] for p = 6a + b is one matrix of the products. */
+void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, i64 W, i64 C, i64 r0,
+                    i64 TR, i64 TC, i64 threads) {
+    const i64 tiles = N * TR * TC;
+    const vf zero = {0};
+#pragma omp parallel for num_threads(threads) schedule(static)
+    for (i64 tile = 0; tile < tiles; tile++) {
+        const i64 n = tile / (TR * TC), t = tile / TC % TR, j = tile % TC;
+        const float *rows[6];
+        for (i64 a = 0; a < 6; a++) {
+            const i64 r = r0 - 1 + 4 * t + a;
+            rows[a] = r < 0 || r >= H ? 0
+                      : (r == r0 - 1 && above) ? above + n * W * C
+                                                : x + (n * H + r) * W * C;
+        }
+        for (i64 c = 0; c < C; c += VL) {
+            const i64 k = C - c < VL ? C - c : VL;
+            vf line[6][6];
+            for (i64 a = 0; a < 6; a++) {
+                vf d[6];
+                for (i64 b = 0; b < 6; b++) {
+                    const i64 col = 4 * j - 1 + b;
+                    d[b] = !rows[a] || col < 0 || col >= W ? zero
+                           : k == VL ? loadf(rows[a] + col * C + c) : load_part(rows[a] + col * C + c, k);
+                }
+                input_line(d[0], d[1], d[2], d[3], d[4], d[5], line[a]);
+            }
+            for (i64 b = 0; b < 6; b++) {
+                vf o[6];
+                input_line(line[0][b], line[1][b], line[2][b], line[3][b], line[4][b], line[5][b], o);
+                for (i64 a = 0; a < 6; a++) {
+                    float *dst = V + ((6 * a + b) * tiles + tile) * C + c;
+                    if (k == VL) storef(dst, o[a]); else store_part(dst, o[a], k);
+                }
+            }
+        }
+    }
+}
+
+/* The outputs of one strip from its 36 product matrices.
+ *
+ * M: 36 pointers, M[p] an (N TR TC) x ldm matrix of the products at position p = 6a + b; channels
+ * c0 ... c0 + C - 1 of its rows are written. Output (n, r, col, c) of the convolution goes to
+ * y[offset + n sn + r sr + col sc + c] for rows r in [r_lo, r_hi) and columns in [col_lo, col_hi)
+ * only (y may be the convolution's own input: the caller has transformed this strip already).
+ * bias: C floats or null. With `accumulate` the value is added to what y holds; with `relu`
+ * the sum is clamped at 0 before it is stored. C is a multiple of VL. */
+void winograd_output(const float *const *M, i64 ldm, i64 c0, float *y, i64 offset, i64 sn, i64 sr, i64 sc,
+                     const float *bias, i64 N, i64 C, i64 r0, i64 TR, i64 TC, i64 r_lo, i64 r_hi, i64 col_lo,
+                     i64 col_hi, i64 accumulate, i64 relu, i64 threads) {
+    const i64 tiles = N * TR * TC;
+    const vf zero = {0};
+#pragma omp parallel for num_threads(threads) schedule(static)
+    for (i64 tile = 0; tile < tiles; tile++) {
+        const i64 n = tile / (TR * TC), t = tile / TC % TR, j = tile % TC;
+        for (i64 c = 0; c < C; c += VL) {
+            vf line[6][4];
+            for (i64 a = 0; a < 6; a++) {
+                vf v[6];
+                for (i64 b = 0; b < 6; b++) v[b] = loadf(M[6 * a + b] + tile * ldm + c0 + c);
+                output_line(v[0], v[1], v[2], v[3], v[4], v[5], line[a]);
+            }
+            const vf add = bias ? loadf(bias + c) : zero;
+            for (i64 b = 0; b < 4; b++) {
+                vf o[4];
+                output_line(line[0][b], line[1][b], line[2][b], line[3][b], line[4][b], line[5][b], o);
+                const i64 col = 4 * j + b;
+                if (col < col_lo || col >= col_hi) continue;
+                for (i64 i = 0; i < 4; i++) {
+                    const i64 r = r0 + 4 * t + i;
+                    if (r < r_lo || r >= r_hi) continue;
+                    float *dst = y + (offset + n * sn + r * sr + col * sc + c);
+                    vf out = o[i] + add;
+                    if (accumulate) out += loadf(dst);
+                    if (relu) out = (vf)((out > zero) & (vfi)out);
+                    storef(dst, out);
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,181 @@
+"""A 3 x 3 convolution by Winograd's minimal filtering, F(4 x 4, 3 x 3), at CPU inference.
+
+The full-resolution convolution of the tokenizer (128 -> 128 channels over both images) is the
+largest single cost of an STTR frame on the CPU. Winograd's algorithm computes each 4 x 4 block
+of its outputs with 36 products per channel pair instead of 144: the input's 6 x 6 blocks and
+the weights are transformed (``B^T d B``, ``G g G^T``), multiplied position by position over
+the channels (36 matrix products, here oneDNN's 1 x 1 convolution), and transformed back
+(``A^T m A``). The transforms are C (``winograd.c``, built by
+:mod:`endostereo.sttr.kernel_build`); the weight transform runs once per state of the weights,
+in float64.
+
+Accuracy: the same convolution within float32 rounding, with a larger constant than the direct
+algorithm's (figures: docs/sttr.md, "Memory and speed"); ``tests/test_sttr_winograd.py``
+bounds the error from the transform matrices.
+"""
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from endostereo.sttr.kernel_build import winograd_library
+
+#: G of F(4 x 4, 3 x 3) for the interpolation points 0, 1, -1, 1/2, -2 and infinity (B^T and A^T
+#: are written out in ``winograd.c``).
+G = torch.tensor([[1, 0, 0], [1 / 3, 1 / 3, 1 / 3], [-1 / 3, 1 / 3, -1 / 3], [-16 / 15, -8 / 15, -4 / 15],
+                  [1 / 15, -2 / 15, 4 / 15], [0, 0, 1]], dtype=torch.float64)
+#: Output rows per strip: 4 tile rows keep a strip's 36 transformed matrices (36 x 2 x 160 x 128
+#: floats per tile row at 640 px) near the caches while each product still has rows enough for
+#: oneDNN's full rate.
+STRIP_ROWS = 16
+#: False runs every convolution on oneDNN's direct algorithm (benchmarks/sttr_choices.py measures
+#: what the transforms are worth).
+SWITCHED_ON = True
+
+
+def lanes(channels: int) -> int | None:
+    """The widest build of the transforms that writes ``channels`` output channels here (a
+    multiple of its lanes), or None."""
+    for width in (16, 8):
+        if channels % width == 0 and winograd_library(width) is not None:
+            return width
+    return None
+
+
+def usable(x: Tensor, out_channels: int) -> bool:
+    """Whether the functions here run ``x`` (N x C_in x H x W) into ``out_channels`` channels:
+    float32 on the CPU, channels-last, no gradient recorded, no autocast, output channels in a
+    multiple of 8."""
+    return (SWITCHED_ON and not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.is_autocast_enabled("cpu") and x.dim() == 4
+            and x.is_contiguous(memory_format=torch.channels_last) and torch.backends.mkldnn.is_available()
+            and lanes(out_channels) is not None)
+
+
+def transformed_weight(weight: Tensor) -> Tensor:
+    """``G g G^T`` for every channel pair: weight C_out x C_in x 3 x 3 -> 36 x C_out x C_in x 1 x 1
+    (position ``6a + b`` of the 6 x 6 block first; each a 1 x 1 convolution's weight), computed in
+    float64 and returned in the weight's dtype."""
+    if weight.dim() != 4 or weight.shape[-2:] != (3, 3):
+        raise ValueError(f"transformed_weight takes a C_out x C_in x 3 x 3 weight, got {tuple(weight.shape)}")
+    g = G.to(weight.device)
+    u = torch.einsum("ak,oikl,bl->aboi", g, weight.detach().double(), g)
+    return u.reshape(36, weight.shape[0], weight.shape[1], 1, 1).to(weight.dtype).contiguous()
+
+
+def cached_weight(conv: nn.Conv2d) -> Tensor:
+    """:func:`transformed_weight` of ``conv``'s weight, computed once per state of the weight
+    (an optimiser step or ``load_state_dict`` changes its version or storage)."""
+    weight = conv.weight
+    stamp = (weight.data_ptr(), weight._version, weight.dtype, weight.device)
+    cached = getattr(conv, "_winograd_weight", None)
+    if cached is None or cached[0] != stamp:
+        cached = (stamp, transformed_weight(weight))
+        conv._winograd_weight = cached
+    return cached[1]
+
+
+@dataclass(frozen=True)
+class Destination:
+    """Where the outputs of channels ``c0 ... c0 + C - 1`` of the products go: output (n, r, col, c)
+    to ``tensor``'s storage at ``offset + n sn + r sr + col sc + c`` (floats), for rows in
+    [r_lo, r_hi) and columns in [col_lo, col_hi) of the convolution's output (its input's size)."""
+
+    tensor: Tensor
+    c0: int
+    channels: int
+    offset: int
+    strides: tuple[int, int, int]
+    rows: tuple[int, int]
+    cols: tuple[int, int]
+    bias: Tensor | None = None
+    accumulate: bool = False
+    relu: bool = False
+
+
+def _check(x: Tensor, u: Tensor, strip_rows: int) -> None:
+    if not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32 or x.dim() != 4 \
+            or u.dim() != 5 or u.shape[0] != 36 or u.shape[2] != x.shape[1] or u.shape[-2:] != (1, 1):
+        raise ValueError(f"the Winograd convolution needs a channels-last float32 N x C_in x H x W map and "
+                         f"36 x C_out x C_in x 1 x 1 transformed weights (transformed_weight), got "
+                         f"{tuple(x.shape)} and {tuple(u.shape)}")
+    if strip_rows <= 0 or strip_rows % 4:
+        raise ValueError(f"strip_rows must be a positive multiple of 4 (one block is 4 rows), got {strip_rows}")
+
+
+def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = False,
+        strip_rows: int = STRIP_ROWS) -> None:
+    """The convolution of ``x`` (N x C_in x H x W, channels-last float32, zero padding 1) with
+    ``u = transformed_weight(weight)``, its outputs sent to ``destinations``. ``in_place``: the
+    destinations overwrite x itself; each strip's input blocks are then transformed before any of
+    its outputs are written, and the strip's last input row is kept, since the next strip's
+    blocks still read it."""
+    _check(x, u, strip_rows)
+    n, c_in, h, w = x.shape
+    c_out = u.shape[1]
+    width = min(lanes(d.channels) or 0 for d in destinations)
+    if not width or any(d.c0 + d.channels > c_out or d.tensor.dtype != torch.float32 for d in destinations):
+        raise ValueError(f"Winograd destinations need output channels in a multiple of 8 within the {c_out} "
+                         f"of the weights: {[(d.c0, d.channels) for d in destinations]}")
+    transform_in, transform_out = winograd_library(width)
+    threads = torch.get_num_threads()
+    tile_cols = (w + 3) // 4
+    above = None
+    for r0 in range(0, h, strip_rows):
+        tile_rows = (min(strip_rows, h - r0) + 3) // 4
+        tiles = n * tile_rows * tile_cols
+        v = torch.empty(36, tiles, c_in)
+        transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
+                     tile_rows, tile_cols, threads)
+        # Each position's products: tiles x C_in times C_in -> C_out, as a 1 x 1 convolution (oneDNN
+        # runs these at about twice MKL's matrix-product rate on AMD CPUs).
+        products = [torch.mkldnn_convolution(v[p].view(1, 1, tiles, c_in).permute(0, 3, 1, 2), u[p], None,
+                                             [0, 0], [1, 1], [1, 1], 1) for p in range(36)]
+        del v
+        if in_place:
+            last = r0 + strip_rows - 1
+            above = x[:, :, last].permute(0, 2, 1).clone(memory_format=torch.contiguous_format) \
+                if last < h - 1 else None
+        pointers = (ctypes.c_void_p * 36)(*(m.data_ptr() for m in products))
+        for d in destinations:
+            transform_out(pointers, c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
+                          0 if d.bias is None else d.bias.data_ptr(), n, d.channels, r0, tile_rows, tile_cols,
+                          *d.rows, *d.cols, int(d.accumulate), int(d.relu), threads)
+
+
+def _whole(y: Tensor, c0: int = 0, **kw) -> Destination:
+    """All of channels-last ``y`` (N x C x H x W) as a destination for channels c0 ... c0 + C - 1."""
+    n, c, h, w = y.shape
+    return Destination(y, c0, c, 0, (h * w * c, w * c, c), (0, h), (0, w), **kw)
+
+
+def conv3x3_(x: Tensor, u: Tensor, strip_rows: int = STRIP_ROWS) -> Tensor:
+    """``F.conv2d(x, weight, padding=1)`` written over ``x`` (C_in = C_out), from
+    ``u = transformed_weight(weight)``; returns x."""
+    if u.shape[1] != x.shape[1]:
+        raise ValueError(f"conv3x3_ writes over its input: it needs as many output as input channels, "
+                         f"got {u.shape[1]} and {x.shape[1]}")
+    run(x, u, [_whole(x)], in_place=True, strip_rows=strip_rows)
+    return x
+
+
+def conv3x3(x: Tensor, u: Tensor, bias: Tensor | None = None, relu: bool = False, add_to: Tensor | None = None,
+            strip_rows: int = STRIP_ROWS) -> Tensor:
+    """``F.conv2d(x, weight, bias, padding=1)`` from ``u = transformed_weight(weight)``, then
+    ``+= add_to``'s values and ReLU as asked: a new channels-last N x C_out x H x W map, or, with
+    ``add_to`` (channels-last, that shape, not x), ``add_to`` itself, updated in place."""
+    n, _, h, w = x.shape
+    if add_to is None:
+        y = torch.empty(n, u.shape[1], h, w, memory_format=torch.channels_last)
+    else:
+        if add_to.shape != (n, u.shape[1], h, w) or not add_to.is_contiguous(memory_format=torch.channels_last) \
+                or add_to.data_ptr() == x.data_ptr():
+            raise ValueError(f"add_to must be a channels-last {(n, u.shape[1], h, w)} map other than x, "
+                             f"got {tuple(add_to.shape)}")
+        y = add_to
+    bias = None if bias is None else bias.detach().float().contiguous()
+    run(x, u, [_whole(y, bias=bias, accumulate=add_to is not None, relu=relu)], strip_rows=strip_rows)
+    return y

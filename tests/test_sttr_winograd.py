@@ -1,0 +1,147 @@
+"""The Winograd F(4 x 4, 3 x 3) convolution of STTR's full-resolution step, against float64
+convolutions."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from endostereo.sttr import kernel_build, winograd
+from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels, winograd_phase_weight
+from tests.float64_reference import EPS32, assert_as_accurate
+
+CL = torch.channels_last
+CAN_BUILD = {"avx2", "fma"} <= kernel_build._cpu_flags() and kernel_build.compiler() is not None
+needs_kernel = pytest.mark.skipif(not CAN_BUILD, reason="no C compiler or no AVX2/FMA")
+
+#: B^T and A^T as winograd.c writes them out, for the interpolation points 0, 1, -1, 1/2, -2, inf.
+BT = torch.tensor([[1, -1.5, -2, 1.5, 1, 0], [0, -1, 0.5, 2.5, 1, 0], [0, 1, -2.5, 0.5, 1, 0],
+                   [0, -2, -1, 2, 1, 0], [0, 0.5, -1, -0.5, 1, 0], [0, 1, -1.5, -2, 1.5, 1]], dtype=torch.float64)
+AT = torch.tensor([[1, 1, 1, 1, 1, 0], [0, 1, -1, 0.5, -2, 0], [0, 1, 1, 0.25, 4, 0], [0, 1, -1, 0.125, -8, 1]],
+                  dtype=torch.float64)
+
+
+def _tiles(x, h, w):
+    """x: N x C x H x W float64 -> its 6 x 6 input blocks, N x C x TR x TC x 6 x 6 (zero padded)."""
+    tr, tc = (h + 3) // 4, (w + 3) // 4
+    return F.pad(x, (1, tc * 4 + 1 - w, 1, tr * 4 + 1 - h)).unfold(2, 6, 4).unfold(3, 6, 4)
+
+
+def _rounding_scale(x, weight):
+    """|A^T| [sum_c |G| |g| |G^T| * |B^T| |d| |B|] |A| per output, N x C_out x H x W: what the
+    float32 rounding of every transform and product is proportional to (each term's size)."""
+    n, c, h, w = x.shape
+    g = winograd.G.abs()
+    u = torch.einsum("ak,oikl,bl->oiab", g, weight.double().abs(), g)
+    v = torch.einsum("ai,nctwij,bj->nctwab", BT.abs(), _tiles(x.double().abs(), h, w), BT.abs())
+    m = torch.einsum("nctwab,ocab->notwab", v, u)
+    y = torch.einsum("ia,notwab,jb->notwij", AT.abs(), m, AT.abs())
+    return y.permute(0, 1, 2, 4, 3, 5).reshape(n, -1, y.shape[2] * 4, y.shape[3] * 4)[:, :, :h, :w]
+
+
+def test_the_transform_matrices_compute_a_convolution_exactly_in_float64():
+    # The three matrices of winograd.c and winograd.py belong together: in float64 the algorithm
+    # is exact up to float64 rounding.
+    torch.manual_seed(0)
+    x, weight = torch.randn(2, 5, 9, 11, dtype=torch.float64), torch.randn(3, 5, 3, 3, dtype=torch.float64)
+    n, c, h, w = x.shape
+    u = winograd.transformed_weight(weight).reshape(6, 6, 3, 5)
+    v = torch.einsum("ai,nctwij,bj->nctwab", BT, _tiles(x, h, w), BT)
+    y = torch.einsum("ia,notwab,jb->notwij", AT, torch.einsum("nctwab,aboc->notwab", v, u), AT)
+    y = y.permute(0, 1, 2, 4, 3, 5).reshape(n, 3, -1, y.shape[3] * 4)[:, :, :h, :w]
+    expected = F.conv2d(x, weight, padding=1)
+    assert (y - expected).abs().max() < 1e-12 * expected.abs().max()
+
+
+@needs_kernel
+@pytest.mark.parametrize(("n", "c_in", "c_out", "h", "w", "strip_rows"), [
+    (1, 128, 128, 37, 50, 8),  # STTR's channels; a height and width not a multiple of 4
+    (2, 17, 64, 21, 30, 8),    # input channels not a multiple of the lanes
+    (1, 64, 16, 19, 13, 4),
+    (2, 4, 8, 9, 9, 16),       # 8 output channels: the 8-lane build, one strip
+    (1, 16, 16, 5, 3, 4),      # smaller than one block in width
+])
+def test_winograd_convolution_is_a_convolution_within_its_rounding(n, c_in, c_out, h, w, strip_rows):
+    torch.manual_seed(c_in * h)
+    x = torch.randn(n, c_in, h, w).contiguous(memory_format=CL)
+    weight, bias = torch.randn(c_out, c_in, 3, 3) * 0.1, torch.randn(c_out)
+    u = winograd.transformed_weight(weight)
+    expected = F.conv2d(x.double(), weight.double(), bias.double(), padding=1)
+    scale = _rounding_scale(x, weight) + bias.double().abs().view(1, -1, 1, 1)
+    with torch.no_grad():
+        y = winograd.conv3x3(x, u, bias, strip_rows=strip_rows)
+        relu = winograd.conv3x3(x, u, bias, relu=True, strip_rows=strip_rows)
+        base = torch.randn(n, c_out, h, w).contiguous(memory_format=CL)
+        added = winograd.conv3x3(x, u, bias, add_to=base.clone(memory_format=CL), strip_rows=strip_rows)
+        direct = F.conv2d(x, weight, bias, padding=1)
+    assert y.is_contiguous(memory_format=CL) and y.shape == expected.shape
+    # Every operation rounds once, by at most EPS32 of a term no larger than its share of the
+    # scale: C_in products and sums plus the 24 of the four transforms bound the total.
+    bound = (c_in + 24) * EPS32 * scale
+    assert ((y.double() - expected).abs() <= bound).all()
+    assert ((relu.double() - expected.clamp(min=0)).abs() <= bound).all()
+    assert ((added.double() - expected - base.double()).abs() <= bound + EPS32 * base.double().abs()).all()
+    assert_as_accurate({"y": y}, {"y": direct}, {"y": expected})
+
+
+@needs_kernel
+@pytest.mark.parametrize(("n", "h", "strip_rows"), [(1, 37, 8), (2, 32, 16), (1, 16, 4)])
+def test_in_place_convolution_keeps_the_rows_the_next_strip_reads(n, h, strip_rows):
+    # One image too: its last row of a strip must be copied before the strip is written over,
+    # even where a row of one image is already a contiguous tensor.
+    torch.manual_seed(h)
+    x = torch.randn(n, 32, h, 21).contiguous(memory_format=CL)
+    weight = torch.randn(32, 32, 3, 3) * 0.1
+    expected = F.conv2d(x.double(), weight.double(), padding=1)
+    with torch.no_grad():
+        out = winograd.conv3x3_(x.clone(memory_format=CL), winograd.transformed_weight(weight), strip_rows=strip_rows)
+    assert ((out.double() - expected).abs() <= (32 + 24) * EPS32 * _rounding_scale(x, weight)).all()
+
+
+@needs_kernel
+@pytest.mark.parametrize(("n", "m", "height", "width", "runs"), [
+    (65, 66, 128, 130, True),   # STTR's 4x step at 130 x 128: offsets 1 and 1
+    (9, 10, 15, 16, True),      # offsets 2 and 2
+    (8, 9, 17, 19, False),      # a phase reads beyond the last row: the direct phases run
+])
+def test_phases_by_winograd_equal_the_direct_phases(n, m, height, width, runs, monkeypatch):
+    torch.manual_seed(n)
+    c = 16
+    x = torch.randn(2, c, n, m).contiguous(memory_format=CL)
+    images = torch.randn(2, 3, height, width)
+    w_t, b_t, w_conv = torch.randn(c, c, 3, 3) * 0.2, torch.randn(c), torch.randn(8, c + 3, 3, 3) * 0.2
+    kernels = phase_kernels(w_conv[:, :c], w_t)
+    u = winograd_phase_weight(kernels)
+    reference = folded_upsample_conv(x.double(), images.double(), w_t.double(), b_t.double(), w_conv.double(),
+                                     memory_format=torch.contiguous_format)
+    with torch.no_grad():
+        direct = folded_upsample_conv(x, images, w_t, b_t, w_conv, kernels=kernels)
+        calls = []
+        original = winograd.run
+        monkeypatch.setattr(winograd, "run", lambda *a, **k: (calls.append(1), original(*a, **k))[1])
+        fast = folded_upsample_conv(x, images, w_t, b_t, w_conv, kernels=kernels, winograd_weight=u)
+    assert bool(calls) == runs
+    assert fast.is_contiguous(memory_format=CL)
+    assert_as_accurate({"y": fast}, {"y": direct}, {"y": reference})
+
+
+def test_winograd_stays_off_where_it_does_not_run():
+    x = torch.randn(1, 16, 8, 8).contiguous(memory_format=CL)
+    with torch.no_grad():
+        assert winograd.usable(x, 16) == CAN_BUILD
+        assert not winograd.usable(x, 12)  # output channels not a multiple of 8
+        assert not winograd.usable(x.contiguous(), 16)  # NCHW
+        assert not winograd.usable(x.double(), 16)
+    assert not winograd.usable(x, 16)  # a gradient is recorded
+    with pytest.raises(ValueError, match="multiple of 4"):
+        winograd.conv3x3(x, winograd.transformed_weight(torch.randn(16, 16, 3, 3)), strip_rows=6)
+    with pytest.raises(ValueError, match="36 x C_out x C_in"):
+        winograd.conv3x3(x, torch.randn(36, 16, 8, 1, 1))
+
+
+def test_kernel_builds_where_a_compiler_and_avx2_exist():
+    if not CAN_BUILD:
+        pytest.skip("no C compiler or no AVX2/FMA here: convolutions run on oneDNN's direct algorithm")
+    assert kernel_build.winograd_library(8) is not None
+    if "avx512f" in kernel_build._cpu_flags():
+        assert winograd.lanes(128) == 16
