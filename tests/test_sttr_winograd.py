@@ -106,7 +106,7 @@ def test_in_place_convolution_keeps_the_rows_the_next_strip_reads(n, h, strip_ro
 ])
 def test_phases_by_winograd_equal_the_direct_phases(n, m, height, width, runs, monkeypatch):
     torch.manual_seed(n)
-    c = 16
+    c = winograd.MIN_CHANNELS
     x = torch.randn(2, c, n, m).contiguous(memory_format=CL)
     images = torch.randn(2, 3, height, width)
     w_t, b_t, w_conv = torch.randn(c, c, 3, 3) * 0.2, torch.randn(c), torch.randn(8, c + 3, 3, 3) * 0.2
@@ -126,13 +126,15 @@ def test_phases_by_winograd_equal_the_direct_phases(n, m, height, width, runs, m
 
 
 def test_winograd_stays_off_where_it_does_not_run():
-    x = torch.randn(1, 16, 8, 8).contiguous(memory_format=CL)
+    x = torch.randn(1, winograd.MIN_CHANNELS, 8, 8).contiguous(memory_format=CL)
     with torch.no_grad():
         assert winograd.usable(x, 16) == CAN_BUILD
+        assert not winograd.usable(x[:, :64].contiguous(memory_format=CL), 16)  # too few input channels
         assert not winograd.usable(x, 12)  # output channels not a multiple of 8
         assert not winograd.usable(x.contiguous(), 16)  # NCHW
         assert not winograd.usable(x.double(), 16)
     assert not winograd.usable(x, 16)  # a gradient is recorded
+    x = x[:, :16].contiguous(memory_format=CL)
     with pytest.raises(ValueError, match="multiple of 4"):
         winograd.conv3x3(x, winograd.transformed_weight(torch.randn(16, 16, 3, 3)), strip_rows=6)
     with pytest.raises(ValueError, match="36 x C_out x C_in"):
@@ -145,3 +147,13 @@ def test_kernel_builds_where_a_compiler_and_avx2_exist():
     assert kernel_build.winograd_library(8) is not None
     if "avx512f" in kernel_build._cpu_flags():
         assert winograd.lanes(128) == 16
+
+
+@needs_kernel
+def test_a_destination_that_would_write_outside_its_map_is_refused():
+    x = torch.randn(1, 8, 8, 8).contiguous(memory_format=CL)
+    u = winograd.transformed_weight(torch.randn(8, 8, 3, 3))
+    y = torch.empty(1, 8, 8, 8, memory_format=CL)
+    outside = winograd.Destination(y, 0, 8, -8, (512, 64, 8), (0, 8), (0, 8))  # column -1 of row 0
+    with torch.no_grad(), pytest.raises(ValueError, match="writes outside"):
+        winograd.run(x, u, [outside])

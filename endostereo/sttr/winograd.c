@@ -49,6 +49,10 @@ static inline void output_line(const vf m0, const vf m1, const vf m2, const vf m
     o[3] = t + 0.125f * m3 - 8.0f * m4 + m5;
 }
 
+/* Blocks handed out to a thread at a time, as threads free up: in the pipeline another stage
+ * may hold one of the cores, and an even split would wait for it. */
+#define TILES_PER_CHUNK 32
+
 /* A vector of the `k` < VL floats at p, zeros above; and the first `k` lanes of x stored at p. */
 static inline vf load_part(const float *p, i64 k) {
     vf v = {0};
@@ -70,7 +74,7 @@ void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, 
                     i64 TR, i64 TC, i64 threads) {
     const i64 tiles = N * TR * TC;
     const vf zero = {0};
-#pragma omp parallel for num_threads(threads) schedule(static)
+#pragma omp parallel for num_threads(threads) schedule(dynamic, TILES_PER_CHUNK)
     for (i64 tile = 0; tile < tiles; tile++) {
         const i64 n = tile / (TR * TC), t = tile / TC % TR, j = tile % TC;
         const float *rows[6];
@@ -117,7 +121,7 @@ void winograd_output(const float *const *M, i64 ldm, i64 c0, float *y, i64 offse
                      i64 col_hi, i64 accumulate, i64 relu, i64 threads) {
     const i64 tiles = N * TR * TC;
     const vf zero = {0};
-#pragma omp parallel for num_threads(threads) schedule(static)
+#pragma omp parallel for num_threads(threads) schedule(dynamic, TILES_PER_CHUNK)
     for (i64 tile = 0; tile < tiles; tile++) {
         const i64 n = tile / (TR * TC), t = tile / TC % TR, j = tile % TC;
         for (i64 c = 0; c < C; c += VL) {

@@ -31,6 +31,10 @@ G = torch.tensor([[1, 0, 0], [1 / 3, 1 / 3, 1 / 3], [-1 / 3, 1 / 3, -1 / 3], [-1
 #: floats per tile row at 640 px) near the caches while each product still has rows enough for
 #: oneDNN's full rate.
 STRIP_ROWS = 16
+#: Input channels below which the direct algorithm stays: with 64 (the shipped model's features)
+#: the 36 products are too narrow for oneDNN's full rate, and a frame ran 3 - 4 % slower with
+#: Winograd than without (docs/sttr.md, "What each choice is worth").
+MIN_CHANNELS = 128
 #: False runs every convolution on oneDNN's direct algorithm (benchmarks/sttr_choices.py measures
 #: what the transforms are worth).
 SWITCHED_ON = True
@@ -46,11 +50,11 @@ def lanes(channels: int) -> int | None:
 
 
 def usable(x: Tensor, out_channels: int) -> bool:
-    """Whether the functions here run ``x`` (N x C_in x H x W) into ``out_channels`` channels:
-    float32 on the CPU, channels-last, no gradient recorded, no autocast, output channels in a
-    multiple of 8."""
+    """Whether STTR's convolutions take the Winograd path for ``x`` (N x C_in x H x W) into
+    ``out_channels`` channels: float32 on the CPU, channels-last, no gradient recorded, no
+    autocast, at least :data:`MIN_CHANNELS` input channels, output channels in a multiple of 8."""
     return (SWITCHED_ON and not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32
-            and not torch.is_autocast_enabled("cpu") and x.dim() == 4
+            and not torch.is_autocast_enabled("cpu") and x.dim() == 4 and x.shape[1] >= MIN_CHANNELS
             and x.is_contiguous(memory_format=torch.channels_last) and torch.backends.mkldnn.is_available()
             and lanes(out_channels) is not None)
 
@@ -120,6 +124,15 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     if not width or any(d.c0 + d.channels > c_out or d.tensor.dtype != torch.float32 for d in destinations):
         raise ValueError(f"Winograd destinations need output channels in a multiple of 8 within the {c_out} "
                          f"of the weights: {[(d.c0, d.channels) for d in destinations]}")
+    for d in destinations:  # the C code writes through raw pointers: every write must land inside
+        sn, sr, sc = d.strides
+        (r_lo, r_hi), (c_lo, c_hi) = d.rows, d.cols
+        first = d.offset + r_lo * sr + c_lo * sc
+        last = d.offset + (n - 1) * sn + (r_hi - 1) * sr + (c_hi - 1) * sc + d.channels - 1
+        if not (d.tensor.is_contiguous(memory_format=torch.channels_last) or d.tensor.is_contiguous()) \
+                or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
+            raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
+                             f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
     transform_in, transform_out = winograd_library(width)
     threads = torch.get_num_threads()
     tile_cols = (w + 3) // 4
