@@ -45,9 +45,9 @@ def test_the_transform_matrices_compute_a_convolution_exactly_in_float64():
     torch.manual_seed(0)
     x, weight = torch.randn(2, 5, 9, 11, dtype=torch.float64), torch.randn(3, 5, 3, 3, dtype=torch.float64)
     n, c, h, w = x.shape
-    u = winograd.transformed_weight(weight).reshape(6, 6, 3, 5)
+    u = winograd.transformed_weight(weight).reshape(6, 6, 5, 3)
     v = torch.einsum("ai,nctwij,bj->nctwab", BT, _tiles(x, h, w), BT)
-    y = torch.einsum("ia,notwab,jb->notwij", AT, torch.einsum("nctwab,aboc->notwab", v, u), AT)
+    y = torch.einsum("ia,notwab,jb->notwij", AT, torch.einsum("nctwab,abco->notwab", v, u), AT)
     y = y.permute(0, 1, 2, 4, 3, 5).reshape(n, 3, -1, y.shape[3] * 4)[:, :, :h, :w]
     expected = F.conv2d(x, weight, padding=1)
     assert (y - expected).abs().max() < 1e-12 * expected.abs().max()
@@ -137,8 +137,8 @@ def test_winograd_stays_off_where_it_does_not_run():
     x = x[:, :16].contiguous(memory_format=CL)
     with pytest.raises(ValueError, match="multiple of 4"):
         winograd.conv3x3(x, winograd.transformed_weight(torch.randn(16, 16, 3, 3)), strip_rows=6)
-    with pytest.raises(ValueError, match="36 x C_out x C_in"):
-        winograd.conv3x3(x, torch.randn(36, 16, 8, 1, 1))
+    with pytest.raises(ValueError, match="36 x C_in x C_out"):
+        winograd.conv3x3(x, torch.randn(36, 8, 16))
 
 
 def test_kernel_builds_where_a_compiler_and_avx2_exist():

@@ -150,10 +150,13 @@ def _winograd(lanes: int):
     transform_in = lib.winograd_input
     transform_in.restype = None
     transform_in.argtypes = [ptr] * 3 + [i64] * 8
+    products = lib.winograd_products
+    products.restype = None
+    products.argtypes = [ptr] * 3 + [i64] * 4
     transform_out = lib.winograd_output
     transform_out.restype = None
     transform_out.argtypes = [ptr, i64, i64, ptr, i64, i64, i64, i64, ptr] + [i64] * 12
-    return transform_in, transform_out
+    return transform_in, products, transform_out
 
 
 def library(lanes: int = 8):
@@ -164,8 +167,9 @@ def library(lanes: int = 8):
 
 
 def winograd_library(lanes: int = 8):
-    """The Winograd transforms (``winograd.c``) built for ``lanes`` floats, a pair of ctypes
-    functions (input, output); None where they cannot run here, as for :func:`library`."""
+    """The Winograd convolution's parts (``winograd.c``) built for ``lanes`` floats, three ctypes
+    functions (input transform, products, output transform); None where they cannot run here, as
+    for :func:`library`."""
     return _loaded("winograd", lanes, _winograd)
 
 

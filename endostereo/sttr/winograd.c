@@ -1,12 +1,12 @@
-/* Winograd F(4 x 4, 3 x 3) transforms for a 3 x 3 convolution (stride 1, zero padding 1) over
+/* Winograd F(4 x 4, 3 x 3) for a 3 x 3 convolution (stride 1, zero padding 1) over
  * channels-last float32 maps: each 4 x 4 block of outputs comes from the 6 x 6 block of inputs
  * around it as
  *
  *     Y = A^T [ sum_c (G g_c G^T) * (B^T d_c B) ] A
  *
  * with 36 products per channel pair instead of 144. The sum over input channels is 36 matrix
- * products, one per position of the 6 x 6 transformed block, which the caller runs
- * (endostereo/sttr/winograd.py); this file holds the two transforms on either side of them.
+ * products, one per position of the 6 x 6 transformed block. This file holds the two transforms
+ * and the products; endostereo/sttr/winograd.py runs them strip by strip.
  *
  * Interpolation points 0, 1, -1, 1/2, -2 and infinity: in float32 they round less than the usual
  * 0, +-1, +-2 (docs/sttr.md); tests/test_sttr_winograd.py checks the matrices below together with
@@ -69,7 +69,8 @@ static inline void store_part(float *p, vf x, i64 k) {
  * 4j - 1 ... 4j + 4; rows and columns outside the map read as zeros, and row r0 - 1 is read from
  * `above` (N x W x C) instead of x when `above` is not null (x's row may already hold output
  * there; a null `above` reads x's row).
- * V: 36 x (N TR TC) x C, position-major: V[p] for p = 6a + b is one matrix of the products. */
+ * V: (N TR TC) x 36 x C, block by block: a block's 36 transformed vectors are contiguous, and
+ * position p = 6a + b of every block is one matrix of the products (rows 36 C apart). */
 void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, i64 W, i64 C, i64 r0,
                     i64 TR, i64 TC, i64 threads) {
     const i64 tiles = N * TR * TC;
@@ -100,7 +101,7 @@ void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, 
                 vf o[6];
                 input_line(line[0][b], line[1][b], line[2][b], line[3][b], line[4][b], line[5][b], o);
                 for (i64 a = 0; a < 6; a++) {
-                    float *dst = V + ((6 * a + b) * tiles + tile) * C + c;
+                    float *dst = V + (tile * 36 + 6 * a + b) * C + c;
                     if (k == VL) storef(dst, o[a]); else store_part(dst, o[a], k);
                 }
             }
@@ -108,15 +109,67 @@ void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, 
     }
 }
 
+/* The products of one strip: M[p] = V[p] U[p] for the 36 positions p, V T x 36 x C_in (as
+ * winograd_input writes it), U 36 x C_in x C_out (the transformed weights), M T x 36 x C_out.
+ * Blocks of RB tiles x CB vectors of outputs are summed in registers over the input channels;
+ * a task is ROWS_PER_TASK tiles of one position, so its CB columns of U[p] stay in L1 while it
+ * runs. C_out is a multiple of VL. */
+#if VL == 16
+#define RB 6
+#define CB 4
+#else
+#define RB 6
+#define CB 2
+#endif
+#define ROWS_PER_TASK 96
+
+/* rows [t, t + R) x vectors [o, o + B VL) of one product, R <= RB, B <= CB */
+static inline void product_block(const float *v, const float *u, float *m, i64 t, i64 R, i64 o, i64 B,
+                                 i64 C_in, i64 C_out) {
+    const i64 ldv = 36 * C_in, ldm = 36 * C_out;
+    vf acc[RB][CB];
+    for (i64 r = 0; r < RB; r++)
+        for (i64 b = 0; b < CB; b++) acc[r][b] = (vf){0};
+    for (i64 c = 0; c < C_in; c++) {
+        vf w[CB];
+        for (i64 b = 0; b < CB; b++) w[b] = b < B ? loadf(u + c * C_out + o + b * VL) : (vf){0};
+        for (i64 r = 0; r < RB; r++) {
+            const float s = r < R ? v[(t + r) * ldv + c] : 0.0f;
+            for (i64 b = 0; b < CB; b++) acc[r][b] += s * w[b];
+        }
+    }
+    for (i64 r = 0; r < R; r++)
+        for (i64 b = 0; b < B; b++) storef(m + (t + r) * ldm + o + b * VL, acc[r][b]);
+}
+
+void winograd_products(const float *V, const float *U, float *M, i64 T, i64 C_in, i64 C_out, i64 threads) {
+    const i64 tasks_per_p = (T + ROWS_PER_TASK - 1) / ROWS_PER_TASK;
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 1)
+    for (i64 task = 0; task < 36 * tasks_per_p; task++) {
+        const i64 p = task / tasks_per_p, t0 = task % tasks_per_p * ROWS_PER_TASK;
+        const i64 t1 = t0 + ROWS_PER_TASK < T ? t0 + ROWS_PER_TASK : T;
+        const float *v = V + p * C_in, *u = U + p * C_in * C_out;
+        float *m = M + p * C_out;
+        for (i64 o = 0; o < C_out; o += CB * VL) {
+            const i64 B = (C_out - o) / VL < CB ? (C_out - o) / VL : CB;
+            i64 t = t0;
+            /* full blocks first: the compiler keeps their RB x CB sums in registers */
+            if (B == CB)
+                for (; t + RB <= t1; t += RB) product_block(v, u, m, t, RB, o, CB, C_in, C_out);
+            for (; t < t1; t += RB) product_block(v, u, m, t, t1 - t < RB ? t1 - t : RB, o, B, C_in, C_out);
+        }
+    }
+}
+
 /* The outputs of one strip from its 36 product matrices.
  *
- * M: 36 pointers, M[p] an (N TR TC) x ldm matrix of the products at position p = 6a + b; channels
- * c0 ... c0 + C - 1 of its rows are written. Output (n, r, col, c) of the convolution goes to
+ * M: (N TR TC) x 36 x ldm, the products of every block at position p = 6a + b
+ * (winograd_products); channels c0 ... c0 + C - 1 of its rows are written. Output (n, r, col, c) of the convolution goes to
  * y[offset + n sn + r sr + col sc + c] for rows r in [r_lo, r_hi) and columns in [col_lo, col_hi)
  * only (y may be the convolution's own input: the caller has transformed this strip already).
  * bias: C floats or null. With `accumulate` the value is added to what y holds; with `relu`
  * the sum is clamped at 0 before it is stored. C is a multiple of VL. */
-void winograd_output(const float *const *M, i64 ldm, i64 c0, float *y, i64 offset, i64 sn, i64 sr, i64 sc,
+void winograd_output(const float *M, i64 ldm, i64 c0, float *y, i64 offset, i64 sn, i64 sr, i64 sc,
                      const float *bias, i64 N, i64 C, i64 r0, i64 TR, i64 TC, i64 r_lo, i64 r_hi, i64 col_lo,
                      i64 col_hi, i64 accumulate, i64 relu, i64 threads) {
     const i64 tiles = N * TR * TC;
@@ -128,7 +181,7 @@ void winograd_output(const float *const *M, i64 ldm, i64 c0, float *y, i64 offse
             vf line[6][4];
             for (i64 a = 0; a < 6; a++) {
                 vf v[6];
-                for (i64 b = 0; b < 6; b++) v[b] = loadf(M[6 * a + b] + tile * ldm + c0 + c);
+                for (i64 b = 0; b < 6; b++) v[b] = loadf(M + (tile * 36 + 6 * a + b) * ldm + c0 + c);
                 output_line(v[0], v[1], v[2], v[3], v[4], v[5], line[a]);
             }
             const vf add = bias ? loadf(bias + c) : zero;

@@ -4,10 +4,9 @@ The full-resolution convolution of the tokenizer (128 -> 128 channels over both 
 largest single cost of an STTR frame on the CPU. Winograd's algorithm computes each 4 x 4 block
 of its outputs with 36 products per channel pair instead of 144: the input's 6 x 6 blocks and
 the weights are transformed (``B^T d B``, ``G g G^T``), multiplied position by position over
-the channels (36 matrix products, here oneDNN's 1 x 1 convolution), and transformed back
-(``A^T m A``). The transforms are C (``winograd.c``, built by
-:mod:`endostereo.sttr.kernel_build`); the weight transform runs once per state of the weights,
-in float64.
+the channels (36 matrix products), and transformed back (``A^T m A``). The transforms and the
+products are C (``winograd.c``, built by :mod:`endostereo.sttr.kernel_build`); the weight
+transform runs once per state of the weights, in float64.
 
 Accuracy: the same convolution within float32 rounding, with a larger constant than the direct
 algorithm's (figures: docs/sttr.md, "Memory and speed"); ``tests/test_sttr_winograd.py``
@@ -27,13 +26,12 @@ from endostereo.sttr.kernel_build import winograd_library
 #: are written out in ``winograd.c``).
 G = torch.tensor([[1, 0, 0], [1 / 3, 1 / 3, 1 / 3], [-1 / 3, 1 / 3, -1 / 3], [-16 / 15, -8 / 15, -4 / 15],
                   [1 / 15, -2 / 15, 4 / 15], [0, 0, 1]], dtype=torch.float64)
-#: Output rows per strip: 4 tile rows keep a strip's 36 transformed matrices (36 x 2 x 160 x 128
-#: floats per tile row at 640 px) near the caches while each product still has rows enough for
-#: oneDNN's full rate.
+#: Output rows per strip: 4 block rows keep a strip's transformed blocks (2 x 160 x 36 x 128
+#: floats per block row at 640 px) near the caches.
 STRIP_ROWS = 16
-#: Input channels below which the direct algorithm stays: with 64 (the shipped model's features)
-#: the 36 products are too narrow for oneDNN's full rate, and a frame ran 3 - 4 % slower with
-#: Winograd than without (docs/sttr.md, "What each choice is worth").
+#: Input channels below which oneDNN's direct algorithm stays: with 64 (the shipped model's
+#: features) the 36 products are too narrow to pay for the transforms (docs/sttr.md, "What each
+#: choice is worth").
 MIN_CHANNELS = 128
 #: False runs every convolution on oneDNN's direct algorithm (benchmarks/sttr_choices.py measures
 #: what the transforms are worth).
@@ -55,19 +53,19 @@ def usable(x: Tensor, out_channels: int) -> bool:
     autocast, at least :data:`MIN_CHANNELS` input channels, output channels in a multiple of 8."""
     return (SWITCHED_ON and not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32
             and not torch.is_autocast_enabled("cpu") and x.dim() == 4 and x.shape[1] >= MIN_CHANNELS
-            and x.is_contiguous(memory_format=torch.channels_last) and torch.backends.mkldnn.is_available()
+            and x.is_contiguous(memory_format=torch.channels_last)
             and lanes(out_channels) is not None)
 
 
 def transformed_weight(weight: Tensor) -> Tensor:
-    """``G g G^T`` for every channel pair: weight C_out x C_in x 3 x 3 -> 36 x C_out x C_in x 1 x 1
-    (position ``6a + b`` of the 6 x 6 block first; each a 1 x 1 convolution's weight), computed in
-    float64 and returned in the weight's dtype."""
+    """``G g G^T`` for every channel pair: weight C_out x C_in x 3 x 3 -> 36 x C_in x C_out
+    (position ``6a + b`` of the 6 x 6 block first; each the right factor of one product),
+    computed in float64 and returned in the weight's dtype."""
     if weight.dim() != 4 or weight.shape[-2:] != (3, 3):
         raise ValueError(f"transformed_weight takes a C_out x C_in x 3 x 3 weight, got {tuple(weight.shape)}")
     g = G.to(weight.device)
-    u = torch.einsum("ak,oikl,bl->aboi", g, weight.detach().double(), g)
-    return u.reshape(36, weight.shape[0], weight.shape[1], 1, 1).to(weight.dtype).contiguous()
+    u = torch.einsum("ak,oikl,bl->abio", g, weight.detach().double(), g)
+    return u.reshape(36, weight.shape[1], weight.shape[0]).to(weight.dtype).contiguous()
 
 
 def cached_weight(conv: nn.Conv2d) -> Tensor:
@@ -102,9 +100,10 @@ class Destination:
 
 def _check(x: Tensor, u: Tensor, strip_rows: int) -> None:
     if not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32 or x.dim() != 4 \
-            or u.dim() != 5 or u.shape[0] != 36 or u.shape[2] != x.shape[1] or u.shape[-2:] != (1, 1):
+            or u.dim() != 3 or u.shape[0] != 36 or u.shape[1] != x.shape[1] or not u.is_contiguous() \
+            or u.dtype != torch.float32:
         raise ValueError(f"the Winograd convolution needs a channels-last float32 N x C_in x H x W map and "
-                         f"36 x C_out x C_in x 1 x 1 transformed weights (transformed_weight), got "
+                         f"36 x C_in x C_out float32 transformed weights (transformed_weight), got "
                          f"{tuple(x.shape)} and {tuple(u.shape)}")
     if strip_rows <= 0 or strip_rows % 4:
         raise ValueError(f"strip_rows must be a positive multiple of 4 (one block is 4 rows), got {strip_rows}")
@@ -119,7 +118,7 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     blocks still read it."""
     _check(x, u, strip_rows)
     n, c_in, h, w = x.shape
-    c_out = u.shape[1]
+    c_out = u.shape[2]
     width = min(lanes(d.channels) or 0 for d in destinations)
     if not width or any(d.c0 + d.channels > c_out or d.tensor.dtype != torch.float32 for d in destinations):
         raise ValueError(f"Winograd destinations need output channels in a multiple of 8 within the {c_out} "
@@ -133,28 +132,25 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
                 or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
             raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
                              f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
-    transform_in, transform_out = winograd_library(width)
+    transform_in, products, transform_out = winograd_library(width)
     threads = torch.get_num_threads()
     tile_cols = (w + 3) // 4
     above = None
     for r0 in range(0, h, strip_rows):
         tile_rows = (min(strip_rows, h - r0) + 3) // 4
         tiles = n * tile_rows * tile_cols
-        v = torch.empty(36, tiles, c_in)
+        v = torch.empty(tiles, 36, c_in)
         transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
                      tile_rows, tile_cols, threads)
-        # Each position's products: tiles x C_in times C_in -> C_out, as a 1 x 1 convolution (oneDNN
-        # runs these at about twice MKL's matrix-product rate on AMD CPUs).
-        products = [torch.mkldnn_convolution(v[p].view(1, 1, tiles, c_in).permute(0, 3, 1, 2), u[p], None,
-                                             [0, 0], [1, 1], [1, 1], 1) for p in range(36)]
+        m = torch.empty(tiles, 36, c_out)
+        products(v.data_ptr(), u.data_ptr(), m.data_ptr(), tiles, c_in, c_out, threads)
         del v
         if in_place:
             last = r0 + strip_rows - 1
             above = x[:, :, last].permute(0, 2, 1).clone(memory_format=torch.contiguous_format) \
                 if last < h - 1 else None
-        pointers = (ctypes.c_void_p * 36)(*(m.data_ptr() for m in products))
         for d in destinations:
-            transform_out(pointers, c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
+            transform_out(m.data_ptr(), c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
                           0 if d.bias is None else d.bias.data_ptr(), n, d.channels, r0, tile_rows, tile_cols,
                           *d.rows, *d.cols, int(d.accumulate), int(d.relu), threads)
 
@@ -168,9 +164,9 @@ def _whole(y: Tensor, c0: int = 0, **kw) -> Destination:
 def conv3x3_(x: Tensor, u: Tensor, strip_rows: int = STRIP_ROWS) -> Tensor:
     """``F.conv2d(x, weight, padding=1)`` written over ``x`` (C_in = C_out), from
     ``u = transformed_weight(weight)``; returns x."""
-    if u.shape[1] != x.shape[1]:
+    if u.shape[2] != x.shape[1]:
         raise ValueError(f"conv3x3_ writes over its input: it needs as many output as input channels, "
-                         f"got {u.shape[1]} and {x.shape[1]}")
+                         f"got {u.shape[2]} and {x.shape[1]}")
     run(x, u, [_whole(x)], in_place=True, strip_rows=strip_rows)
     return x
 
@@ -181,12 +177,13 @@ def conv3x3(x: Tensor, u: Tensor, bias: Tensor | None = None, relu: bool = False
     ``+= add_to``'s values and ReLU as asked: a new channels-last N x C_out x H x W map, or, with
     ``add_to`` (channels-last, that shape, not x), ``add_to`` itself, updated in place."""
     n, _, h, w = x.shape
+    c_out = u.shape[2]
     if add_to is None:
-        y = torch.empty(n, u.shape[1], h, w, memory_format=torch.channels_last)
+        y = torch.empty(n, c_out, h, w, memory_format=torch.channels_last)
     else:
-        if add_to.shape != (n, u.shape[1], h, w) or not add_to.is_contiguous(memory_format=torch.channels_last) \
+        if add_to.shape != (n, c_out, h, w) or not add_to.is_contiguous(memory_format=torch.channels_last) \
                 or add_to.data_ptr() == x.data_ptr():
-            raise ValueError(f"add_to must be a channels-last {(n, u.shape[1], h, w)} map other than x, "
+            raise ValueError(f"add_to must be a channels-last {(n, c_out, h, w)} map other than x, "
                              f"got {tuple(add_to.shape)}")
         y = add_to
     bias = None if bias is None else bias.detach().float().contiguous()
