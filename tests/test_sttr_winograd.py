@@ -85,6 +85,25 @@ def test_winograd_convolution_is_a_convolution_within_its_rounding(n, c_in, c_ou
 
 
 @needs_kernel
+@pytest.mark.parametrize("c_out", [128, 24, 8])
+def test_both_builds_compute_the_same_convolution(c_out):
+    # 128: full blocks of 6 x 4 (16 lanes) and 6 x 2 (8 lanes) output vectors; 24 and 8: the
+    # narrower blocks at the end of a row.
+    builds = [w for w in (8, 16) if kernel_build.winograd_library(w) is not None and c_out % w == 0]
+    torch.manual_seed(c_out)
+    x = torch.randn(2, 32, 13, 23).contiguous(memory_format=CL)
+    weight = torch.randn(c_out, 32, 3, 3) * 0.1
+    expected = F.conv2d(x.double(), weight.double(), padding=1)
+    bound = (32 + 24) * EPS32 * _rounding_scale(x, weight)
+    u = winograd.transformed_weight(weight)
+    for width in builds:
+        with torch.no_grad():
+            y = winograd.conv3x3(x, u, strip_rows=8, vector_lanes=width)
+        assert ((y.double() - expected).abs() <= bound).all(), width
+    assert builds
+
+
+@needs_kernel
 @pytest.mark.parametrize(("n", "h", "strip_rows"), [(1, 37, 8), (2, 32, 16), (1, 16, 4)])
 def test_in_place_convolution_keeps_the_rows_the_next_strip_reads(n, h, strip_rows):
     # One image too: its last row of a strip must be copied before the strip is written over,

@@ -110,16 +110,21 @@ def _check(x: Tensor, u: Tensor, strip_rows: int) -> None:
 
 
 def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = False,
-        strip_rows: int = STRIP_ROWS) -> None:
+        strip_rows: int = STRIP_ROWS, vector_lanes: int | None = None) -> None:
     """The convolution of ``x`` (N x C_in x H x W, channels-last float32, zero padding 1) with
     ``u = transformed_weight(weight)``, its outputs sent to ``destinations``. ``in_place``: the
     destinations overwrite x itself; each strip's input blocks are then transformed before any of
     its outputs are written, and the strip's last input row is kept, since the next strip's
-    blocks still read it."""
+    blocks still read it. ``vector_lanes``: the build to run (8 or 16; None: the widest that runs
+    here)."""
     _check(x, u, strip_rows)
     n, c_in, h, w = x.shape
     c_out = u.shape[2]
     width = min(lanes(d.channels) or 0 for d in destinations)
+    if vector_lanes is not None:
+        if winograd_library(vector_lanes) is None or any(d.channels % vector_lanes for d in destinations):
+            raise ValueError(f"no {vector_lanes}-lane Winograd build runs these destinations here")
+        width = vector_lanes
     if not width or any(d.c0 + d.channels > c_out or d.tensor.dtype != torch.float32 for d in destinations):
         raise ValueError(f"Winograd destinations need output channels in a multiple of 8 within the {c_out} "
                          f"of the weights: {[(d.c0, d.channels) for d in destinations]}")
@@ -172,7 +177,7 @@ def conv3x3_(x: Tensor, u: Tensor, strip_rows: int = STRIP_ROWS) -> Tensor:
 
 
 def conv3x3(x: Tensor, u: Tensor, bias: Tensor | None = None, relu: bool = False, add_to: Tensor | None = None,
-            strip_rows: int = STRIP_ROWS) -> Tensor:
+            strip_rows: int = STRIP_ROWS, vector_lanes: int | None = None) -> Tensor:
     """``F.conv2d(x, weight, bias, padding=1)`` from ``u = transformed_weight(weight)``, then
     ``+= add_to``'s values and ReLU as asked: a new channels-last N x C_out x H x W map, or, with
     ``add_to`` (channels-last, that shape, not x), ``add_to`` itself, updated in place."""
@@ -187,5 +192,6 @@ def conv3x3(x: Tensor, u: Tensor, bias: Tensor | None = None, relu: bool = False
                              f"got {tuple(add_to.shape)}")
         y = add_to
     bias = None if bias is None else bias.detach().float().contiguous()
-    run(x, u, [_whole(y, bias=bias, accumulate=add_to is not None, relu=relu)], strip_rows=strip_rows)
+    run(x, u, [_whole(y, bias=bias, accumulate=add_to is not None, relu=relu)], strip_rows=strip_rows,
+        vector_lanes=vector_lanes)
     return y
