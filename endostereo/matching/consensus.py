@@ -27,8 +27,9 @@ confidence of trusted pixels; untrusted pixels have confidence 0. The map is the
 STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`` scores it so, as
 it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels at any
 positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
-the two conflict and STTR is smooth, SGBM was wrong less often than STTR, hence SGBM's value
-there.
+the two conflict and STTR is smooth, SGBM was wrong less often than STTR when this was measured,
+hence SGBM's value there; with STTR shifted onto SGBM STTR's is now the closer one there, but
+trusting it cost the held-out meshes accuracy (docs/reconstruct.md, "Conflicts stay untrusted").
 
 The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
 everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
