@@ -2,10 +2,13 @@
 convolutions."""
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 import torch.nn.functional as F
 
+import endostereo.sttr as sttr
 from endostereo.sttr import kernel_build, winograd
 from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels, winograd_phase_weight
 from tests.float64_reference import EPS32, assert_as_accurate
@@ -176,3 +179,23 @@ def test_a_destination_that_would_write_outside_its_map_is_refused():
     outside = winograd.Destination(y, 0, 8, -8, (512, 64, 8), (0, 8), (0, 8))  # column -1 of row 0
     with torch.no_grad(), pytest.raises(ValueError, match="writes outside"):
         winograd.run(x, u, [outside])
+
+
+@needs_kernel
+@pytest.mark.parametrize("sample", [None, (1, 3), (0, 2)])
+def test_tokenizer_with_winograd_gives_the_published_features(sample):
+    # 128 channels: the phases and the second convolution by Winograd, the first normalisation
+    # folded into that convolution's input, the second (with a sample) run where it is read.
+    torch.manual_seed(2)
+    net = sttr.build({"channel_dim": winograd.MIN_CHANNELS, "nheads": 8, "num_attn_layers": 1})
+    images = torch.randn(2, 3, 130, 141).contiguous(memory_format=CL)
+    features = [f.detach() for f in net.backbone(images)]
+    with torch.no_grad():
+        fast = net.tokenizer(features, images, sample=sample)
+        conv_t = net.tokenizer.dense_block[2].double_conv[3]
+        assert winograd.usable(torch.empty(1, 128, 4, 4).contiguous(memory_format=CL), 128)
+        assert getattr(conv_t, "_winograd_weight", None) is not None  # the Winograd path ran
+    plain = net.tokenizer(features, images, sample=sample)  # recording a gradient: the published path
+    reference = copy.deepcopy(net.tokenizer).double()([f.double() for f in features], images.double(), sample=sample)
+    assert fast.shape == plain.shape
+    assert_as_accurate({"x": fast}, {"x": plain.detach()}, {"x": reference.detach()})

@@ -219,6 +219,14 @@ def conv3x3_in_place(conv: nn.Conv2d, x: Tensor, strip_rows: int = IN_PLACE_STRI
     return x
 
 
+def _sampled(x: Tensor, sample: tuple[int, int] | None) -> Tensor:
+    """Rows and columns first, first + stride, ... of ``x`` (a view), or x for None."""
+    if sample is None:
+        return x
+    first, stride = sample
+    return x[:, :, first::stride, first::stride]
+
+
 class Tokenizer(nn.Module):
     """Expanding path from 1/16 back to full resolution (STTR) or 1/4 (STTR-light).
 
@@ -246,10 +254,14 @@ class Tokenizer(nn.Module):
         self.up = nn.ModuleList(up)
         self.dense_block = nn.ModuleList(dense)
 
-    def forward(self, features: list[Tensor], images: Tensor | None = None) -> Tensor:
+    def forward(self, features: list[Tensor], images: Tensor | None = None,
+                sample: tuple[int, int] | None = None) -> Tensor:
         """features: ``[f4, f8, f16]`` from :class:`SppBackbone`; images: 2N x 3 x H x W (STTR only).
 
-        Returns 2N x C x H x W (STTR) or 2N x C x H/4 x W/4 (STTR-light).
+        Returns 2N x C x H x W (STTR) or 2N x C x H/4 x W/4 (STTR-light). ``sample`` (first,
+        stride), STTR only: just the rows and columns first, first + stride, ... of the
+        full-resolution output (what the transformer reads); at CPU inference the last
+        normalisation then runs on those alone, with the statistics of the whole map.
         """
         f4, f8, f16 = features
         out = self.bottle_neck(f16)[:, -self.new_channels:]
@@ -265,10 +277,10 @@ class Tokenizer(nn.Module):
         # PyTorch's CPU transposed convolution is the slow part the fold removes; on CUDA it was
         # never measured, so the published computation runs there.
         if not torch.is_grad_enabled() and images.device.type == "cpu":
-            return self._full_resolution_folded(out, images)
+            return self._full_resolution_folded(out, images, sample)
         full = [self.up[2](out, images)]
         del out
-        return self.dense_block[2].consume(full)
+        return _sampled(self.dense_block[2].consume(full), sample)
 
     def _phase_kernels(self, conv_t: nn.ConvTranspose2d, conv: nn.Conv2d) -> tuple[dict, Tensor]:
         """The fold's kernels (:func:`phase_kernels`) and their Winograd transform
@@ -283,7 +295,7 @@ class Tokenizer(nn.Module):
             self._folded_kernels = cached
         return cached[1], cached[2]
 
-    def _full_resolution_folded(self, out: Tensor, images: Tensor) -> Tensor:
+    def _full_resolution_folded(self, out: Tensor, images: Tensor, sample: tuple[int, int] | None = None) -> Tensor:
         """The 4x step and the double convolution with the last transposed convolution folded
         into the first convolution (:mod:`endostereo.sttr.folded_upsampling`): the same values
         at inference, without the full-resolution transposed convolution."""
@@ -299,9 +311,17 @@ class Tokenizer(nn.Module):
         del x
         # One full-resolution map alive from here on: normalisation and the second convolution
         # write over it.
-        y = norm1.forward_(y).relu_()
         if conv2.bias is None and winograd.usable(y, conv2.weight.shape[0]) and conv2.weight.shape[1] == y.shape[1]:
-            y = winograd.conv3x3_(y, winograd.cached_weight(conv2))
-        else:
-            y = conv3x3_in_place(conv2, y)
-        return norm2.forward_(y).relu_()
+            # The first normalisation and its ReLU are applied as the convolution reads its input,
+            # the second only where the transformer reads (both with the whole map's statistics):
+            # two passes over the map instead of six.
+            affine = winograd.batch_norm_affine(y, norm1.weight, norm1.bias, norm1.eps)
+            y = winograd.conv3x3_(y, winograd.cached_weight(conv2), input_affine=affine)
+            if sample is None:
+                return norm2.forward_(y).relu_()
+            scale, shift = winograd.batch_norm_affine(y, norm2.weight, norm2.bias, norm2.eps)
+            kept = _sampled(y, sample)
+            return (kept * scale.view(1, -1, 1, 1) + shift.view(1, -1, 1, 1)).relu_()
+        y = norm1.forward_(y).relu_()
+        y = conv3x3_in_place(conv2, y)
+        return _sampled(norm2.forward_(y).relu_(), sample)

@@ -149,14 +149,17 @@ def _winograd(lanes: int):
     i64, ptr = ctypes.c_longlong, ctypes.c_void_p
     transform_in = lib.winograd_input
     transform_in.restype = None
-    transform_in.argtypes = [ptr] * 3 + [i64] * 8
+    transform_in.argtypes = [ptr] * 3 + [i64] * 7 + [ptr, ptr, i64]
     products = lib.winograd_products
     products.restype = None
     products.argtypes = [ptr] * 3 + [i64] * 4
     transform_out = lib.winograd_output
     transform_out.restype = None
     transform_out.argtypes = [ptr, i64, i64, ptr, i64, i64, i64, i64, ptr] + [i64] * 12
-    return transform_in, products, transform_out
+    moments = lib.channel_moments
+    moments.restype = None
+    moments.argtypes = [ptr, i64, i64, ptr, i64]
+    return transform_in, products, transform_out, moments
 
 
 def library(lanes: int = 8):
@@ -167,9 +170,9 @@ def library(lanes: int = 8):
 
 
 def winograd_library(lanes: int = 8):
-    """The Winograd convolution's parts (``winograd.c``) built for ``lanes`` floats, three ctypes
-    functions (input transform, products, output transform); None where they cannot run here, as
-    for :func:`library`."""
+    """The Winograd convolution's parts (``winograd.c``) built for ``lanes`` floats, four ctypes
+    functions (input transform, products, output transform, channel moments); None where they
+    cannot run here, as for :func:`library`."""
     return _loaded("winograd", lanes, _winograd)
 
 

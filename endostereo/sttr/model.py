@@ -158,13 +158,12 @@ class STTR(nn.Module):
         # Channels-last activations let oneDNN pick its fastest forward convolutions; with a
         # gradient to record, NCHW (whose backward is faster).
         images = torch.cat([left, right], dim=0).contiguous(memory_format=activation_format())
-        tokens = self.tokenizer(self.backbone(images), images)
+        # The sampled rows and columns (STTR; STTR-light's tokens are its 1/4-resolution map): the
+        # tokenizer gives a strided view or normalises just those positions; the one copy is the
+        # reshape into lines below, of a ninth of the map at stride 3.
+        sample = None if self.config.variant == "light" else (self._first_sample(stride), stride)
+        tokens = self.tokenizer(self.backbone(images), images, sample=sample)
         del images
-        if self.config.variant != "light":
-            # The sampled rows and columns as a strided view: the one copy is the reshape into
-            # lines below, of a ninth of the map at stride 3.
-            first = self._first_sample(stride)
-            tokens = tokens[:, :, first::stride, first::stride]
         hs, ws = tokens.shape[-2:]
         # Full-resolution px per sampled position: STTR-light uses exactly 4 even when the
         # 1/4-resolution size was rounded up; STTR the width ratio.

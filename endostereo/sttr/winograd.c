@@ -17,6 +17,8 @@
  */
 
 typedef long long i64;
+int omp_get_thread_num(void);
+int omp_get_num_threads(void);
 #ifndef VL
 #define VL 8
 #endif
@@ -68,11 +70,12 @@ static inline void store_part(float *p, vf x, i64 k) {
  * x: N x H x W x C. Block (n, t, j) covers input rows r0 - 1 + 4t ... r0 + 4 + 4t and columns
  * 4j - 1 ... 4j + 4; rows and columns outside the map read as zeros, and row r0 - 1 is read from
  * `above` (N x W x C) instead of x when `above` is not null (x's row may already hold output
- * there; a null `above` reads x's row).
+ * there; a null `above` reads x's row). With `scale` and `shift` (C floats each, or null) every
+ * value read is relu(scale[c] x + shift[c]) instead of x.
  * V: (N TR TC) x 36 x C, block by block: a block's 36 transformed vectors are contiguous, and
  * position p = 6a + b of every block is one matrix of the products (rows 36 C apart). */
 void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, i64 W, i64 C, i64 r0,
-                    i64 TR, i64 TC, i64 threads) {
+                    i64 TR, i64 TC, const float *scale, const float *shift, i64 threads) {
     const i64 tiles = N * TR * TC;
     const vf zero = {0};
 #pragma omp parallel for num_threads(threads) schedule(dynamic, TILES_PER_CHUNK)
@@ -87,13 +90,24 @@ void winograd_input(const float *x, const float *above, float *V, i64 N, i64 H, 
         }
         for (i64 c = 0; c < C; c += VL) {
             const i64 k = C - c < VL ? C - c : VL;
+            /* relu(scale x + shift) of the map inside it (a normalisation and ReLU folded into the
+             * load); the zero padding outside stays zero */
+            const vf a_c = scale ? (k == VL ? loadf(scale + c) : load_part(scale + c, k)) : zero;
+            const vf b_c = scale ? (k == VL ? loadf(shift + c) : load_part(shift + c, k)) : zero;
             vf line[6][6];
             for (i64 a = 0; a < 6; a++) {
                 vf d[6];
                 for (i64 b = 0; b < 6; b++) {
                     const i64 col = 4 * j - 1 + b;
-                    d[b] = !rows[a] || col < 0 || col >= W ? zero
-                           : k == VL ? loadf(rows[a] + col * C + c) : load_part(rows[a] + col * C + c, k);
+                    if (!rows[a] || col < 0 || col >= W) {
+                        d[b] = zero;
+                        continue;
+                    }
+                    d[b] = k == VL ? loadf(rows[a] + col * C + c) : load_part(rows[a] + col * C + c, k);
+                    if (scale) {
+                        const vf t = a_c * d[b] + b_c;
+                        d[b] = (vf)((t > zero) & (vfi)t);
+                    }
                 }
                 input_line(d[0], d[1], d[2], d[3], d[4], d[5], line[a]);
             }
@@ -201,5 +215,27 @@ void winograd_output(const float *M, i64 ldm, i64 c0, float *y, i64 offset, i64 
                 }
             }
         }
+    }
+}
+
+/* Per channel, the sum and the sum of squares of a rows x C channels-last map, in float64:
+ * out[t][0][c], out[t][1][c] for thread t (threads x 2 x C doubles, summed by the caller), the
+ * rows split evenly. C is a multiple of 8. */
+typedef float f8 __attribute__((vector_size(32)));
+typedef float f8u __attribute__((vector_size(32), aligned(4)));
+typedef double d8 __attribute__((vector_size(64)));
+typedef double d8u __attribute__((vector_size(64), aligned(8)));
+void channel_moments(const float *x, i64 rows, i64 C, double *out, i64 threads) {
+#pragma omp parallel num_threads(threads)
+    {
+        const i64 t = omp_get_thread_num(), n = omp_get_num_threads();
+        double *sum = out + t * 2 * C, *sq = sum + C;
+        for (i64 c = 0; c < 2 * C; c++) sum[c] = 0.0;
+        for (i64 r = rows * t / n; r < rows * (t + 1) / n; r++)
+            for (i64 c = 0; c < C; c += 8) {
+                const d8 v = __builtin_convertvector(*(const f8u *)(x + r * C + c), d8);
+                *(d8u *)(sum + c) += v;
+                *(d8u *)(sq + c) += v * v;
+            }
     }
 }

@@ -110,13 +110,16 @@ def _check(x: Tensor, u: Tensor, strip_rows: int) -> None:
 
 
 def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = False,
-        strip_rows: int = STRIP_ROWS, vector_lanes: int | None = None) -> None:
+        strip_rows: int = STRIP_ROWS, vector_lanes: int | None = None,
+        input_affine: tuple[Tensor, Tensor] | None = None) -> None:
     """The convolution of ``x`` (N x C_in x H x W, channels-last float32, zero padding 1) with
     ``u = transformed_weight(weight)``, its outputs sent to ``destinations``. ``in_place``: the
     destinations overwrite x itself; each strip's input blocks are then transformed before any of
     its outputs are written, and the strip's last input row is kept, since the next strip's
     blocks still read it. ``vector_lanes``: the build to run (8 or 16; None: the widest that runs
-    here)."""
+    here). ``input_affine``: (scale, shift), C_in floats each: the convolution reads
+    ``relu(scale x + shift)`` per channel instead of x (a normalisation and ReLU folded into its
+    input; the zero padding stays zero)."""
     _check(x, u, strip_rows)
     n, c_in, h, w = x.shape
     c_out = u.shape[2]
@@ -137,7 +140,13 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
                 or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
             raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
                              f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
-    transform_in, products, transform_out = winograd_library(width)
+    transform_in, products, transform_out, _ = winograd_library(width)
+    scale = shift = None
+    if input_affine is not None:
+        scale, shift = (t.detach().float().contiguous() for t in input_affine)
+        if scale.shape != (c_in,) or shift.shape != (c_in,):
+            raise ValueError(f"input_affine needs two vectors of {c_in} values, got {tuple(scale.shape)} and "
+                             f"{tuple(shift.shape)}")
     threads = torch.get_num_threads()
     tile_cols = (w + 3) // 4
     above = None
@@ -146,7 +155,8 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
         tiles = n * tile_rows * tile_cols
         v = torch.empty(tiles, 36, c_in)
         transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
-                     tile_rows, tile_cols, threads)
+                     tile_rows, tile_cols, 0 if scale is None else scale.data_ptr(),
+                     0 if shift is None else shift.data_ptr(), threads)
         m = torch.empty(tiles, 36, c_out)
         products(v.data_ptr(), u.data_ptr(), m.data_ptr(), tiles, c_in, c_out, threads)
         del v
@@ -166,14 +176,38 @@ def _whole(y: Tensor, c0: int = 0, **kw) -> Destination:
     return Destination(y, c0, c, 0, (h * w * c, w * c, c), (0, h), (0, w), **kw)
 
 
-def conv3x3_(x: Tensor, u: Tensor, strip_rows: int = STRIP_ROWS) -> Tensor:
+def conv3x3_(x: Tensor, u: Tensor, strip_rows: int = STRIP_ROWS,
+             input_affine: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """``F.conv2d(x, weight, padding=1)`` written over ``x`` (C_in = C_out), from
-    ``u = transformed_weight(weight)``; returns x."""
+    ``u = transformed_weight(weight)``; with ``input_affine`` (scale, shift) the convolution of
+    ``relu(scale x + shift)`` (:func:`run`). Returns x."""
     if u.shape[2] != x.shape[1]:
         raise ValueError(f"conv3x3_ writes over its input: it needs as many output as input channels, "
                          f"got {u.shape[2]} and {x.shape[1]}")
-    run(x, u, [_whole(x)], in_place=True, strip_rows=strip_rows)
+    run(x, u, [_whole(x)], in_place=True, strip_rows=strip_rows, input_affine=input_affine)
     return x
+
+
+def batch_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tuple[Tensor, Tensor]:
+    """(scale, shift) per channel that normalise ``x`` (N x C x H x W, channels-last float32) with
+    its own batch statistics as :class:`~endostereo.sttr.norm.BatchStatNorm2d` does:
+    ``scale x + shift = weight (x - mean) / sqrt(var + eps) + bias``, the biased variance. The
+    moments are summed in float64 (as torch's CPU normalisation sums them) by one pass of C."""
+    n, c, h, w = x.shape
+    width = lanes(c) if c % 8 == 0 else None
+    if width is None or not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32:
+        raise ValueError(f"batch_norm_affine needs a channels-last float32 map with channels in a multiple of 8, "
+                         f"got {tuple(x.shape)}, {x.dtype}")
+    threads = torch.get_num_threads()
+    sums = torch.zeros(threads, 2, c, dtype=torch.float64)
+    winograd_library(width)[3](x.data_ptr(), n * h * w, c, sums.data_ptr(), threads)
+    total, squares = sums.sum(0)
+    count = n * h * w
+    mean = total / count
+    var = (squares / count - mean * mean).clamp(min=0.0)
+    scale = weight.detach().double() / torch.sqrt(var + eps)
+    shift = bias.detach().double() - mean * scale
+    return scale.float(), shift.float()
 
 
 def conv3x3(x: Tensor, u: Tensor, bias: Tensor | None = None, relu: bool = False, add_to: Tensor | None = None,
