@@ -13,7 +13,8 @@ one choice and keeps the others:
 * ``MKL projections``: the attention's projections through ``F.linear`` instead of oneDNN;
 * ``log-space Sinkhorn``: optimal transport in log space, not on the product form;
 * ``direct convolutions``: the full-resolution convolutions on oneDNN's direct algorithm, not
-  by Winograd's (``endostereo.sttr.winograd``).
+  by Winograd's (``endostereo.sttr.winograd``), and the normalisations that path folds into them
+  run on their own.
 
 The published configuration with random weights by default (``--model default``: the shipped
 weights, whose logits have another range). Prints a markdown table: median seconds per frame
