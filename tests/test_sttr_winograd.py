@@ -151,7 +151,7 @@ def test_winograd_stays_off_where_it_does_not_run():
     x = torch.randn(1, winograd.MIN_CHANNELS, 8, 8).contiguous(memory_format=CL)
     with torch.no_grad():
         assert winograd.usable(x, 16) == CAN_BUILD
-        assert not winograd.usable(x[:, :64].contiguous(memory_format=CL), 16)  # too few input channels
+        assert not winograd.usable(x[:, :winograd.MIN_CHANNELS - 8].contiguous(memory_format=CL), 16)  # too few
         assert not winograd.usable(x, 12)  # output channels not a multiple of 8
         assert not winograd.usable(x.contiguous(), 16)  # NCHW
         assert not winograd.usable(x.double(), 16)

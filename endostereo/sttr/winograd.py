@@ -29,10 +29,10 @@ G = torch.tensor([[1, 0, 0], [1 / 3, 1 / 3, 1 / 3], [-1 / 3, 1 / 3, -1 / 3], [-1
 #: Output rows per strip: 4 block rows keep a strip's transformed blocks (2 x 160 x 36 x 128
 #: floats per block row at 640 px) near the caches.
 STRIP_ROWS = 16
-#: Input channels below which oneDNN's direct algorithm stays: with 64 (the shipped model's
-#: features) the 36 products are too narrow to pay for the transforms (docs/sttr.md, "What each
-#: choice is worth").
-MIN_CHANNELS = 128
+#: Input channels below which oneDNN's direct algorithm stays: narrower products do not pay for
+#: the transforms. With 64 (the shipped model's features) Winograd is faster by a few percent of a
+#: frame (docs/sttr.md, "What each choice is worth"); below that it was not measured.
+MIN_CHANNELS = 64
 #: False runs every convolution on oneDNN's direct algorithm (benchmarks/sttr_choices.py measures
 #: what the transforms are worth).
 SWITCHED_ON = True
