@@ -172,6 +172,40 @@ def test_kernel_builds_where_a_compiler_and_avx2_exist():
 
 
 @needs_kernel
+def test_phases_with_output_channels_no_build_writes_run_directly(monkeypatch):
+    # 68 output channels (not a multiple of 8): the direct phases, not an error.
+    torch.manual_seed(3)
+    c, c1 = winograd.MIN_CHANNELS, 68
+    x = torch.randn(2, c, 9, 10).contiguous(memory_format=CL)
+    images = torch.randn(2, 3, 15, 16)
+    w_t, b_t, w_conv = torch.randn(c, c, 3, 3) * 0.1, torch.randn(c), torch.randn(c1, c + 3, 3, 3) * 0.1
+    kernels = phase_kernels(w_conv[:, :c], w_t)
+    monkeypatch.setattr(winograd, "run", lambda *a, **k: pytest.fail("Winograd ran on 68 output channels"))
+    reference = folded_upsample_conv(x.double(), images.double(), w_t.double(), b_t.double(), w_conv.double(),
+                                     memory_format=torch.contiguous_format)
+    with torch.no_grad():
+        out = folded_upsample_conv(x, images, w_t, b_t, w_conv, kernels=kernels,
+                                   winograd_weight=winograd_phase_weight(kernels))
+    assert (out.double() - reference).abs().max() < 1e-4 * reference.abs().max()
+
+
+@needs_kernel
+def test_run_refuses_what_the_c_code_cannot_take():
+    x = torch.randn(1, 16, 8, 8).contiguous(memory_format=CL)
+    u = winograd.transformed_weight(torch.randn(16, 16, 3, 3))
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="bias must be 16"):
+            winograd.conv3x3(x, u, bias=torch.zeros(1))
+        with pytest.raises(ValueError, match="shares its input's memory"):
+            winograd.run(x, u, [winograd._whole(x)])
+        if kernel_build.winograd_library(16) is not None:
+            # 24 product channels: the 16-lane products would leave the last 8 unwritten
+            with pytest.raises(ValueError, match="multiple of the build's lanes"):
+                winograd.run(x, winograd.transformed_weight(torch.randn(24, 16, 3, 3)),
+                             [winograd._whole(torch.empty(1, 16, 8, 8, memory_format=CL))], vector_lanes=16)
+
+
+@needs_kernel
 def test_a_destination_that_would_write_outside_its_map_is_refused():
     x = torch.randn(1, 8, 8, 8).contiguous(memory_format=CL)
     u = winograd.transformed_weight(torch.randn(8, 8, 3, 3))

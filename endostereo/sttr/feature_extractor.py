@@ -260,8 +260,9 @@ class Tokenizer(nn.Module):
 
         Returns 2N x C x H x W (STTR) or 2N x C x H/4 x W/4 (STTR-light). ``sample`` (first,
         stride), STTR only: just the rows and columns first, first + stride, ... of the
-        full-resolution output (what the transformer reads); at CPU inference the last
-        normalisation then runs on those alone, with the statistics of the whole map.
+        full-resolution output (what the transformer reads); where the Winograd path runs
+        (:mod:`endostereo.sttr.winograd`) the last normalisation then runs on those alone, with
+        the statistics of the whole map.
         """
         f4, f8, f16 = features
         out = self.bottle_neck(f16)[:, -self.new_channels:]

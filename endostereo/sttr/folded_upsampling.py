@@ -90,11 +90,12 @@ def _phase_layout(py: int, px: int, top: int, left: int, height: int, width: int
 def _phases_winograd(x: Tensor, u: Tensor, out: Tensor, top: int, left: int, height: int, width: int) -> bool:
     """Adds the four phases to ``out`` (N x C1 x H x W, channels-last) by one Winograd
     convolution of x; False, with nothing done, where it cannot run (a phase reading beyond x's
-    last row or column, or the convolution not :func:`winograd.usable` here)."""
+    last row or column, output channels not a multiple of 8, or the convolution not
+    :func:`winograd.usable` here)."""
     n, m = x.shape[-2:]
     c1 = out.shape[1]
     if not out.is_contiguous(memory_format=torch.channels_last) or u.shape[2] != 4 * c1 \
-            or u.shape[1] != x.shape[1] or not winograd.usable(x, 4 * c1):
+            or u.shape[1] != x.shape[1] or not winograd.usable(x, 4 * c1) or winograd.lanes(c1) is None:
         return False
     layouts = {(py, px): _phase_layout(py, px, top, left, height, width) for py in (0, 1) for px in (0, 1)}
     if any(r0y < 0 or r0x < 0 or r0y + ny > n or r0x + nx > m for _, _, r0y, r0x, ny, nx in layouts.values()):

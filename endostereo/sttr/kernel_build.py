@@ -92,14 +92,16 @@ def _compile(target: Path, libgomp: Path, flags: tuple[str, ...], source: Path =
         partial.unlink(missing_ok=True)
 
 
-def _built(source: Path, lanes: int, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL:
+def _built(source: Path, lanes: int, extra_flags: tuple[str, ...] = (),
+           switch_env: str | None = None) -> ctypes.CDLL:
     """``source`` compiled for vectors of ``lanes`` floats and loaded, from the cache when built
-    before; RuntimeError (or OSError) with the reason where it cannot run here."""
-    switch = os.environ.get(DISABLE_ENV, "1")
+    before; RuntimeError (or OSError) with the reason where it cannot run here. ``switch_env``:
+    the environment variable that switches this kernel off ("0") or to 8 lanes ("avx2")."""
+    switch = os.environ.get(switch_env, "1") if switch_env else "1"
     if switch == "0":
-        raise RuntimeError(f"{DISABLE_ENV}=0")
+        raise RuntimeError(f"{switch_env}=0")
     if lanes != 8 and switch == "avx2":
-        raise RuntimeError(f"{DISABLE_ENV}=avx2")
+        raise RuntimeError(f"{switch_env}=avx2")
     needs, flags, _, _ = WIDTHS[lanes]
     missing = set(needs) - _cpu_flags()
     if missing:
@@ -133,7 +135,7 @@ def _loaded(name: str, lanes: int, load):
 
 
 def _attention(lanes: int):
-    lib = _built(SOURCE, lanes, (f"-DQB={WIDTHS[lanes][2]}",))
+    lib = _built(SOURCE, lanes, (f"-DQB={WIDTHS[lanes][2]}",), switch_env=DISABLE_ENV)
     i64, ptr = ctypes.c_longlong, ctypes.c_void_p
     forward = lib.relative_attention
     forward.restype = None

@@ -115,8 +115,10 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     """The convolution of ``x`` (N x C_in x H x W, channels-last float32, zero padding 1) with
     ``u = transformed_weight(weight)``, its outputs sent to ``destinations``. ``in_place``: the
     destinations overwrite x itself; each strip's input blocks are then transformed before any of
-    its outputs are written, and the strip's last input row is kept, since the next strip's
-    blocks still read it. ``vector_lanes``: the build to run (8 or 16; None: the widest that runs
+    its outputs are written, and the strip's last row is kept as it was, since the next strip's
+    blocks still read it (their row above). Without ``in_place`` no destination may share x's
+    memory. Every tensor is on the CPU; the C code writes through raw pointers, so every write is
+    checked to land inside its destination first. ``vector_lanes``: the build to run (8 or 16; None: the widest that runs
     here). ``input_affine``: (scale, shift), C_in floats each: the convolution reads
     ``relu(scale x + shift)`` per channel instead of x (a normalisation and ReLU folded into its
     input; the zero padding stays zero)."""
@@ -128,12 +130,25 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
         if winograd_library(vector_lanes) is None or any(d.channels % vector_lanes for d in destinations):
             raise ValueError(f"no {vector_lanes}-lane Winograd build runs these destinations here")
         width = vector_lanes
-    if not width or any(d.c0 + d.channels > c_out or d.tensor.dtype != torch.float32 for d in destinations):
+    if not width or c_out % width or any(d.c0 % width or d.c0 + d.channels > c_out for d in destinations):
         raise ValueError(f"Winograd destinations need output channels in a multiple of 8 within the {c_out} "
-                         f"of the weights: {[(d.c0, d.channels) for d in destinations]}")
+                         f"of the weights (a multiple of the build's lanes): "
+                         f"{[(d.c0, d.channels) for d in destinations]}")
+    tensors = [x, u] + [d.tensor for d in destinations] + [d.bias for d in destinations if d.bias is not None]
+    if any(t.device.type != "cpu" for t in tensors):
+        raise ValueError("the Winograd convolution runs on CPU tensors only")
     for d in destinations:  # the C code writes through raw pointers: every write must land inside
         sn, sr, sc = d.strides
         (r_lo, r_hi), (c_lo, c_hi) = d.rows, d.cols
+        if d.tensor.dtype != torch.float32 or min(d.strides) < 0 or r_hi <= r_lo or c_hi <= c_lo:
+            raise ValueError(f"a Winograd destination needs a float32 map, strides >= 0 and rows and columns to "
+                             f"write, got {d.tensor.dtype}, strides {d.strides}, rows {d.rows}, columns {d.cols}")
+        if d.bias is not None and (d.bias.dtype != torch.float32 or d.bias.shape != (d.channels,)
+                                   or not d.bias.is_contiguous()):
+            raise ValueError(f"a Winograd destination's bias must be {d.channels} contiguous float32 values, got "
+                             f"{tuple(d.bias.shape)} {d.bias.dtype}")
+        if not in_place and d.tensor.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
+            raise ValueError("a Winograd destination shares its input's memory: pass in_place=True (conv3x3_)")
         first = d.offset + r_lo * sr + c_lo * sc
         last = d.offset + (n - 1) * sn + (r_hi - 1) * sr + (c_hi - 1) * sc + d.channels - 1
         if not (d.tensor.is_contiguous(memory_format=torch.channels_last) or d.tensor.is_contiguous()) \
@@ -144,6 +159,8 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     scale = shift = None
     if input_affine is not None:
         scale, shift = (t.detach().float().contiguous() for t in input_affine)
+        if scale.device.type != "cpu" or shift.device.type != "cpu":
+            raise ValueError("input_affine must be CPU tensors")
         if scale.shape != (c_in,) or shift.shape != (c_in,):
             raise ValueError(f"input_affine needs two vectors of {c_in} values, got {tuple(scale.shape)} and "
                              f"{tuple(shift.shape)}")
@@ -192,7 +209,9 @@ def batch_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tu
     """(scale, shift) per channel that normalise ``x`` (N x C x H x W, channels-last float32) with
     its own batch statistics as :class:`~endostereo.sttr.norm.BatchStatNorm2d` does:
     ``scale x + shift = weight (x - mean) / sqrt(var + eps) + bias``, the biased variance. The
-    moments are summed in float64 (as torch's CPU normalisation sums them) by one pass of C."""
+    moments are summed in float64 by one pass of C (closer to a float64 normalisation than
+    torch's float32 one: the values differ from :meth:`~BatchStatNorm2d.forward` within float32
+    rounding)."""
     n, c, h, w = x.shape
     width = lanes(c) if c % 8 == 0 else None
     if width is None or not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32:
