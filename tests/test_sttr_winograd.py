@@ -226,9 +226,9 @@ def test_tokenizer_with_winograd_gives_the_published_features(sample):
     features = [f.detach() for f in net.backbone(images)]
     with torch.no_grad():
         fast = net.tokenizer(features, images, sample=sample)
-        conv_t = net.tokenizer.dense_block[2].double_conv[3]
+        conv2 = net.tokenizer.dense_block[2].double_conv[3]
         assert winograd.usable(torch.empty(1, 128, 4, 4).contiguous(memory_format=CL), 128)
-        assert getattr(conv_t, "_winograd_weight", None) is not None  # the Winograd path ran
+        assert getattr(conv2, "_winograd_weight", None) is not None  # the Winograd path ran
     plain = net.tokenizer(features, images, sample=sample)  # recording a gradient: the published path
     reference = copy.deepcopy(net.tokenizer).double()([f.double() for f in features], images.double(), sample=sample)
     assert fast.shape == plain.shape

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from endostereo.sttr import winograd
 from endostereo.sttr.folded_upsampling import folded_upsample_conv, phase_kernels, winograd_phase_weight
 from endostereo.sttr.norm import BatchStatNorm2d
-from endostereo.sttr.runtime import activation_format
+from endostereo.sttr.runtime import activation_format, parameter_state
 
 #: Channels of the backbone outputs at 1/4, 1/8 and 1/16 resolution.
 BACKBONE_CHANNELS = (64, 128, 128)
@@ -288,7 +288,7 @@ class Tokenizer(nn.Module):
         (:func:`winograd_phase_weight`), built once per state of the weights: an optimiser step
         or ``load_state_dict`` changes a parameter's version or storage, and then they are built
         again."""
-        stamp = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in (conv_t.weight, conv.weight))
+        stamp = parameter_state(conv_t.weight, conv.weight)
         cached = getattr(self, "_folded_kernels", None)
         if cached is None or cached[0] != stamp:
             kernels = phase_kernels(conv.weight[:, :conv_t.weight.shape[1]], conv_t.weight)

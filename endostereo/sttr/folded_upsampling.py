@@ -95,7 +95,7 @@ def _phases_winograd(x: Tensor, u: Tensor, out: Tensor, top: int, left: int, hei
     n, m = x.shape[-2:]
     c1 = out.shape[1]
     if not out.is_contiguous(memory_format=torch.channels_last) or u.shape[2] != 4 * c1 \
-            or u.shape[1] != x.shape[1] or not winograd.usable(x, 4 * c1) or winograd.lanes(c1) is None:
+            or u.shape[1] != x.shape[1] or not winograd.usable(x, c1):
         return False
     layouts = {(py, px): _phase_layout(py, px, top, left, height, width) for py in (0, 1) for px in (0, 1)}
     if any(r0y < 0 or r0x < 0 or r0y + ny > n or r0x + nx > m for _, _, r0y, r0x, ny, nx in layouts.values()):

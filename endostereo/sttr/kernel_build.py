@@ -1,5 +1,5 @@
 """Building and loading the C kernels: the fused attention (``fused_attention.c``) and the
-Winograd convolution's transforms (``winograd.c``); their two widths, the compiler and OpenMP
+Winograd convolution (``winograd.c``); their two widths, the compiler and OpenMP
 runtime they need, and the cache of compiled libraries.
 
 Each kernel is plain C with no dependencies, compiled with the system's C compiler at first use
@@ -22,7 +22,9 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -74,7 +76,7 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
-def _compile(target: Path, libgomp: Path, flags: tuple[str, ...], source: Path = SOURCE) -> None:
+def _compile(target: Path, libgomp: Path, flags: tuple[str, ...], source: Path) -> None:
     compiler_path = compiler()
     if compiler_path is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
@@ -146,7 +148,16 @@ def _attention(lanes: int):
     return forward, backward
 
 
-def _winograd(lanes: int):
+class WinogradKernels(NamedTuple):
+    """The ctypes functions of ``winograd.c`` (its comments give their arguments)."""
+
+    transform_in: Callable[..., None]
+    products: Callable[..., None]
+    transform_out: Callable[..., None]
+    moments: Callable[..., None]
+
+
+def _winograd(lanes: int) -> WinogradKernels:
     lib = _built(WINOGRAD_SOURCE, lanes)
     i64, ptr = ctypes.c_longlong, ctypes.c_void_p
     transform_in = lib.winograd_input
@@ -161,7 +172,7 @@ def _winograd(lanes: int):
     moments = lib.channel_moments
     moments.restype = None
     moments.argtypes = [ptr, i64, i64, ptr, i64]
-    return transform_in, products, transform_out, moments
+    return WinogradKernels(transform_in, products, transform_out, moments)
 
 
 def library(lanes: int = 8):
@@ -172,9 +183,8 @@ def library(lanes: int = 8):
 
 
 def winograd_library(lanes: int = 8):
-    """The Winograd convolution's parts (``winograd.c``) built for ``lanes`` floats, four ctypes
-    functions (input transform, products, output transform, channel moments); None where they
-    cannot run here, as for :func:`library`."""
+    """The Winograd convolution's parts (``winograd.c``) built for ``lanes`` floats
+    (:class:`WinogradKernels`); None where they cannot run here, as for :func:`library`."""
     return _loaded("winograd", lanes, _winograd)
 
 

@@ -69,6 +69,13 @@ def applied_mmap_threshold_bytes() -> int:
     return _applied_threshold
 
 
+def parameter_state(*params: Tensor) -> tuple:
+    """What identifies the values of ``params``: storage, version, dtype and device of each. An
+    optimiser step or ``load_state_dict`` changes it, so a value derived from the weights and
+    kept under it (a folded or transformed kernel) is rebuilt when they change."""
+    return tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in params)
+
+
 def activation_format() -> torch.memory_format:
     """Memory layout for the convolutions' activations: channels-last when no gradient is
     being recorded, NCHW when one is.

@@ -178,9 +178,9 @@ void winograd_products(const float *V, const float *U, float *M, i64 T, i64 C_in
 /* The outputs of one strip from its 36 product matrices.
  *
  * M: (N TR TC) x 36 x ldm, the products of every block at position p = 6a + b
- * (winograd_products); channels c0 ... c0 + C - 1 of its rows are written. Output (n, r, col, c) of the convolution goes to
- * y[offset + n sn + r sr + col sc + c] for rows r in [r_lo, r_hi) and columns in [col_lo, col_hi)
- * only (y may be the convolution's own input: the caller has transformed this strip already).
+ * (winograd_products); channels c0 ... c0 + C - 1 of its rows are written. Output (n, r, col, c)
+ * of the convolution goes to y[offset + n sn + r sr + col sc + c] for rows r in [r_lo, r_hi) and
+ * columns in [col_lo, col_hi) only (y may be the convolution's own input: the caller has transformed this strip already).
  * bias: C floats or null. With `accumulate` the value is added to what y holds; with `relu`
  * the sum is clamped at 0 before it is stored. C is a multiple of VL. */
 void winograd_output(const float *M, i64 ldm, i64 c0, float *y, i64 offset, i64 sn, i64 sr, i64 sc,

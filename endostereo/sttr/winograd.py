@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from endostereo.sttr.kernel_build import winograd_library
+from endostereo.sttr.runtime import parameter_state
 
 #: G of F(4 x 4, 3 x 3) for the interpolation points 0, 1, -1, 1/2, -2 and infinity (B^T and A^T
 #: are written out in ``winograd.c``).
@@ -71,11 +72,10 @@ def transformed_weight(weight: Tensor) -> Tensor:
 def cached_weight(conv: nn.Conv2d) -> Tensor:
     """:func:`transformed_weight` of ``conv``'s weight, computed once per state of the weight
     (an optimiser step or ``load_state_dict`` changes its version or storage)."""
-    weight = conv.weight
-    stamp = (weight.data_ptr(), weight._version, weight.dtype, weight.device)
+    stamp = parameter_state(conv.weight)
     cached = getattr(conv, "_winograd_weight", None)
     if cached is None or cached[0] != stamp:
-        cached = (stamp, transformed_weight(weight))
+        cached = (stamp, transformed_weight(conv.weight))
         conv._winograd_weight = cached
     return cached[1]
 
@@ -155,7 +155,7 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
                 or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
             raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
                              f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
-    transform_in, products, transform_out, _ = winograd_library(width)
+    kernels = winograd_library(width)
     scale = shift = None
     if input_affine is not None:
         scale, shift = (t.detach().float().contiguous() for t in input_affine)
@@ -171,18 +171,18 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
         tile_rows = (min(strip_rows, h - r0) + 3) // 4
         tiles = n * tile_rows * tile_cols
         v = torch.empty(tiles, 36, c_in)
-        transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
+        kernels.transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
                      tile_rows, tile_cols, 0 if scale is None else scale.data_ptr(),
                      0 if shift is None else shift.data_ptr(), threads)
         m = torch.empty(tiles, 36, c_out)
-        products(v.data_ptr(), u.data_ptr(), m.data_ptr(), tiles, c_in, c_out, threads)
+        kernels.products(v.data_ptr(), u.data_ptr(), m.data_ptr(), tiles, c_in, c_out, threads)
         del v
         if in_place:
             last = r0 + strip_rows - 1
             above = x[:, :, last].permute(0, 2, 1).clone(memory_format=torch.contiguous_format) \
                 if last < h - 1 else None
         for d in destinations:
-            transform_out(m.data_ptr(), c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
+            kernels.transform_out(m.data_ptr(), c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
                           0 if d.bias is None else d.bias.data_ptr(), n, d.channels, r0, tile_rows, tile_cols,
                           *d.rows, *d.cols, int(d.accumulate), int(d.relu), threads)
 
@@ -219,7 +219,7 @@ def batch_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tu
                          f"got {tuple(x.shape)}, {x.dtype}")
     threads = torch.get_num_threads()
     sums = torch.zeros(threads, 2, c, dtype=torch.float64)
-    winograd_library(width)[3](x.data_ptr(), n * h * w, c, sums.data_ptr(), threads)
+    winograd_library(width).moments(x.data_ptr(), n * h * w, c, sums.data_ptr(), threads)
     total, squares = sums.sum(0)
     count = n * h * w
     mean = total / count
