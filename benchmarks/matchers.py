@@ -21,7 +21,9 @@ and on all three, are counted (a last column with ``--summary``, else a second t
 ``--variant`` replaces the three default rows (``sttr+sgbm``, ``sttr`` and ``sgbm``, each with
 the default settings) by the variants given, e.g. ``--variant sgbm --variant sttr:speckle_size=0 --variant
 sttr:min_confidence=0.2``: any ``ReconstructSettings`` field, numbers parsed as such, lists with
-``;`` between their items (``sttr+sgbm:sttr_scales=1;0.5``).
+``;`` between their items (``sttr+sgbm:sttr_scales=1;0.5``), and ``adapt=MINUTES``: STTR adapted
+to each recording first, as ``reconstruct --adapt MINUTES`` does (the weights are written once
+beside the case, CASE_adapted_MINUTES.pt, and reused).
 
 ``--reuse-matches`` keeps every STTR and SGBM output in OUT/matches (keyed by the matcher, its
 weights and the pair's pixels), so rows that differ only after matching (``sttr_refine``,
@@ -131,8 +133,26 @@ class SavedMatches:
         return result
 
 
+def adapted_weights(case: Path, minutes: float, model: str) -> Path:
+    """STTR adapted to ``case`` for ``minutes`` from ``model`` (as ``reconstruct --adapt`` does,
+    with the adaptation's defaults), written once to CASE_adapted_MINUTES.pt beside the case and
+    reused by later rows and runs."""
+    from endostereo.train.adapt import AdaptConfig, adapt_recording
+
+    weights = case.with_name(f"{case.name}_adapted_{minutes:g}.pt")
+    if not weights.is_file():
+        result = adapt_recording(case, weights, model=model, cfg=AdaptConfig(minutes=minutes), progress=False)
+        print(f"{case.name}: adapted in {result.steps} steps, held-out score {result.score_before:.2f} -> "
+              f"{result.score_after:.2f} %", flush=True)
+    return weights
+
+
 def run_case(case: Path, out: Path, overrides: dict, model: str, threshold_mm: float,
              matches: Path | None = None) -> dict:
+    overrides = dict(overrides)
+    minutes = overrides.pop("adapt", None)
+    if minutes is not None:
+        model = str(adapted_weights(case, float(minutes), model))
     settings = ReconstructSettings.load(case, **{"model": model, **overrides}, poses=str(case / "ground_truth" / "poses.txt"),
                                         rerun="off", progress=False, overwrite=True)
     wrap = None if matches is None else (lambda inner: SavedMatches(inner, matches, settings.matching.model))

@@ -10,9 +10,12 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 * ``benchmarks/matchers.py --family heldout``: endoscope recordings rendered unlike the training
   data and the tuning set (``endostereo synth --family heldout``: other geometry, solid textures,
   sharp highlights, baselines 3 - 6 mm), each reconstructed by the default, its variants of the
-  tuning set's tables (SGBM's value where the two agree; STTR not shifted onto SGBM), STTR alone
-  and SGBM, with the count of recordings where each beats SGBM (``report_heldout``), and the same
-  at 1280 x 1024 on half as many recordings (``report_heldout_1280``);
+  tuning set's tables (the mean weighted by working size alone, or SGBM's value, where the two
+  agree; STTR not shifted onto SGBM), STTR alone and SGBM, and at 640 x 512 the default after
+  ``--adapt 5`` (STTR adapted to each recording for 5 minutes first, :data:`ADAPT_MINUTES`: 40
+  minutes for the 8 recordings), with the count of recordings where each beats SGBM
+  (``report_heldout``), and the same at 1280 x 1024 on half as many recordings, without
+  adaptation (``report_heldout_1280``);
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
   default beside its fixed working size and SGBM (``report_near_1280``).
 
@@ -35,6 +38,9 @@ MATCHERS = ("sttr", "sttr+sgbm", "sgbm")
 #: The four held-out seeds of 4 - 39 with the largest disparities (95th percentile over a fifth of
 #: the image width in their first frame), nearest tissue first.
 NEAR_SEEDS = (12, 37, 10, 17)
+#: The held-out recordings at 640 x 512 are also reconstructed after ``reconstruct --adapt`` for
+#: this many minutes (each adapted once; the weights stay beside the case for later runs).
+ADAPT_MINUTES = 5.0
 
 
 def _evaluate(path: Path, dataset: str, matcher: str) -> dict:
@@ -54,10 +60,12 @@ def shared_samples(shared: Path) -> None:
         print(" | ".join(f"{c:>14}" for c in (matcher, *cells)))
 
 
-def heldout(out: Path, cases: int, frames: int, size: str, name: str) -> None:
+def heldout(out: Path, cases: int, frames: int, size: str, name: str, adapt_minutes: float | None = None) -> None:
+    adapted = ["--variant", f"sttr+sgbm:adapt={adapt_minutes:g}"] if adapt_minutes else []
     subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout", "--cases", str(cases),
                     "--size", size, "--frames", str(frames), "--instruments", "1", "--out", str(out / size),
-                    "--reuse-matches", "--summary", "--variant", "sttr+sgbm", "--variant", "sttr+sgbm:agreed=sgbm",
+                    "--reuse-matches", "--summary", "--variant", "sttr+sgbm", *adapted, "--variant", "sttr+sgbm:agreed=mean",
+                    "--variant", "sttr+sgbm:agreed=sgbm",
                     "--variant", "sttr+sgbm:sttr_offset=none", "--variant", "sttr",
                     "--variant", "sgbm", "--results-name", name], check=True)
 
@@ -66,7 +74,8 @@ def near(out: Path, frames: int, name: str) -> None:
     subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout",
                     "--seeds", ",".join(map(str, NEAR_SEEDS)), "--size", "1280x1024", "--frames", str(frames),
                     "--out", str(out / "near_1280x1024"), "--reuse-matches", "--summary", "--variant", "sttr+sgbm",
-                    "--variant", "sttr+sgbm:sttr_working_size=fixed", "--variant", "sgbm", "--results-name", name],
+                    "--variant", "sttr+sgbm:agreed=mean", "--variant", "sttr+sgbm:sttr_working_size=fixed",
+                    "--variant", "sgbm", "--results-name", name],
                    check=True)
 
 
@@ -79,7 +88,7 @@ def main() -> None:
     args = parser.parse_args()
     cases, frames = (2, 3) if args.quick else (args.cases, 5)
     suffix = "_quick" if args.quick else ""
-    heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix)
+    heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix, None if args.quick else ADAPT_MINUTES)
     heldout(args.out, max(1, cases // 2), frames, "1280x1024", "report_heldout_1280" + suffix)
     near(args.out, 3 if args.quick else 4, "report_near_1280" + suffix)
     shared_samples(args.shared)

@@ -167,6 +167,6 @@ def test_the_default_parts_get_the_windows_and_sizes_the_settings_name():
     assert built.sttr.config.iterations == 1 and built.sttr.inner.inner.stride == 3  # one round beside SGBM
     alone = build_matcher(MatchingSettings(matcher="sttr"), (10.2, 99.6), image_width=640, network=sttr_tiny())
     assert alone.config.iterations == 3
-    assert (built.agreement_px, built.agreed, built.sgbm_window) == (2.0, "mean", "sttr")
+    assert (built.agreement_px, built.agreed, built.sgbm_window) == (2.0, "local", "sttr")
     capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 999), image_width=640)
     assert capped.num_disparities == 320  # at most half the width

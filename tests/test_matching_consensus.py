@@ -12,7 +12,7 @@ from endostereo.matching import (
     MATCHERS, ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MatchResult, MultiScaleMatcher,
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
-from endostereo.matching.consensus import sttr_offset_px, sttr_window_px
+from endostereo.matching.consensus import local_sttr_weight, sttr_offset_px, sttr_window_px
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
 
@@ -104,7 +104,8 @@ def test_consensus_rules_pixel_by_pixel():
     sgbm_d[2, 8:14] = np.nan  # no answer around the island
     sttr_occ = np.full((h, w), 0.1, np.float32)
     sttr_conf = np.full((h, w), 0.6, np.float32)
-    out = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, sttr_occ, sttr_conf), _result(sgbm_d, sgbm_occ))
+    out = ConsensusMatcher(None, None, agreed="mean", sttr_offset="none").combine(
+        _result(sttr_d, sttr_occ, sttr_conf), _result(sgbm_d, sgbm_occ))
     d = out.disparity_px
 
     smooth_rows = slice(0, 11)  # windows of rows 11 and 12 reach the rough rows
@@ -229,7 +230,7 @@ def test_consensus_thresholds_are_what_decides():
     ys, xs = np.mgrid[0:8, 0:8]
     sttr_noisy = sttr_d + np.where((xs + ys) % 2 == 0, 0.5, -0.5).astype(np.float32)  # no plane fits a checkerboard
     strict = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_noisy), _result(sgbm_d))
-    loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0, sttr_offset="none").combine(
+    loose = ConsensusMatcher(None, None, agreement_px=3.5, max_roughness_px=2.0, agreed="mean", sttr_offset="none").combine(
         _result(sttr_noisy), _result(sgbm_d))
     # 2.4 - 3.4 px apart and STTR too rough for 0.2 px: SGBM's answer, trusted; where SGBM has
     # none, STTR's rough one, untrusted.
@@ -357,10 +358,52 @@ def test_sttr_scales_setting_reads_a_list_or_text_and_refuses_what_no_run_can_us
 def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
     sttr_d = np.full((8, 8), 10.0, np.float32)
     sgbm_d = np.full((8, 8), 11.0, np.float32)
-    full = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
-    half = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
+    mean = ConsensusMatcher(None, None, agreed="mean", sttr_offset="none")
+    full = mean.combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    half = mean.combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
     np.testing.assert_allclose(full, 10.5, atol=1e-6)  # equal weights
     np.testing.assert_allclose(half, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # inverse variances 1 : 4
+
+
+def test_local_weight_is_the_inverse_variance_share_from_each_matchers_plane_fit():
+    rng = np.random.default_rng(8)
+    ys, xs = np.mgrid[0:30, 0:36].astype(np.float32)
+    surface = 25.0 + 0.4 * xs - 0.2 * ys
+    sttr_d = (surface + rng.normal(0, 0.05, surface.shape)).astype(np.float32)
+    sgbm_d = (surface + rng.normal(0, 0.4, surface.shape)).astype(np.float32)
+    sgbm_d[rng.random(surface.shape) < 0.15] = np.nan  # SGBM's holes: left out of its fits
+    sgbm_d[:, :4] = np.nan  # and too few answers for a fit: the prior weight
+    for k in (1, 2):
+        w = local_sttr_weight(plane_fit_residual_px(sttr_d), plane_fit_residual_px(sgbm_d), k)
+        assert w.shape == sttr_d.shape and w.dtype == np.float32
+        for y, x in [(5, 10), (15, 20), (29, 35), (0, 12), (22, 7)]:
+            var_sttr = _lstsq_rms(sttr_d, y, x, 2) ** 2 + (0.1 * k) ** 2
+            var_sgbm = _lstsq_rms(sgbm_d, y, x, 2) ** 2 + 0.1 ** 2
+            assert w[y, x] == pytest.approx(var_sgbm / (var_sttr + var_sgbm), abs=1e-4)
+        np.testing.assert_allclose(w[:, :2], 1.0 / (1 + k * k), atol=1e-6)
+    # STTR's noise is an eighth of SGBM's: away from the holes it carries most of the weight.
+    w = local_sttr_weight(plane_fit_residual_px(sttr_d), plane_fit_residual_px(sgbm_d), 1)
+    assert np.median(w[:, 8:]) > 0.85
+
+
+def test_local_mean_is_the_plain_mean_where_both_are_planar_and_leans_on_the_smoother():
+    ys, xs = np.mgrid[0:20, 0:24].astype(np.float32)
+    truth = 30.0 + 0.25 * xs
+    sttr_d = truth + 1.0  # planar, 1 px off
+    sgbm_d = truth.copy()
+    both_planar = {agreed: ConsensusMatcher(None, None, agreed=agreed, sttr_offset="none").combine(
+        _result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px for agreed in ("local", "mean")}
+    np.testing.assert_allclose(both_planar["local"], both_planar["mean"], atol=1e-5)
+    np.testing.assert_allclose(both_planar["local"], truth + 0.2, atol=1e-5)  # 1 : 4 at half size
+    # SGBM 0.5 px off a plane in a checkerboard: STTR, planar, is the smoother and counts more.
+    noisy = sgbm_d + np.where((xs + ys) % 2 == 0, 0.5, -0.5).astype(np.float32)
+    local = ConsensusMatcher(None, None, agreed="local", sttr_offset="none").combine(
+        _result(sttr_d), _result(noisy)).disparity_px
+    inner = (slice(3, -3), slice(3, -3))
+    w = local_sttr_weight(plane_fit_residual_px(sttr_d), plane_fit_residual_px(noisy), 1)
+    np.testing.assert_allclose(local[inner], (w * sttr_d + (1 - w) * noisy)[inner], atol=1e-5)
+    assert (w[inner] > 0.9).all()
+    assert np.abs(local - sttr_d)[inner].max() < 0.15  # (1 - w) of SGBM's 0.5 - 1.5 px away
 
 
 def test_sttr_matches_wide_pairs_at_a_whole_fraction_of_their_size():
@@ -389,13 +432,13 @@ def test_agreed_sgbm_keeps_sgbms_sub_pixel_value_where_the_two_agree():
     sttr_d = truth + 1.5  # roughly right: within the 2 px agreement, off by 1.5 px
     sgbm_d = truth + 0.125
     sgbm_d[:, :3] = np.nan  # SGBM silent: STTR's value there, whatever the rule
-    mean = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
+    mean = ConsensusMatcher(None, None, agreed="mean", sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
     kept = ConsensusMatcher(None, None, agreed="sgbm", sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d)).disparity_px
     np.testing.assert_array_equal(kept[:, 3:], sgbm_d[:, 3:])
     np.testing.assert_allclose(mean[:, 3:], truth[:, 3:] + (1.5 + 0.125) / 2, atol=1e-5)
     np.testing.assert_array_equal(kept[:, :3], sttr_d[:, :3])
     np.testing.assert_array_equal(mean[:, :3], sttr_d[:, :3])
-    with pytest.raises(ValueError, match="agreed must be one of mean, sgbm"):
+    with pytest.raises(ValueError, match="agreed must be one of local, mean, sgbm"):
         ConsensusMatcher(None, None, agreed="median")
 
 

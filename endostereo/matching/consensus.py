@@ -5,8 +5,10 @@ where it answers and silent on much of the tissue (docs/benchmarks.md, "Matchers
 that work so differently rarely make the same mistake, and STTR's wrong matches gather where its
 disparity is rough (depth edges, islands, noise), so per pixel:
 
-* both answer and agree within ``agreement_px``: their mean, weighted by inverse variance where
-  STTR worked at a fraction of the pair's size (their sub-pixel errors are largely independent);
+* both answer and agree within ``agreement_px``: their mean, each weighted by the inverse of its
+  local variance (:func:`local_sttr_weight`: how far each one's disparity around the pixel lies
+  off a plane, and STTR's working size), so the smoother of the two counts more where it is the
+  smoother (their sub-pixel errors are largely independent);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
   untrusted;
@@ -63,8 +65,8 @@ DEFAULT_ROUGHNESS_WINDOW = 5
 #: size the rule has nothing to compare.
 DEFAULT_MAX_SPREAD_PX = 2.0
 #: What the consensus keeps where STTR and SGBM agree (:class:`ConsensusMatcher` ``agreed``).
-AGREED_VALUES = ("mean", "sgbm")
-DEFAULT_AGREED = "mean"
+AGREED_VALUES = ("local", "mean", "sgbm")
+DEFAULT_AGREED = "local"
 #: Where SGBM searches in the consensus (:class:`ConsensusMatcher` ``sgbm_window``): "sttr", the
 #: disparities STTR finds in the pair, widened (:func:`sttr_window_px`); "range", SGBM's whole window.
 SGBM_WINDOWS = ("sttr", "range")
@@ -142,6 +144,40 @@ def plane_fit_residual_px(disparity_px: np.ndarray, window: int = DEFAULT_ROUGHN
     return np.where(ok, rms, np.nan).astype(np.float32)
 
 
+#: The smallest noise either matcher is credited with, px at its working size (a plane fit's
+#: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all gain on the tuning set;
+#: 0.1 the most (docs/reconstruct.md, "Decisions").
+_NOISE_FLOOR_PX = 0.1
+
+
+def local_sttr_weight(sttr_residual_px: np.ndarray, sgbm_residual_px: np.ndarray, downscale: int) -> np.ndarray:
+    """STTR's weight in the inverse-variance mean of the two disparities, per pixel.
+
+    Each matcher's variance at a pixel is the square of its plane-fit residual there
+    (:func:`plane_fit_residual_px` of its disparity: on a smooth surface both see the same shape,
+    so what lies off the plane is mostly the matcher's own noise) plus the square of a floor;
+    STTR's floor is ``downscale`` times SGBM's, as its errors are at 1/k of the pair's size. The
+    weight is ``var_sgbm / (var_sttr + var_sgbm)``: on a patch where both are planar,
+    1 / (1 + k^2) as with ``agreed="mean"``. Where a residual is undefined (NaN: fewer than 6
+    answers around) the weight is that prior one too. What this cannot see is an error both share
+    or one that is smooth (a bias over the patch): the offset rule (:func:`sttr_offset_px`) is
+    there for STTR's.
+
+    Args:
+        sttr_residual_px, sgbm_residual_px: H x W plane-fit residuals of each one's disparity, px
+            (NaN where undefined).
+        downscale: k, the factor STTR's working size lies below the pair's.
+    Returns:
+        H x W float32 in (0, 1): STTR's weight (SGBM's is 1 minus it).
+    """
+    floor_sgbm, floor_sttr = _NOISE_FLOOR_PX ** 2, (_NOISE_FLOOR_PX * downscale) ** 2
+    var_sttr = np.square(sttr_residual_px, dtype=np.float64) + floor_sttr
+    var_sgbm = np.square(sgbm_residual_px, dtype=np.float64) + floor_sgbm
+    weight = var_sgbm / (var_sttr + var_sgbm)
+    prior = 1.0 / (1.0 + downscale * downscale)
+    return np.where(np.isfinite(weight), weight, prior).astype(np.float32)
+
+
 def sttr_window_px(sttr: MatchResult) -> tuple[float, float] | None:
     """(smallest, largest) disparity, px, that SGBM searches for a pair STTR answered with
     ``sttr``: the 0.5 and 99.5 percentiles of its finite disparities, widened by a quarter of the
@@ -197,8 +233,10 @@ class ConsensusMatcher:
         roughness_window: side of that plane fit's neighbourhood, px (odd).
         max_spread_px: where STTR matched at several sizes, the largest spread of their
             disparities at which it still counts as smooth, px at STTR's working size.
-        agreed: the disparity kept where the two agree: "mean" (their inverse-variance
-            weighted mean) or "sgbm" (SGBM's sub-pixel value, STTR only vouching for it).
+        agreed: the disparity kept where the two agree: "local" (their mean weighted by the
+            inverse of each one's local variance, :func:`local_sttr_weight`), "mean" (weighted by
+            the working size alone, 1 : k^2) or "sgbm" (SGBM's sub-pixel value, STTR only
+            vouching for it).
         sgbm_window: where SGBM searches: "sttr", the disparities STTR found in the same pair
             (:func:`sttr_window_px`, within SGBM's own window: ``sgbm.within``), so no range is
             fixed in advance and SGBM searches no more than it must; "range", its whole window.
@@ -274,8 +312,9 @@ class ConsensusMatcher:
         maps at the pair's size (its spread, candidates and downscale are the defaults).
 
         ``sttr.downscale`` k: STTR worked at 1/k of the pair's size, so its disparity errors are
-        k times as large; where the two agree they are weighted by their inverse variances,
-        1 : k^2 (the plain mean at k = 1). ``sttr.spread_px``: how far apart STTR's answers at
+        k times as large; where the two agree they are weighted by their inverse variances
+        (``agreed="mean"``: 1 : k^2, the plain mean at k = 1; ``"local"``: each one's local
+        variance, with k in STTR's floor). ``sttr.spread_px``: how far apart STTR's answers at
         its several sizes lie, px of the pair (None: one size, no spread rule);
         ``max_spread_px`` applies to it at STTR's working size (spread / k). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
@@ -291,7 +330,8 @@ class ConsensusMatcher:
                 offset = sttr_offset_px(d_sttr, np.where(sgbm_answers, d_sgbm, np.nan), self.agreement_px)
                 d_sttr = d_sttr + np.float32(offset)
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
-            smooth = plane_fit_residual_px(d_sttr, self.roughness_window) <= self.max_roughness_px
+            sttr_residual = plane_fit_residual_px(d_sttr, self.roughness_window)
+            smooth = sttr_residual <= self.max_roughness_px
             if sttr.spread_px is not None:
                 smooth &= sttr.spread_px <= self.max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
@@ -300,6 +340,10 @@ class ConsensusMatcher:
         if self.agreed == "mean":
             w_sttr = np.float32(1.0 / (1.0 + k * k))
             disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
+        elif self.agreed == "local":
+            sgbm_residual = plane_fit_residual_px(np.where(sgbm_answers, d_sgbm, np.nan), self.roughness_window)
+            w_sttr = local_sttr_weight(sttr_residual, sgbm_residual, k)
+            disparity[agree] = w_sttr[agree] * d_sttr[agree] + (1 - w_sttr[agree]) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
         confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)

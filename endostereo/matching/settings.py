@@ -94,8 +94,9 @@ class MatchingSettings:
         help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX")
     agreed: str = option(
         DEFAULT_AGREED, "--agreed", choices=AGREED_VALUES,
-        help="sttr+sgbm: the disparity kept where the two agree: mean (their mean, weighted by inverse variance "
-             "where STTR ran at a fraction of the size) or sgbm (SGBM's sub-pixel value)")
+        help="sttr+sgbm: the disparity kept where the two agree: local (their mean, each weighted by the inverse "
+             "of its local noise: how far its disparity around the pixel lies off a plane), mean (weighted by STTR's "
+             "working size alone, 1 : k^2 at 1/k of the size) or sgbm (SGBM's sub-pixel value)")
     sttr_offset: str = option(
         DEFAULT_STTR_OFFSET, "--sttr-offset", choices=STTR_OFFSETS,
         help="sttr+sgbm: sgbm shifts STTR's disparity, per frame, by its median offset to SGBM where the two "
