@@ -136,11 +136,12 @@ class SavedMatches:
 def adapted_weights(case: Path, minutes: float, model: str) -> Path:
     """STTR adapted to ``case`` for ``minutes`` from ``model`` (as ``reconstruct --adapt`` does,
     with the adaptation's defaults), written once to CASE_adapted_MINUTES.pt beside the case and
-    reused by later rows and runs."""
+    reused by later rows and runs that start from the same ``model`` (its .json says which)."""
     from endostereo.train.adapt import AdaptConfig, adapt_recording
 
     weights = case.with_name(f"{case.name}_adapted_{minutes:g}.pt")
-    if not weights.is_file():
+    meta = weights.with_suffix(".json")
+    if not (weights.is_file() and meta.is_file() and json.loads(meta.read_text())["adapted_from"] == model):
         result = adapt_recording(case, weights, model=model, cfg=AdaptConfig(minutes=minutes), progress=False)
         print(f"{case.name}: adapted in {result.steps} steps, held-out score {result.score_before:.2f} -> "
               f"{result.score_after:.2f} %", flush=True)

@@ -145,8 +145,8 @@ def plane_fit_residual_px(disparity_px: np.ndarray, window: int = DEFAULT_ROUGHN
 
 
 #: The smallest noise either matcher is credited with, px at its working size (a plane fit's
-#: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all gain on the tuning set;
-#: 0.1 the most (docs/reconstruct.md, "Decisions").
+#: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all lower the tuning set's median
+#: mesh error; 0.1 the most (docs/reconstruct.md, "Decisions").
 _NOISE_FLOOR_PX = 0.1
 
 
@@ -325,9 +325,10 @@ class ConsensusMatcher:
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
+            sgbm_kept = np.where(sgbm_answers, d_sgbm, np.nan)  # its answers alone, NaN elsewhere
             offset = None
             if self.sttr_offset == "sgbm":
-                offset = sttr_offset_px(d_sttr, np.where(sgbm_answers, d_sgbm, np.nan), self.agreement_px)
+                offset = sttr_offset_px(d_sttr, sgbm_kept, self.agreement_px)
                 d_sttr = d_sttr + np.float32(offset)
             agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
             sttr_residual = plane_fit_residual_px(d_sttr, self.roughness_window)
@@ -341,8 +342,7 @@ class ConsensusMatcher:
             w_sttr = np.float32(1.0 / (1.0 + k * k))
             disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         elif self.agreed == "local":
-            sgbm_residual = plane_fit_residual_px(np.where(sgbm_answers, d_sgbm, np.nan), self.roughness_window)
-            w_sttr = local_sttr_weight(sttr_residual, sgbm_residual, k)
+            w_sttr = local_sttr_weight(sttr_residual, plane_fit_residual_px(sgbm_kept, self.roughness_window), k)
             disparity[agree] = w_sttr[agree] * d_sttr[agree] + (1 - w_sttr[agree]) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth

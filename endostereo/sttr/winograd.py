@@ -109,6 +109,29 @@ def _check(x: Tensor, u: Tensor, strip_rows: int) -> None:
         raise ValueError(f"strip_rows must be a positive multiple of 4 (one block is 4 rows), got {strip_rows}")
 
 
+def _check_destination(d: Destination, x: Tensor, in_place: bool) -> None:
+    """Refuse a destination the C code could not write safely: it writes through raw pointers, so
+    every write must land inside ``d.tensor``, and only :func:`run`'s in-place mode may share x."""
+    n, _, h, w = x.shape
+    sn, sr, sc = d.strides
+    (r_lo, r_hi), (c_lo, c_hi) = d.rows, d.cols
+    if d.tensor.dtype != torch.float32 or min(d.strides) < 0 or r_hi <= r_lo or c_hi <= c_lo:
+        raise ValueError(f"a Winograd destination needs a float32 map, strides >= 0 and rows and columns to "
+                         f"write, got {d.tensor.dtype}, strides {d.strides}, rows {d.rows}, columns {d.cols}")
+    if d.bias is not None and (d.bias.dtype != torch.float32 or d.bias.shape != (d.channels,)
+                               or not d.bias.is_contiguous()):
+        raise ValueError(f"a Winograd destination's bias must be {d.channels} contiguous float32 values, got "
+                         f"{tuple(d.bias.shape)} {d.bias.dtype}")
+    if not in_place and d.tensor.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
+        raise ValueError("a Winograd destination shares its input's memory: pass in_place=True (conv3x3_)")
+    first = d.offset + r_lo * sr + c_lo * sc
+    last = d.offset + (n - 1) * sn + (r_hi - 1) * sr + (c_hi - 1) * sc + d.channels - 1
+    if not (d.tensor.is_contiguous(memory_format=torch.channels_last) or d.tensor.is_contiguous()) \
+            or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
+        raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
+                         f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
+
+
 def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = False,
         strip_rows: int = STRIP_ROWS, vector_lanes: int | None = None,
         input_affine: tuple[Tensor, Tensor] | None = None) -> None:
@@ -118,8 +141,8 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     its outputs are written, and the strip's last row is kept as it was, since the next strip's
     blocks still read it (their row above). Without ``in_place`` no destination may share x's
     memory. Every tensor is on the CPU; the C code writes through raw pointers, so every write is
-    checked to land inside its destination first. ``vector_lanes``: the build to run (8 or 16; None: the widest that runs
-    here). ``input_affine``: (scale, shift), C_in floats each: the convolution reads
+    checked to land inside its destination first (:func:`_check_destination`). ``vector_lanes``:
+    the build to run (8 or 16; None: the widest that runs here). ``input_affine``: (scale, shift), C_in floats each: the convolution reads
     ``relu(scale x + shift)`` per channel instead of x (a normalisation and ReLU folded into its
     input; the zero padding stays zero)."""
     _check(x, u, strip_rows)
@@ -137,24 +160,8 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
     tensors = [x, u] + [d.tensor for d in destinations] + [d.bias for d in destinations if d.bias is not None]
     if any(t.device.type != "cpu" for t in tensors):
         raise ValueError("the Winograd convolution runs on CPU tensors only")
-    for d in destinations:  # the C code writes through raw pointers: every write must land inside
-        sn, sr, sc = d.strides
-        (r_lo, r_hi), (c_lo, c_hi) = d.rows, d.cols
-        if d.tensor.dtype != torch.float32 or min(d.strides) < 0 or r_hi <= r_lo or c_hi <= c_lo:
-            raise ValueError(f"a Winograd destination needs a float32 map, strides >= 0 and rows and columns to "
-                             f"write, got {d.tensor.dtype}, strides {d.strides}, rows {d.rows}, columns {d.cols}")
-        if d.bias is not None and (d.bias.dtype != torch.float32 or d.bias.shape != (d.channels,)
-                                   or not d.bias.is_contiguous()):
-            raise ValueError(f"a Winograd destination's bias must be {d.channels} contiguous float32 values, got "
-                             f"{tuple(d.bias.shape)} {d.bias.dtype}")
-        if not in_place and d.tensor.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
-            raise ValueError("a Winograd destination shares its input's memory: pass in_place=True (conv3x3_)")
-        first = d.offset + r_lo * sr + c_lo * sc
-        last = d.offset + (n - 1) * sn + (r_hi - 1) * sr + (c_hi - 1) * sc + d.channels - 1
-        if not (d.tensor.is_contiguous(memory_format=torch.channels_last) or d.tensor.is_contiguous()) \
-                or r_lo < 0 or c_lo < 0 or r_hi > h or c_hi > w or first < 0 or last >= d.tensor.numel():
-            raise ValueError(f"a Winograd destination writes outside its {tuple(d.tensor.shape)} map: rows "
-                             f"{d.rows}, columns {d.cols}, offset {d.offset}, strides {d.strides}")
+    for d in destinations:
+        _check_destination(d, x, in_place)
     kernels = winograd_library(width)
     scale = shift = None
     if input_affine is not None:
@@ -171,20 +178,20 @@ def run(x: Tensor, u: Tensor, destinations: list[Destination], in_place: bool = 
         tile_rows = (min(strip_rows, h - r0) + 3) // 4
         tiles = n * tile_rows * tile_cols
         v = torch.empty(tiles, 36, c_in)
-        kernels.transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in, r0,
-                     tile_rows, tile_cols, 0 if scale is None else scale.data_ptr(),
-                     0 if shift is None else shift.data_ptr(), threads)
+        kernels.transform_in(x.data_ptr(), 0 if above is None else above.data_ptr(), v.data_ptr(), n, h, w, c_in,
+                             r0, tile_rows, tile_cols, 0 if scale is None else scale.data_ptr(),
+                             0 if shift is None else shift.data_ptr(), threads)
         m = torch.empty(tiles, 36, c_out)
         kernels.products(v.data_ptr(), u.data_ptr(), m.data_ptr(), tiles, c_in, c_out, threads)
         del v
         if in_place:
-            last = r0 + strip_rows - 1
-            above = x[:, :, last].permute(0, 2, 1).clone(memory_format=torch.contiguous_format) \
-                if last < h - 1 else None
+            strip_last = r0 + strip_rows - 1
+            above = x[:, :, strip_last].permute(0, 2, 1).clone(memory_format=torch.contiguous_format) \
+                if strip_last < h - 1 else None
         for d in destinations:
             kernels.transform_out(m.data_ptr(), c_out, d.c0, d.tensor.data_ptr(), d.offset, *d.strides,
-                          0 if d.bias is None else d.bias.data_ptr(), n, d.channels, r0, tile_rows, tile_cols,
-                          *d.rows, *d.cols, int(d.accumulate), int(d.relu), threads)
+                                  0 if d.bias is None else d.bias.data_ptr(), n, d.channels, r0, tile_rows,
+                                  tile_cols, *d.rows, *d.cols, int(d.accumulate), int(d.relu), threads)
 
 
 def _whole(y: Tensor, c0: int = 0, **kw) -> Destination:
@@ -213,7 +220,7 @@ def batch_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tu
     torch's float32 one: the values differ from :meth:`~BatchStatNorm2d.forward` within float32
     rounding)."""
     n, c, h, w = x.shape
-    width = lanes(c) if c % 8 == 0 else None
+    width = lanes(c)
     if width is None or not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32:
         raise ValueError(f"batch_norm_affine needs a channels-last float32 map with channels in a multiple of 8, "
                          f"got {tuple(x.shape)}, {x.dtype}")
