@@ -1,11 +1,12 @@
 """The report set against SGBM: data no default was chosen on, in one command.
 
     python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
+                                     [--part heldout|heldout_1280|near|shared ...]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
 
 * ``endostereo evaluate`` on the shared real samples (Middlebury 2014, Scene Flow, SCARED), with
-  the default STTR, the default consensus (``sttr+sgbm``, scored dense) and SGBM: 3 px error, EPE,
+  the consensus (``sttr+sgbm``, scored dense: evaluate's default), STTR and SGBM: 3 px error,
   occlusion IoU (``report_shared``);
 * ``benchmarks/matchers.py --family heldout``: endoscope recordings rendered unlike the training
   data and the tuning set (``endostereo synth --family heldout``: other geometry, solid textures,
@@ -21,7 +22,8 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
-``--quick`` runs two held-out cases of three frames (a check that everything runs, not figures).
+``--quick`` runs two held-out cases of three frames (a check that everything runs, not figures);
+``--part`` runs only the parts named (each still writes its own result).
 """
 from __future__ import annotations
 
@@ -35,12 +37,16 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLES = (("middlebury2014_motorcycle_quarter", "middlebury"), ("sceneflow_flyingthings3d_A0032_0006", "sceneflow"),
            ("scared_d1_keyframe1_rectified", "scared"))
 MATCHERS = ("sttr", "sttr+sgbm", "sgbm")
+#: The matcher ``endostereo evaluate`` scores when none is named.
+EVALUATE_MATCHER = "sttr+sgbm"
 #: The four held-out seeds of 4 - 39 with the largest disparities (95th percentile over a fifth of
 #: the image width in their first frame), nearest tissue first.
 NEAR_SEEDS = (12, 37, 10, 17)
 #: The held-out recordings at 640 x 512 are also reconstructed after ``reconstruct --adapt`` for
 #: this many minutes (each adapted once; the weights stay beside the case for later runs).
 ADAPT_MINUTES = 5.0
+#: The parts of the set, in the order they run (``--part``).
+PARTS = ("heldout", "heldout_1280", "near", "shared")
 
 
 def _evaluate(path: Path, dataset: str, matcher: str) -> dict:
@@ -57,7 +63,8 @@ def shared_samples(shared: Path) -> None:
         scores = {d: _evaluate(shared / folder, d, matcher) for folder, d in SAMPLES if (shared / folder).is_dir()}
         cells = [f"{scores[d]['px3_error']:.2f}" if d in scores and "px3_error" in scores[d] else "-" for _, d in SAMPLES[:2]]
         cells.append(f"{scores['scared']['occ_iou']:.3f}" if "scared" in scores else "-")
-        print(" | ".join(f"{c:>14}" for c in (matcher, *cells)))
+        label = f"{matcher} (default)" if matcher == EVALUATE_MATCHER else matcher
+        print(" | ".join(f"{c:>14}" for c in (label, *cells)))
 
 
 def heldout(out: Path, cases: int, frames: int, size: str, name: str, adapt_minutes: float | None = None) -> None:
@@ -85,13 +92,20 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="cases and runs")
     parser.add_argument("--cases", type=int, default=8, help="held-out recordings at 640 x 512 (half as many at 1280 x 1024)")
     parser.add_argument("--quick", action="store_true", help="two cases of three frames: a check, not figures")
+    parser.add_argument("--part", action="append", choices=PARTS, default=None,
+                        help="run only this part of the set (repeatable; default: all of them)")
     args = parser.parse_args()
+    parts = args.part or PARTS
     cases, frames = (2, 3) if args.quick else (args.cases, 5)
     suffix = "_quick" if args.quick else ""
-    heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix, None if args.quick else ADAPT_MINUTES)
-    heldout(args.out, max(1, cases // 2), frames, "1280x1024", "report_heldout_1280" + suffix)
-    near(args.out, 3 if args.quick else 4, "report_near_1280" + suffix)
-    shared_samples(args.shared)
+    if "heldout" in parts:
+        heldout(args.out, cases, frames, "640x512", "report_heldout" + suffix, None if args.quick else ADAPT_MINUTES)
+    if "heldout_1280" in parts:
+        heldout(args.out, max(1, cases // 2), frames, "1280x1024", "report_heldout_1280" + suffix)
+    if "near" in parts:
+        near(args.out, 3 if args.quick else 4, "report_near_1280" + suffix)
+    if "shared" in parts:
+        shared_samples(args.shared)
 
 
 if __name__ == "__main__":

@@ -281,9 +281,22 @@ def test_evaluate_matches_wide_pairs_at_a_fraction_of_their_size_when_asked(tmp_
     assert main(["evaluate", str(shared_path("data", "middlebury2014_motorcycle_quarter")), "--dataset", "middlebury",
                  "--sttr-max-width", "400", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["matcher"]["max_width_px"] == 400
+    assert report["matcher"]["name"] == "sttr+sgbm"  # reconstruct's matcher unless told otherwise
+    assert report["matcher"]["sttr"]["max_width_px"] == 400
     # At half size the disparities are still found: far from the 91 % of a matcher that fails.
     assert report["total"]["px3_error"] < 40 and report["total"]["density"] > 90
+
+
+def test_evaluate_bounds_sgbm_by_half_the_width_in_the_consensus_and_by_the_flag_otherwise():
+    from types import SimpleNamespace
+
+    from endostereo.cli.evaluate import SGBM_MAX_DISPARITY, _sgbm_window
+
+    pairs = [SimpleNamespace(left=np.zeros((100, 741, 3), np.uint8))]
+    assert _sgbm_window("sttr+sgbm", None, pairs) == ((0, 370), 741)  # STTR's window, at most W / 2
+    assert _sgbm_window("sgbm", None, pairs) == ((0, SGBM_MAX_DISPARITY - 1), None)
+    assert _sgbm_window("sttr+sgbm", 100, pairs) == ((0, 111), None)  # the flag, rounded up to 16
+    assert _sgbm_window("sttr", 200, pairs) == ((0, 207), None)
 
 
 #: What the shipped weights must reach: a plain OpenCV SGBM's 3 px errors on the two samples with

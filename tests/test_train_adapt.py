@@ -203,7 +203,9 @@ def test_evaluate_adapt_reports_before_and_after(tmp_path):
     assert code == 0
     report = json.loads(out.read_text())
     assert set(report["before"]) == set(report["total"]) and report["adaptation"]["steps"] == 1
-    assert 5 < report["before"]["px3_error"] < 30
+    assert report["matcher"]["name"] == "sttr+sgbm"  # adapted STTR, checked by SGBM as reconstruct does
+    # The shared samples' bar for the default (docs/model-card.md): a 3 px error below 10 %.
+    assert 0 < report["before"]["px3_error"] < 10
     # Unless the step scored better on the held-out measure, the scores after are those before.
     if not report["adaptation"]["improved"]:
         assert report["total"] == report["before"]

@@ -9,9 +9,13 @@ from endostereo.cli._args import add_group, given_settings
 from endostereo.cli.adapt import add_adapt_arguments, config_from_args
 from endostereo.matching.settings import MatchingSettings
 
-#: Where evaluate's matching defaults differ from reconstruct's: STTR alone (``sttr+sgbm`` is
-#: scored dense, its untrusted pixels too, as STTR's unconfident ones are), at full size.
-EVALUATE_DEFAULTS = {"matcher": "sttr", "sttr_max_width": 0}
+#: Where evaluate's matching defaults differ from reconstruct's: every pair at full size. The
+#: matcher is reconstruct's, STTR checked by SGBM, scored dense (its untrusted pixels too, as
+#: STTR's unconfident ones are); ``--matcher sttr --sttr-scales 1 --sttr-refine 0`` scores the
+#: network alone (docs/model-card.md).
+EVALUATE_DEFAULTS = {"sttr_max_width": 0}
+#: SGBM's search range with ``--matcher sgbm`` when ``--max-disparity`` is not given, px.
+SGBM_MAX_DISPARITY = 128
 
 EPILOG = """\
 examples:
@@ -54,12 +58,13 @@ def register(subparsers) -> None:
     p.add_argument("--dataset", required=True, choices=("middlebury", "sceneflow", "kitti", "scared", "servct", "generic"),
                    help="scared: a keyframe folder as downloaded (depth error in mm), or STTR's rectified "
                         "SCARED sample (disparity and occlusion); servct: SERV-CT experiments")
-    # The matching group of reconstruct, with evaluate's defaults for disparity datasets (STTR alone,
-    # always at full size); depth datasets take reconstruct's, as their depth is reconstruct's.
+    # The matching group of reconstruct, with evaluate's defaults for disparity datasets (every pair
+    # at full size); depth datasets take reconstruct's, as their depth is reconstruct's.
     add_group(p, MatchingSettings, "matching", defaults=EVALUATE_DEFAULTS)
-    p.add_argument("--max-disparity", type=int, default=128,
-                   help="SGBM search range, px, rounded up to 16 (default 128; SCARED keyframes and SERV-CT: SGBM "
-                        "searches the rig's plausible depth range instead, as reconstruct does)")
+    p.add_argument("--max-disparity", type=int, default=None, metavar="PX",
+                   help=f"SGBM searches 0 .. PX, rounded up to 16. Default: with --matcher sgbm {SGBM_MAX_DISPARITY}; "
+                        "with sttr+sgbm the disparities STTR finds in each pair, up to half its width (no fixed "
+                        "range, as reconstruct); SCARED keyframes and SERV-CT: the rig's plausible depth range")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
     add_adapt_arguments(p)
@@ -83,22 +88,21 @@ def run(args) -> int:
         raise InputError(f"--dataset {args.dataset} scores one folder; got {len(args.paths)}")
     data = FolderStereoDataset(args.paths[0], args.dataset)
     extra: dict = {}
-    # SGBM searches 0 .. --max-disparity rounded up to 16, over the whole width.
-    window_px = (0, -(-args.max_disparity // 16) * 16 - 1)
+    window_px, image_width = _sgbm_window(settings.matcher, args.max_disparity, data)
     network = None
     if args.adapt is not None:  # adaptation needs the network itself
         from endostereo import sttr
 
         network = sttr.load(settings.model, device=torch_device("auto"))
-    matcher = build_matcher(settings, window_px, network=network)
+    matcher = build_matcher(settings, window_px, image_width=image_width, network=network)
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
 
         samples = [data[i] for i in range(len(data))]
         extra["before"] = evaluate(matcher, samples).total
-        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(args.max_disparity))
+        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(args.max_disparity or SGBM_MAX_DISPARITY))
         result = adapt(network, [(s.left, s.right) for s in samples], cfg)
-        matcher = build_matcher(settings, window_px, network=result.model)
+        matcher = build_matcher(settings, window_px, image_width=image_width, network=result.model)
         extra["adaptation"] = result.to_dict()
     report = evaluate(matcher, (data[i] for i in range(len(data))))
     text = json.dumps({"matcher": matcher.describe(),
@@ -108,6 +112,20 @@ def run(args) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(text + "\n")
     return 0
+
+
+def _sgbm_window(matcher: str, max_disparity_px: int | None, data) -> tuple[tuple[int, int], int | None]:
+    """(smallest, largest) disparity SGBM may search, px, and the width that caps it (None: no cap).
+
+    Given ``--max-disparity``: 0 .. it, rounded up to 16. Otherwise SGBM alone searches 0 ..
+    :data:`SGBM_MAX_DISPARITY`; in the consensus it searches what STTR finds in each pair
+    (``--sgbm-window sttr``) within 0 .. half the first pair's width, the largest disparity at
+    which the two views still share half the frame, as ``reconstruct`` bounds it."""
+    if max_disparity_px is None and matcher == "sttr+sgbm" and len(data):
+        width = int(data[0].left.shape[1])
+        return (0, width // 2), width
+    limit = SGBM_MAX_DISPARITY if max_disparity_px is None else max_disparity_px
+    return (0, -(-limit // 16) * 16 - 1), None
 
 
 def _scored_in_depth(paths: list[str], dataset: str) -> bool:
