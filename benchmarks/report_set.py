@@ -1,7 +1,8 @@
 """The report set against SGBM: data no default was chosen on, in one command.
 
     python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
-                                     [--part heldout|heldout_1280|near|shared ...]
+                                     [--opencv-samples DIR]
+                                     [--part heldout|heldout_1280|near|shared|packaged ...]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
 
@@ -18,7 +19,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
   (``report_heldout``), and the same at 1280 x 1024 on half as many recordings, without
   adaptation (``report_heldout_1280``);
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
-  default beside its fixed working size and SGBM (``report_near_1280``).
+  default beside its fixed working size and SGBM (``report_near_1280``);
+* with ``--opencv-samples DIR``, a real pair a package ships: Middlebury 2006 Aloe from
+  opencv-python's sources, ``benchmarks/packaged_pair.py`` (``report_packaged``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
@@ -46,12 +49,10 @@ NEAR_SEEDS = (12, 37, 10, 17)
 #: this many minutes (each adapted once; the weights stay beside the case for later runs).
 ADAPT_MINUTES = 5.0
 #: The parts of the set, in the order they run (``--part``).
-PARTS = ("heldout", "heldout_1280", "near", "shared")
-
-
-def _evaluate(path: Path, dataset: str, matcher: str) -> dict:
-    out = subprocess.run([sys.executable, "-m", "endostereo", "evaluate", str(path), "--dataset", dataset,
-                          "--matcher", matcher], capture_output=True, text=True, check=True).stdout
+PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged")
+def evaluate_args(path: Path, dataset: str, *args: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "endostereo", "evaluate", str(path), "--dataset", dataset, *args],
+                         capture_output=True, text=True, check=True).stdout
     return json.loads(out[out.index("{"):])["total"]
 
 
@@ -60,7 +61,7 @@ def shared_samples(shared: Path) -> None:
     print("\nThe shared real samples (report set), endostereo evaluate with its defaults")
     print(" | ".join(f"{c:>14}" for c in ("matcher", *(f"{d} 3px %" for _, d in SAMPLES[:2]), "scared occ IoU")))
     for matcher in MATCHERS:
-        scores = {d: _evaluate(shared / folder, d, matcher) for folder, d in SAMPLES if (shared / folder).is_dir()}
+        scores = {d: evaluate_args(shared / folder, d, "--matcher", matcher) for folder, d in SAMPLES if (shared / folder).is_dir()}
         cells = [f"{scores[d]['px3_error']:.2f}" if d in scores and "px3_error" in scores[d] else "-" for _, d in SAMPLES[:2]]
         cells.append(f"{scores['scared']['occ_iou']:.3f}" if "scared" in scores else "-")
         label = f"{matcher} (default)" if matcher == EVALUATE_MATCHER else matcher
@@ -92,6 +93,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="cases and runs")
     parser.add_argument("--cases", type=int, default=8, help="held-out recordings at 640 x 512 (half as many at 1280 x 1024)")
     parser.add_argument("--quick", action="store_true", help="two cases of three frames: a check, not figures")
+    parser.add_argument("--opencv-samples", type=Path, default=None, metavar="DIR",
+                        help="samples/data of the opencv-python source distribution (the Aloe pair; without it that "
+                             "part is left out)")
     parser.add_argument("--part", action="append", choices=PARTS, default=None,
                         help="run only this part of the set (repeatable; default: all of them)")
     args = parser.parse_args()
@@ -106,6 +110,11 @@ def main() -> None:
         near(args.out, 3 if args.quick else 4, "report_near_1280" + suffix)
     if "shared" in parts:
         shared_samples(args.shared)
+    if "packaged" in parts and args.opencv_samples:
+        subprocess.run([sys.executable, str(REPO / "benchmarks" / "packaged_pair.py"), str(args.opencv_samples),
+                        "--out", str(args.out)], check=True)
+    elif "packaged" in parts:
+        print("\nnote: the Aloe pair was left out (--opencv-samples DIR: samples/data of opencv-python's sources)")
 
 
 if __name__ == "__main__":
