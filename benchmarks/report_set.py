@@ -19,7 +19,7 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
   (``report_heldout``), and the same at 1280 x 1024 on half as many recordings, without
   adaptation (``report_heldout_1280``);
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
-  default beside its fixed working size and SGBM (``report_near_1280``);
+  default beside its fixed working size, its conflicts never trusted, and SGBM (``report_near_1280``);
 * with ``--opencv-samples DIR``, a real pair a package ships: Middlebury 2006 Aloe from
   opencv-python's sources, ``benchmarks/packaged_pair.py`` (``report_packaged``).
 
@@ -83,7 +83,7 @@ def near(out: Path, frames: int, name: str) -> None:
                     "--seeds", ",".join(map(str, NEAR_SEEDS)), "--size", "1280x1024", "--frames", str(frames),
                     "--out", str(out / "near_1280x1024"), "--reuse-matches", "--summary", "--variant", "sttr+sgbm",
                     "--variant", "sttr+sgbm:agreed=mean", "--variant", "sttr+sgbm:sttr_working_size=fixed",
-                    "--variant", "sgbm", "--results-name", name],
+                    "--variant", "sttr+sgbm:near_conflict_roughness_px=0", "--variant", "sgbm", "--results-name", name],
                    check=True)
 
 

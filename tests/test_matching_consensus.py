@@ -248,6 +248,32 @@ def test_consensus_thresholds_are_what_decides():
         ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d[:4]))
 
 
+def test_a_conflict_is_trusted_to_sttr_only_where_it_lies_on_a_plane_within_the_conflict_roughness():
+    h, w = 12, 20
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    sttr_d = 30.0 + 0.4 * xs - 0.2 * ys  # a plane: residual 0
+    ripple = np.where((xs + ys) % 2 == 0, 0.1, -0.1).astype(np.float32)
+    sttr_d[:, 10:] += ripple[:, 10:]  # right half: +-0.1 px off the plane, smooth for 0.2 px, not for 0.05
+    sgbm_d = sttr_d + 5.0  # SGBM disagrees everywhere by 5 px
+    residual = plane_fit_residual_px(sttr_d)
+    assert residual[:, :8].max() < 1e-3 and residual[:, 12:].min() > 0.05  # what each half is
+    sttr_conf = np.full((h, w), 0.6, np.float32)
+    never = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, confidence=sttr_conf), _result(sgbm_d))
+    planar = ConsensusMatcher(None, None, sttr_offset="none").combine(
+        _result(sttr_d, confidence=sttr_conf), _result(sgbm_d), conflict_roughness_px=0.05)
+    # The default: every conflict is SGBM's value, untrusted.
+    np.testing.assert_array_equal(never.disparity_px, sgbm_d)
+    assert (never.confidence == 0).all()
+    # Within 0.05 px of a plane: STTR's value with STTR's confidence; elsewhere as before.
+    wins = residual <= 0.05
+    np.testing.assert_array_equal(planar.disparity_px[wins], sttr_d[wins])
+    np.testing.assert_array_equal(planar.confidence[wins], sttr_conf[wins])
+    np.testing.assert_array_equal(planar.disparity_px[~wins], sgbm_d[~wins])
+    assert (planar.confidence[~wins] == 0).all() and wins[:, :8].all() and not wins[:, 12:].any()
+    with pytest.raises(ValueError, match="near_conflict_roughness_px"):
+        ConsensusMatcher(None, None, near_conflict_roughness_px=-1)
+
+
 def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     """Real SGBM on the square scene, against a second matcher that is right on the wall and wrong
     on the square (smooth, 5 px off): the consensus keeps the wall, trusts nothing inside the square
@@ -598,6 +624,32 @@ def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
         np.testing.assert_allclose(first.disparity_px, plane + shift, atol=1e-6)
         np.testing.assert_allclose(second.disparity_px, plane + shift, atol=1e-6)
         assert (base.calls, step1.calls, step2.calls) == ((1, 1, 2) if kept_steps == 2 else (1, 2, 1))
+
+
+def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepped_down():
+    # SGBM is silent on three quarters of the frame and 5 px off the plane on the last quarter. At
+    # 1/2 STTR's sizes spread 10 px (rough): only SGBM's quarter is trusted; at 1/3 they agree, the
+    # silent part is trusted and the size steps down. Then the planar STTR wins the conflicts.
+    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
+    plane = 30.0 + 0.5 * xs
+    sgbm_d = np.where(xs >= 18, plane + np.float32(0.25 + 5.0), np.nan).astype(np.float32)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    quarter = xs >= 18
+    for near_px, steps_down in ((0.015, True), (0.0, True), (0.015, False)):
+        base = Counted(_result(plane, spread_px=np.full(plane.shape, 10.0 if steps_down else 0.0, np.float32),
+                               downscale=2))
+        coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
+        matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
+                                   near_conflict_roughness_px=near_px)
+        for frame in (matcher.match(pair, pair), matcher.match(pair, pair)):
+            assert matcher.chose_coarser is steps_down
+            trusted = frame.confidence > 0
+            if steps_down and near_px > 0:  # the first frame too, after its size was chosen
+                np.testing.assert_allclose(frame.disparity_px, plane + 0.25, atol=1e-6)
+                assert trusted.all()
+            else:
+                assert not trusted[quarter].any() and trusted[~quarter].all()
+                np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
 
 
 def test_a_pair_matched_at_its_own_size_never_tries_a_smaller_one():

@@ -11,7 +11,8 @@ disparity is rough (depth edges, islands, noise), so per pixel:
   smoother (their sub-pixel errors are largely independent);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
-  untrusted;
+  untrusted, except near tissue: once the working size stepped down (``sttr_coarser``), STTR's
+  value, trusted, where its disparity lies within ``near_conflict_roughness_px`` of a plane;
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
@@ -31,7 +32,9 @@ it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted
 positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
 the two conflict and STTR is smooth, SGBM was wrong less often than STTR when this was measured,
 hence SGBM's value there; with STTR shifted onto SGBM STTR's is now the closer one there, but
-trusting it cost the held-out meshes accuracy (docs/reconstruct.md, "Conflicts stay untrusted").
+trusting it everywhere cost the meshes accuracy: it is trusted only near tissue, and only where
+STTR is far flatter than ``max_roughness_px`` asks (docs/reconstruct.md, "Conflicts stay untrusted,
+except near tissue where STTR is planar").
 
 The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
 everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
@@ -64,6 +67,11 @@ DEFAULT_ROUGHNESS_WINDOW = 5
 #: px: where they spread further it counts as rough (docs/reconstruct.md, "Decisions"). With one
 #: size the rule has nothing to compare.
 DEFAULT_MAX_SPREAD_PX = 2.0
+#: Near tissue (the working size stepped down, :attr:`ConsensusMatcher.coarser_steps` > 0), where the
+#: two disagree and STTR's disparity lies within this of a plane around the pixel (RMS, px at the
+#: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
+#: docs/reconstruct.md, "Decisions"); 0: conflicts are never trusted.
+DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX = 0.015
 #: What the consensus keeps where STTR and SGBM agree (:class:`ConsensusMatcher` ``agreed``).
 AGREED_VALUES = ("local", "mean", "sgbm")
 DEFAULT_AGREED = "local"
@@ -251,6 +259,10 @@ class ConsensusMatcher:
             near tissue puts disparities beyond what the network matches well at the larger size,
             where its sizes disagree and the consensus trusts little; smaller they agree again.
         size_margin: that margin, a share of the frame's pixels.
+        near_conflict_roughness_px: once a smaller working size was kept, in a conflict (both
+            answer, they disagree, STTR smooth) STTR's value is trusted where its plane-fit
+            residual is at most this, px (:meth:`combine`'s ``conflict_roughness_px``; 0: never).
+            Near tissue SGBM's answers at 100 - 400 px of disparity are mostly the wrong ones.
     """
 
     name = "sttr+sgbm"
@@ -261,7 +273,8 @@ class ConsensusMatcher:
                  max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
                  sttr_coarser: Matcher | Sequence[Matcher] | None = None,
-                 size_margin: float = DEFAULT_SIZE_MARGIN) -> None:
+                 size_margin: float = DEFAULT_SIZE_MARGIN,
+                 near_conflict_roughness_px: float = DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX) -> None:
         if sttr_offset not in STTR_OFFSETS:
             raise ValueError(f"sttr_offset must be one of {', '.join(STTR_OFFSETS)}, got {sttr_offset!r}")
         if sgbm_window not in SGBM_WINDOWS:
@@ -276,11 +289,14 @@ class ConsensusMatcher:
             raise ValueError(f"roughness_window must be odd and at least 3, got {roughness_window}")
         if not max_spread_px >= 0:
             raise ValueError(f"max_spread_px must be >= 0, got {max_spread_px}")
+        if not near_conflict_roughness_px >= 0:
+            raise ValueError(f"near_conflict_roughness_px must be >= 0, got {near_conflict_roughness_px}")
         self.sttr, self.sgbm = sttr, sgbm
         self.agreement_px = float(agreement_px)
         self.max_roughness_px = float(max_roughness_px)
         self.roughness_window = int(roughness_window)
         self.max_spread_px = float(max_spread_px)
+        self.near_conflict_roughness_px = float(near_conflict_roughness_px)
         self.agreed = agreed
         self.sgbm_window = sgbm_window
         self.sttr_offset = sttr_offset
@@ -301,13 +317,14 @@ class ConsensusMatcher:
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
+                "near_conflict_roughness_px": self.near_conflict_roughness_px,
                 "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset,
                 "sttr_working_size": "auto" if self.sttr_coarser else "fixed",
                 **({"size_margin": self.size_margin, "chose_coarser": self.chose_coarser,
                     "coarser_steps": self.coarser_steps} if self.sttr_coarser else {}),
                 "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult) -> MatchResult:
+    def combine(self, sttr: MatchResult, sgbm: MatchResult, conflict_roughness_px: float = 0.0) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns), H x W
         maps at the pair's size (its spread, candidates and downscale are the defaults).
 
@@ -319,7 +336,9 @@ class ConsensusMatcher:
         ``max_spread_px`` applies to it at STTR's working size (spread / k). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
         every rule (and the value kept) sees the shifted disparity; the result's
-        ``sttr_offset_px`` is that shift (None with ``"none"``)."""
+        ``sttr_offset_px`` is that shift (None with ``"none"``). ``conflict_roughness_px`` > 0:
+        where the two disagree and STTR's plane-fit residual is at most this, px, STTR's value,
+        trusted (what :meth:`match` asks near tissue, ``near_conflict_roughness_px``)."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
@@ -345,6 +364,11 @@ class ConsensusMatcher:
             w_sttr = local_sttr_weight(sttr_residual, plane_fit_residual_px(sgbm_kept, self.roughness_window), k)
             disparity[agree] = w_sttr[agree] * d_sttr[agree] + (1 - w_sttr[agree]) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
+        if conflict_roughness_px > 0:
+            with np.errstate(invalid="ignore"):
+                sttr_wins = conflict & (sttr_residual <= conflict_roughness_px)
+            disparity[sttr_wins] = d_sttr[sttr_wins]
+            conflict &= ~sttr_wins
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
         confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence,
@@ -360,10 +384,14 @@ class ConsensusMatcher:
             except ValueError:  # STTR's disparities lie outside SGBM's window: its whole window
                 pass
         sgbm_result = sgbm.match(left_rect, right_rect)
-        result = self.combine(sttr, sgbm_result)
         if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
-            result = self._choose_working_size(left_rect, right_rect, sttr, sgbm_result, result)
-        return result
+            return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result, self.combine(sttr, sgbm_result))
+        return self.combine(sttr, sgbm_result, self._conflict_roughness_px())
+
+    def _conflict_roughness_px(self) -> float:
+        """The conflict rule :meth:`combine` applies: ``near_conflict_roughness_px`` once the
+        working size stepped down for near tissue, else none (0)."""
+        return self.near_conflict_roughness_px if self.chose_coarser else 0.0
 
     def _choose_working_size(self, left_rect: np.ndarray, right_rect: np.ndarray, sttr: MatchResult,
                              sgbm_result: MatchResult, result: MatchResult) -> MatchResult:
@@ -371,19 +399,20 @@ class ConsensusMatcher:
         reached while each step gains ``size_margin`` of the frame trusted; that size matches
         every later pair."""
         first_share = share = trusted_share(result)
-        downscale, steps = sttr.downscale, 0
+        downscale, steps, chosen = sttr.downscale, 0, sttr
         for step, candidate in enumerate(self.sttr_coarser, 1):
             coarse = candidate.match(left_rect, right_rect)
             if coarse.downscale <= downscale:  # no smaller size for this pair
                 break
-            other = self.combine(coarse, sgbm_result)
+            other = self.combine(coarse, sgbm_result)  # sizes compared by the same rules, conflicts untrusted
             other_share = trusted_share(other)
             if other_share < share + self.size_margin:
                 break
-            result, share, downscale, steps = other, other_share, coarse.downscale, step
+            result, share, downscale, steps, chosen = other, other_share, coarse.downscale, step, coarse
         self.coarser_steps = steps
         if steps:
             self._working = self.sttr_coarser[steps - 1]
+            result = self.combine(chosen, sgbm_result, self._conflict_roughness_px())
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
                      "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
         return result

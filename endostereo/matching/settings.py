@@ -6,7 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
-    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
+    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_MAX_ROUGHNESS_PX,
+    DEFAULT_MAX_SPREAD_PX,
     DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE, STTR_OFFSETS, STTR_WORKING_SIZES, SGBM_WINDOWS,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
@@ -47,7 +48,7 @@ CONSENSUS_REFINE_ROUNDS = 1
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size",)
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
-                     "sgbm_window")
+                     "near_conflict_roughness_px", "sgbm_window")
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,12 @@ class MatchingSettings:
         DEFAULT_MAX_SPREAD_PX, "--max-spread", type=float, metavar="PX",
         help="sttr+sgbm: STTR counts as smooth only where its answers at its sizes (--sttr-scales) lie within PX "
              "of each other")
-
+    near_conflict_roughness_px: float = option(
+        DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, "--near-conflict-roughness", type=float, metavar="PX",
+        help="sttr+sgbm, once the working size stepped down for near tissue (--sttr-working-size auto): where the "
+             "two disagree, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) of a plane, far "
+             "smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the wrong ones); "
+             "0: a disagreement is never trusted")
     sgbm_window: str = option(
         DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
         help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
@@ -192,3 +198,5 @@ class MatchingSettings:
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
+        require(self.near_conflict_roughness_px >= 0,
+                f"{flag('near_conflict_roughness_px')} must be >= 0 px, got {self.near_conflict_roughness_px}")
