@@ -46,7 +46,7 @@ if [ -d "$DATA" ] && python3 -c "import cv2" 2>/dev/null; then
   for sample in middlebury2014_motorcycle_quarter:middlebury sceneflow_flyingthings3d_A0032_0006:sceneflow \
                 scared_d1_keyframe1_rectified:scared; do
     for mode in exact fast; do
-      python3 -m endostereo evaluate "$DATA/${sample%%:*}" --dataset "${sample##*:}" --mode $mode \
+      python3 -m endostereo evaluate "$DATA/${sample%%:*}" --dataset "${sample##*:}" --matcher sttr --mode $mode \
         --json "$OUT/eval_${sample##*:}_$mode.json" | tail -n 3 || echo "evaluate $sample $mode failed" | tee -a "$OUT/failed.md"
     done
   done

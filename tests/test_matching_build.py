@@ -43,7 +43,8 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
     return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, agreed=settings.agreed,
-        sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser)}[settings.matcher]
+        sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
+        near_conflict_roughness_px=settings.near_conflict_roughness_px)}[settings.matcher]
 
 
 def _assert_same(a, b) -> None:
@@ -125,6 +126,12 @@ def test_sgbm_searches_the_window_it_is_given_at_most_half_the_width():
         assert built.describe() == SgbmMatcher(num_disparities=count, block_size=5).describe()
     capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 300), image_width=160)
     assert capped.min_disparity_px == 0 and capped.num_disparities == 80
+
+
+def test_the_near_conflict_limit_reaches_the_consensus():
+    built = build_matcher(MatchingSettings(near_conflict_roughness_px=0.05), WINDOW_PX, network=sttr_tiny())
+    assert built.near_conflict_roughness_px == 0.05 and built.describe()["near_conflict_roughness_px"] == 0.05
+    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).near_conflict_roughness_px == 0.015
 
 
 def test_settings_no_run_can_use_fail_before_any_weights_load():

@@ -362,6 +362,10 @@ def test_only_consensus_runs_fingerprint_its_settings():
     with pytest.raises(InputError, match="--max-spread"):
         MatchingSettings(max_spread_px=-0.5).validate()
     assert MatchingSettings().relevant()["max_spread_px"] == 2.0
+    assert MatchingSettings().relevant()["near_conflict_roughness_px"] == 0.015
+    assert "near_conflict_roughness_px" not in MatchingSettings(matcher="sttr").relevant()
+    with pytest.raises(InputError, match="--near-conflict-roughness"):
+        MatchingSettings(near_conflict_roughness_px=-0.01).validate()
     assert "max_spread_px" not in MatchingSettings(matcher="sttr").relevant()
 
 
@@ -650,6 +654,22 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
             else:
                 assert not trusted[quarter].any() and trusted[~quarter].all()
                 np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
+
+
+def test_working_sizes_are_compared_with_conflicts_untrusted():
+    # Both sizes planar; SGBM silent on a quarter, 5 px off on the rest. Each size trusts the silent
+    # quarter alone; counting the conflicts the smaller size would win once chosen, it would seem
+    # to gain three quarters of the frame. It gains nothing, so the first size stays.
+    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
+    plane = 30.0 + 0.5 * xs
+    sgbm_d = np.where(xs >= 6, plane + np.float32(5.0), np.nan).astype(np.float32)
+    base = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=2))
+    coarser = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=3))
+    matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    out = matcher.match(pair, pair)
+    assert matcher.chose_coarser is False and coarser.calls == 1
+    np.testing.assert_array_equal(out.confidence > 0, xs < 6)
 
 
 def test_a_pair_matched_at_its_own_size_never_tries_a_smaller_one():

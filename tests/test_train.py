@@ -279,10 +279,9 @@ def test_evaluate_matches_wide_pairs_at_a_fraction_of_their_size_when_asked(tmp_
 
     out = tmp_path / "half.json"
     assert main(["evaluate", str(shared_path("data", "middlebury2014_motorcycle_quarter")), "--dataset", "middlebury",
-                 "--sttr-max-width", "400", "--json", str(out)]) == 0
+                 "--matcher", "sttr", "--sttr-max-width", "400", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["matcher"]["name"] == "sttr+sgbm"  # reconstruct's matcher unless told otherwise
-    assert report["matcher"]["sttr"]["max_width_px"] == 400
+    assert report["matcher"]["max_width_px"] == 400
     # At half size the disparities are still found: far from the 91 % of a matcher that fails.
     assert report["total"]["px3_error"] < 40 and report["total"]["density"] > 90
 

@@ -63,8 +63,9 @@ def register(subparsers) -> None:
     add_group(p, MatchingSettings, "matching", defaults=EVALUATE_DEFAULTS)
     p.add_argument("--max-disparity", type=int, default=None, metavar="PX",
                    help=f"SGBM searches 0 .. PX, rounded up to 16. Default: with --matcher sgbm {SGBM_MAX_DISPARITY}; "
-                        "with sttr+sgbm the disparities STTR finds in each pair, up to half its width (no fixed "
-                        "range, as reconstruct); SCARED keyframes and SERV-CT: the rig's plausible depth range")
+                        "with sttr+sgbm the disparities STTR finds in each pair, up to half the first pair's width "
+                        f"(no fixed range, as reconstruct). --adapt's SGBM labels search 0 .. PX (default "
+                        f"{SGBM_MAX_DISPARITY}). SCARED keyframes and SERV-CT: the rig's plausible depth range")
     p.add_argument("--adapt", type=float, default=None, metavar="MINUTES",
                    help="adapt STTR to the dataset's image pairs for MINUTES first (no ground truth used)")
     add_adapt_arguments(p)
@@ -100,7 +101,8 @@ def run(args) -> int:
 
         samples = [data[i] for i in range(len(data))]
         extra["before"] = evaluate(matcher, samples).total
-        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(args.max_disparity or SGBM_MAX_DISPARITY))
+        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(SGBM_MAX_DISPARITY if args.max_disparity is None
+                                                       else args.max_disparity))
         result = adapt(network, [(s.left, s.right) for s in samples], cfg)
         matcher = build_matcher(settings, window_px, image_width=image_width, network=result.model)
         extra["adaptation"] = result.to_dict()
@@ -121,7 +123,7 @@ def _sgbm_window(matcher: str, max_disparity_px: int | None, data) -> tuple[tupl
     :data:`SGBM_MAX_DISPARITY`; in the consensus it searches what STTR finds in each pair
     (``--sgbm-window sttr``) within 0 .. half the first pair's width, the largest disparity at
     which the two views still share half the frame, as ``reconstruct`` bounds it."""
-    if max_disparity_px is None and matcher == "sttr+sgbm" and len(data):
+    if max_disparity_px is None and matcher == "sttr+sgbm":
         width = int(data[0].left.shape[1])
         return (0, width // 2), width
     limit = SGBM_MAX_DISPARITY if max_disparity_px is None else max_disparity_px

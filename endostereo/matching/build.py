@@ -31,7 +31,8 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
     Args:
         settings: the matching group (checked first: :meth:`MatchingSettings.validate`).
         sgbm_disparities_px: (smallest, largest) disparity SGBM searches, px (reconstruct takes
-            them from the calibration and the depth range, evaluate from ``--max-disparity``).
+            them from the calibration and the depth range, evaluate from ``--max-disparity`` or,
+            for the consensus, half the pair's width).
         image_width: the pair's width, px: SGBM searches at most half of it (None: no cap).
         device: where STTR runs ("auto": CUDA when present).
         network: an STTR module to use instead of loading ``settings.model`` (e.g. adapted weights).

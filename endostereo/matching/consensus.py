@@ -31,7 +31,7 @@ STTR's, for whoever wants a value at every visible pixel (``endostereo evaluate`
 it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted pixels at any
 positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
 the two conflict and STTR is smooth, SGBM was wrong less often than STTR when this was measured,
-hence SGBM's value there; with STTR shifted onto SGBM STTR's is now the closer one there, but
+hence SGBM's value there; with STTR shifted onto SGBM, STTR's is the closer one there, but
 trusting it everywhere cost the meshes accuracy: it is trusted only near tissue, and only where
 STTR is far flatter than ``max_roughness_px`` asks (docs/reconstruct.md, "Conflicts stay untrusted,
 except near tissue where STTR is planar").
