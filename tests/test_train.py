@@ -10,6 +10,7 @@ import sys
 import time
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -262,6 +263,29 @@ def test_score_follows_the_paper_rules():
     m = score(MatchResult(perfect.disparity_px, flagged, perfect.confidence), _sample(disp, occ)).metrics()
     assert m["px3_error"] == pytest.approx(100 / 15) and m["epe"] == pytest.approx(10 / 15)
     assert m["density"] == pytest.approx(100 * 14 / 15) and m["occ_iou"] < 1.0
+
+
+def test_generic_layout_reads_an_8_bit_disparity_png_with_0_as_unknown(tmp_path):
+    # The layout benchmarks/packaged_pair.py lays Middlebury 2006 Aloe out in (JPEG views, its
+    # disparity an 8-bit PNG in px): zeros are no ground truth and are not scored.
+    for sub in ("left", "right", "disparity"):
+        (tmp_path / sub).mkdir()
+    rng = np.random.default_rng(0)
+    view = rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "left" / "aloe.jpg"), view)
+    cv2.imwrite(str(tmp_path / "right" / "aloe.jpg"), view)
+    disp = np.full((20, 30), 17, np.uint8)
+    disp[:, :4] = 0
+    cv2.imwrite(str(tmp_path / "disparity" / "aloe.png"), disp)
+    sample = FolderStereoDataset(tmp_path, "generic")[0]
+    assert sample.left.shape == (20, 30, 3) and sample.disp.dtype == np.float32
+    assert (sample.disp[:, 4:] == 17.0).all() and not sample.valid[:, :4].any() and sample.valid[:, 4:].all()
+    # A prediction 17 px everywhere is perfect on the known pixels; 13 px is wrong on all of them.
+    for value, error in ((17.0, 0.0), (13.0, 100.0)):
+        guess = MatchResult(np.full((20, 30), value, np.float32), np.zeros((20, 30), np.float32),
+                            np.ones((20, 30), np.float32))
+        m = score(guess, sample).metrics()
+        assert m["px3_error"] == error and m["scored_px"] == 20 * 26
 
 
 def test_evaluate_cli_writes_json(tmp_path):

@@ -27,6 +27,9 @@ examples:
   endostereo evaluate my_data/ --dataset generic --model runs/ft/export.pt --stride 2
   endostereo evaluate ../shared/data/middlebury2014_motorcycle_quarter --dataset middlebury --adapt 5
 
+The default matcher is reconstruct's, STTR checked by SGBM; '--matcher sttr' scores STTR with its
+three sizes and refinement, '--matcher sttr --sttr-scales 1 --sttr-refine 0' the network alone.
+
 --adapt MINUTES first adapts STTR to the dataset's own image pairs (test-time adaptation; the
 ground truth is not used, see 'endostereo adapt --help'), then scores: 'total' is after
 adaptation, 'before' the same metrics with the starting weights, 'adaptation' what it did.
