@@ -364,6 +364,9 @@ def test_only_consensus_runs_fingerprint_its_settings():
     assert MatchingSettings().relevant()["max_spread_px"] == 2.0
     assert MatchingSettings().relevant()["near_conflict_roughness_px"] == 0.015
     assert "near_conflict_roughness_px" not in MatchingSettings(matcher="sttr").relevant()
+    fixed = MatchingSettings(sttr_working_size="fixed", near_conflict_roughness_px=0.05)
+    assert "near_conflict_roughness_px" not in fixed.relevant()  # no step, so the rule never acts
+    assert fixed.unused() == []  # its own warning, below
     with pytest.raises(InputError, match="--near-conflict-roughness"):
         MatchingSettings(near_conflict_roughness_px=-0.01).validate()
     assert "max_spread_px" not in MatchingSettings(matcher="sttr").relevant()

@@ -169,6 +169,17 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
     assert warned == ["--matcher sttr ignores --sgbm-block-size, --agreed", "--matcher sgbm ignores --sttr-refine"]
 
 
+def test_a_near_conflict_limit_that_can_never_act_is_warned_about(caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings.from_values(sttr_working_size="fixed", near_conflict_roughness_px=0.05).validate()
+        ReconstructSettings.from_values(near_conflict_roughness_px=0.05).validate()  # auto: it may act
+        ReconstructSettings.from_values(sttr_working_size="fixed").validate()  # the default limit: nothing said
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "--near-conflict-roughness" in warned[0] and "--sttr-working-size fixed" in warned[0]
+
+
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):
     import json
 

@@ -156,13 +156,15 @@ class MatchingSettings:
 
     def relevant(self) -> dict:
         """The fields that decide this matcher's results (what a run's fingerprint keeps): each
-        part's fields where that part runs; the spread rule compares nothing with one size."""
+        part's fields where that part runs; the spread rule compares nothing with one size, and the
+        near-tissue conflict rule acts only where the working size may step down."""
         values = dataclasses.asdict(self)
         values["sttr_scales"] = list(self.sttr_scales)
         values["sttr_refine"] = self.refine_rounds  # the default and the same rounds given are one run
         keep = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
         if self.matcher == "sttr+sgbm":
-            keep += [k for k in _CONSENSUS_FIELDS if not (k == "max_spread_px" and len(self.sttr_scales) == 1)]
+            keep += [k for k in _CONSENSUS_FIELDS if not (k == "max_spread_px" and len(self.sttr_scales) == 1)
+                     and not (k == "near_conflict_roughness_px" and self.sttr_working_size == "fixed")]
         return {k: values[k] for k in keep}
 
     def unused(self) -> list[str]:
@@ -170,7 +172,8 @@ class MatchingSettings:
         used = set(self.relevant())
         return [flag_of(self, k) for k in (*_STTR_FIELDS, *_SGBM_FIELDS, *_CONSENSUS_FIELDS)
                 if k not in used and getattr(self, k) != getattr(MatchingSettings, k)
-                and not (k == "max_spread_px" and self.matcher == "sttr+sgbm")]  # one size: its own warning
+                and not (k in ("max_spread_px", "near_conflict_roughness_px") and self.matcher == "sttr+sgbm")]
+        # (the consensus's own flags that a one-size or fixed-size run ignores: their own warnings)
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for a value no run can use."""
