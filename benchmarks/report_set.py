@@ -50,6 +50,8 @@ NEAR_SEEDS = (12, 37, 10, 17)
 ADAPT_MINUTES = 5.0
 #: The parts of the set, in the order they run (``--part``).
 PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged")
+
+
 def evaluate_args(path: Path, dataset: str, *args: str) -> dict:
     out = subprocess.run([sys.executable, "-m", "endostereo", "evaluate", str(path), "--dataset", dataset, *args],
                          capture_output=True, text=True, check=True).stdout

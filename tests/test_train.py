@@ -311,15 +311,12 @@ def test_evaluate_matches_wide_pairs_at_a_fraction_of_their_size_when_asked(tmp_
 
 
 def test_evaluate_bounds_sgbm_by_half_the_width_in_the_consensus_and_by_the_flag_otherwise():
-    from types import SimpleNamespace
-
     from endostereo.cli.evaluate import SGBM_MAX_DISPARITY, _sgbm_window
 
-    pairs = [SimpleNamespace(left=np.zeros((100, 741, 3), np.uint8))]
-    assert _sgbm_window("sttr+sgbm", None, pairs) == ((0, 370), 741)  # STTR's window, at most W / 2
-    assert _sgbm_window("sgbm", None, pairs) == ((0, SGBM_MAX_DISPARITY - 1), None)
-    assert _sgbm_window("sttr+sgbm", 100, pairs) == ((0, 111), None)  # the flag, rounded up to 16
-    assert _sgbm_window("sttr", 200, pairs) == ((0, 207), None)
+    assert _sgbm_window("sttr+sgbm", None, 741) == ((0, 370), 741)  # STTR's window, at most W / 2
+    assert _sgbm_window("sgbm", None, 741) == ((0, SGBM_MAX_DISPARITY - 1), None)
+    assert _sgbm_window("sttr+sgbm", 100, 741) == ((0, 111), None)  # the flag, rounded up to 16
+    assert _sgbm_window("sttr", 200, 741) == ((0, 207), None)
 
 
 #: What the shipped weights must reach: a plain OpenCV SGBM's 3 px errors on the two samples with

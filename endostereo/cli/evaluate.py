@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -91,8 +92,10 @@ def run(args) -> int:
     if len(args.paths) > 1:
         raise InputError(f"--dataset {args.dataset} scores one folder; got {len(args.paths)}")
     data = FolderStereoDataset(args.paths[0], args.dataset)
+    # Each pair is read once: the first one, which sets the consensus's SGBM bound, is kept for scoring.
+    samples = [data[0]]
     extra: dict = {}
-    window_px, image_width = _sgbm_window(settings.matcher, args.max_disparity, data)
+    window_px, image_width = _sgbm_window(settings.matcher, args.max_disparity, samples[0].left.shape[1])
     network = None
     if args.adapt is not None:  # adaptation needs the network itself
         from endostereo import sttr
@@ -102,14 +105,14 @@ def run(args) -> int:
     if args.adapt is not None:
         from endostereo.train.adapt import adapt
 
-        samples = [data[i] for i in range(len(data))]
+        samples += [data[i] for i in range(1, len(data))]  # adaptation needs them all in memory
         extra["before"] = evaluate(matcher, samples).total
-        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(SGBM_MAX_DISPARITY if args.max_disparity is None
-                                                       else args.max_disparity))
+        labels_px = SGBM_MAX_DISPARITY if args.max_disparity is None else args.max_disparity
+        cfg = config_from_args(args, args.adapt, stride=settings.stride, max_disparity_px=float(labels_px))
         result = adapt(network, [(s.left, s.right) for s in samples], cfg)
         matcher = build_matcher(settings, window_px, image_width=image_width, network=result.model)
         extra["adaptation"] = result.to_dict()
-    report = evaluate(matcher, (data[i] for i in range(len(data))))
+    report = evaluate(matcher, itertools.chain(samples, (data[i] for i in range(len(samples), len(data)))))
     text = json.dumps({"matcher": matcher.describe(),
                        "dataset": args.dataset, **report.to_dict(), **extra}, indent=2)
     print(text)
@@ -119,7 +122,7 @@ def run(args) -> int:
     return 0
 
 
-def _sgbm_window(matcher: str, max_disparity_px: int | None, data) -> tuple[tuple[int, int], int | None]:
+def _sgbm_window(matcher: str, max_disparity_px: int | None, first_width_px: int) -> tuple[tuple[int, int], int | None]:
     """(smallest, largest) disparity SGBM may search, px, and the width that caps it (None: no cap).
 
     Given ``--max-disparity``: 0 .. it, rounded up to 16. Otherwise SGBM alone searches 0 ..
@@ -127,7 +130,7 @@ def _sgbm_window(matcher: str, max_disparity_px: int | None, data) -> tuple[tupl
     (``--sgbm-window sttr``) within 0 .. half the first pair's width, the largest disparity at
     which the two views still share half the frame, as ``reconstruct`` bounds it."""
     if max_disparity_px is None and matcher == "sttr+sgbm":
-        width = int(data[0].left.shape[1])
+        width = int(first_width_px)
         return (0, width // 2), width
     limit = SGBM_MAX_DISPARITY if max_disparity_px is None else max_disparity_px
     return (0, -(-limit // 16) * 16 - 1), None

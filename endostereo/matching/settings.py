@@ -6,9 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
-    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_MAX_ROUGHNESS_PX,
-    DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE, STTR_OFFSETS, STTR_WORKING_SIZES, SGBM_WINDOWS,
+    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
+    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE, STTR_OFFSETS, STTR_WORKING_SIZES, SGBM_WINDOWS,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
@@ -123,6 +122,7 @@ class MatchingSettings:
              "two disagree, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) of a plane, far "
              "smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the wrong ones); "
              "0: a disagreement is never trusted")
+
     sgbm_window: str = option(
         DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
         help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
@@ -154,26 +154,39 @@ class MatchingSettings:
         """Whether the matcher runs SGBM."""
         return "sgbm" in self.matcher.split("+")
 
+    def inert(self) -> dict[str, str]:
+        """The consensus's fields that the other settings leave nothing to act on, each with why:
+        the spread rule compares STTR's sizes (none to compare with one), the near-tissue conflict
+        rule acts once the working size steps down (never with a fixed one)."""
+        why = {}
+        if len(self.sttr_scales) == 1:
+            why["max_spread_px"] = (f"--max-spread compares STTR's sizes; with --sttr-scales {self.sttr_scales[0]:g} "
+                                    "there is one, so it does nothing")
+        if self.sttr_working_size == "fixed":
+            why["near_conflict_roughness_px"] = ("--near-conflict-roughness acts once the working size steps down for "
+                                                 "near tissue; with --sttr-working-size fixed it never does, so it "
+                                                 "does nothing")
+        return why
+
     def relevant(self) -> dict:
         """The fields that decide this matcher's results (what a run's fingerprint keeps): each
-        part's fields where that part runs; the spread rule compares nothing with one size, and the
-        near-tissue conflict rule acts only where the working size may step down."""
+        part's fields where that part runs, less the consensus's :meth:`inert` ones."""
         values = dataclasses.asdict(self)
         values["sttr_scales"] = list(self.sttr_scales)
         values["sttr_refine"] = self.refine_rounds  # the default and the same rounds given are one run
         keep = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
         if self.matcher == "sttr+sgbm":
-            keep += [k for k in _CONSENSUS_FIELDS if not (k == "max_spread_px" and len(self.sttr_scales) == 1)
-                     and not (k == "near_conflict_roughness_px" and self.sttr_working_size == "fixed")]
+            inert = self.inert()
+            keep += [k for k in _CONSENSUS_FIELDS if k not in inert]
         return {k: values[k] for k in keep}
 
     def unused(self) -> list[str]:
-        """The flags set away from their defaults that this matcher does not use (for a warning)."""
+        """The flags set away from their defaults that this matcher does not use (for a warning);
+        the consensus's :meth:`inert` ones have warnings of their own."""
         used = set(self.relevant())
+        inert = self.inert() if self.matcher == "sttr+sgbm" else {}
         return [flag_of(self, k) for k in (*_STTR_FIELDS, *_SGBM_FIELDS, *_CONSENSUS_FIELDS)
-                if k not in used and getattr(self, k) != getattr(MatchingSettings, k)
-                and not (k in ("max_spread_px", "near_conflict_roughness_px") and self.matcher == "sttr+sgbm")]
-        # (the consensus's own flags that a one-size or fixed-size run ignores: their own warnings)
+                if k not in used and k not in inert and getattr(self, k) != getattr(MatchingSettings, k)]
 
     def validate(self) -> None:
         """Raise InputError, naming the flag, for a value no run can use."""

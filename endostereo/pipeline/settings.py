@@ -195,13 +195,9 @@ class ReconstructSettings:
         if unused:
             log.warning("--matcher %s ignores %s", m.matcher, ", ".join(unused))
         elif m.matcher == "sttr+sgbm":
-            if len(m.sttr_scales) == 1 and m.max_spread_px != MatchingSettings.max_spread_px:
-                log.warning("--max-spread compares STTR's sizes; with --sttr-scales %g there is one, so it does nothing",
-                            m.sttr_scales[0])
-            if (m.sttr_working_size == "fixed"
-                    and m.near_conflict_roughness_px != MatchingSettings.near_conflict_roughness_px):
-                log.warning("--near-conflict-roughness acts once the working size steps down for near tissue; "
-                            "with --sttr-working-size fixed it never does, so it does nothing")
+            for field, why in m.inert().items():
+                if getattr(m, field) != getattr(MatchingSettings, field):
+                    log.warning(why)
         unused = self.fusion.unused()
         if unused:
             # Not an error (a manifest may keep them for other runs), but say they do nothing here.
