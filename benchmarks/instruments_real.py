@@ -129,6 +129,29 @@ def prior_masks(saturation: np.ndarray, segmented: np.ndarray, threshold: int) -
             segmented | touched, "regions of L the segmenter touches": touched}
 
 
+#: An instrument part (8-connected region of a frame's labels) counts in :func:`saturation_split`
+#: when it covers at least this share of the frame: a sliver's median is its edge's.
+MIN_PART_SHARE = 0.001
+
+
+def saturation_split(frames: list[dict]) -> dict[str, int]:
+    """Where labelled instruments and tissue part in HSV saturation (0-255) on ``frames``: the
+    largest median saturation of an instrument part (:data:`MIN_PART_SHARE`), the smallest median
+    saturation of a frame's tissue (ignore regions left out), and their midpoint, the threshold of
+    the priors' tissue rule (``PriorParameters.tissue_saturation_min``)."""
+    part_max, tissue_min = 0, 255
+    for frame in frames:
+        sat = cv2.cvtColor(frame["rgb"], cv2.COLOR_RGB2HSV)[..., 1]
+        count, labels = cv2.connectedComponents(frame["truth"].astype(np.uint8), connectivity=8)
+        for k in range(1, count):
+            part = labels == k
+            if part.mean() >= MIN_PART_SHARE:
+                part_max = max(part_max, int(np.median(sat[part])))
+        tissue_min = min(tissue_min, int(np.median(sat[~frame["truth"] & ~frame["ignore"]])))
+    return {"instrument parts, largest median": part_max, "tissue, smallest median": tissue_min,
+            "midpoint": (part_max + tissue_min) // 2}
+
+
 def tune(frames: dict[str, dict]) -> dict[str, int]:
     """Per prior row, the threshold with the best IoU pooled over ``frames`` (name: {"saturation",
     "segmented", "truth", "ignore"})."""
@@ -442,6 +465,11 @@ def main(argv: list[str] | None = None) -> None:
             row.update({f"{half}: {k}": v for k, v in figures.items() if half == "held-out half" or k == "IoU"})
         prior_rows.append(row)
 
+    split = saturation_split(halves["tuning half"])
+    print("\nsaturation of the tuning half's labels (HSV, 0-255): " + ", ".join(f"{k} {v}" for k, v in split.items())
+          + f"; the priors' tissue rule drops masked regions of median {default_parameters(DEFAULT_PRIOR).tissue_saturation_min}"
+          " or more")
+
     absent = [n for n in PICTURE_FRAMES if n not in frames]
     if args.picture is not None and absent:
         print(f"no picture: {', '.join(absent)} missing", file=sys.stderr)
@@ -454,8 +482,8 @@ def main(argv: list[str] | None = None) -> None:
         from endostereo.benchmarking import write_result
 
         with_depth = args.right_frames is not None
-        path = write_result(args.results_name, result_figures(frames, label, total, per_frame, held_rows, prior_rows,
-                                                              with_depth),
+        path = write_result(args.results_name,
+                            result_figures(frames, label, total, per_frame, held_rows, prior_rows, with_depth),
                             about=f"Instrument masks on {len(frames)} real da Vinci frames ({labels.get('source')}) "
                                   "against outlines drawn by hand: the shipped segmenter, and "
                                   + ("the depth priors (SGBM disparity of the stored pairs) beside the default prior, "

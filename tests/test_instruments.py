@@ -145,11 +145,14 @@ def test_priors_turn_only_unsure_unsaturated_pixels():
     image[:, :3] = (120, 120, 118)  # grey: saturation 4
     image[:, 3:] = (200, 60, 50)  # tissue red: saturation 191
     prob = np.array([[0.9, 0.3, 0.05, 0.9, 0.3, 0.05]] * 4, np.float32)
-    params = PriorParameters(unsure_probability=0.1, saturation_max=64)
+    params = PriorParameters(unsure_probability=0.1, saturation_max=64, tissue_saturation_min=256)
     assert np.array_equal(apply_prior("none", prob, image, 0.5, params), prob > 0.5)
     mask = apply_prior("saturation", prob, image, 0.5, params)
     # confident pixels stay, the unsure grey one joins, the unsure red one and the sure-not grey one do not
     assert mask[0].tolist() == [True, True, False, True, False, False]
+    # With the tissue rule, the confident red column is a region of tissue's saturation and leaves.
+    mask = apply_prior("saturation", prob, image, 0.5, PriorParameters(unsure_probability=0.1, saturation_max=64))
+    assert mask[0].tolist() == [True, True, False, False, False, False]
     with pytest.raises(ValueError, match="unknown instrument prior 'colour'; choose one of none, saturation"):
         apply_prior("colour", prob, image, 0.5, params)
 
@@ -319,3 +322,103 @@ def test_new_training_options_are_checked(tmp_path):
         SegmenterTraining(init=str(tmp_path / "none.pt"))
     with pytest.raises(InputError, match="--real-frames .*not a folder"):
         SegmenterTraining(real_frames=str(tmp_path / "none"))
+
+
+def test_ignored_pixels_leave_the_loss_unchanged():
+    from endostereo.train.instruments import segmentation_loss
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 1, 8, 8, generator=g)
+    target = (torch.rand(2, 1, 8, 8, generator=g) > 0.5).float()
+    weight = torch.ones_like(target)
+    weight[..., :, :3] = 0.0
+    other = logits.clone()
+    other[..., :, :3] = 40.0  # anything at all where nothing is labelled
+    assert segmentation_loss(other, target, weight) == pytest.approx(float(segmentation_loss(logits, target, weight)))
+    # With no weight every pixel counts: the same as weight 1 everywhere, and the ignored columns matter.
+    assert segmentation_loss(logits, target) == pytest.approx(float(segmentation_loss(logits, target, torch.ones_like(target))))
+    assert float(segmentation_loss(other, target)) != pytest.approx(float(segmentation_loss(logits, target)))
+
+
+def test_a_real_share_of_one_draws_every_sample_from_the_real_frames():
+    from endostereo.train.instrument_augment import augmented_batch
+    from endostereo.train.instruments import FrameSet
+
+    synthetic = FrameSet(np.full((3, 48, 64, 3), 90, np.uint8), np.zeros((3, 48, 64), bool))
+    # A real frame labelled nowhere (all of it ignored): its samples carry weight 0 everywhere.
+    real = FrameSet(np.full((1, 48, 64, 3), 90, np.uint8), np.zeros((1, 48, 64), bool), np.ones((1, 48, 64), bool))
+    rng = np.random.default_rng(0)
+    x, y, w = augmented_batch(synthetic, np.arange(3), rng, (32, 24), real=real, real_share=1.0)
+    assert x.shape == (3, 3, 24, 32) and y.shape == w.shape == (3, 1, 24, 32)
+    assert float(w.max()) == 0.0
+    x, y, w = augmented_batch(synthetic, np.arange(3), rng, (32, 24))
+    assert float(w.min()) == 1.0
+
+
+def _labelled_folder(tmp_path):
+    import json
+
+    frames = tmp_path / "frames"
+    for name in ("a.png", "b.png", "c.png"):
+        _write(frames / name, np.full((48, 64, 3), 120, np.uint8))
+    left_half = [[0, 0], [31, 0], [31, 47], [0, 47]]
+    top_right = [[32, 0], [63, 0], [63, 15], [32, 15]]
+    labels = {"source": "test", "image_size": [64, 48], "about": "test",
+              "frames": {name: {"instruments": [left_half], "ignore": [top_right]} for name in ("a.png", "b.png", "c.png")}}
+    (tmp_path / "labels.json").write_text(json.dumps(labels))
+    return frames, tmp_path / "labels.json"
+
+
+def test_real_training_frames_come_at_the_networks_width_with_their_labels(tmp_path):
+    from endostereo.train.instruments import real_training_frames
+
+    frames, labels = _labelled_folder(tmp_path)
+    tuning = real_training_frames(frames, labels, "tuning", (32, 40))
+    assert tuning.images.shape == (2, 24, 32, 3)  # a.png and c.png; width 32, the frames' 4:3 kept
+    assert tuning.masks[:, :, :16].all() and not tuning.masks[:, :, 16:].any()
+    assert tuning.ignore[:, :8, 16:].all() and not tuning.ignore[:, 8:].any() and not tuning.ignore[:, :, :16].any()
+    assert len(real_training_frames(frames, labels, "all", (32, 40)).images) == 3
+
+
+def test_real_training_options_are_checked(tmp_path):
+    from endostereo.train.instruments import SegmenterTraining
+
+    frames, labels = _labelled_folder(tmp_path)
+    with pytest.raises(InputError, match="--real-train .*not a folder"):
+        SegmenterTraining(real_train=str(tmp_path / "none"))
+    with pytest.raises(InputError, match="--real-train-split must be tuning or all"):
+        SegmenterTraining(real_train=str(frames), real_train_split="half")
+    with pytest.raises(InputError, match=r"--real-share must be in \(0, 1\]"):
+        SegmenterTraining(real_train=str(frames), real_share=0.0)
+    with pytest.raises(InputError, match="would choose the step on the frames --real-train trains on"):
+        SegmenterTraining(real_train=str(frames), real_train_labels=str(labels), real_frames=str(frames),
+                          real_labels=str(labels))
+    SegmenterTraining(real_train=str(frames), real_train_labels=str(labels))  # the step chosen on synthetic frames
+
+
+def test_training_with_real_frames_uses_their_tuning_half(tmp_path):
+    from endostereo.train.instruments import FrameSet, SegmenterTraining, train_segmenter
+
+    frames, labels = _labelled_folder(tmp_path)
+    synthetic = FrameSet(np.full((2, 256, 320, 3), 90, np.uint8), np.zeros((2, 256, 320), bool))
+    config = SegmenterTraining(crop=(160, 128), steps=2, batch_size=2, real_train=str(frames),
+                               real_train_labels=str(labels), real_share=0.5)
+    result = train_segmenter(tmp_path / "w.pt", config, frames=synthetic, val=synthetic, progress=False)
+    assert result["real_training_frames"] == 2 and result["selected_on"] == "synthetic validation IoU"
+    assert InstrumentSegmenter.load(tmp_path / "w.pt").describe()["trained"]["real_train"] == str(frames)
+
+
+def test_a_masked_region_of_tissues_saturation_leaves_whole_and_a_grey_one_with_red_glints_stays():
+    from endostereo.instruments.priors import drop_saturated_regions
+
+    sat = np.zeros((12, 12), np.uint8)
+    mask = np.zeros((12, 12), bool)
+    mask[0:5, 0:5] = True  # a grey shaft with a few red reflections: median 0
+    sat[0:2, 0:5] = 200
+    mask[7:12, 7:12] = True  # smooth pink tissue the network took: median 120
+    sat[7:12, 7:12] = 120
+    sat[7, 7] = 10
+    kept = drop_saturated_regions(mask, sat, 76)
+    assert kept[0:5, 0:5].all() and not kept[7:12, 7:12].any()
+    assert np.array_equal(drop_saturated_regions(mask, sat, 121), mask)  # 120 < 121: tissue's median not reached
+    assert np.array_equal(drop_saturated_regions(mask, sat, 256), mask)

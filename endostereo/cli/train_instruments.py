@@ -13,12 +13,17 @@ examples:
   endostereo train-instruments --out runs/robotic.pt --init endostereo/weights/instruments.pt
       --instrument-style mixed --surgical 1 --lr 1.5e-3 --ema 0.995 --val-every 125
       --real-frames /tmp/dv_frames     # robotic tools, real-footage augmentation (not shipped)
+  endostereo train-instruments --out runs/my_rig.pt --init endostereo/weights/instruments.pt --lr 1.5e-3
+      --ema 0.995 --steps 6000 --val-every 6000 --real-train MY_FRAMES --real-train-labels my_labels.json
+      --real-train-split all --real-share 0.5    # a few hand-labelled frames of your own rig as well
   endostereo reconstruct case/ --instrument-segmenter runs/instruments.pt
 
 The frames are rendered by endostereo synth's scene generator (random rigs, tissue, 0-3 graspers,
 smoke, blur, highlights) at the network's input size, then altered strongly per step (exposure,
 white balance, hue, gamma, noise, blur, JPEG, scale, flips). The weights with the best IoU on
-held-out scenes are kept. docs/instruments.md describes the network and its limits.
+held-out scenes are kept. With --real-train, labelled real frames (outlines as in
+benchmarks/instruments_real_labels.json) are drawn too. docs/instruments.md describes the network
+and its limits.
 """
 
 
@@ -52,6 +57,16 @@ def register(subparsers) -> None:
                         "the IoU on their tuning half and the synthetic validation IoU")
     p.add_argument("--real-labels", default=None, metavar="FILE",
                    help="their labels (default benchmarks/instruments_real_labels.json of the checkout)")
+    p.add_argument("--real-train", default=None, metavar="DIR",
+                   help="labelled real frames to train on as well, e.g. a few frames of your own rig outlined by hand "
+                        "(labels as benchmarks/instruments_real_labels.json; docs/instruments.md)")
+    p.add_argument("--real-train-labels", default=None, metavar="FILE",
+                   help="their labels (default benchmarks/instruments_real_labels.json of the checkout)")
+    p.add_argument("--real-train-split", choices=("tuning", "all"), default="tuning",
+                   help="train on the tuning half of those frames, keeping the other half as a test, or on all "
+                        "(default tuning)")
+    p.add_argument("--real-share", type=float, default=0.25, metavar="P",
+                   help="chance that a training sample is one of the real frames (default 0.25)")
     p.add_argument("--val-every", type=int, default=250, metavar="N", help="steps between validations (default 250)")
     p.add_argument("--ema", type=float, default=0.0, metavar="D",
                    help="validate and keep a moving average of the weights, decay D per step (default 0: none)")
@@ -67,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
                                crop=args.crop, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                instrument_style=args.instrument_style, surgical=args.surgical, init=args.init,
                                real_frames=args.real_frames, val_every=args.val_every, ema=args.ema,
-                               **({"real_labels": args.real_labels} if args.real_labels else {}))
+                               real_train=args.real_train, real_train_split=args.real_train_split,
+                               real_share=args.real_share,
+                               **({"real_labels": args.real_labels} if args.real_labels else {}),
+                               **({"real_train_labels": args.real_train_labels} if args.real_train_labels else {}))
     result = train_segmenter(args.out, config, progress=not args.quiet)
     print(json.dumps(result, indent=2))
     return 0

@@ -5,7 +5,9 @@ tissue, which is red, pink or yellow. Where the network's probability is below i
 not negligible, a low saturation tips the pixel to instrument (``saturation``); a low-saturation
 region that reaches the image border, as a shaft through a trocar does, and that the mask already
 touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
-a wrist joined to the border through its shaft is kept.
+a wrist joined to the border through its shaft is kept. Both then drop every masked region whose
+median saturation is tissue's (``tissue_saturation_min``): a network that learned that real
+instruments are smooth can take smooth tissue for one, but not make it grey.
 
 Instruments are also the nearest surfaces. The depth priors (:data:`DEPTH_PRIORS`) need the frame's
 disparity and measure how much nearer than the tissue around it each pixel is
@@ -57,6 +59,10 @@ class PriorParameters:
         tissue_window: width of the window the tissue disparity is taken over, fraction of the
             frame's width; in (0, 1].
         tissue_percentile: percentile (0-100) of the disparities in that window taken as the tissue's.
+        tissue_saturation_min: a masked region (8-connected) whose median HSV saturation is at
+            least this is tissue and leaves the mask (image priors other than ``none``); 256:
+            never. Between the labelled instruments' median saturations on the tuning half
+            (at most 60) and its frames' tissue (at least 92): their midpoint.
     """
 
     unsure_probability: float = 0.3
@@ -66,10 +72,12 @@ class PriorParameters:
     near_saturation_max: int = 64
     tissue_window: float = 0.25
     tissue_percentile: float = 10.0
+    tissue_saturation_min: int = 76
 
     def __post_init__(self) -> None:
         for name, low, high in (("unsure_probability", 0.0, 1.0), ("saturation_max", 0, 256),
                                 ("region_saturation_max", 0, 256), ("near_saturation_max", 0, 256),
+                                ("tissue_saturation_min", 0, 256),
                                 ("tissue_percentile", 0.0, 100.0)):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and low <= value <= high):
@@ -123,6 +131,21 @@ def border_regions(mask: np.ndarray, touching: np.ndarray | None = None) -> np.n
     return np.isin(labels, keep)
 
 
+def drop_saturated_regions(mask: np.ndarray, sat: np.ndarray, saturation_min: int) -> np.ndarray:
+    """H x W bool ``mask`` without its 8-connected regions whose median of H x W uint8 ``sat`` is at
+    least ``saturation_min`` (a whole region goes or stays: a grey shaft with red reflections
+    stays, as its median is the shaft's)."""
+    if saturation_min > 255 or not mask.any():
+        return mask
+    count, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    labelled = labels[mask]
+    order = np.argsort(labelled, kind="stable")
+    values, starts = np.unique(labelled[order], return_index=True)
+    medians = np.array([np.median(part) for part in np.split(sat[mask][order], starts[1:])])
+    tissue = values[medians >= saturation_min]
+    return mask & ~np.isin(labels, tissue) if tissue.size else mask
+
+
 def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray, threshold: float,
                 params: PriorParameters) -> np.ndarray:
     """H x W bool mask of an image prior (one of :data:`PRIORS`) from H x W float ``probability``
@@ -134,7 +157,7 @@ def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray, threshold:
     mask = mask | (unsure & (sat < params.saturation_max))
     if prior == "saturation+regions":
         mask = mask | border_regions(sat < params.region_saturation_max, touching=mask)
-    return mask
+    return drop_saturated_regions(mask, sat, params.tissue_saturation_min)
 
 
 def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters) -> np.ndarray:

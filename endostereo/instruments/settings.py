@@ -26,7 +26,8 @@ class InstrumentSettings:
         DEFAULT_PRIOR, "--instrument-prior", metavar="|".join(PRIORS),
         help="for --instrument-masks auto, what decides the pixels the segmenter is unsure of: none (its mask "
              "alone), saturation (unsure and unsaturated pixels are instrument), saturation+regions (also "
-             "unsaturated regions from the border that the mask touches; the default); docs/instruments.md")
+             "unsaturated regions from the border that the mask touches; the default); both drop masked regions of "
+             "tissue's saturation; docs/instruments.md")
     instrument_margin_px: int = option(
         DEFAULT_INSTRUMENT_MARGIN_PX, "--instrument-margin", type=int, metavar="PX",
         help="also drop PX pixels around each instrument, where depth edges bleed")

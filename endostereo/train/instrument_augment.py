@@ -21,7 +21,8 @@ if TYPE_CHECKING:
 def _geometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray,
                size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Random scale (0.7-2.5: up to the close-ups of a shaft passing near the scope), crop or pad
-    back to ``size``, flips."""
+    back to ``size``, flips. ``mask`` is an H x W uint8 label map (0 tissue, 1 instrument, 2 not
+    labelled), resized nearest, so labels never blend."""
     w, h = size
     scale = float(np.exp(rng.uniform(np.log(0.7), np.log(2.5))))
     sw, sh = max(8, int(round(image.shape[1] * scale))), max(8, int(round(image.shape[0] * scale)))
@@ -37,7 +38,7 @@ def _geometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray,
         image, mask = image[:, ::-1], mask[:, ::-1]
     if rng.random() < 0.3:
         image, mask = image[::-1], mask[::-1]
-    return np.ascontiguousarray(image), np.ascontiguousarray(mask > 0)
+    return np.ascontiguousarray(image), np.ascontiguousarray(mask)
 
 
 def _blobs(rng: np.random.Generator, h: int, w: int, count: int, sigma_px: tuple[float, float]) -> np.ndarray:
@@ -122,14 +123,28 @@ def _photometric(rng: np.random.Generator, image: np.ndarray, surgical: float = 
 
 
 def augmented_batch(frames: FrameSet, indices: np.ndarray, rng: np.random.Generator,
-                    size: tuple[int, int], surgical: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N x 3 x H x W float images in [0, 1], N x 1 x H x W float masks) of the frames at ``indices``
-    (``surgical``: see :func:`_photometric`)."""
-    images, masks = [], []
+                    size: tuple[int, int], surgical: float = 0.0,
+                    real: FrameSet | None = None, real_share: float = 0.0,
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(N x 3 x H x W float images in [0, 1], N x 1 x H x W float masks, N x 1 x H x W float
+    weights: 0 where a frame's label says nothing, its ``ignore`` regions) of the frames at
+    ``indices`` (``surgical``: see :func:`_photometric`). With ``real`` (labelled real frames) each
+    sample is, with probability ``real_share``, one of them drawn at random instead; they get the
+    same augmentation, as a real frame of another rig differs from these as much as a render does."""
+    images, masks, weights = [], [], []
     for i in indices:
-        image, mask = _geometric(rng, frames.images[i], frames.masks[i], size)
+        source = frames
+        if real is not None and rng.random() < real_share:
+            source, i = real, int(rng.integers(0, len(real.images)))
+        label = source.masks[i].astype(np.uint8)
+        if source.ignore is not None:
+            label[source.ignore[i]] = 2
+        image, label = _geometric(rng, source.images[i], label, size)
+        mask = label == 1
         images.append(_photometric(rng, image, surgical, mask))
         masks.append(mask)
+        weights.append(label != 2)
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
     y = torch.from_numpy(np.stack(masks)).float()[:, None]
-    return x, y
+    w = torch.from_numpy(np.stack(weights)).float()[:, None]
+    return x, y, w

@@ -1,4 +1,5 @@
-"""Training the instrument segmenter on synthetic laparoscopy frames (docs/instruments.md).
+"""Training the instrument segmenter on synthetic laparoscopy frames, and optionally on labelled
+real frames as well (docs/instruments.md).
 
 Frames come from :mod:`endostereo.synth` scenes (random rigs, tissue, 0-3 instruments of the
 chosen style, smoke, blur, specular highlights), rendered once into an in-memory set. Every training
@@ -16,6 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -36,10 +38,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class FrameSet:
-    """Rendered frames: ``images`` N x H x W x 3 uint8 RGB, ``masks`` N x H x W bool (instrument)."""
+    """Training frames: ``images`` N x H x W x 3 uint8 RGB, ``masks`` N x H x W bool (instrument),
+    ``ignore`` N x H x W bool (pixels a label leaves undecided, which no loss sees) or None (none)."""
 
     images: np.ndarray
     masks: np.ndarray
+    ignore: np.ndarray | None = None
 
 
 def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, int] = (320, 256),
@@ -74,11 +78,34 @@ def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, i
     return FrameSet(np.stack(images), np.stack(masks))
 
 
+def real_training_frames(folder: str | Path, labels: str | Path, split: str,
+                         size: tuple[int, int]) -> FrameSet:
+    """Labelled real frames (:func:`~endostereo.instruments.real_labels.read_labelled_frames`,
+    ``split`` "tuning" or "all") brought to the network's input: ``size[0]`` px wide (the width the
+    segmenter resizes every frame to), their own aspect ratio; a pixel is instrument (or ignored)
+    where more than half of what it covers is."""
+    frames = read_labelled_frames(folder, labels, only=split)
+    width = size[0]
+    images, masks, ignore = [], [], []
+    for frame in frames:
+        height = int(round(frame.rgb.shape[0] * width / frame.rgb.shape[1]))
+        images.append(cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA))
+        for labels_out, full in ((masks, frame.truth), (ignore, frame.ignore)):
+            labels_out.append(cv2.resize(full.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) > 0.5)
+    if len({image.shape for image in images}) > 1:
+        raise InputError(f"{folder}: the labelled frames differ in size; train on frames of one size")
+    return FrameSet(np.stack(images), np.stack(masks), np.stack(ignore))
+
+
 # -- training -------------------------------------------------------------------------------------
-def segmentation_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Binary cross-entropy plus soft Dice (the Dice term keeps thin shafts from being ignored)."""
-    bce = F.binary_cross_entropy_with_logits(logits, target)
-    p = torch.sigmoid(logits)
+def segmentation_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Binary cross-entropy plus soft Dice (the Dice term keeps thin shafts from being ignored),
+    both over the pixels where ``weight`` (N x 1 x H x W, 0 or 1; None: everywhere) is 1."""
+    if weight is None:
+        weight = torch.ones_like(target)
+    bce = (F.binary_cross_entropy_with_logits(logits, target, reduction="none") * weight).sum() / weight.sum().clamp_min(1.0)
+    p = torch.sigmoid(logits) * weight
+    target = target * weight
     inter = (p * target).sum(dim=(1, 2, 3))
     dice = 1.0 - (2.0 * inter + 1.0) / (p.sum(dim=(1, 2, 3)) + target.sum(dim=(1, 2, 3)) + 1.0)
     return bce + dice.mean()
@@ -110,6 +137,12 @@ class SegmenterTraining:
             the best sum of the pooled IoU on their tuning half
             (:func:`~endostereo.instruments.real_labels.tuning_half`) and the synthetic validation IoU.
         real_labels: their labels file.
+        real_train: folder of labelled real frames to train on as well (a share ``real_share`` of
+            the samples), e.g. frames of one's own rig; None: synthetic frames only.
+        real_train_labels: their labels file (the project's by default).
+        real_train_split: "tuning" (the tuning half of those labels, so the other half stays a
+            test) or "all".
+        real_share: probability that a training sample is a real frame (with ``real_train``).
         val_every: steps between validations (and the last step).
         ema: decay per step of an exponential moving average of the weights, which is what is
             validated and saved (0: the weights themselves).
@@ -133,6 +166,10 @@ class SegmenterTraining:
     real_labels: str = str(DEFAULT_LABELS)
     val_every: int = 250
     ema: float = 0.0
+    real_train: str | None = None
+    real_train_labels: str = str(DEFAULT_LABELS)
+    real_train_split: str = "tuning"
+    real_share: float = 0.25
 
     def __post_init__(self) -> None:
         if self.instrument_style not in INSTRUMENT_STYLES:
@@ -143,6 +180,18 @@ class SegmenterTraining:
             raise InputError(f"--init {self.init}: no such weights file (a checkpoint of train-instruments)")
         if self.real_frames is not None and not Path(self.real_frames).is_dir():
             raise InputError(f"--real-frames {self.real_frames}: not a folder (the labelled real frames)")
+        if self.real_train is not None and not Path(self.real_train).is_dir():
+            raise InputError(f"--real-train {self.real_train}: not a folder (labelled real frames to train on)")
+        if self.real_train_split not in ("tuning", "all"):
+            raise InputError(f"--real-train-split must be tuning or all, got {self.real_train_split!r}")
+        if not 0 < self.real_share <= 1:
+            raise InputError(f"--real-share must be in (0, 1], got {self.real_share:g}")
+        if (self.real_train is not None and self.real_frames is not None
+                and Path(self.real_train).resolve() == Path(self.real_frames).resolve()
+                and Path(self.real_train_labels).resolve() == Path(self.real_labels).resolve()):
+            raise InputError("--real-frames would choose the step on the frames --real-train trains on; leave "
+                             "--real-frames out (the step is then chosen on the synthetic validation frames) or "
+                             "give it other labelled frames")
         for name in ("scenes", "per_scene", "val_scenes", "steps", "batch_size", "val_every"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
@@ -219,6 +268,8 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
     started_all = time.perf_counter()
     real = None if config.real_frames is None else read_labelled_frames(config.real_frames, config.real_labels,
                                                                          only="tuning")
+    real_train = None if config.real_train is None else real_training_frames(
+        config.real_train, config.real_train_labels, config.real_train_split, config.size)
     style = config.instrument_style
     if frames is None:
         frames = concatenate(render_frames(config.seed, config.scenes, config.per_scene, config.size, progress,
@@ -244,9 +295,9 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
     started = time.perf_counter()
     bar = tqdm(range(config.steps), desc="train-instruments", unit="step", disable=not progress)
     for step in bar:
-        x, y = augmented_batch(frames, rng.integers(0, len(frames.images), config.batch_size), rng, config.crop,
-                               config.surgical)
-        loss = segmentation_loss(net(x), y)
+        x, y, w = augmented_batch(frames, rng.integers(0, len(frames.images), config.batch_size), rng, config.crop,
+                                  config.surgical, real_train, config.real_share)
+        loss = segmentation_loss(net(x), y, w)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -280,4 +331,5 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
     return {"best_iou": best["iou"], "best_step": best["step"],
             "selected_on": SELECTED_ON[real is not None], "steps": config.steps,
             "render_seconds": rendered_s, "seconds": round(time.perf_counter() - started, 1), "out": str(out),
-            "network_width_px": NETWORK_WIDTH_PX, "history": history}
+            "network_width_px": NETWORK_WIDTH_PX, "history": history,
+            "real_training_frames": 0 if real_train is None else len(real_train.images)}
