@@ -353,6 +353,12 @@ def test_a_real_share_of_one_draws_every_sample_from_the_real_frames():
     assert float(w.max()) == 0.0
     x, y, w = augmented_batch(synthetic, np.arange(3), rng, (32, 24))
     assert float(w.min()) == 1.0
+    # Instruments under an ignore region: no target there, and the rest of the frame still weighs.
+    labelled = np.zeros((1, 48, 64), bool)
+    labelled[:, :, :32] = True
+    half = FrameSet(np.full((1, 48, 64, 3), 90, np.uint8), labelled, labelled.copy())
+    x, y, w = augmented_batch(synthetic, np.arange(8), rng, (32, 24), real=half, real_share=1.0)
+    assert float(y.max()) == 0.0 and float(w.min()) == 0.0 and float(w.max()) == 1.0
 
 
 def _labelled_folder(tmp_path):
@@ -394,6 +400,7 @@ def test_real_training_options_are_checked(tmp_path):
         SegmenterTraining(real_train=str(frames), real_train_labels=str(labels), real_frames=str(frames),
                           real_labels=str(labels))
     SegmenterTraining(real_train=str(frames), real_train_labels=str(labels))  # the step chosen on synthetic frames
+    SegmenterTraining(real_share=0.0)  # without --real-train the share means nothing
 
 
 def test_training_with_real_frames_uses_their_tuning_half(tmp_path):
@@ -413,12 +420,13 @@ def test_a_masked_region_of_tissues_saturation_leaves_whole_and_a_grey_one_with_
 
     sat = np.zeros((12, 12), np.uint8)
     mask = np.zeros((12, 12), bool)
-    mask[0:5, 0:5] = True  # a grey shaft with a few red reflections: median 0
-    sat[0:2, 0:5] = 200
-    mask[7:12, 7:12] = True  # smooth pink tissue the network took: median 120
-    sat[7:12, 7:12] = 120
-    sat[7, 7] = 10
+    # Two vertical stripes share every row, so a region's pixels are not contiguous in raster order.
+    mask[:, 0:4] = True  # a grey shaft with a few red reflections: median 0
+    sat[0:3, 0:4] = 200
+    mask[:, 7:12] = True  # smooth pink tissue the network took: median 120
+    sat[:, 7:12] = 120
+    sat[0:2, 7:12] = 10
     kept = drop_saturated_regions(mask, sat, 76)
-    assert kept[0:5, 0:5].all() and not kept[7:12, 7:12].any()
+    assert kept[:, 0:4].all() and not kept[:, 7:12].any()
     assert np.array_equal(drop_saturated_regions(mask, sat, 121), mask)  # 120 < 121: tissue's median not reached
     assert np.array_equal(drop_saturated_regions(mask, sat, 256), mask)

@@ -266,3 +266,20 @@ def test_right_frames_add_the_depth_priors_rows(tmp_path, capsys):
     for prior in ("depth", "saturation+regions+depth"):
         assert f"| {prior} | best IoU, tissue wrong <= 2 % " in out
     assert "(the defaults) | near_disparity_px 15" in out or "| depth | the defaults | near_disparity_px 15.0" in out
+
+
+def test_the_saturation_split_takes_the_greyest_tissue_and_the_most_saturated_instrument_part():
+    rgb = np.zeros((40, 50, 3), np.uint8)
+    rgb[:] = (200, 100, 100)  # tissue: saturation 127
+    rgb[:, 40:] = (200, 150, 150)  # paler tissue: saturation 64, a fifth of the frame
+    truth = np.zeros((40, 50), bool)
+    truth[0:10, 0:10] = True
+    rgb[0:10, 0:10] = (100, 90, 90)  # a grey part: saturation 26 (255 x 10 / 100, rounded)
+    truth[20:30, 0:10] = True
+    rgb[20:30, 0:10] = (120, 120, 120)  # saturation 0
+    frame = {"rgb": rgb, "truth": truth, "ignore": np.zeros((40, 50), bool)}
+    split = _bench().saturation_split([frame])
+    sat = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[..., 1]
+    assert split["instrument parts, largest median"] == int(sat[0, 0]) == 26
+    assert split["tissue, smallest median"] == int(sat[0, 20]) == 127  # the frame's median, not its palest part
+    assert split["midpoint"] == (26 + 127) // 2

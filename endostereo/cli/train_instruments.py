@@ -61,12 +61,13 @@ def register(subparsers) -> None:
                    help="labelled real frames to train on as well, e.g. a few frames of your own rig outlined by hand "
                         "(labels as benchmarks/instruments_real_labels.json; docs/instruments.md)")
     p.add_argument("--real-train-labels", default=None, metavar="FILE",
-                   help="their labels (default benchmarks/instruments_real_labels.json of the checkout)")
+                   help="with --real-train: their labels; give it for frames of your own (the default, "
+                        "benchmarks/instruments_real_labels.json of the checkout, labels the da Vinci frames)")
     p.add_argument("--real-train-split", choices=("tuning", "all"), default="tuning",
-                   help="train on the tuning half of those frames, keeping the other half as a test, or on all "
-                        "(default tuning)")
+                   help="with --real-train: train on the tuning half of those frames, keeping the other half as a "
+                        "test, or on all (default tuning)")
     p.add_argument("--real-share", type=float, default=0.25, metavar="P",
-                   help="chance that a training sample is one of the real frames (default 0.25)")
+                   help="with --real-train: chance that a training sample is one of the real frames (default 0.25)")
     p.add_argument("--val-every", type=int, default=250, metavar="N", help="steps between validations (default 250)")
     p.add_argument("--ema", type=float, default=0.0, metavar="D",
                    help="validate and keep a moving average of the weights, decay D per step (default 0: none)")

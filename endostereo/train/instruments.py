@@ -92,8 +92,6 @@ def real_training_frames(folder: str | Path, labels: str | Path, split: str,
         images.append(cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA))
         for labels_out, full in ((masks, frame.truth), (ignore, frame.ignore)):
             labels_out.append(cv2.resize(full.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) > 0.5)
-    if len({image.shape for image in images}) > 1:
-        raise InputError(f"{folder}: the labelled frames differ in size; train on frames of one size")
     return FrameSet(np.stack(images), np.stack(masks), np.stack(ignore))
 
 
@@ -182,9 +180,9 @@ class SegmenterTraining:
             raise InputError(f"--real-frames {self.real_frames}: not a folder (the labelled real frames)")
         if self.real_train is not None and not Path(self.real_train).is_dir():
             raise InputError(f"--real-train {self.real_train}: not a folder (labelled real frames to train on)")
-        if self.real_train_split not in ("tuning", "all"):
+        if self.real_train is not None and self.real_train_split not in ("tuning", "all"):
             raise InputError(f"--real-train-split must be tuning or all, got {self.real_train_split!r}")
-        if not 0 < self.real_share <= 1:
+        if self.real_train is not None and not 0 < self.real_share <= 1:
             raise InputError(f"--real-share must be in (0, 1], got {self.real_share:g}")
         if (self.real_train is not None and self.real_frames is not None
                 and Path(self.real_train).resolve() == Path(self.real_frames).resolve()
