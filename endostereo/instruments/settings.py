@@ -21,7 +21,8 @@ class InstrumentSettings:
              "OUT/instrument/")
     instrument_segmenter: str = option(
         "default", "--instrument-segmenter", metavar="default|FILE",
-        help="weights for --instrument-masks auto (endostereo train-instruments makes them)")
+        help="weights for --instrument-masks auto (endostereo train-instruments makes them, with --real-train "
+             "from a few hand-labelled frames of your own rig)")
     instrument_prior: str = option(
         DEFAULT_PRIOR, "--instrument-prior", metavar="|".join(PRIORS),
         help="for --instrument-masks auto, what decides the pixels the segmenter is unsure of: none (its mask "
