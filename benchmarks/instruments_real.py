@@ -57,7 +57,8 @@ import numpy as np
 from endostereo.errors import InputError
 from endostereo.instruments.depth_prior import relative_disparity
 from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, IMAGE_PART, PRIORS, PriorParameters,
-                                           apply_prior, border_regions, default_parameters, depth_step, image_prior)
+                                           apply_prior, border_regions, default_parameters, depth_step, image_prior,
+                                           saturation)
 from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
                                                 tuning_half)
 from endostereo.io.images import read_rgb
@@ -114,11 +115,6 @@ def score(mask: np.ndarray, truth: np.ndarray, ignore: np.ndarray | None = None)
                   int(np.count_nonzero(mask & tissue)), int(np.count_nonzero(tissue)))
 
 
-def low_saturation(image_rgb: np.ndarray) -> np.ndarray:
-    """H x W uint8 HSV saturation (0-255) of an H x W x 3 uint8 RGB frame."""
-    return cv2.cvtColor(image_rgb, cv2.COLOR_RGB2HSV)[..., 1]
-
-
 def prior_masks(saturation: np.ndarray, segmented: np.ndarray, threshold: int) -> dict[str, np.ndarray]:
     """Every measured mask of a frame at one saturation ``threshold``, by row name."""
     low = saturation < threshold
@@ -137,11 +133,12 @@ MIN_PART_SHARE = 0.001
 def saturation_split(frames: list[dict]) -> dict[str, int]:
     """Where labelled instruments and tissue part in HSV saturation (0-255) on ``frames``: the
     largest median saturation of an instrument part (:data:`MIN_PART_SHARE`), the smallest median
-    saturation of a frame's tissue (ignore regions left out), and their midpoint, the threshold of
+    saturation of a frame's tissue (ignore regions left out), and their midpoint (each frame: its
+    "saturation", "truth" and "ignore" maps), the threshold of
     the priors' tissue rule (``PriorParameters.tissue_saturation_min``)."""
     part_max, tissue_min = 0, 255
     for frame in frames:
-        sat = cv2.cvtColor(frame["rgb"], cv2.COLOR_RGB2HSV)[..., 1]
+        sat = frame["saturation"]
         count, labels = cv2.connectedComponents(frame["truth"].astype(np.uint8), connectivity=8)
         for k in range(1, count):
             part = labels == k
@@ -406,7 +403,7 @@ def main(argv: list[str] | None = None) -> None:
         entry = labels["frames"][name]
         probability = segmenter.probability(rgb)
         disparity = None if args.right_frames is None else read_disparity(rgb, args.right_frames, name)
-        frames[name] = {"segmented": segmenter.segment(rgb, disparity), "saturation": low_saturation(rgb),
+        frames[name] = {"segmented": segmenter.segment(rgb, disparity), "saturation": saturation(rgb),
                         "rgb": rgb, "probability": probability, "unfiltered": probability > segmenter.threshold,
                         "network": border_regions(probability > segmenter.threshold),
                         "truth": rasterise(entry["instruments"], size),

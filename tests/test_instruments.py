@@ -379,11 +379,12 @@ def test_real_training_frames_come_at_the_networks_width_with_their_labels(tmp_p
     from endostereo.train.instruments import real_training_frames
 
     frames, labels = _labelled_folder(tmp_path)
-    tuning = real_training_frames(frames, labels, "tuning", (32, 40))
-    assert tuning.images.shape == (2, 24, 32, 3)  # a.png and c.png; width 32, the frames' 4:3 kept
-    assert tuning.masks[:, :, :16].all() and not tuning.masks[:, :, 16:].any()
-    assert tuning.ignore[:, :8, 16:].all() and not tuning.ignore[:, 8:].any() and not tuning.ignore[:, :, :16].any()
-    assert len(real_training_frames(frames, labels, "all", (32, 40)).images) == 3
+    tuning = real_training_frames(frames, labels, "tuning")
+    assert tuning.images.shape == (2, 240, 320, 3)  # a.png and c.png; 320 px wide, the frames' 4:3 kept
+    # 5 x up: the labels' edges at x = 32 and y = 16 of the 64 x 48 frame land at 160 and 80.
+    assert tuning.masks[:, :, :160].all() and not tuning.masks[:, :, 160:].any()
+    assert tuning.ignore[:, :80, 160:].all() and not tuning.ignore[:, 80:].any() and not tuning.ignore[:, :, :160].any()
+    assert len(real_training_frames(frames, labels, "all").images) == 3
 
 
 def test_real_training_options_are_checked(tmp_path):

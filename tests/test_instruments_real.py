@@ -89,7 +89,7 @@ def test_saturation_prior_keeps_grey_regions_and_the_border_rule_drops_an_island
     rgb[:] = (180, 40, 40)  # saturated red tissue: S = 255 * 140 / 180 = 198
     rgb[0:5, 0:6] = (120, 120, 120)  # grey shaft entering at the corner: S = 0
     rgb[10:14, 12:16] = (200, 190, 195)  # pale island in the middle: S = 255 * 10 / 200 = 12.75
-    saturation = bench.low_saturation(rgb)
+    saturation = bench.saturation(rgb)
     assert saturation[2, 2] == 0 and saturation[11, 13] == 13 and saturation[18, 25] == 198
     segmented = np.zeros((20, 30), bool)
     segmented[1:3, 1:3] = True  # the segmenter found a bit of the shaft
@@ -233,7 +233,7 @@ def test_the_depth_priors_are_tuned_to_take_a_near_grey_bar(monkeypatch):
     truth[20:30, 30:] = True
     disparity = np.full((60, 80), 10.0, np.float32)
     disparity[truth] += 30  # 30 px nearer than the tissue
-    frame = {"rgb": rgb, "saturation": bench.low_saturation(rgb), "probability": np.zeros((60, 80), np.float32),
+    frame = {"rgb": rgb, "saturation": bench.saturation(rgb), "probability": np.zeros((60, 80), np.float32),
              "truth": truth, "ignore": np.zeros_like(truth), "disparity": disparity}
     # 40 px is more than the bar stands out; 0 lets no near region join
     monkeypatch.setattr(bench, "DEPTH_GRID", {**bench.DEPTH_GRID, "unsure_probability": (0.3,), "saturation_max": (64,),
@@ -277,9 +277,9 @@ def test_the_saturation_split_takes_the_greyest_tissue_and_the_most_saturated_in
     rgb[0:10, 0:10] = (100, 90, 90)  # a grey part: saturation 26 (255 x 10 / 100, rounded)
     truth[20:30, 0:10] = True
     rgb[20:30, 0:10] = (120, 120, 120)  # saturation 0
-    frame = {"rgb": rgb, "truth": truth, "ignore": np.zeros((40, 50), bool)}
-    split = _bench().saturation_split([frame])
     sat = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[..., 1]
+    frame = {"saturation": sat, "truth": truth, "ignore": np.zeros((40, 50), bool)}
+    split = _bench().saturation_split([frame])
     assert split["instrument parts, largest median"] == int(sat[0, 0]) == 26
     assert split["tissue, smallest median"] == int(sat[0, 20]) == 127  # the frame's median, not its palest part
     assert split["midpoint"] == (26 + 127) // 2

@@ -18,27 +18,27 @@ if TYPE_CHECKING:
 
 
 # -- augmentation ---------------------------------------------------------------------------------
-def _geometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray,
+def _geometric(rng: np.random.Generator, image: np.ndarray, label: np.ndarray,
                size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Random scale (0.7-2.5: up to the close-ups of a shaft passing near the scope), crop or pad
-    back to ``size``, flips. ``mask`` is an H x W uint8 label map (0 tissue, 1 instrument, 2 not
+    back to ``size``, flips. ``label`` is an H x W uint8 label map (0 tissue, 1 instrument, 2 not
     labelled), resized nearest, so labels never blend."""
     w, h = size
     scale = float(np.exp(rng.uniform(np.log(0.7), np.log(2.5))))
     sw, sh = max(8, int(round(image.shape[1] * scale))), max(8, int(round(image.shape[0] * scale)))
     image = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    mask = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
+    label = cv2.resize(label.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
     if sw < w or sh < h:  # pad with the image's own border, as a wider view would continue it
         image = cv2.copyMakeBorder(image, 0, max(0, h - sh), 0, max(0, w - sw), cv2.BORDER_REFLECT)
-        mask = cv2.copyMakeBorder(mask, 0, max(0, h - sh), 0, max(0, w - sw), cv2.BORDER_REFLECT)
+        label = cv2.copyMakeBorder(label, 0, max(0, h - sh), 0, max(0, w - sw), cv2.BORDER_REFLECT)
     y0 = int(rng.integers(0, image.shape[0] - h + 1))
     x0 = int(rng.integers(0, image.shape[1] - w + 1))
-    image, mask = image[y0:y0 + h, x0:x0 + w], mask[y0:y0 + h, x0:x0 + w]
+    image, label = image[y0:y0 + h, x0:x0 + w], label[y0:y0 + h, x0:x0 + w]
     if rng.random() < 0.5:
-        image, mask = image[:, ::-1], mask[:, ::-1]
+        image, label = image[:, ::-1], label[:, ::-1]
     if rng.random() < 0.3:
-        image, mask = image[::-1], mask[::-1]
-    return np.ascontiguousarray(image), np.ascontiguousarray(mask)
+        image, label = image[::-1], label[::-1]
+    return np.ascontiguousarray(image), np.ascontiguousarray(label)
 
 
 def _blobs(rng: np.random.Generator, h: int, w: int, count: int, sigma_px: tuple[float, float]) -> np.ndarray:

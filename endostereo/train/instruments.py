@@ -26,7 +26,7 @@ from tqdm import tqdm
 from endostereo.errors import InputError
 from endostereo.instruments.network import InstrumentNet
 from endostereo.instruments.real_labels import DEFAULT_LABELS, LabelledFrame, read_labelled_frames
-from endostereo.instruments.segmenter import NETWORK_WIDTH_PX, InstrumentSegmenter, save_segmenter
+from endostereo.instruments.segmenter import NETWORK_WIDTH_PX, InstrumentSegmenter, network_size, save_segmenter
 from endostereo.synth.endowrist import INSTRUMENT_STYLES
 from endostereo.synth.materials import INSTRUMENT_MATERIALS
 from endostereo.synth.sensor import Effects
@@ -78,20 +78,18 @@ def render_frames(seed: int, scenes: int, per_scene: int = 8, size: tuple[int, i
     return FrameSet(np.stack(images), np.stack(masks))
 
 
-def real_training_frames(folder: str | Path, labels: str | Path, split: str,
-                         size: tuple[int, int]) -> FrameSet:
+def real_training_frames(folder: str | Path, labels: str | Path, split: str) -> FrameSet:
     """Labelled real frames (:func:`~endostereo.instruments.real_labels.read_labelled_frames`,
-    ``split`` "tuning" or "all") brought to the network's input: ``size[0]`` px wide (the width the
-    segmenter resizes every frame to), their own aspect ratio; a pixel is instrument (or ignored)
+    ``split`` "tuning" or "all") at the size the segmenter resizes them to
+    (:func:`~endostereo.instruments.segmenter.network_size`); a pixel is instrument (or ignored)
     where more than half of what it covers is."""
     frames = read_labelled_frames(folder, labels, only=split)
-    width = size[0]
     images, masks, ignore = [], [], []
     for frame in frames:
-        height = int(round(frame.rgb.shape[0] * width / frame.rgb.shape[1]))
-        images.append(cv2.resize(frame.rgb, (width, height), interpolation=cv2.INTER_AREA))
+        size = network_size((frame.rgb.shape[1], frame.rgb.shape[0]))
+        images.append(cv2.resize(frame.rgb, size, interpolation=cv2.INTER_AREA))
         for labels_out, full in ((masks, frame.truth), (ignore, frame.ignore)):
-            labels_out.append(cv2.resize(full.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA) > 0.5)
+            labels_out.append(cv2.resize(full.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.5)
     return FrameSet(np.stack(images), np.stack(masks), np.stack(ignore))
 
 
@@ -178,18 +176,8 @@ class SegmenterTraining:
             raise InputError(f"--init {self.init}: no such weights file (a checkpoint of train-instruments)")
         if self.real_frames is not None and not Path(self.real_frames).is_dir():
             raise InputError(f"--real-frames {self.real_frames}: not a folder (the labelled real frames)")
-        if self.real_train is not None and not Path(self.real_train).is_dir():
-            raise InputError(f"--real-train {self.real_train}: not a folder (labelled real frames to train on)")
-        if self.real_train is not None and self.real_train_split not in ("tuning", "all"):
-            raise InputError(f"--real-train-split must be tuning or all, got {self.real_train_split!r}")
-        if self.real_train is not None and not 0 < self.real_share <= 1:
-            raise InputError(f"--real-share must be in (0, 1], got {self.real_share:g}")
-        if (self.real_train is not None and self.real_frames is not None
-                and Path(self.real_train).resolve() == Path(self.real_frames).resolve()
-                and Path(self.real_train_labels).resolve() == Path(self.real_labels).resolve()):
-            raise InputError("--real-frames would choose the step on the frames --real-train trains on; leave "
-                             "--real-frames out (the step is then chosen on the synthetic validation frames) or "
-                             "give it other labelled frames")
+        if self.real_train is not None:
+            self._check_real_training()
         for name in ("scenes", "per_scene", "val_scenes", "steps", "batch_size", "val_every"):
             if getattr(self, name) < 1:
                 raise InputError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
@@ -205,6 +193,20 @@ class SegmenterTraining:
             raise InputError(f"--ema must be in [0, 1) (0: no averaging), got {self.ema:g}")
         if not self.lr > 0:
             raise InputError(f"--lr must be positive, got {self.lr}")
+
+    def _check_real_training(self) -> None:
+        """The ``real_train`` settings (they mean nothing without it)."""
+        if not Path(self.real_train).is_dir():
+            raise InputError(f"--real-train {self.real_train}: not a folder (labelled real frames to train on)")
+        if self.real_train_split not in ("tuning", "all"):
+            raise InputError(f"--real-train-split must be tuning or all, got {self.real_train_split!r}")
+        if not 0 < self.real_share <= 1:
+            raise InputError(f"--real-share must be in (0, 1], got {self.real_share:g}")
+        if (self.real_frames is not None and Path(self.real_train).resolve() == Path(self.real_frames).resolve()
+                and Path(self.real_train_labels).resolve() == Path(self.real_labels).resolve()):
+            raise InputError("--real-frames would choose the step on the frames --real-train trains on; leave "
+                             "--real-frames out (the step is then chosen on the synthetic validation frames) or "
+                             "give it other labelled frames")
 
 
 def validation_iou(net: InstrumentNet, frames: FrameSet) -> float:
@@ -267,7 +269,7 @@ def train_segmenter(out: str | Path, config: SegmenterTraining = SegmenterTraini
     real = None if config.real_frames is None else read_labelled_frames(config.real_frames, config.real_labels,
                                                                          only="tuning")
     real_train = None if config.real_train is None else real_training_frames(
-        config.real_train, config.real_train_labels, config.real_train_split, config.size)
+        config.real_train, config.real_train_labels, config.real_train_split)
     style = config.instrument_style
     if frames is None:
         frames = concatenate(render_frames(config.seed, config.scenes, config.per_scene, config.size, progress,
