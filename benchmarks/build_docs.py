@@ -21,7 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 PAGE = REPO / "docs" / "benchmarks.md"
-MAX_LINES = 400
+MAX_LINES = 425
 
 SECTIONS: list[tuple[str, list[str]]] = [
     ("STTR inference speed", ["sttr_vs_published_epyc_avx512", "sttr_choices", "sttr_speed"]),
@@ -33,7 +33,7 @@ SECTIONS: list[tuple[str, list[str]]] = [
     ("Reconstruction throughput", ["profile_pipeline", "reconstruct_*", "sample"]),
     ("Speckles and the confidence threshold", ["speckles", "speckles*"]),
     ("Matchers: STTR checked by SGBM", ["matchers", "matchers_evaluate", "matchers_settings", "matchers_spread",
-                                        "matchers_speed_1280", "matchers*"]),
+                                        "matchers_speed_1280", "matchers*", "consensus_rules*"]),
     ("Report set: data no default was chosen on", ["report_*"]),
     ("Multi-scale STTR", ["sttr_scales_*"]),
     ("Refinement near depth edges", ["sttr_scales"]),

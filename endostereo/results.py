@@ -33,6 +33,8 @@ class FrameResult:
             run does not mask instruments.
         sttr_offset_px: the shift the consensus gave STTR's disparity to bring it onto SGBM's, px
             (``--sttr-offset sgbm``), or None (another matcher, or a replayed frame).
+        rule: H x W uint8, which rule of the consensus decided each pixel (an index into
+            :data:`endostereo.matching.consensus.RULES`), or None (another matcher, or a replayed frame).
     """
 
     index: int
@@ -50,6 +52,7 @@ class FrameResult:
     replayed: bool = False
     instrument: np.ndarray | None = None
     sttr_offset_px: float | None = None
+    rule: np.ndarray | None = None
 
     @property
     def kept_fraction(self) -> float:

@@ -112,8 +112,9 @@ def test_match_result_saves_and_loads_every_field(tmp_path):
     rng = np.random.default_rng(2)
     maps = [rng.random((4, 6), dtype=np.float32) for _ in range(6)]
     maps[0][1, 2] = np.nan
+    rule = rng.integers(0, 7, size=(4, 6), dtype=np.uint8)
     result = MatchResult(*maps[:3], spread_px=maps[3], candidates_px=[maps[4], maps[5]], downscale=3,
-                         sttr_offset_px=-0.625)
+                         sttr_offset_px=-0.625, rule=rule)
     assert isinstance(result.candidates_px, tuple)
     result.save(tmp_path / "pair.npz")
     loaded = MatchResult.load(tmp_path / "pair.npz")
@@ -122,12 +123,15 @@ def test_match_result_saves_and_loads_every_field(tmp_path):
         assert getattr(loaded, name).dtype == np.float32
     assert len(loaded.candidates_px) == 2 and loaded.downscale == 3 and isinstance(loaded.downscale, int)
     assert loaded.sttr_offset_px == -0.625
+    assert np.array_equal(loaded.rule, rule) and loaded.rule.dtype == np.uint8
     for got, given in zip(loaded.candidates_px, (maps[4], maps[5])):
         assert np.array_equal(got, given) and got.dtype == np.float32
     # A file with the three maps alone loads with the defaults.
     np.savez(tmp_path / "three.npz", disparity_px=maps[0], occlusion_prob=maps[1], confidence=maps[2])
     three = MatchResult.load(tmp_path / "three.npz")
-    assert three.spread_px is None and three.candidates_px == () and three.downscale == 1
+    assert three.spread_px is None and three.candidates_px == () and three.downscale == 1 and three.rule is None
+    with pytest.raises(ValueError, match="rule has shape"):
+        MatchResult(*maps[:3], rule=rule[:2])
     assert three.sttr_offset_px is None
 
 

@@ -12,7 +12,9 @@ from endostereo.matching import (
     MATCHERS, ConsensusMatcher, EdgeRefinedMatcher, Matcher, MatchingSettings, MatchResult, MultiScaleMatcher,
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
-from endostereo.matching.consensus import local_sttr_weight, sttr_offset_px, sttr_window_px
+from endostereo.matching.consensus import (
+    RULES, TRUSTED_RULES, local_sttr_weight, rule_shares, sttr_offset_px, sttr_window_px,
+)
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
 
@@ -137,6 +139,28 @@ def test_consensus_rules_pixel_by_pixel():
     np.testing.assert_array_equal(conf[untrusted], 0.0)
     np.testing.assert_array_equal(conf[~untrusted], sttr_conf[~untrusted])
     assert out.occlusion_prob is sttr_occ
+    # Each pixel names the rule that decided it, as laid out above.
+    rule = np.array(RULES, dtype=object)[out.rule]
+    assert out.rule.dtype == np.uint8 and out.rule.shape == (h, w)
+    assert (rule[smooth_rows][agree[smooth_rows]] == "agree").all()
+    assert rule[5, 5] == "conflict"
+    assert (rule[0:11, 0:3] == "sttr").all() and (rule[8:10, 8:10] == "sttr").all()
+    assert (rule[2, 10:14] == "sttr_rough").all() and (rule[11:, 0:3] == "sttr_rough").all()
+    assert (rule[rough][up] == "agree").all() and (rule[rough][~up] == "sgbm").all()
+    assert "none" not in rule and "sttr_planar_conflict" not in rule
+    np.testing.assert_array_equal(np.isin(rule, TRUSTED_RULES), ~untrusted)
+
+
+def test_rule_shares_count_each_rules_pixels():
+    rule = np.zeros((4, 5), np.uint8)
+    rule[0, :] = RULES.index("agree")
+    rule[1, :2] = RULES.index("sttr_rough")
+    shares = rule_shares(rule)
+    assert list(shares) == list(RULES)
+    assert shares["agree"] == 0.25 and shares["sttr_rough"] == 0.1 and shares["none"] == 0.65
+    assert sum(shares.values()) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="indices up to 6"):
+        rule_shares(np.full((2, 2), 7, np.uint8))
 
 
 def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
@@ -147,6 +171,9 @@ def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
     # Trusted where STTR has nothing to say against it; elsewhere a conflict with a smooth STTR.
     assert (out.disparity_px == 14.0).all()
     assert out.confidence[4, 4] == np.float32(0.7) and (np.delete(out.confidence.ravel(), 4 * 8 + 4) == 0).all()
+    # The rule map says so: SGBM's answer, trusted, where STTR has none; a conflict elsewhere.
+    rule = np.array(RULES, dtype=object)[out.rule]
+    assert rule[4, 4] == "sgbm" and (np.delete(rule.ravel(), 4 * 8 + 4) == "conflict").all()
 
 
 def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
@@ -648,15 +675,22 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
         coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
         matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
                                    near_conflict_roughness_px=near_px)
-        for frame in (matcher.match(pair, pair), matcher.match(pair, pair)):
+        for _ in range(2):
+            frame = matcher.match(pair, pair)
             assert matcher.chose_coarser is steps_down
             trusted = frame.confidence > 0
+            # The parts the frame was combined from: the first frame's too, after its size was chosen.
+            assert matcher.last_parts[0] is (coarser.result if steps_down else base.result)
+            assert matcher.last_parts[1].disparity_px is sgbm_d
+            rule = np.array(RULES, dtype=object)[frame.rule]
+            assert (rule[~quarter] == "sttr").all()
             if steps_down and near_px > 0:  # the first frame too, after its size was chosen
                 np.testing.assert_allclose(frame.disparity_px, plane + 0.25, atol=1e-6)
-                assert trusted.all()
+                assert trusted.all() and (rule[quarter] == "sttr_planar_conflict").all()
             else:
                 assert not trusted[quarter].any() and trusted[~quarter].all()
                 np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
+                assert (rule[quarter] == "conflict").all()
 
 
 def test_working_sizes_are_compared_with_conflicts_untrusted():

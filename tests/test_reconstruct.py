@@ -19,6 +19,7 @@ from endostereo.cli import main
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
 from endostereo.io.poses import read_poses
+from endostereo.matching.consensus import RULES, TRUSTED_RULES
 from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
 from endostereo.pipeline import ReconstructSettings, is_complete, reconstruct
 from endostereo.synth.recording import SynthConfig, write_recording
@@ -189,6 +190,13 @@ def test_sttr_through_the_pipeline_with_a_checkpoint(tmp_path):
     lines = [json.loads(line) for line in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
     assert [line["index"] for line in lines] == [0, 1]
     assert all(abs(line["sttr_offset_px"]) <= 3.0 for line in lines)
+    # ... and which share of the frame each of the consensus's rules decided: the trusted rules'
+    # share is the share the confidence map trusts (up to the journal's rounding).
+    for line in lines:
+        shares = line["consensus_rules"]
+        assert set(shares) <= set(RULES) and sum(shares.values()) == pytest.approx(1.0, abs=1e-3)
+        trusted = (read_exr(tmp_path / "out" / "confidence" / f"{line['index']:06d}.exr") > 0).mean()
+        assert sum(v for k, v in shares.items() if k in TRUSTED_RULES) == pytest.approx(trusted, abs=1e-3)
 
 
 def test_default_sttr_weights_missing_is_a_clear_error(tmp_path, capsys):

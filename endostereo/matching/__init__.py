@@ -12,7 +12,8 @@ disparity in px, an occlusion probability and a confidence, all H x W float32
 * :class:`ConsensusMatcher`: STTR cross-checked by SGBM, the default of ``reconstruct``.
 """
 from endostereo.matching.build import build_matcher
-from endostereo.matching.consensus import ConsensusMatcher, plane_fit_residual_px
+from endostereo.matching.consensus import ConsensusMatcher
+from endostereo.matching.roughness import plane_fit_residual_px
 from endostereo.matching.multiscale import DEFAULT_SCALES, MultiScaleMatcher, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS, EdgeRefinedMatcher, RefineConfig
 from endostereo.matching.result import Matcher, MatchResult

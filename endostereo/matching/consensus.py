@@ -41,17 +41,19 @@ everywhere at once (a bias, not noise), which no per-pixel rule removes and whic
 pixel STTR fills. SGBM's sub-pixel disparity carries no such bias, so with ``sttr_offset="sgbm"``
 STTR's disparity is first shifted, per pair, by the median of SGBM's minus STTR's over the pixels
 where the two agree (:func:`sttr_offset_px`). The measurements behind these rules are in
-docs/reconstruct.md, "Decisions".
+docs/reconstruct.md, "Decisions". The result's :attr:`~MatchResult.rule` map says which rule
+decided each pixel (:data:`RULES`), so the errors under each can be measured
+(``benchmarks/consensus_rules.py``).
 """
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 
 from endostereo.matching.result import Matcher, MatchResult, WindowedMatcher
+from endostereo.matching.roughness import DEFAULT_ROUGHNESS_WINDOW, plane_fit_residual_px
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +63,6 @@ DEFAULT_AGREEMENT_PX = 2.0
 #: of a plane, px: smooth pixels fill SGBM's holes, rough ones give way to SGBM where the two
 #: disagree (chosen on synthetic recordings, docs/reconstruct.md).
 DEFAULT_MAX_ROUGHNESS_PX = 0.2
-#: Side of the neighbourhood of that plane fit, px.
-DEFAULT_ROUGHNESS_WINDOW = 5
 #: STTR's answers at its several sizes agree at a pixel when they lie within this of each other,
 #: px: where they spread further it counts as rough (docs/reconstruct.md, "Decisions"). With one
 #: size the rule has nothing to compare.
@@ -101,57 +101,17 @@ COARSER_STEPS = 2
 _WINDOW_PERCENTILES = (0.5, 99.5)
 #: ... widened by this share of the largest and this many px on each side.
 _WINDOW_MARGIN = (0.25, 8.0)
-#: A plane fit needs at least this many finite disparities in the window.
-_MIN_FIT_PIXELS = 6
-
-
-def plane_fit_residual_px(disparity_px: np.ndarray, window: int = DEFAULT_ROUGHNESS_WINDOW) -> np.ndarray:
-    """RMS residual of the least-squares plane through the disparity around every pixel.
-
-    A slanted or gently curved surface has a small residual whatever its slope; a depth edge, an
-    island of wrong matches or noise has a large one, which is why this (not the spread of the
-    disparity) measures roughness.
-
-    Args:
-        disparity_px: H x W float disparity, px; NaN pixels are left out of the fits.
-        window: odd side of the square neighbourhood, px (at least 3).
-    Returns:
-        H x W float32, px; NaN where fewer than 6 finite disparities (or only collinear ones) lie
-        in the window.
-    """
-    if disparity_px.ndim != 2:
-        raise ValueError(f"disparity must be H x W, got shape {disparity_px.shape}")
-    if window < 3 or window % 2 == 0:
-        raise ValueError(f"window must be odd and at least 3, got {window}")
-    finite = np.isfinite(disparity_px)
-    m = finite.astype(np.float64)
-    d = np.where(finite, disparity_px, 0.0).astype(np.float64)
-    r = window // 2
-    u = np.tile(np.arange(-r, r + 1, dtype=np.float64), (window, 1))  # column offset in the window
-    v = u.T
-
-    def window_sum(image: np.ndarray, weight: np.ndarray) -> np.ndarray:
-        # filter2D correlates: out(x) = sum over the window of weight(o) * image(x + o).
-        return cv2.filter2D(image, cv2.CV_64F, weight, borderType=cv2.BORDER_CONSTANT)
-
-    ones = np.ones((window, window))
-    s, su, sv = window_sum(m, ones), window_sum(m, u), window_sum(m, v)
-    suu, suv, svv = window_sum(m, u * u), window_sum(m, u * v), window_sum(m, v * v)
-    sd, sdu, sdv, sdd = window_sum(d, ones), window_sum(d, u), window_sum(d, v), window_sum(d * d, ones)
-    # Normal equations [[s, su, sv], [su, suu, suv], [sv, suv, svv]] @ (a, b, c) = (sd, sdu, sdv),
-    # solved by Cramer's rule for every pixel at once.
-    det = s * (suu * svv - suv * suv) - su * (su * svv - suv * sv) + sv * (su * suv - suu * sv)
-    ok = (s >= _MIN_FIT_PIXELS) & (np.abs(det) > 1e-9 * np.maximum(s, 1.0) ** 3)
-    det = np.where(ok, det, 1.0)
-    a = (sd * (suu * svv - suv * suv) - su * (sdu * svv - suv * sdv) + sv * (sdu * suv - suu * sdv)) / det
-    b = (s * (sdu * svv - suv * sdv) - sd * (su * svv - suv * sv) + sv * (su * sdv - sdu * sv)) / det
-    c = (s * (suu * sdv - sdu * suv) - su * (su * sdv - sdu * sv) + sd * (su * suv - suu * sv)) / det
-    # Sum of squared residuals of the fit: sum d^2 - theta . (sum d, sum d u, sum d v).
-    ssr = sdd - (a * sd + b * sdu + c * sdv)
-    rms = np.sqrt(np.maximum(ssr, 0.0) / np.maximum(s, 1.0))
-    return np.where(ok, rms, np.nan).astype(np.float32)
-
-
+#: What decided each pixel (:attr:`MatchResult.rule` of the consensus, an index into this):
+#: "agree", both answer within ``agreement_px`` (the value ``agreed`` names, trusted); "sgbm",
+#: SGBM's value where the two disagree and STTR is rough there or has no answer (trusted);
+#: "conflict", SGBM's value where they disagree and STTR is smooth (untrusted);
+#: "sttr_planar_conflict", STTR's value there, trusted by the near-tissue rule; "sttr", STTR's
+#: where SGBM has no answer and STTR is smooth (trusted); "sttr_rough", STTR's there where it is
+#: rough (untrusted); "none", neither answers (no disparity).
+RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough")
+#: The rules whose pixels the consensus trusts ("conflict" and "sttr_rough" have confidence 0,
+#: "none" has no disparity).
+TRUSTED_RULES = ("agree", "sgbm", "sttr_planar_conflict", "sttr")
 #: The smallest noise either matcher is credited with, px at its working size (a plane fit's
 #: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all lower the tuning set's median
 #: mesh error; 0.1 the most (docs/reconstruct.md, "Decisions").
@@ -307,6 +267,10 @@ class ConsensusMatcher:
         #: None until the working size is decided (or with no ``sttr_coarser``), then how many
         #: steps smaller the STTR kept works (0: the first size).
         self.coarser_steps: int | None = None
+        #: (STTR's, SGBM's) results that the last :meth:`match` combined, STTR's as matched (before
+        #: the offset), for diagnostics: ``benchmarks/consensus_rules.py`` compares each rule's
+        #: choice with both. Only the last pair's are held.
+        self.last_parts: tuple[MatchResult, MatchResult] | None = None
         self._working = sttr
 
     @property
@@ -369,10 +333,17 @@ class ConsensusMatcher:
                 sttr_wins = conflict & (sttr_residual <= conflict_roughness_px)
             disparity[sttr_wins] = d_sttr[sttr_wins]
             conflict &= ~sttr_wins
+        else:
+            sttr_wins = np.zeros_like(conflict)
         rough_alone = ~sgbm_answers & sttr_answers & ~smooth
         confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
+        rule = np.zeros(disparity.shape, np.uint8)  # "none"
+        for name, where in (("sttr", ~sgbm_answers & sttr_answers & smooth), ("sttr_rough", rough_alone),
+                            ("sgbm", sgbm_answers & ~agree), ("conflict", conflict),
+                            ("sttr_planar_conflict", sttr_wins), ("agree", agree)):
+            rule[where] = RULES.index(name)  # later entries are subsets of "sgbm" or disjoint
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence,
-                           sttr_offset_px=offset)
+                           sttr_offset_px=offset, rule=rule)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         sttr = self._working.match(left_rect, right_rect)
@@ -384,6 +355,7 @@ class ConsensusMatcher:
             except ValueError:  # STTR's disparities lie outside SGBM's window: its whole window
                 pass
         sgbm_result = sgbm.match(left_rect, right_rect)
+        self.last_parts = (sttr, sgbm_result)
         if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
             return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result, self.combine(sttr, sgbm_result))
         return self.combine(sttr, sgbm_result, self._conflict_roughness_px())
@@ -410,12 +382,22 @@ class ConsensusMatcher:
                 break
             result, share, downscale, steps, chosen = other, other_share, coarse.downscale, step, coarse
         self.coarser_steps = steps
+        self.last_parts = (chosen, sgbm_result)
         if steps:
             self._working = self.sttr_coarser[steps - 1]
             result = self.combine(chosen, sgbm_result, self._conflict_roughness_px())
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
                      "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
         return result
+
+
+def rule_shares(rule: np.ndarray) -> dict[str, float]:
+    """Share of the pixels of an H x W :attr:`MatchResult.rule` map each rule of :data:`RULES`
+    decided (the shares add up to 1)."""
+    counts = np.bincount(np.asarray(rule, np.uint8).ravel(), minlength=len(RULES))
+    if counts.size > len(RULES):
+        raise ValueError(f"a rule map holds indices up to {len(RULES) - 1}, this one {counts.size - 1}")
+    return {name: float(n) / max(rule.size, 1) for name, n in zip(RULES, counts)}
 
 
 def trusted_share(result: MatchResult) -> float:

@@ -35,6 +35,8 @@ class MatchResult:
             1 : k^2, the edge refinement runs at that working size).
         sttr_offset_px: the shift the consensus gave STTR's disparity to bring it onto SGBM's, px
             (:func:`~endostereo.matching.consensus.sttr_offset_px`); None where none was measured.
+        rule: H x W uint8, which of the consensus's rules decided each pixel (an index into
+            :data:`~endostereo.matching.consensus.RULES`); None from a single matcher.
     """
 
     disparity_px: np.ndarray
@@ -44,6 +46,7 @@ class MatchResult:
     candidates_px: tuple[np.ndarray, ...] = ()
     downscale: int = 1
     sttr_offset_px: float | None = None
+    rule: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "candidates_px", tuple(self.candidates_px))
@@ -51,6 +54,8 @@ class MatchResult:
         if self.spread_px is not None and np.shape(self.spread_px) != shape:
             raise ValueError(f"spread_px has shape {np.shape(self.spread_px)}, the disparity {shape}: "
                              "give the spread at the pair's size")
+        if self.rule is not None and np.shape(self.rule) != shape:
+            raise ValueError(f"rule has shape {np.shape(self.rule)}, the disparity {shape}: give it at the pair's size")
         for i, candidate in enumerate(self.candidates_px):
             if np.shape(candidate) != shape:
                 raise ValueError(f"candidates_px[{i}] has shape {np.shape(candidate)}, the disparity {shape}: "
@@ -70,6 +75,8 @@ class MatchResult:
         spread = {} if self.spread_px is None else {"spread_px": self.spread_px}
         if self.sttr_offset_px is not None:
             spread["sttr_offset_px"] = np.float64(self.sttr_offset_px)
+        if self.rule is not None:
+            spread["rule"] = self.rule
         np.savez(partial, disparity_px=self.disparity_px, occlusion_prob=self.occlusion_prob,
                  confidence=self.confidence, candidates_px=candidates, downscale=np.int64(self.downscale), **spread)
         partial.replace(path)
@@ -84,7 +91,8 @@ class MatchResult:
                        spread_px=saved["spread_px"] if "spread_px" in names else None,
                        candidates_px=tuple(saved["candidates_px"]) if "candidates_px" in names else (),
                        downscale=int(saved["downscale"]) if "downscale" in names else 1,
-                       sttr_offset_px=float(saved["sttr_offset_px"]) if "sttr_offset_px" in names else None)
+                       sttr_offset_px=float(saved["sttr_offset_px"]) if "sttr_offset_px" in names else None,
+                       rule=saved["rule"] if "rule" in names else None)
 
 
 @runtime_checkable

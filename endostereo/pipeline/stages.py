@@ -20,6 +20,7 @@ from endostereo.fusion import FadingTsdfFusion, FilePoses, ModelTracker, StaticP
 from endostereo.io.frames import SkippedFrame, StereoFrame
 from endostereo.io.poses import read_poses
 from endostereo.matching import Matcher, MatchResult
+from endostereo.matching.consensus import rule_shares
 from endostereo.pipeline.journal import JOURNAL_NAME, Journal
 from endostereo.pipeline.recording import Recording
 from endostereo.pipeline.settings import ReconstructSettings
@@ -254,7 +255,7 @@ class Run:
             disparity_px=match.disparity_px, occlusion_prob=match.occlusion_prob, confidence=match.confidence,
             keep=item.keep, depth_mm=item.depth_mm, K_rect=self.rect.K, world_from_rect=world_from_rect,
             timings_s=timings, replayed=item.replayed, instrument=decoded.instrument,
-            sttr_offset_px=match.sttr_offset_px,
+            sttr_offset_px=match.sttr_offset_px, rule=match.rule,
         )
 
     # writer thread: files, journal, progress; then hand the frame to the other sinks
@@ -334,6 +335,9 @@ class Run:
             record["instrument_share"] = round(self.dropouts.shares[result.index], 6)
         if result.sttr_offset_px is not None:
             record["sttr_offset_px"] = round(result.sttr_offset_px, 4)
+        if result.rule is not None:
+            shares = {k: round(v, 4) for k, v in rule_shares(result.rule).items()}
+            record["consensus_rules"] = {k: v for k, v in shares.items() if v > 0}
         return record
 
     # calling thread: the matcher
