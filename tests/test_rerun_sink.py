@@ -12,6 +12,7 @@ import pytest
 import rerun as rr
 
 from endostereo.errors import InputError
+from endostereo.matching.consensus import RULES
 from endostereo.results import FrameResult, Mesh, RunSummary
 from endostereo.review import free_port, rerun_executable, wait_for_port
 from endostereo.sinks.base import Sink
@@ -51,11 +52,13 @@ def synthetic_frame(index: int, size: tuple[int, int] = (320, 256), fps: float =
     depth_mm = np.where(keep, depth, np.nan).astype(np.float32)
     pose = np.eye(4)
     pose[0, 3] = 0.5 * index
+    rule = np.where(occlusion > 0.5, RULES.index("sttr_rough"), RULES.index("agree")).astype(np.uint8)
+    rule[: h // 4] = RULES.index("sttr")
     return FrameResult(
         index=index, time_s=index / fps, left_rect=left.clip(0, 255).astype(np.uint8),
         right_rect=right.clip(0, 255).astype(np.uint8), disparity_px=disparity.astype(np.float32),
         occlusion_prob=occlusion, confidence=confidence, keep=keep, depth_mm=depth_mm, K_rect=K,
-        world_from_rect=pose, timings_s={"rectify": 0.01, "match": 0.5 + 0.01 * index, "fuse": 0.05},
+        world_from_rect=pose, timings_s={"rectify": 0.01, "match": 0.5 + 0.01 * index, "fuse": 0.05}, rule=rule,
     )
 
 
@@ -139,7 +142,8 @@ def test_recording_holds_every_layer(recording):
     paths = set(schema.entity_paths())
     expected = {"/world", "/world/camera", "/world/camera/left", "/world/camera/left/image",
                 "/world/camera/left/depth", "/world/camera/left/disparity", "/world/camera/left/occlusion",
-                "/world/camera/left/confidence", "/world/camera/left/dropped", "/world/camera/right/image",
+                "/world/camera/left/confidence", "/world/camera/left/dropped", "/world/camera/left/rule",
+                "/world/camera/right/image",
                 "/world/points", "/world/trajectory", "/world/mesh", "/world/fusion/mesh",
                 "/stats/kept_fraction", "/stats/seconds/match", "/run/settings", "/run/report"}
     assert expected <= paths
@@ -166,6 +170,12 @@ def test_recorded_values_are_what_the_sink_received(recording):
     # Rerun stores the 3 x 3 matrix column-major.
     K = at_frame(store, "/world/camera/left", "Pinhole:image_from_camera", 0).reshape(3, 3).T
     np.testing.assert_allclose(K, truth.K_rect, rtol=1e-6)
+    # Which rule of the consensus decided each pixel, with the rules' names as its classes.
+    rule = at_frame(store, "/world/camera/left/rule", "SegmentationImage:buffer", 2).astype(np.uint8)
+    np.testing.assert_array_equal(rule.reshape(256, 320), truth.rule)
+    context = [c for c in store.stream().to_chunks() if c.entity_path == "/world/camera/left/rule" and c.is_static]
+    labels = str(context[0].to_record_batch().column("AnnotationContext:context").to_pylist())
+    assert all(f"'{name}'" in labels for name in RULES)
     mesh = chunks["/world/mesh"]
     assert mesh.is_static
     assert {"Mesh3D:vertex_normals", "Mesh3D:vertex_colors"} <= set(mesh.to_record_batch().schema.names)

@@ -15,6 +15,8 @@ Scene tree (all lengths in mm; the world frame is the first frame's raw left cam
     world/camera/left/depth        DepthImage uint16, 0.1 mm per unit (0 = no depth)
     world/camera/left/occlusion    Image uint8, occlusion probability x 255
     world/camera/left/confidence   Image uint8, confidence x 255
+    world/camera/left/rule         SegmentationImage, which rule of sttr+sgbm decided each pixel
+                                   (classes named as endostereo.matching.consensus.RULES)
     world/camera/right             Transform3D (baseline along x) + Pinhole, when baseline_mm is known
     world/camera/right/image       rectified right image (JPEG)
     world/points                   Points3D, kept pixels of the frame, coloured, decimated

@@ -22,7 +22,9 @@ HINTS = "review"
 TRUTH = "truth"
 TRUTH_MESH = "world/truth/mesh"
 #: Maps drawn in the left camera's image plane that only make sense in 2-D views.
-LEFT_MAPS = ("dropped", "instrument", "disparity", "depth", "occlusion", "confidence")
+LEFT_MAPS = ("dropped", "instrument", "disparity", "depth", "occlusion", "confidence", "rule")
+#: Title of the view of which rule of the consensus (sttr+sgbm) decided each pixel.
+RULE_VIEW_TITLE = "sttr+sgbm: the rule behind each pixel (hover: which)"
 #: Title of the left image view: the image with what was dropped and where instruments were masked.
 LEFT_VIEW_TITLE = "left (red: dropped, blue: instrument)"
 
@@ -85,6 +87,7 @@ def run_layout(prefix: str = "", scene_depth_mm: float | None = None, disparity_
         _image_view("depth (mm)", left, "depth"),
         _image_view("occlusion probability", left, "occlusion"),
         _image_view("confidence", left, "confidence"),
+        _image_view(RULE_VIEW_TITLE, left, "image", "rule"),
         *extra_images,
         grid_columns=2,
     )

@@ -9,6 +9,7 @@ import numpy as np
 import rerun as rr
 
 from endostereo.errors import InputError
+from endostereo.matching.consensus import RULES
 from endostereo.results import FrameResult, Mesh, RunSummary
 from endostereo.review import has_display
 from endostereo.sinks.rerun.encode import (
@@ -29,6 +30,11 @@ DEFAULT_SPAWN_PORT = 9876
 
 _DROPPED_COLOR = (255, 30, 30, 255)
 _INSTRUMENT_COLOR = (40, 120, 255, 255)
+#: Colours of the consensus's rules (``world/camera/left/rule``): trusted ones in cool and green
+#: hues, the untrusted ones red and magenta, "none" not drawn.
+_RULE_COLORS = {"none": (0, 0, 0, 0), "agree": (60, 200, 90, 255), "sgbm": (240, 200, 40, 255),
+                "conflict": (230, 40, 40, 255), "sttr_planar_conflict": (250, 140, 30, 255),
+                "sttr": (40, 180, 230, 255), "sttr_rough": (200, 60, 200, 255)}
 _TRAJECTORY_COLOR = (255, 200, 0)
 _PARTIAL_MESH_COLOR = (120, 170, 255)
 
@@ -222,6 +228,8 @@ class RerunSink:
                 static=True)
         rec.log(f"{LEFT}/instrument", rr.AnnotationContext([(0, "tissue", (0, 0, 0, 0)),
                                                            (1, "instrument", _INSTRUMENT_COLOR)]), static=True)
+        rec.log(f"{LEFT}/rule", rr.AnnotationContext([(k, name, _RULE_COLORS[name]) for k, name in enumerate(RULES)]),
+                static=True)
         if self._baseline_mm is not None:
             # The rectified right camera sits at +baseline along the rectified left x axis.
             rec.log(RIGHT, rr.Transform3D(translation=[self._baseline_mm, 0.0, 0.0]), static=True)
@@ -260,6 +268,8 @@ class RerunSink:
             # Drawn over "dropped": a masked instrument is dropped too, and its own colour says why.
             instrument = np.asarray(result.instrument, dtype=bool).astype(np.uint8)
             rec.log(f"{LEFT}/instrument", rr.SegmentationImage(downsample(instrument, f), opacity=0.5))
+        if result.rule is not None:
+            rec.log(f"{LEFT}/rule", rr.SegmentationImage(downsample(np.asarray(result.rule, np.uint8), f), opacity=0.6))
         disparity = colorize(downsample(result.disparity_px, f), self._disparity_max_px)
         rec.log(f"{LEFT}/disparity", jpeg(disparity, self.jpeg_quality))
         rec.log(f"{LEFT}/depth", depth_image(downsample(result.depth_mm, f), self._depth_range_mm))
