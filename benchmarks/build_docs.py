@@ -21,11 +21,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 PAGE = REPO / "docs" / "benchmarks.md"
-MAX_LINES = 425
+MAX_LINES = 435
 
 SECTIONS: list[tuple[str, list[str]]] = [
     ("STTR inference speed", ["sttr_vs_published_epyc_avx512", "sttr_choices", "sttr_speed"]),
-    ("Fast mode (bfloat16) accuracy", ["fast_mode_accuracy"]),
     ("bfloat16 matmul: bfloat16 or float32", ["bf16_matmul"]),
     ("Training step time", ["sttr_vs_published_train", "sttr_vs_published_train*", "fused_attention", "sttr_train_*"]),
     ("Accuracy on the shared samples: where STTR's disparity error comes from", ["cal_effect*"]),
@@ -63,7 +62,8 @@ with the defaults of its date (`PUBLISHED_CHECKOUT`: a checkout of mli0603/stere
 folder). Results of earlier defaults that a decision still cites are kept, not shown, in `benchmarks/results/archive/`.
 Tuning and report: defaults are chosen on `endostereo synth`'s default family and the shared samples; "Report set"
 holds data no default was chosen on (`synth --family heldout`; a real pair opencv-python's sources ship, Middlebury 2006
-Aloe: `benchmarks/packaged_pair.py`), measured against SGBM by `benchmarks/report_set.py`.
+Aloe: `benchmarks/packaged_pair.py`; a KITTI 2015 driving pair the published STTR repository ships:
+`benchmarks/kitti_pair.py`), measured against SGBM by `benchmarks/report_set.py`.
 """
 
 CUDA = """\

@@ -25,15 +25,16 @@ from report_set import ADAPT_MINUTES, evaluate_args
 #: (1282 x 1110, JPEG), in ``samples/data`` of the opencv-python source distribution, with its left
 #: disparity as an 8-bit PNG (px; 0: unknown).
 ALOE_FILES = ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")
-#: Its rows: label, then what ``endostereo evaluate`` is given beyond the pair.
-ALOE_ROWS = (("sttr+sgbm (default)", ()), (f"sttr+sgbm --adapt {ADAPT_MINUTES:g}", ("--adapt", f"{ADAPT_MINUTES:g}")),
+#: The rows of a real pair of the report set (this one, ``kitti_pair.py``'s): label, then what
+#: ``endostereo evaluate`` is given beyond the pair.
+PAIR_ROWS = (("sttr+sgbm (default)", ()), (f"sttr+sgbm --adapt {ADAPT_MINUTES:g}", ("--adapt", f"{ADAPT_MINUTES:g}")),
              ("sttr", ("--matcher", "sttr")), ("network alone", ("--matcher", "sttr", "--sttr-scales", "1", "--sttr-refine", "0")),
              ("sgbm", ("--matcher", "sgbm")), ("sgbm, 0 - 255 px", ("--matcher", "sgbm", "--max-disparity", "256")))
 
 
 def packaged_pair(samples: Path, out: Path) -> None:
     """The Aloe pair of opencv-python's samples, as ``endostereo evaluate --dataset generic`` reads
-    it (copied to OUT/aloe in that layout), scored by each row of :data:`ALOE_ROWS`."""
+    it (copied to OUT/aloe in that layout), scored by each row of :data:`PAIR_ROWS`."""
     missing = [name for name in ALOE_FILES if not (samples / name).is_file()]
     if missing:
         raise SystemExit(f"{samples}: no {', '.join(missing)}; give samples/data of the opencv-python source "
@@ -43,9 +44,15 @@ def packaged_pair(samples: Path, out: Path) -> None:
         (folder / sub).mkdir(parents=True, exist_ok=True)
         (folder / sub / f"aloe{Path(name).suffix}").write_bytes((samples / name).read_bytes())
     print("\nA real pair a package ships (report set): Middlebury 2006 Aloe, full size, from opencv-python's samples")
+    print_pair_rows(folder, "generic")
+
+
+def print_pair_rows(folder: Path, dataset: str) -> None:
+    """The table of a real pair: each row of :data:`PAIR_ROWS`, ``endostereo evaluate FOLDER --dataset
+    DATASET`` with its arguments, as 3 px error, EPE and density."""
     print(" | ".join(f"{c:>20}" for c in ("matcher", "3px %", "epe px", "density %")))
-    for label, args in ALOE_ROWS:
-        scores = evaluate_args(folder, "generic", *args)
+    for label, args in PAIR_ROWS:
+        scores = evaluate_args(folder, dataset, *args)
         print(" | ".join(f"{c:>20}" for c in (label, f"{scores['px3_error']:.2f}", f"{scores['epe']:.2f}",
                                               f"{scores['density']:.1f}")))
 

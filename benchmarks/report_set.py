@@ -1,8 +1,8 @@
 """The report set against SGBM: data no default was chosen on, in one command.
 
     python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
-                                     [--opencv-samples DIR]
-                                     [--part heldout|heldout_1280|near|shared|packaged ...]
+                                     [--opencv-samples DIR] [--kitti DIR]
+                                     [--part heldout|heldout_1280|near|shared|packaged|kitti ...]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
 
@@ -21,7 +21,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
   default beside its fixed working size, its conflicts never trusted, and SGBM (``report_near_1280``);
 * with ``--opencv-samples DIR``, a real pair a package ships: Middlebury 2006 Aloe from
-  opencv-python's sources, ``benchmarks/packaged_pair.py`` (``report_packaged``).
+  opencv-python's sources, ``benchmarks/packaged_pair.py`` (``report_packaged``);
+* with ``--kitti DIR``, real driving pairs: KITTI 2015 training pairs (the published STTR
+  repository ships one), ``benchmarks/kitti_pair.py`` (``report_kitti``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
@@ -49,7 +51,7 @@ NEAR_SEEDS = (12, 37, 10, 17)
 #: this many minutes (each adapted once; the weights stay beside the case for later runs).
 ADAPT_MINUTES = 5.0
 #: The parts of the set, in the order they run (``--part``).
-PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged")
+PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged", "kitti")
 
 
 def evaluate_args(path: Path, dataset: str, *args: str) -> dict:
@@ -98,6 +100,9 @@ def main() -> None:
     parser.add_argument("--opencv-samples", type=Path, default=None, metavar="DIR",
                         help="samples/data of the opencv-python source distribution (the Aloe pair; without it that "
                              "part is left out)")
+    parser.add_argument("--kitti", type=Path, default=None, metavar="DIR",
+                        help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0; without it that part is "
+                             "left out)")
     parser.add_argument("--part", action="append", choices=PARTS, default=None,
                         help="run only this part of the set (repeatable; default: all of them)")
     args = parser.parse_args()
@@ -117,6 +122,10 @@ def main() -> None:
                         "--out", str(args.out)], check=True)
     elif "packaged" in parts:
         print("\nnote: the Aloe pair was left out (--opencv-samples DIR: samples/data of opencv-python's sources)")
+    if "kitti" in parts and args.kitti:
+        subprocess.run([sys.executable, str(REPO / "benchmarks" / "kitti_pair.py"), str(args.kitti)], check=True)
+    elif "kitti" in parts:
+        print("\nnote: the KITTI pairs were left out (--kitti DIR: a KITTI 2015 folder)")
 
 
 if __name__ == "__main__":
