@@ -24,7 +24,7 @@ TRUTH_MESH = "world/truth/mesh"
 #: Maps drawn in the left camera's image plane that only make sense in 2-D views.
 LEFT_MAPS = ("dropped", "instrument", "disparity", "depth", "occlusion", "confidence", "rule")
 #: Title of the view of which rule of the consensus (sttr+sgbm) decided each pixel.
-RULE_VIEW_TITLE = "sttr+sgbm: the rule behind each pixel (hover: which)"
+RULE_VIEW_TITLE = "rule of sttr+sgbm (hover)"
 #: Title of the left image view: the image with what was dropped and where instruments were masked.
 LEFT_VIEW_TITLE = "left (red: dropped, blue: instrument)"
 
