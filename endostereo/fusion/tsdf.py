@@ -166,12 +166,15 @@ class TsdfFusion:
         w, h = size
 
         def cast():
-            return self.grid.ray_cast(
-                self._last_blocks, _intrinsic(K), _extrinsic(world_from_cam), int(w), int(h),
-                render_attributes=["depth", "color"], depth_scale=1.0, depth_min=float(depth_range_mm[0]),
-                depth_max=float(depth_range_mm[1]), weight_threshold=0.5,
-                trunc_voxel_multiplier=self._trunc_multiplier, range_map_down_factor=8,
-            )
+            # Open3D reports a partial cast on the console ("Could not generate full range map");
+            # it is handled below, so only its errors are shown.
+            with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+                return self.grid.ray_cast(
+                    self._last_blocks, _intrinsic(K), _extrinsic(world_from_cam), int(w), int(h),
+                    render_attributes=["depth", "color"], depth_scale=1.0, depth_min=float(depth_range_mm[0]),
+                    depth_max=float(depth_range_mm[1]), weight_threshold=0.5,
+                    trunc_voxel_multiplier=self._trunc_multiplier, range_map_down_factor=8,
+                )
 
         out = cast()
         depth = out["depth"].cpu().numpy()[..., 0]
