@@ -21,7 +21,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 PAGE = REPO / "docs" / "benchmarks.md"
-MAX_LINES = 435
+MAX_LINES = 400
 
 SECTIONS: list[tuple[str, list[str]]] = [
     ("STTR inference speed", ["sttr_vs_published_epyc_avx512", "sttr_choices", "sttr_speed"]),
@@ -30,7 +30,6 @@ SECTIONS: list[tuple[str, list[str]]] = [
     ("Accuracy on the shared samples: where STTR's disparity error comes from", ["cal_effect*"]),
     ("Synthetic data generation", ["synth_speed", "synth_speed*"]),
     ("Reconstruction throughput", ["profile_pipeline", "reconstruct_*", "sample"]),
-    ("Speckles and the confidence threshold", ["speckles", "speckles*"]),
     ("Matchers: STTR checked by SGBM", ["matchers", "matchers_evaluate", "matchers_settings", "matchers_spread",
                                         "matchers_speed_1280", "matchers*", "consensus_rules*"]),
     ("Report set: data no default was chosen on", ["report_*"]),
@@ -62,8 +61,8 @@ with the defaults of its date (`PUBLISHED_CHECKOUT`: a checkout of mli0603/stere
 folder). Results of earlier defaults that a decision still cites are kept, not shown, in `benchmarks/results/archive/`.
 Tuning and report: defaults are chosen on `endostereo synth`'s default family and the shared samples; "Report set"
 holds data no default was chosen on (`synth --family heldout`; a real pair opencv-python's sources ship, Middlebury 2006
-Aloe: `benchmarks/packaged_pair.py`; a KITTI 2015 driving pair the published STTR repository ships:
-`benchmarks/kitti_pair.py`), measured against SGBM by `benchmarks/report_set.py`.
+Aloe, and a KITTI 2015 driving pair the published STTR repository ships: `benchmarks/packaged_pair.py`), measured against
+SGBM by `benchmarks/report_set.py`.
 """
 
 CUDA = """\

@@ -1,11 +1,11 @@
 """What each rule of the default consensus decides, and how far off STTR and SGBM are there, on tuning and report recordings side by side.
 
-    python3 benchmarks/consensus_rules.py [--size 640x512] [--frames 5] [--instruments 1]
-        [--tuning-seeds 0,1,2,3] [--report-seeds 0,1,2,3,4,5,6,7] [--out DIR]
-        [--tuning-out DIR] [--report-out DIR] [--reuse-matches] [--results-name consensus_rules]
+    python3 benchmarks/consensus_rules.py [--group 640x512|near_1280x1024 ...] [--out DIR]
+        [--reuse-matches] [--results-name consensus_rules]
 
-Every frame of each synthetic recording (``endostereo synth``: the tuning set from the default
-family, the report set from ``--family heldout``) is rectified and matched by the default
+Every frame of each synthetic recording of each group (:data:`GROUPS`: 640 x 512, and near tissue
+at 1280 x 1024; ``endostereo synth``: the tuning set from the default family, the report set from
+``--family heldout``) is rectified and matched by the default
 ``sttr+sgbm`` as ``reconstruct`` does (:func:`endostereo.pipeline.runner.build_matcher`); each of
 its pixels that the ground truth marks visible (instruments left out) falls under one of the
 consensus's rules (:data:`endostereo.matching.consensus.RULES`, :attr:`MatchResult.rule`). Per set
@@ -16,18 +16,19 @@ two; the two sets side by side. Depth error: ``|Z_true * d_true / d - Z_true|``,
 
 This is the evidence a rule rests on (docs/reconstruct.md, "Decisions"): a rule that keeps the
 closer answer on the tuning set and not on the report set holds only where it was tuned.
-``--reuse-matches`` shares ``benchmarks/matchers.py``'s saved STTR and SGBM outputs (OUT/matches).
+``--reuse-matches`` shares ``benchmarks/matchers.py``'s saved STTR and SGBM outputs (each set's
+folder's ``matches/``).
 """
 from __future__ import annotations
 
 import argparse
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from endostereo.cli._args import size_wxh
 from endostereo.io.exr import read_exr
 from endostereo.matching.consensus import RULES, TRUSTED_RULES
 from endostereo.pipeline import ReconstructSettings
@@ -102,48 +103,72 @@ def rule_figures(errors: dict[str, list[np.ndarray]]) -> dict[str, dict]:
     return figures
 
 
+@dataclass(frozen=True)
+class Group:
+    """Recordings of one size scored together: the tuning seeds (default family) beside the
+    report seeds (held-out family)."""
+
+    name: str
+    size: tuple[int, int]
+    frames: int
+    instruments: int
+    tuning_seeds: tuple[int, ...]
+    report_seeds: tuple[int, ...]
+
+
+#: The default groups: the matchers' tuning and report sets at 640 x 512 (``matchers_offset_tuning``,
+#: ``report_heldout``) and near tissue at 1280 x 1024 (``matchers_offset_near``, ``report_near_1280``).
+GROUPS = (Group("640x512", (640, 512), 5, 1, (0, 1, 2, 3), tuple(range(8))),
+          Group("near_1280x1024", (1280, 1024), 4, 0, (11, 5, 7), (12, 37, 10, 17)))
+
+
+def group_figures(group: Group, root: Path, reuse_matches: bool) -> dict[str, dict[str, dict]]:
+    """{"tuning" | "report": :func:`rule_figures`} of ``group``, its recordings in
+    ROOT/NAME/tuning and ROOT/NAME/report (written where missing)."""
+    sets = {}
+    for label, family, seeds in (("tuning", "default", group.tuning_seeds), ("report", "heldout", group.report_seeds)):
+        folder = root / group.name / label
+        errors: dict[str, list[np.ndarray]] = {name: [] for name in RULES}
+        for seed in seeds:
+            case = folder / f"case{seed}"
+            if not (case / "ground_truth").is_dir():
+                write_recording(case, SynthConfig(size=group.size, frames=group.frames, seed=seed, motion="handheld",
+                                                  instruments=group.instruments, effects=Effects(), family=family),
+                                progress=False)
+            for name, parts in recording_errors(case, folder / "matches" if reuse_matches else None).items():
+                errors[name] += parts
+        sets[label] = rule_figures(errors)
+    return sets
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--size", type=size_wxh, default=(640, 512), help="WxH of each view")
-    parser.add_argument("--frames", type=int, default=5)
-    parser.add_argument("--instruments", type=int, default=1, help="instruments in each recording")
-    parser.add_argument("--tuning-seeds", default="0,1,2,3", help="default-family seeds (the tuning set)")
-    parser.add_argument("--report-seeds", default="0,1,2,3,4,5,6,7", help="held-out family seeds (the report set)")
-    parser.add_argument("--out", default=None, help="keep the recordings here: DIR/tuning/caseN, DIR/report/caseN "
-                        "(benchmarks/matchers.py's --out for each family, to share its recordings and matches)")
-    parser.add_argument("--tuning-out", default=None, help="the tuning recordings' folder (default OUT/tuning)")
-    parser.add_argument("--report-out", default=None, help="the report recordings' folder (default OUT/report)")
+    parser.add_argument("--group", action="append", choices=[g.name for g in GROUPS], default=None,
+                        help="score only this group (repeatable; default: all of them)")
+    parser.add_argument("--out", default=None, help="keep the recordings in OUT/GROUP/tuning and OUT/GROUP/report "
+                        "(each benchmarks/matchers.py's --out for that set, to share its recordings and matches)")
     parser.add_argument("--reuse-matches", action="store_true", help="keep and reuse STTR's and SGBM's outputs in "
                         "each folder's matches/")
     args = parser.parse_args()
+    groups = [g for g in GROUPS if args.group is None or g.name in args.group]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.out or tmp)
-        folders = {"tuning": Path(args.tuning_out or root / "tuning"), "report": Path(args.report_out or root / "report")}
-        sets = {}
-        for label, family, seeds in (("tuning", "default", args.tuning_seeds), ("report", "heldout", args.report_seeds)):
-            errors: dict[str, list[np.ndarray]] = {name: [] for name in RULES}
-            for seed in (int(s) for s in seeds.split(",")):
-                case = folders[label] / f"case{seed}"
-                if not (case / "ground_truth").is_dir():
-                    write_recording(case, SynthConfig(size=args.size, frames=args.frames, seed=seed, motion="handheld",
-                                                      instruments=args.instruments, effects=Effects(), family=family),
-                                    progress=False)
-                matches = folders[label] / "matches" if args.reuse_matches else None
-                for name, parts in recording_errors(case, matches).items():
-                    errors[name] += parts
-            sets[label] = rule_figures(errors)
-        w, h = args.size
-        print(f"\nThe consensus's rules on synthetic recordings, {w}x{h}, {args.frames} frames, {args.instruments} "
-              f"instruments (tuning: default family, seeds {args.tuning_seeds}; report: held-out family, seeds "
-              f"{args.report_seeds}); visible tissue pixels; depth error median / p90 mm")
-        print("rule | trusted | share %, tuning / report | STTR err mm, tuning | STTR err mm, report | SGBM err mm, "
-              "tuning | SGBM err mm, report | kept err mm, tuning | kept err mm, report | STTR closer %, tuning / report")
-        dash = {"share": "-", "sttr": "-", "sgbm": "-", "kept": "-", "closer": "-"}
+        figures = {g.name: group_figures(g, root, args.reuse_matches) for g in groups}
+    print("\nThe consensus's rules on synthetic recordings; " + "; ".join(
+        f"{g.name}: {g.frames} frames, {g.instruments} instruments, tuning seeds (default family) "
+        f"{', '.join(map(str, g.tuning_seeds))}, report seeds (held-out family) {', '.join(map(str, g.report_seeds))}"
+        for g in groups) + "; visible tissue pixels; depth error median / p90 mm")
+    print("recordings | rule | trusted | share %, tuning / report | STTR err mm, tuning | STTR err mm, report | "
+          "SGBM err mm, tuning | SGBM err mm, report | kept err mm, tuning | kept err mm, report | "
+          "STTR closer %, tuning / report")
+    dash = {"share": "-", "sttr": "-", "sgbm": "-", "kept": "-", "closer": "-"}
+    for g in groups:
+        sets = figures[g.name]
         for name in RULES:
-            if not any(name in figures for figures in sets.values()):
+            if not any(name in f for f in sets.values()):
                 continue
             t, r = sets["tuning"].get(name, dash), sets["report"].get(name, dash)
-            print(" | ".join((name, "yes" if name in TRUSTED_RULES else "no", f"{t['share']} / {r['share']}",
+            print(" | ".join((g.name, name, "yes" if name in TRUSTED_RULES else "no", f"{t['share']} / {r['share']}",
                               t["sttr"], r["sttr"], t["sgbm"], r["sgbm"], t["kept"], r["kept"],
                               f"{t['closer']} / {r['closer']}")))
 

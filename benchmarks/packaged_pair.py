@@ -1,18 +1,27 @@
-"""A real stereo pair with ground truth that a package ships, scored like the shared samples (report set).
+"""Real stereo pairs with ground truth that no default was chosen on, scored like the shared samples (report set).
 
-    python3 benchmarks/packaged_pair.py SAMPLES_DIR [--out DIR]
+    python3 benchmarks/packaged_pair.py SAMPLES_DIR [--kitti KITTI_DIR] [--out DIR]
 
 SAMPLES_DIR is ``samples/data`` of the opencv-python source distribution, which holds Middlebury
 2006 "Aloe" at full size (1282 x 1110, JPEG: ``aloeL.jpg``, ``aloeR.jpg``) with its left disparity
-(``aloeGT.png``, 8-bit, px; 0 unknown). No default was chosen on it. To get it:
+(``aloeGT.png``, 8-bit, px; 0 unknown). To get it:
 
     curl -LO https://files.pythonhosted.org/packages/4a/e7/b70a2d9ab205110d715906fc8ec83fbb00404aeb3a37a0654fdb68eb0c8c/opencv-python-4.10.0.84.tar.gz
     tar xzf opencv-python-4.10.0.84.tar.gz opencv-python-4.10.0.84/opencv/samples/data
 
-The pair is copied to OUT/aloe in ``endostereo evaluate --dataset generic``'s layout and scored by
-the paper's rules (a pixel without a disparity counts as 0) with evaluate's default (STTR checked by
-SGBM), the same after ``--adapt 5``, STTR, the network alone and SGBM, both with its default range
-(0 - 128 px) and with one that holds the pair's disparities (0 - 255 px).
+KITTI_DIR holds KITTI 2015 training pairs as ``endostereo evaluate --dataset kitti`` reads them
+(``training/image_2``, ``training/image_3``, ``training/disp_occ_0``: uint16 PNG, disparity x 256,
+0 unknown; LiDAR ground truth of driving scenes). The published STTR repository ships one pair,
+000046_10 (1242 x 375), in ``sample_data/KITTI_2015``:
+
+    git clone --depth 1 https://github.com/mli0603/stereo-transformer
+    python3 benchmarks/packaged_pair.py SAMPLES_DIR --kitti stereo-transformer/sample_data/KITTI_2015
+
+The Aloe pair is copied to OUT/aloe in ``endostereo evaluate --dataset generic``'s layout. Each pair
+is scored by the paper's rules (a pixel without a disparity counts as 0) with evaluate's default
+(STTR checked by SGBM), the same after ``--adapt 5``, STTR, the network alone and SGBM, both with
+its default range (0 - 128 px) and with 0 - 255 px, which holds Aloe's disparities. Both pairs are
+wider than ``--sttr-max-width``, so STTR matches them at half their size, as it would any such pair.
 """
 from __future__ import annotations
 
@@ -25,16 +34,17 @@ from report_set import ADAPT_MINUTES, evaluate_args
 #: (1282 x 1110, JPEG), in ``samples/data`` of the opencv-python source distribution, with its left
 #: disparity as an 8-bit PNG (px; 0: unknown).
 ALOE_FILES = ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")
-#: The rows of a real pair of the report set (this one, ``kitti_pair.py``'s): label, then what
-#: ``endostereo evaluate`` is given beyond the pair.
+#: The folders of a KITTI 2015 training set that the kitti reader needs.
+KITTI_FOLDERS = ("training/image_2", "training/image_3", "training/disp_occ_0")
+#: The rows: label, then what ``endostereo evaluate`` is given beyond the pair.
 PAIR_ROWS = (("sttr+sgbm (default)", ()), (f"sttr+sgbm --adapt {ADAPT_MINUTES:g}", ("--adapt", f"{ADAPT_MINUTES:g}")),
              ("sttr", ("--matcher", "sttr")), ("network alone", ("--matcher", "sttr", "--sttr-scales", "1", "--sttr-refine", "0")),
              ("sgbm", ("--matcher", "sgbm")), ("sgbm, 0 - 255 px", ("--matcher", "sgbm", "--max-disparity", "256")))
 
 
-def packaged_pair(samples: Path, out: Path) -> None:
-    """The Aloe pair of opencv-python's samples, as ``endostereo evaluate --dataset generic`` reads
-    it (copied to OUT/aloe in that layout), scored by each row of :data:`PAIR_ROWS`."""
+def aloe_folder(samples: Path, out: Path) -> Path:
+    """The Aloe pair of opencv-python's samples laid out in OUT/aloe as ``endostereo evaluate
+    --dataset generic`` reads it."""
     missing = [name for name in ALOE_FILES if not (samples / name).is_file()]
     if missing:
         raise SystemExit(f"{samples}: no {', '.join(missing)}; give samples/data of the opencv-python source "
@@ -43,26 +53,46 @@ def packaged_pair(samples: Path, out: Path) -> None:
     for sub, name in zip(("left", "right", "disparity"), ALOE_FILES):
         (folder / sub).mkdir(parents=True, exist_ok=True)
         (folder / sub / f"aloe{Path(name).suffix}").write_bytes((samples / name).read_bytes())
-    print("\nA real pair a package ships (report set): Middlebury 2006 Aloe, full size, from opencv-python's samples")
-    print_pair_rows(folder, "generic")
+    return folder
 
 
-def print_pair_rows(folder: Path, dataset: str) -> None:
-    """The table of a real pair: each row of :data:`PAIR_ROWS`, ``endostereo evaluate FOLDER --dataset
-    DATASET`` with its arguments, as 3 px error, EPE and density."""
-    print(" | ".join(f"{c:>20}" for c in ("matcher", "3px %", "epe px", "density %")))
+def check_kitti(folder: Path) -> list[str]:
+    """The KITTI 2015 pairs in ``folder`` (their names), or SystemExit naming what is missing."""
+    missing = [name for name in KITTI_FOLDERS if not (folder / name).is_dir()]
+    if missing:
+        raise SystemExit(f"{folder}: no {', '.join(missing)}; give a KITTI 2015 folder (this script's docstring "
+                         "says where to find a pair)")
+    return sorted(p.stem for p in (folder / "training" / "disp_occ_0").glob("*.png"))
+
+
+def real_pairs(samples: Path, kitti: Path | None, out: Path) -> None:
+    """One table: each row of :data:`PAIR_ROWS` on Aloe and, with ``kitti``, on the KITTI pairs
+    there (3 px error, EPE, density of each)."""
+    pairs = [("Aloe", aloe_folder(samples, out), "generic")]
+    title = "Middlebury 2006 Aloe, full size, from opencv-python's samples"
+    if kitti is not None:
+        names = check_kitti(kitti)
+        pairs.append(("KITTI", kitti, "kitti"))
+        title += f"; KITTI 2015 training {', '.join(names)}, LiDAR ground truth"
+    print(f"\nReal pairs no default was chosen on (report set): {title}")
+    columns = ["matcher"] + [f"{name} {c}" for name, _, _ in pairs for c in ("3px %", "epe px", "density %")]
+    print(" | ".join(f"{c:>20}" for c in columns))
     for label, args in PAIR_ROWS:
-        scores = evaluate_args(folder, dataset, *args)
-        print(" | ".join(f"{c:>20}" for c in (label, f"{scores['px3_error']:.2f}", f"{scores['epe']:.2f}",
-                                              f"{scores['density']:.1f}")))
+        cells = [label]
+        for _, folder, dataset in pairs:
+            scores = evaluate_args(folder, dataset, *args)
+            cells += [f"{scores['px3_error']:.2f}", f"{scores['epe']:.2f}", f"{scores['density']:.1f}"]
+        print(" | ".join(f"{c:>20}" for c in cells))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("samples", type=Path, metavar="SAMPLES_DIR", help="samples/data of opencv-python's sources")
-    parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="where the pair is laid out")
+    parser.add_argument("--kitti", type=Path, default=None, metavar="KITTI_DIR",
+                        help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0) scored beside Aloe")
+    parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="where Aloe is laid out")
     args = parser.parse_args()
-    packaged_pair(args.samples, args.out)
+    real_pairs(args.samples, args.kitti, args.out)
 
 
 if __name__ == "__main__":

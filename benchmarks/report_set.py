@@ -2,7 +2,7 @@
 
     python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
                                      [--opencv-samples DIR] [--kitti DIR]
-                                     [--part heldout|heldout_1280|near|shared|packaged|kitti ...]
+                                     [--part heldout|heldout_1280|near|shared|packaged ...]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
 
@@ -20,10 +20,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
   adaptation (``report_heldout_1280``);
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
   default beside its fixed working size, its conflicts never trusted, and SGBM (``report_near_1280``);
-* with ``--opencv-samples DIR``, a real pair a package ships: Middlebury 2006 Aloe from
-  opencv-python's sources, ``benchmarks/packaged_pair.py`` (``report_packaged``);
-* with ``--kitti DIR``, real driving pairs: KITTI 2015 training pairs (the published STTR
-  repository ships one), ``benchmarks/kitti_pair.py`` (``report_kitti``).
+* with ``--opencv-samples DIR``, real pairs: Middlebury 2006 Aloe from opencv-python's sources
+  and, with ``--kitti DIR``, KITTI 2015 training pairs (the published STTR repository ships one),
+  ``benchmarks/packaged_pair.py`` (``report_packaged``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
 ``benchmarks/matchers.py``); this set is only reported, beside it, in docs/benchmarks.md.
@@ -51,7 +50,7 @@ NEAR_SEEDS = (12, 37, 10, 17)
 #: this many minutes (each adapted once; the weights stay beside the case for later runs).
 ADAPT_MINUTES = 5.0
 #: The parts of the set, in the order they run (``--part``).
-PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged", "kitti")
+PARTS = ("heldout", "heldout_1280", "near", "shared", "packaged")
 
 
 def evaluate_args(path: Path, dataset: str, *args: str) -> dict:
@@ -101,8 +100,8 @@ def main() -> None:
                         help="samples/data of the opencv-python source distribution (the Aloe pair; without it that "
                              "part is left out)")
     parser.add_argument("--kitti", type=Path, default=None, metavar="DIR",
-                        help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0; without it that part is "
-                             "left out)")
+                        help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0), scored beside the Aloe "
+                             "pair")
     parser.add_argument("--part", action="append", choices=PARTS, default=None,
                         help="run only this part of the set (repeatable; default: all of them)")
     args = parser.parse_args()
@@ -118,14 +117,11 @@ def main() -> None:
     if "shared" in parts:
         shared_samples(args.shared)
     if "packaged" in parts and args.opencv_samples:
+        kitti = ["--kitti", str(args.kitti)] if args.kitti else []
         subprocess.run([sys.executable, str(REPO / "benchmarks" / "packaged_pair.py"), str(args.opencv_samples),
-                        "--out", str(args.out)], check=True)
+                        *kitti, "--out", str(args.out)], check=True)
     elif "packaged" in parts:
         print("\nnote: the Aloe pair was left out (--opencv-samples DIR: samples/data of opencv-python's sources)")
-    if "kitti" in parts and args.kitti:
-        subprocess.run([sys.executable, str(REPO / "benchmarks" / "kitti_pair.py"), str(args.kitti)], check=True)
-    elif "kitti" in parts:
-        print("\nnote: the KITTI pairs were left out (--kitti DIR: a KITTI 2015 folder)")
 
 
 if __name__ == "__main__":

@@ -24,10 +24,10 @@ def test_the_page_is_what_the_builder_writes():
                           "benchmark, then run python3 benchmarks/build_docs.py"
 
 
-def test_the_page_is_at_most_435_lines():
+def test_the_page_is_at_most_400_lines():
     builder = _builder()
-    assert builder.MAX_LINES == 435
-    assert len(builder.build().splitlines()) <= 435
+    assert builder.MAX_LINES == 400
+    assert len(builder.build().splitlines()) <= 400
 
 
 def test_every_result_names_its_machine_cpu_date_and_command():

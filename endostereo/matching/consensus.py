@@ -109,9 +109,10 @@ _WINDOW_MARGIN = (0.25, 8.0)
 #: where SGBM has no answer and STTR is smooth (trusted); "sttr_rough", STTR's there where it is
 #: rough (untrusted); "none", neither answers (no disparity).
 RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough")
-#: The rules whose pixels the consensus trusts ("conflict" and "sttr_rough" have confidence 0,
-#: "none" has no disparity).
-TRUSTED_RULES = ("agree", "sgbm", "sttr_planar_conflict", "sttr")
+#: The rules whose pixels the consensus does not trust: their confidence is 0.
+UNTRUSTED_RULES = ("conflict", "sttr_rough")
+#: The rules whose pixels it trusts ("none" has no disparity to trust).
+TRUSTED_RULES = tuple(r for r in RULES if r not in UNTRUSTED_RULES and r != "none")
 #: The smallest noise either matcher is credited with, px at its working size (a plane fit's
 #: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all lower the tuning set's median
 #: mesh error; 0.1 the most (docs/reconstruct.md, "Decisions").
@@ -335,13 +336,14 @@ class ConsensusMatcher:
             conflict &= ~sttr_wins
         else:
             sttr_wins = np.zeros_like(conflict)
-        rough_alone = ~sgbm_answers & sttr_answers & ~smooth
-        confidence = np.where(conflict | rough_alone, np.float32(0.0), sttr.confidence).astype(np.float32)
+        sttr_alone = ~sgbm_answers & sttr_answers
         rule = np.zeros(disparity.shape, np.uint8)  # "none"
-        for name, where in (("sttr", ~sgbm_answers & sttr_answers & smooth), ("sttr_rough", rough_alone),
+        for name, where in (("sttr", sttr_alone & smooth), ("sttr_rough", sttr_alone & ~smooth),
                             ("sgbm", sgbm_answers & ~agree), ("conflict", conflict),
                             ("sttr_planar_conflict", sttr_wins), ("agree", agree)):
             rule[where] = RULES.index(name)  # later entries are subsets of "sgbm" or disjoint
+        untrusted = np.isin(rule, [RULES.index(name) for name in UNTRUSTED_RULES])
+        confidence = np.where(untrusted, np.float32(0.0), sttr.confidence).astype(np.float32)
         return MatchResult(disparity_px=disparity, occlusion_prob=sttr.occlusion_prob, confidence=confidence,
                            sttr_offset_px=offset, rule=rule)
 

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE, STTR_OFFSETS, STTR_WORKING_SIZES, SGBM_WINDOWS,
+    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
+    SGBM_WINDOWS, STTR_OFFSETS, STTR_WORKING_SIZES,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
@@ -122,7 +123,6 @@ class MatchingSettings:
              "two disagree, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) of a plane, far "
              "smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the wrong ones); "
              "0: a disagreement is never trusted")
-
     sgbm_window: str = option(
         DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
         help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
