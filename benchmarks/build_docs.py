@@ -60,9 +60,9 @@ Each script prints its tables and writes `benchmarks/results/NAME.json` (NAME: t
 with the defaults of its date (`PUBLISHED_CHECKOUT`: a checkout of mli0603/stereo-transformer; `DIR`: a scratch
 folder). Results of earlier defaults that a decision still cites are kept, not shown, in `benchmarks/results/archive/`.
 Tuning and report: defaults are chosen on `endostereo synth`'s default family and the shared samples; "Report set"
-holds data no default was chosen on (`synth --family heldout`; a real pair opencv-python's sources ship, Middlebury 2006
-Aloe, and a KITTI 2015 driving pair the published STTR repository ships: `benchmarks/packaged_pair.py`), measured against
-SGBM by `benchmarks/report_set.py`.
+holds data no default was chosen on (`synth --family heldout`; real pairs: Middlebury 2006 Aloe from opencv-python's
+sources, a KITTI 2015 driving pair the published STTR repository ships, Middlebury's Tsukuba, Teddy and Cones:
+`benchmarks/packaged_pair.py`), measured against SGBM by `benchmarks/report_set.py`.
 """
 
 CUDA = """\

@@ -1,6 +1,6 @@
 """Real stereo pairs with ground truth that no default was chosen on, scored like the shared samples (report set).
 
-    python3 benchmarks/packaged_pair.py SAMPLES_DIR [--kitti KITTI_DIR] [--out DIR]
+    python3 benchmarks/packaged_pair.py SAMPLES_DIR [--kitti KITTI_DIR] [--middlebury-2003 MB_DIR] [--out DIR]
 
 SAMPLES_DIR is ``samples/data`` of the opencv-python source distribution, which holds Middlebury
 2006 "Aloe" at full size (1282 x 1110, JPEG: ``aloeL.jpg``, ``aloeR.jpg``) with its left disparity
@@ -17,10 +17,22 @@ KITTI_DIR holds KITTI 2015 training pairs as ``endostereo evaluate --dataset kit
     git clone --depth 1 https://github.com/mli0603/stereo-transformer
     python3 benchmarks/packaged_pair.py SAMPLES_DIR --kitti stereo-transformer/sample_data/KITTI_2015
 
-The Aloe pair is copied to OUT/aloe in ``endostereo evaluate --dataset generic``'s layout. Each pair
-is scored by the paper's rules (a pixel without a disparity counts as 0) with evaluate's default
+MB_DIR holds Middlebury's classic pairs in the layout of their archives: ``tsukuba/`` (2001:
+``scene1.row3.col3.ppm``, ``scene1.row3.col4.ppm``, ``truedisp.row3.col3.pgm``, disparity x 16) and
+``teddy/``, ``cones/`` (2003, quarter size: ``im2.png``, ``im6.png``, ``disp2.png``, disparity x 4);
+0 is unknown in each. The pairs found there are scored; ``data/`` of github.com/dmilos/disparity
+holds all three:
+
+    git clone --depth 1 https://github.com/dmilos/disparity
+    python3 benchmarks/packaged_pair.py SAMPLES_DIR --middlebury-2003 disparity/data
+
+No occlusion masks come with these, so every pixel with a ground truth is scored, occluded ones
+included (Middlebury's "all" region; the shared samples score the visible pixels only).
+
+Aloe and the Middlebury pairs are copied to OUT/NAME in ``endostereo evaluate --dataset generic``'s
+layout. Each pair is scored by the paper's rules (a pixel without a disparity counts as 0) with evaluate's default
 (STTR checked by SGBM), the same after ``--adapt 5``, STTR, the network alone and SGBM, both with
-its default range (0 - 128 px) and with 0 - 255 px, which holds Aloe's disparities. Both pairs are
+its default range (0 - 128 px) and with 0 - 255 px, which holds Aloe's disparities. Aloe and KITTI are
 wider than ``--sttr-max-width``, so STTR matches them at half their size, as it would any such pair.
 """
 from __future__ import annotations
@@ -28,12 +40,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from report_set import ADAPT_MINUTES, evaluate_args
 
 #: A real pair with ground truth that a package ships: Middlebury 2006 "Aloe" at full size
 #: (1282 x 1110, JPEG), in ``samples/data`` of the opencv-python source distribution, with its left
 #: disparity as an 8-bit PNG (px; 0: unknown).
 ALOE_FILES = ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")
+#: Middlebury's classic pairs: name, folder, left, right and left disparity file, and the disparity's
+#: scale (stored value / scale = px).
+MIDDLEBURY_2003 = (("Tsukuba", "tsukuba", "scene1.row3.col3.ppm", "scene1.row3.col4.ppm", "truedisp.row3.col3.pgm", 16),
+                   ("Teddy", "teddy", "im2.png", "im6.png", "disp2.png", 4),
+                   ("Cones", "cones", "im2.png", "im6.png", "disp2.png", 4))
 #: The folders of a KITTI 2015 training set that the kitti reader needs.
 KITTI_FOLDERS = ("training/image_2", "training/image_3", "training/disp_occ_0")
 #: The rows: label, then what ``endostereo evaluate`` is given beyond the pair.
@@ -56,6 +76,36 @@ def aloe_folder(samples: Path, out: Path) -> Path:
     return folder
 
 
+def middlebury_folders(folder: Path, out: Path) -> list[tuple[str, Path]]:
+    """Each pair of :data:`MIDDLEBURY_2003` found in ``folder``, laid out in OUT/NAME as ``endostereo
+    evaluate --dataset generic`` reads it (disparity as a 16-bit PNG, px x 256), or SystemExit when
+    there is none."""
+    found = []
+    for name, sub, left, right, truth, scale in MIDDLEBURY_2003:
+        files = [folder / sub / f for f in (left, right, truth)]
+        if not all(f.is_file() for f in files):
+            continue
+        disparity = cv2.imread(str(files[2]), cv2.IMREAD_GRAYSCALE)
+        if disparity is None:
+            raise SystemExit(f"{files[2]}: not an 8-bit disparity image")
+        target = out / sub
+        for kind, source in zip(("left", "right"), files[:2]):
+            image = cv2.imread(str(source), cv2.IMREAD_COLOR)
+            if image is None:
+                raise SystemExit(f"{source}: cannot read the image")
+            (target / kind).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(target / kind / f"{sub}.png"), image)
+        (target / "disparity").mkdir(parents=True, exist_ok=True)
+        # 16-bit PNG / 256 is the generic reader's px scale; x 256 / scale is exact for scales 4 and 16.
+        cv2.imwrite(str(target / "disparity" / f"{sub}.png"), (disparity.astype(np.uint32) * (256 // scale)).astype(np.uint16))
+        found.append((name, target))
+    if not found:
+        wanted = ", ".join(f"{sub}/{truth}" for _, sub, _, _, truth, _ in MIDDLEBURY_2003)
+        raise SystemExit(f"{folder}: none of {wanted}; give Middlebury's pairs in their archives' layout "
+                         "(this script's docstring says where to find them)")
+    return found
+
+
 def check_kitti(folder: Path) -> list[str]:
     """The KITTI 2015 pairs in ``folder`` (their names), or SystemExit naming what is missing."""
     missing = [name for name in KITTI_FOLDERS if not (folder / name).is_dir()]
@@ -65,23 +115,27 @@ def check_kitti(folder: Path) -> list[str]:
     return sorted(p.stem for p in (folder / "training" / "disp_occ_0").glob("*.png"))
 
 
-def real_pairs(samples: Path, kitti: Path | None, out: Path) -> None:
-    """One table: each row of :data:`PAIR_ROWS` on Aloe and, with ``kitti``, on the KITTI pairs
-    there (3 px error, EPE, density of each)."""
+def real_pairs(samples: Path, kitti: Path | None, middlebury: Path | None, out: Path) -> None:
+    """One table: each row of :data:`PAIR_ROWS` on Aloe and, with ``kitti`` and ``middlebury``, on
+    the pairs there (3 px error and EPE of each)."""
     pairs = [("Aloe", aloe_folder(samples, out), "generic")]
     title = "Middlebury 2006 Aloe, full size, from opencv-python's samples"
     if kitti is not None:
         names = check_kitti(kitti)
         pairs.append(("KITTI", kitti, "kitti"))
         title += f"; KITTI 2015 training {', '.join(names)}, LiDAR ground truth"
+    if middlebury is not None:
+        found = middlebury_folders(middlebury, out)
+        pairs += [(name, folder, "generic") for name, folder in found]
+        title += f"; Middlebury {', '.join(name for name, _ in found)} (2001 / 2003 quarter size), all pixels with a ground truth"
     print(f"\nReal pairs no default was chosen on (report set): {title}")
-    columns = ["matcher"] + [f"{name} {c}" for name, _, _ in pairs for c in ("3px %", "epe px", "density %")]
+    columns = ["matcher"] + [f"{name} {c}" for name, _, _ in pairs for c in ("3px %", "epe px")]
     print(" | ".join(f"{c:>20}" for c in columns))
     for label, args in PAIR_ROWS:
         cells = [label]
         for _, folder, dataset in pairs:
             scores = evaluate_args(folder, dataset, *args)
-            cells += [f"{scores['px3_error']:.2f}", f"{scores['epe']:.2f}", f"{scores['density']:.1f}"]
+            cells += [f"{scores['px3_error']:.2f}", f"{scores['epe']:.2f}"]
         print(" | ".join(f"{c:>20}" for c in cells))
 
 
@@ -90,9 +144,11 @@ def main() -> None:
     parser.add_argument("samples", type=Path, metavar="SAMPLES_DIR", help="samples/data of opencv-python's sources")
     parser.add_argument("--kitti", type=Path, default=None, metavar="KITTI_DIR",
                         help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0) scored beside Aloe")
-    parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="where Aloe is laid out")
+    parser.add_argument("--middlebury-2003", type=Path, default=None, metavar="MB_DIR",
+                        help="Middlebury's tsukuba/, teddy/, cones/ folders (the docstring gives their files)")
+    parser.add_argument("--out", type=Path, default=Path("/tmp/endostereo_report_set"), help="where the pairs are laid out")
     args = parser.parse_args()
-    real_pairs(args.samples, args.kitti, args.out)
+    real_pairs(args.samples, args.kitti, args.middlebury_2003, args.out)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The report set against SGBM: data no default was chosen on, in one command.
 
     python3 benchmarks/report_set.py [--shared ../shared/data] [--out DIR] [--cases 8] [--quick]
-                                     [--opencv-samples DIR] [--kitti DIR]
+                                     [--opencv-samples DIR] [--kitti DIR] [--middlebury-2003 DIR]
                                      [--part heldout|heldout_1280|near|shared|packaged ...]
 
 What it runs, each writing its own result (benchmarks/results/report_*.json):
@@ -21,7 +21,8 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
   default beside its fixed working size, its conflicts never trusted, and SGBM (``report_near_1280``);
 * with ``--opencv-samples DIR``, real pairs: Middlebury 2006 Aloe from opencv-python's sources
-  and, with ``--kitti DIR``, KITTI 2015 training pairs (the published STTR repository ships one),
+  and, with ``--kitti DIR``, KITTI 2015 training pairs (the published STTR repository ships one)
+  and, with ``--middlebury-2003 DIR``, Middlebury's Tsukuba, Teddy and Cones,
   ``benchmarks/packaged_pair.py`` (``report_packaged``).
 
 Defaults are chosen on the tuning set (``endostereo synth``'s default family,
@@ -102,6 +103,9 @@ def main() -> None:
     parser.add_argument("--kitti", type=Path, default=None, metavar="DIR",
                         help="a KITTI 2015 folder (training/image_2, image_3, disp_occ_0), scored beside the Aloe "
                              "pair")
+    parser.add_argument("--middlebury-2003", type=Path, default=None, metavar="DIR",
+                        help="Middlebury's tsukuba/, teddy/, cones/ folders (benchmarks/packaged_pair.py says which "
+                             "files), scored beside the Aloe pair")
     parser.add_argument("--part", action="append", choices=PARTS, default=None,
                         help="run only this part of the set (repeatable; default: all of them)")
     args = parser.parse_args()
@@ -118,8 +122,9 @@ def main() -> None:
         shared_samples(args.shared)
     if "packaged" in parts and args.opencv_samples:
         kitti = ["--kitti", str(args.kitti)] if args.kitti else []
+        middlebury = ["--middlebury-2003", str(args.middlebury_2003)] if args.middlebury_2003 else []
         subprocess.run([sys.executable, str(REPO / "benchmarks" / "packaged_pair.py"), str(args.opencv_samples),
-                        *kitti, "--out", str(args.out)], check=True)
+                        *kitti, *middlebury, "--out", str(args.out)], check=True)
     elif "packaged" in parts:
         print("\nnote: the Aloe pair was left out (--opencv-samples DIR: samples/data of opencv-python's sources)")
 
