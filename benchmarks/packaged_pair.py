@@ -78,16 +78,23 @@ def aloe_folder(samples: Path, out: Path) -> Path:
 
 def middlebury_folders(folder: Path, out: Path) -> list[tuple[str, Path]]:
     """Each pair of :data:`MIDDLEBURY_2003` found in ``folder``, laid out in OUT/NAME as ``endostereo
-    evaluate --dataset generic`` reads it (disparity as a 16-bit PNG, px x 256), or SystemExit when
-    there is none."""
+    evaluate --dataset generic`` reads it (disparity as a 16-bit PNG, px x 256). SystemExit when
+    there is none, when a pair's folder lacks one of its files, or when a disparity is not the
+    archives' 8-bit grey image."""
     found = []
     for name, sub, left, right, truth, scale in MIDDLEBURY_2003:
-        files = [folder / sub / f for f in (left, right, truth)]
-        if not all(f.is_file() for f in files):
+        if not (folder / sub).is_dir():
             continue
-        disparity = cv2.imread(str(files[2]), cv2.IMREAD_GRAYSCALE)
+        files = [folder / sub / f for f in (left, right, truth)]
+        missing = [f.name for f in files if not f.is_file()]
+        if missing:
+            raise SystemExit(f"{folder / sub}: no {', '.join(missing)} ({name} needs {left}, {right} and {truth})")
+        disparity = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED)
         if disparity is None:
-            raise SystemExit(f"{files[2]}: not an 8-bit disparity image")
+            raise SystemExit(f"{files[2]}: cannot read the disparity")
+        if disparity.dtype != np.uint8 or disparity.ndim != 2:
+            raise SystemExit(f"{files[2]}: not an 8-bit grey disparity image (got {disparity.dtype}, "
+                             f"{disparity.ndim} dimensions); {name}'s stores px x {scale}")
         target = out / sub
         for kind, source in zip(("left", "right"), files[:2]):
             image = cv2.imread(str(source), cv2.IMREAD_COLOR)
@@ -96,8 +103,9 @@ def middlebury_folders(folder: Path, out: Path) -> list[tuple[str, Path]]:
             (target / kind).mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(target / kind / f"{sub}.png"), image)
         (target / "disparity").mkdir(parents=True, exist_ok=True)
-        # 16-bit PNG / 256 is the generic reader's px scale; x 256 / scale is exact for scales 4 and 16.
-        cv2.imwrite(str(target / "disparity" / f"{sub}.png"), (disparity.astype(np.uint32) * (256 // scale)).astype(np.uint16))
+        # 16-bit PNG / 256 is the generic reader's px scale (exact for the archives' scales, 4 and 16).
+        px_x256 = np.round(disparity.astype(np.float64) * (256.0 / scale)).astype(np.uint16)
+        cv2.imwrite(str(target / "disparity" / f"{sub}.png"), px_x256)
         found.append((name, target))
     if not found:
         wanted = ", ".join(f"{sub}/{truth}" for _, sub, _, _, truth, _ in MIDDLEBURY_2003)

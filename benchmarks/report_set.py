@@ -126,7 +126,8 @@ def main() -> None:
         subprocess.run([sys.executable, str(REPO / "benchmarks" / "packaged_pair.py"), str(args.opencv_samples),
                         *kitti, *middlebury, "--out", str(args.out)], check=True)
     elif "packaged" in parts:
-        print("\nnote: the Aloe pair was left out (--opencv-samples DIR: samples/data of opencv-python's sources)")
+        print("\nnote: the real pairs were left out, Aloe and any --kitti or --middlebury-2003 pairs with it "
+              "(--opencv-samples DIR: samples/data of opencv-python's sources)")
 
 
 if __name__ == "__main__":
