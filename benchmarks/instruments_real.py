@@ -61,6 +61,7 @@ from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIO
                                            saturation)
 from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
                                                 tuning_half)
+from endostereo.instruments.view import outside_view
 from endostereo.io.images import read_rgb
 
 REPO = Path(__file__).resolve().parents[1]
@@ -169,8 +170,9 @@ PRIOR_GRID = {"unsure_probability": (0.02, 0.05, 0.1, 0.2, 0.3), "saturation_max
 def segmenter_mask(frame: dict, prior: str, params: PriorParameters, threshold: float = 0.5) -> np.ndarray:
     """The segmenter's mask of ``frame`` ({"probability", "rgb", "disparity" (depth priors), ...}) with
     ``prior``: the prior, then the border rule, as :meth:`InstrumentSegmenter.segment` does."""
+    outside = outside_view(frame["rgb"])
     return border_regions(apply_prior(prior, frame["probability"], frame["rgb"], threshold, params,
-                                      disparity_px=frame.get("disparity")))
+                                      disparity_px=frame.get("disparity"), outside=outside), outside=outside)
 
 
 #: Most tissue a prior's parameters may mask on the tuning half for the constrained choice (the

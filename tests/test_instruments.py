@@ -431,3 +431,51 @@ def test_a_masked_region_of_tissues_saturation_leaves_whole_and_a_grey_one_with_
     assert kept[:, 0:4].all() and not kept[:, 7:12].any()
     assert np.array_equal(drop_saturated_regions(mask, sat, 121), mask)  # 120 < 121: tissue's median not reached
     assert np.array_equal(drop_saturated_regions(mask, sat, 256), mask)
+
+
+def _disc_frame(size=(96, 128), radius=44, tissue=(190, 70, 60)):
+    """A laparoscope's view: a tissue-coloured disc in a black frame (the field stop), noisy black."""
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    inside = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 <= radius ** 2
+    image = np.where(inside[..., None], np.array(tissue, np.uint8), np.uint8(0))
+    noise = np.random.default_rng(0).integers(0, 6, (h, w, 3), dtype=np.uint8)  # compression noise
+    image = np.where(inside[..., None], image, noise).astype(np.uint8)
+    return image, inside
+
+
+def test_the_outside_of_a_field_stop_is_the_black_joined_to_the_corners():
+    from endostereo.instruments.view import outside_view
+
+    image, inside = _disc_frame()
+    image[40:56, 50:70] = 8  # a black shaft in the view's middle is not the outside
+    outside = outside_view(image)
+    assert np.array_equal(outside, ~inside)
+    assert not outside_view(np.full((20, 30, 3), (190, 70, 60), np.uint8)).any()  # no black corner
+    with pytest.raises(ValueError, match="H x W x 3"):
+        outside_view(np.zeros((20, 30), np.uint8))
+
+
+def test_a_shaft_from_the_edge_of_the_field_stop_is_kept_and_the_outside_never_masked(monkeypatch):
+    image, inside = _disc_frame()
+    h, w = inside.shape
+    first = int(np.argmax(inside[48]))  # where the view begins on the middle row
+    shaft = np.zeros((h, w), bool)
+    shaft[45:51, first:first + 30] = True
+    shaft &= inside  # enters through the disc's left edge
+    floating = np.zeros((h, w), bool)
+    floating[20:26, 55:70] = True  # a grey patch inside the view, touching no edge
+    image[shaft | floating] = 90
+    prob = np.where(shaft | floating, 0.95, 0.0).astype(np.float32)
+    prob[:, :4] = 0.95  # the network calls a strip of the black frame instrument
+    for prior in ("none", "saturation+regions"):
+        seg = InstrumentSegmenter(InstrumentNet(), prior=prior)
+        monkeypatch.setattr(seg, "probability", lambda _: prob)
+        mask = seg.segment(image)
+        assert mask[shaft].all() and not mask[floating].any(), prior
+        assert not mask[~inside].any(), prior  # black beyond the field stop is neither tissue nor instrument
+    # With the frame's border alone the shaft, which never reaches it, is dropped; the black strip stays.
+    seg = InstrumentSegmenter(InstrumentNet(), prior="none", field_stop=False)
+    monkeypatch.setattr(seg, "probability", lambda _: prob)
+    mask = seg.segment(image)
+    assert not mask[shaft].any() and mask[:, :4].all() and seg.describe()["field_stop"] is False

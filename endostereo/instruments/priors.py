@@ -3,8 +3,8 @@
 Shafts, wrists and jaws of real instruments are black, grey or metal: far less saturated than
 tissue, which is red, pink or yellow. Where the network's probability is below its threshold but
 not negligible, a low saturation tips the pixel to instrument (``saturation``); a low-saturation
-region that reaches the image border, as a shaft through a trocar does, and that the mask already
-touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
+region that reaches the border (the frame's, or a field stop's edge: :mod:`endostereo.instruments.view`),
+as a shaft through a trocar does, and that the mask already touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
 a wrist joined to the border through its shaft is kept. Both then drop every masked region whose
 median saturation is tissue's (``tissue_saturation_min``): a network that learned that real
 instruments are smooth can take smooth tissue for one, but not make it grey.
@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from endostereo.instruments.depth_prior import relative_disparity
+from endostereo.instruments.view import view_edge
 
 #: The priors that need the frame alone ("none": the network's mask alone); ``reconstruct`` offers these.
 PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions")
@@ -118,13 +119,21 @@ def saturation(image_rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image_rgb, cv2.COLOR_RGB2HSV)[..., 1]
 
 
-def border_regions(mask: np.ndarray, touching: np.ndarray | None = None) -> np.ndarray:
+def border_regions(mask: np.ndarray, touching: np.ndarray | None = None,
+                   outside: np.ndarray | None = None) -> np.ndarray:
     """The 8-connected regions of H x W bool ``mask`` that reach the image border (and, when
-    ``touching`` is given, overlap it)."""
+    ``touching`` is given, overlap it). With ``outside`` (H x W bool, the black beyond a field stop,
+    :func:`~endostereo.instruments.view.outside_view`) the outside's pixels leave ``mask`` first and
+    its edge counts as border (:func:`~endostereo.instruments.view.view_edge`)."""
+    if outside is not None and outside.any():
+        mask = mask & ~outside
     if not mask.any():
         return mask.copy()
     _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    if outside is not None and outside.any():
+        edge = np.unique(labels[view_edge(outside)])
+    else:
+        edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     keep = edge[edge > 0]
     if touching is not None:
         keep = np.intersect1d(keep, np.unique(labels[touching & mask]))
@@ -147,20 +156,25 @@ def drop_saturated_regions(mask: np.ndarray, sat: np.ndarray, saturation_min: in
 
 
 def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray, threshold: float,
-                params: PriorParameters) -> np.ndarray:
+                params: PriorParameters, outside: np.ndarray | None = None) -> np.ndarray:
     """H x W bool mask of an image prior (one of :data:`PRIORS`) from H x W float ``probability``
-    and H x W uint8 saturation ``sat``."""
+    and H x W uint8 saturation ``sat``; ``outside`` (H x W bool, beyond the field stop) is never masked."""
     mask = probability > threshold
+    if outside is not None:
+        mask &= ~outside
     if prior == "none":
         return mask
     unsure = (probability >= params.unsure_probability) & ~mask
     mask = mask | (unsure & (sat < params.saturation_max))
+    if outside is not None:
+        mask &= ~outside  # black is unsaturated: the outside would pass every saturation test
     if prior == "saturation+regions":
-        mask = mask | border_regions(sat < params.region_saturation_max, touching=mask)
+        mask = mask | border_regions(sat < params.region_saturation_max, touching=mask, outside=outside)
     return drop_saturated_regions(mask, sat, params.tissue_saturation_min)
 
 
-def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters) -> np.ndarray:
+def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters,
+               outside: np.ndarray | None = None) -> np.ndarray:
     """H x W bool ``mask`` decided again by depth: the unsaturated border regions nearer than the
     tissue by ``near_disparity_px`` join, masked pixels that are not that much nearer leave.
 
@@ -173,7 +187,7 @@ def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, param
         near = relative_px > params.near_disparity_px
         at_tissue = relative_px <= params.near_disparity_px
     if params.near_saturation_max:
-        mask = mask | border_regions(near & (sat < params.near_saturation_max))
+        mask = mask | border_regions(near & (sat < params.near_saturation_max), outside=outside)
     return mask & ~at_tissue
 
 
@@ -188,26 +202,30 @@ def check_disparity(prior: str, disparity_px: np.ndarray | None, shape: tuple[in
 
 
 def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, threshold: float,
-                params: PriorParameters | None = None, disparity_px: np.ndarray | None = None) -> np.ndarray:
+                params: PriorParameters | None = None, disparity_px: np.ndarray | None = None,
+                outside: np.ndarray | None = None) -> np.ndarray:
     """H x W bool mask from H x W float ``probability`` and the H x W x 3 uint8 RGB frame.
 
     ``prior`` is one of :data:`ALL_PRIORS`; "none" gives ``probability > threshold``. ``params``
     default to the prior's own (:func:`default_parameters`). The depth priors need
     ``disparity_px`` (H x W px of the left frame, NaN where there is none; a map without any
-    disparity leaves the image part's mask as it is); the others ignore it.
+    disparity leaves the image part's mask as it is); the others ignore it. ``outside`` (H x W
+    bool, the black beyond a field stop, :func:`~endostereo.instruments.view.outside_view`) is
+    never masked, and its edge is border to the region priors.
 
     Raises:
         ValueError: an unknown prior, or a depth prior without a disparity of the frame's size.
     """
     check_prior(prior)
     if prior == "none":
-        return probability > threshold
+        mask = probability > threshold
+        return mask & ~outside if outside is not None else mask
     params = default_parameters(prior) if params is None else params
     if prior in DEPTH_PRIORS:
         check_disparity(prior, disparity_px, probability.shape)
     sat = saturation(image_rgb)
-    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params)
+    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params, outside)
     if prior not in DEPTH_PRIORS:
         return mask
     relative = relative_disparity(disparity_px, params.tissue_window, params.tissue_percentile)
-    return depth_step(mask, relative, sat, params)
+    return depth_step(mask, relative, sat, params, outside)

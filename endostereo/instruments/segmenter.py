@@ -17,6 +17,7 @@ from endostereo.errors import InputError
 from endostereo.instruments.network import CHANNELS, InstrumentNet
 from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, PriorParameters, apply_prior,
                                            border_regions, default_parameters)
+from endostereo.instruments.view import outside_view
 
 log = logging.getLogger(__name__)
 
@@ -53,17 +54,20 @@ class InstrumentSegmenter:
         net: the network (eval mode is set here).
         threshold: probability above which a pixel is an instrument.
         device: torch device.
-        border_only: keep only regions that reach the image border (see :meth:`segment`).
+        border_only: keep only regions that reach the border of the view (see :meth:`segment`).
         prior: one of :data:`~endostereo.instruments.priors.ALL_PRIORS`, applied where the network is
             unsure, before the border rule; a depth prior (``DEPTH_PRIORS``) needs each frame's
             disparity (:meth:`segment`).
         prior_parameters: its thresholds (None: the prior's defaults,
             :func:`~endostereo.instruments.priors.default_parameters`).
+        field_stop: where the frame's corners are black (a laparoscope's circular field stop), that
+            black is the view's outside: never masked, its edge the border of the border rule
+            (:mod:`~endostereo.instruments.view`); False: the frame's border alone.
     """
 
     def __init__(self, net: InstrumentNet, threshold: float = 0.5, device: str = "cpu", meta: dict | None = None,
                  border_only: bool = True, prior: str = DEFAULT_PRIOR,
-                 prior_parameters: PriorParameters | None = None) -> None:
+                 prior_parameters: PriorParameters | None = None, field_stop: bool = True) -> None:
         if prior not in ALL_PRIORS:
             raise InputError(f"unknown instrument prior {prior!r}; choose one of {', '.join(ALL_PRIORS)}")
         self.prior = prior
@@ -72,10 +76,12 @@ class InstrumentSegmenter:
         self.net = net.eval().to(self.device, memory_format=torch.channels_last)
         self.threshold = float(threshold)
         self.border_only = bool(border_only)
+        self.field_stop = bool(field_stop)
         self.meta = meta or {}
 
     @classmethod
-    def load(cls, weights: str | Path = "default", device: str = "cpu", prior: str = DEFAULT_PRIOR) -> "InstrumentSegmenter":
+    def load(cls, weights: str | Path = "default", device: str = "cpu", prior: str = DEFAULT_PRIOR,
+             field_stop: bool = True) -> "InstrumentSegmenter":
         """The segmenter of ``weights`` ("default": the shipped weights, or a checkpoint file)
         with ``prior``."""
         path = DEFAULT_WEIGHTS if str(weights) == "default" else Path(weights)
@@ -91,7 +97,8 @@ class InstrumentSegmenter:
                              "`endostereo train-instruments`); STTR weights go to --model")
         net = InstrumentNet(tuple(ckpt.get("channels", CHANNELS)))
         net.load_state_dict(ckpt["state_dict"])
-        return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})}, prior=prior)
+        return cls(net, device=device, meta={"weights": str(path), **ckpt.get("meta", {})}, prior=prior,
+                   field_stop=field_stop)
 
     @property
     def needs_disparity(self) -> bool:
@@ -100,7 +107,7 @@ class InstrumentSegmenter:
 
     def describe(self) -> dict:
         return {"weights": self.meta.get("weights"), "threshold": self.threshold, "border_only": self.border_only,
-                "prior": self.prior,
+                "prior": self.prior, "field_stop": self.field_stop,
                 **{k: self.meta[k] for k in ("trained", "validation") if k in self.meta}}
 
     @torch.inference_mode()
@@ -122,7 +129,8 @@ class InstrumentSegmenter:
     def segment(self, image_rgb: np.ndarray, disparity_px: np.ndarray | None = None) -> np.ndarray:
         """H x W bool instrument mask of an H x W x 3 uint8 RGB frame.
 
-        With ``border_only`` only regions that reach the image border are kept: a laparoscopic
+        With ``border_only`` only regions that reach the border of the view (the frame's, and the
+        edge of a field stop's black, ``field_stop``) are kept: a laparoscopic
         instrument enters through a trocar outside the view, so its shaft crosses the border,
         while a pale or glossy patch of tissue the network mistakes for metal lies anywhere.
         The prior (if any) decides the unsure pixels first.
@@ -137,6 +145,7 @@ class InstrumentSegmenter:
         if self.needs_disparity and disparity_px is None:
             raise ValueError(f"the segmenter's prior {self.prior!r} needs the frame's disparity: "
                              "call segment(rgb, disparity_px=...)")
+        outside = outside_view(image_rgb) if self.field_stop else None
         mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters,
-                           disparity_px=disparity_px)
-        return border_regions(mask) if self.border_only else mask
+                           disparity_px=disparity_px, outside=outside)
+        return border_regions(mask, outside=outside) if self.border_only else mask
