@@ -12,11 +12,11 @@ mask, or a mask of another size, is refused, naming the file.
 
 Every frame is segmented whole, as ``reconstruct`` hands the segmenter a left frame, with the
 segmenter's default prior (and with it taking the frame's border alone as the border, not a field
-stop's edge) and with none; pooled over each set's pixels: IoU, recall and the share of
-the other pixels masked (tissue wrong; the black beyond a field stop counts as such, and the segmenter
-never masks it). Nothing here chose a default: these are report figures. The frames used for
-docs/instruments.md are public samples of cholecystectomy data sets that their repositories ship
-(docs/instruments.md, "Laparoscopic frames with their data sets' masks", says where).
+stop's edge) and with none; pooled over each set's pixels: IoU, recall and tissue wrong, the share
+of the view's other pixels masked (the black beyond a field stop is left out of that share, and a
+mask pixel there counts as wrong). The frames used for docs/instruments.md are public samples of
+cholecystectomy data sets that their repositories ship (docs/instruments.md, "Laparoscopic frames
+with their data sets' masks", says where and which choice they decided).
 """
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ import numpy as np
 from endostereo.errors import InputError
 from endostereo.instruments.priors import DEFAULT_PRIOR
 from endostereo.instruments.segmenter import InstrumentSegmenter
+from endostereo.instruments.view import field_stop
 from endostereo.io.images import read_rgb
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -87,14 +88,19 @@ def read_set(frames_dir: Path, masks_dir: Path, values: tuple[int, ...] | None) 
 
 
 def scores(segmenter: InstrumentSegmenter, pairs: list[tuple[str, np.ndarray, np.ndarray]]) -> dict:
-    """Pooled IoU, recall and tissue wrong of ``segmenter`` over ``pairs``."""
+    """Pooled IoU, recall and tissue wrong of ``segmenter`` over ``pairs``. Tissue is the view's
+    pixels that are not instrument: the black beyond a field stop
+    (:func:`~endostereo.instruments.view.field_stop`) is neither, whether or not the segmenter
+    looks for one, and a mask pixel there counts as wrong."""
     hit = missed = wrong = tissue = 0
     for _, rgb, truth in pairs:
         mask = segmenter.segment(rgb)
+        stop = field_stop(rgb)
+        view = np.ones_like(truth) if stop is None else ~stop.outside
         hit += int(np.count_nonzero(mask & truth))
         missed += int(np.count_nonzero(~mask & truth))
         wrong += int(np.count_nonzero(mask & ~truth))
-        tissue += int(np.count_nonzero(~truth))
+        tissue += int(np.count_nonzero(~truth & view))
     share = lambda a, b: round(a / b, 4) if b else None  # noqa: E731
     return {"IoU": share(hit, hit + missed + wrong), "recall": share(hit, hit + missed),
             "tissue wrong": share(wrong, tissue)}

@@ -61,7 +61,7 @@ from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIO
                                            saturation)
 from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
                                                 tuning_half)
-from endostereo.instruments.view import outside_view
+from endostereo.instruments.view import field_stop
 from endostereo.io.images import read_rgb
 
 REPO = Path(__file__).resolve().parents[1]
@@ -170,9 +170,9 @@ PRIOR_GRID = {"unsure_probability": (0.02, 0.05, 0.1, 0.2, 0.3), "saturation_max
 def segmenter_mask(frame: dict, prior: str, params: PriorParameters, threshold: float = 0.5) -> np.ndarray:
     """The segmenter's mask of ``frame`` ({"probability", "rgb", "disparity" (depth priors), ...}) with
     ``prior``: the prior, then the border rule, as :meth:`InstrumentSegmenter.segment` does."""
-    outside = outside_view(frame["rgb"])
+    stop = frame.get("stop")
     return border_regions(apply_prior(prior, frame["probability"], frame["rgb"], threshold, params,
-                                      disparity_px=frame.get("disparity"), outside=outside), outside=outside)
+                                      disparity_px=frame.get("disparity"), stop=stop), stop=stop)
 
 
 #: Most tissue a prior's parameters may mask on the tuning half for the constrained choice (the
@@ -235,11 +235,13 @@ def _depth_choice(frames: list[dict], prior: str, max_tissue_wrong: float | None
     scored = []
     for image_values in itertools.product(*(DEPTH_GRID[k] for k in image_keys)):
         base = PriorParameters(**dict(zip(image_keys, image_values)))
-        masks = [image_prior(IMAGE_PART[prior], f["probability"], f["saturation"], 0.5, base) for f in frames]
+        masks = [image_prior(IMAGE_PART[prior], f["probability"], f["saturation"], 0.5, base, f.get("stop"))
+                 for f in frames]
         for depth_values in itertools.product(*(DEPTH_GRID[k] for k in DEPTH_KEYS)):
             params = replace(base, **dict(zip(DEPTH_KEYS, depth_values)))
-            total = sum((score(border_regions(depth_step(m, _relative(f, params), f["saturation"], params)),
-                               f["truth"], f["ignore"]) for f, m in zip(frames, masks)), Counts())
+            total = sum((score(border_regions(depth_step(m, _relative(f, params), f["saturation"], params, f.get("stop")),
+                                              stop=f.get("stop")), f["truth"], f["ignore"])
+                         for f, m in zip(frames, masks)), Counts())
             scored.append((total, params))
     return _best(scored, max_tissue_wrong)
 
@@ -405,9 +407,10 @@ def main(argv: list[str] | None = None) -> None:
         entry = labels["frames"][name]
         probability = segmenter.probability(rgb)
         disparity = None if args.right_frames is None else read_disparity(rgb, args.right_frames, name)
+        stop = field_stop(rgb)  # as the segmenter finds it; None on frames without black corners
         frames[name] = {"segmented": segmenter.segment(rgb, disparity), "saturation": saturation(rgb),
                         "rgb": rgb, "probability": probability, "unfiltered": probability > segmenter.threshold,
-                        "network": border_regions(probability > segmenter.threshold),
+                        "network": border_regions(probability > segmenter.threshold, stop=stop), "stop": stop,
                         "truth": rasterise(entry["instruments"], size),
                         "ignore": rasterise(entry.get("ignore", []), size),
                         **({} if disparity is None else {"disparity": disparity})}

@@ -433,49 +433,76 @@ def test_a_masked_region_of_tissues_saturation_leaves_whole_and_a_grey_one_with_
     assert np.array_equal(drop_saturated_regions(mask, sat, 256), mask)
 
 
-def _disc_frame(size=(96, 128), radius=44, tissue=(190, 70, 60)):
-    """A laparoscope's view: a tissue-coloured disc in a black frame (the field stop), noisy black."""
+def _disc_frame(size=(96, 160), radius=60, tissue=(190, 70, 60)):
+    """A laparoscope's view: a tissue-coloured disc wider than the frame is high, so the black of the
+    field stop falls apart into a left and a right piece, each holding two corners, with a ramp of
+    dim pixels (13 - 40) between the black (0 - 5, compression noise) and the tissue."""
     h, w = size
     yy, xx = np.mgrid[0:h, 0:w]
-    inside = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 <= radius ** 2
-    image = np.where(inside[..., None], np.array(tissue, np.uint8), np.uint8(0))
-    noise = np.random.default_rng(0).integers(0, 6, (h, w, 3), dtype=np.uint8)  # compression noise
-    image = np.where(inside[..., None], image, noise).astype(np.uint8)
-    return image, inside
+    r = np.hypot(yy - h / 2, xx - w / 2)
+    rng = np.random.default_rng(0)
+    image = np.where((r <= radius)[..., None], np.array(tissue, np.uint8), rng.integers(0, 6, (h, w, 3))).astype(np.uint8)
+    ramp = (r > radius) & (r <= radius + 3)
+    image[ramp] = rng.integers(13, 41, (int(ramp.sum()), 3))
+    return image, r <= radius + 3  # the view: the disc and its ramp
 
 
-def test_the_outside_of_a_field_stop_is_the_black_joined_to_the_corners():
-    from endostereo.instruments.view import outside_view
+def test_a_field_stop_is_the_black_joined_to_black_corners():
+    from endostereo.instruments.view import field_stop
 
-    image, inside = _disc_frame()
+    image, view = _disc_frame()
     image[40:56, 50:70] = 8  # a black shaft in the view's middle is not the outside
-    outside = outside_view(image)
-    assert np.array_equal(outside, ~inside)
-    assert not outside_view(np.full((20, 30, 3), (190, 70, 60), np.uint8)).any()  # no black corner
-    with pytest.raises(ValueError, match="H x W x 3"):
-        outside_view(np.zeros((20, 30), np.uint8))
+    stop = field_stop(image)
+    assert np.array_equal(stop.outside, ~view)
+    assert not stop.edge[stop.outside].any() and stop.edge[0][view[0]].all()  # the frame's border is edge too
+    ring = (stop.edge & view)[1:-1, 1:-1]  # and the band of the view along the outside
+    assert ring.any() and not ring[40:56, 50:70].any()
+    assert field_stop(np.full((20, 30, 3), (190, 70, 60), np.uint8)) is None  # no black corner
+    corner = np.full((40, 60, 3), (190, 70, 60), np.uint8)
+    corner[:12, :12] = 3  # a dark shaft or shadow in one corner is not a field stop
+    assert field_stop(corner) is None
+    for bad in (np.zeros((20, 30), np.uint8), np.zeros((20, 30, 3), np.float32)):
+        with pytest.raises(ValueError, match="H x W x 3 uint8"):
+            field_stop(bad)
 
 
 def test_a_shaft_from_the_edge_of_the_field_stop_is_kept_and_the_outside_never_masked(monkeypatch):
-    image, inside = _disc_frame()
-    h, w = inside.shape
-    first = int(np.argmax(inside[48]))  # where the view begins on the middle row
+    from endostereo.instruments.priors import PriorParameters, apply_prior
+    from endostereo.instruments.view import field_stop
+
+    image, view = _disc_frame()
+    h, w = view.shape
+    first = int(np.argmax(view[48]))  # where the ramp begins on the middle row
     shaft = np.zeros((h, w), bool)
-    shaft[45:51, first:first + 30] = True
-    shaft &= inside  # enters through the disc's left edge
+    shaft[44:52, first:first + 30] = True
+    shaft &= view  # enters through the disc's left edge
     floating = np.zeros((h, w), bool)
     floating[20:26, 55:70] = True  # a grey patch inside the view, touching no edge
     image[shaft | floating] = 90
     prob = np.where(shaft | floating, 0.95, 0.0).astype(np.float32)
-    prob[:, :4] = 0.95  # the network calls a strip of the black frame instrument
+    missed = shaft.copy()
+    missed[:, first + 6:] = False  # the network misses the shaft's first pixels inside the disc
+    prob[missed] = 0.0
+    prob[44:52, :first] = 0.95  # the network's shaft spills into the black beyond the disc
+    prob[:, :2] = 0.95  # and it calls a strip of the black frame instrument
     for prior in ("none", "saturation+regions"):
         seg = InstrumentSegmenter(InstrumentNet(), prior=prior)
         monkeypatch.setattr(seg, "probability", lambda _: prob)
         mask = seg.segment(image)
-        assert mask[shaft].all() and not mask[floating].any(), prior
-        assert not mask[~inside].any(), prior  # black beyond the field stop is neither tissue nor instrument
+        # The regions prior joins the missed grey pixels, so the shaft reaches the disc's edge and
+        # stays; without it the rest of the shaft touches no edge and the border rule drops it.
+        assert bool(mask[shaft].all()) is (prior == "saturation+regions") and not mask[floating].any(), prior
+        assert mask[shaft].any() is np.bool_(prior == "saturation+regions"), prior
+        assert not mask[~view].any(), prior  # black beyond the field stop is neither tissue nor instrument
+        # The prior alone, before the border rule, never masks the outside either.
+        alone = apply_prior(prior, prob, image, 0.5, PriorParameters(), stop=field_stop(image))
+        assert not alone[~view].any(), prior
+        # Only the regions prior restores those: a grey region from the disc's edge that the mask touches.
+        assert alone[shaft & ~missed].all() and bool(alone[missed].all()) is (prior == "saturation+regions"), prior
     # With the frame's border alone the shaft, which never reaches it, is dropped; the black strip stays.
+    unspilt = prob.copy()
+    unspilt[44:52, 2:first] = 0.0
     seg = InstrumentSegmenter(InstrumentNet(), prior="none", field_stop=False)
-    monkeypatch.setattr(seg, "probability", lambda _: prob)
+    monkeypatch.setattr(seg, "probability", lambda _: unspilt)
     mask = seg.segment(image)
-    assert not mask[shaft].any() and mask[:, :4].all() and seg.describe()["field_stop"] is False
+    assert not mask[shaft].any() and mask[:, :2].all() and seg.describe()["field_stop"] is False

@@ -54,3 +54,23 @@ def test_a_missing_or_mis_sized_mask_is_named(tmp_path):
     _write(masks, "video01_000012_mask.png", np.zeros((5, 8), np.uint8))
     with pytest.raises(InputError, match="video01_000012_mask.png is 8x5 px but its frame"):
         _bench().read_set(frames, masks, None)
+
+
+def test_scores_leave_the_black_beyond_a_field_stop_out_of_the_tissue():
+    class Fixed:
+        def __init__(self, mask):
+            self.mask = mask
+
+        def segment(self, _rgb):
+            return self.mask
+
+    rgb = np.full((10, 20, 3), (190, 70, 60), np.uint8)
+    rgb[:, :5] = 0  # a field stop's black down the left side, both left corners
+    truth = np.zeros((10, 20), bool)
+    truth[4:6, 5:15] = True  # 20 instrument pixels
+    mask = truth.copy()
+    mask[4:6, 15:20] = True  # 10 tissue pixels masked
+    mask[0, 0] = True  # and one pixel of the black: wrong, but no tissue
+    s = _bench().scores(Fixed(mask), [("f", rgb, truth)])
+    assert s["recall"] == 1.0 and s["IoU"] == round(20 / 31, 4)
+    assert s["tissue wrong"] == round(11 / (10 * 15 - 20), 4)  # the view's 150 pixels less the instrument

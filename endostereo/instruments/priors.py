@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from endostereo.instruments.depth_prior import relative_disparity
-from endostereo.instruments.view import view_edge
+from endostereo.instruments.view import FieldStop
 
 #: The priors that need the frame alone ("none": the network's mask alone); ``reconstruct`` offers these.
 PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions")
@@ -120,18 +120,18 @@ def saturation(image_rgb: np.ndarray) -> np.ndarray:
 
 
 def border_regions(mask: np.ndarray, touching: np.ndarray | None = None,
-                   outside: np.ndarray | None = None) -> np.ndarray:
+                   stop: FieldStop | None = None) -> np.ndarray:
     """The 8-connected regions of H x W bool ``mask`` that reach the image border (and, when
-    ``touching`` is given, overlap it). With ``outside`` (H x W bool, the black beyond a field stop,
-    :func:`~endostereo.instruments.view.outside_view`) the outside's pixels leave ``mask`` first and
-    its edge counts as border (:func:`~endostereo.instruments.view.view_edge`)."""
-    if outside is not None and outside.any():
-        mask = mask & ~outside
+    ``touching`` is given, overlap it). With a field ``stop``
+    (:func:`~endostereo.instruments.view.field_stop`) its outside leaves ``mask`` first and its
+    edge counts as border."""
+    if stop is not None:
+        mask = mask & ~stop.outside
     if not mask.any():
         return mask.copy()
     _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    if outside is not None and outside.any():
-        edge = np.unique(labels[view_edge(outside)])
+    if stop is not None:
+        edge = np.unique(labels[stop.edge])
     else:
         edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     keep = edge[edge > 0]
@@ -155,26 +155,26 @@ def drop_saturated_regions(mask: np.ndarray, sat: np.ndarray, saturation_min: in
     return mask & ~np.isin(labels, tissue) if tissue.size else mask
 
 
-def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray, threshold: float,
-                params: PriorParameters, outside: np.ndarray | None = None) -> np.ndarray:
+def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray | None, threshold: float,
+                params: PriorParameters, stop: FieldStop | None = None) -> np.ndarray:
     """H x W bool mask of an image prior (one of :data:`PRIORS`) from H x W float ``probability``
-    and H x W uint8 saturation ``sat``; ``outside`` (H x W bool, beyond the field stop) is never masked."""
+    and H x W uint8 saturation ``sat`` (unused by "none"); the outside of a field ``stop`` is never
+    masked."""
     mask = probability > threshold
-    if outside is not None:
-        mask &= ~outside
-    if prior == "none":
-        return mask
-    unsure = (probability >= params.unsure_probability) & ~mask
-    mask = mask | (unsure & (sat < params.saturation_max))
-    if outside is not None:
-        mask &= ~outside  # black is unsaturated: the outside would pass every saturation test
-    if prior == "saturation+regions":
-        mask = mask | border_regions(sat < params.region_saturation_max, touching=mask, outside=outside)
-    return drop_saturated_regions(mask, sat, params.tissue_saturation_min)
+    if prior != "none":
+        unsure = (probability >= params.unsure_probability) & ~mask
+        mask = mask | (unsure & (sat < params.saturation_max))
+        if prior == "saturation+regions":
+            mask = mask | border_regions(sat < params.region_saturation_max, touching=mask, stop=stop)
+    if stop is not None:
+        # Black is unsaturated, so the outside passes every saturation test; it also leaves before
+        # the tissue rule takes its regions' medians.
+        mask &= ~stop.outside
+    return mask if prior == "none" else drop_saturated_regions(mask, sat, params.tissue_saturation_min)
 
 
 def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters,
-               outside: np.ndarray | None = None) -> np.ndarray:
+               stop: FieldStop | None = None) -> np.ndarray:
     """H x W bool ``mask`` decided again by depth: the unsaturated border regions nearer than the
     tissue by ``near_disparity_px`` join, masked pixels that are not that much nearer leave.
 
@@ -187,7 +187,7 @@ def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, param
         near = relative_px > params.near_disparity_px
         at_tissue = relative_px <= params.near_disparity_px
     if params.near_saturation_max:
-        mask = mask | border_regions(near & (sat < params.near_saturation_max), outside=outside)
+        mask = mask | border_regions(near & (sat < params.near_saturation_max), stop=stop)
     return mask & ~at_tissue
 
 
@@ -203,29 +203,28 @@ def check_disparity(prior: str, disparity_px: np.ndarray | None, shape: tuple[in
 
 def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, threshold: float,
                 params: PriorParameters | None = None, disparity_px: np.ndarray | None = None,
-                outside: np.ndarray | None = None) -> np.ndarray:
+                stop: FieldStop | None = None) -> np.ndarray:
     """H x W bool mask from H x W float ``probability`` and the H x W x 3 uint8 RGB frame.
 
     ``prior`` is one of :data:`ALL_PRIORS`; "none" gives ``probability > threshold``. ``params``
     default to the prior's own (:func:`default_parameters`). The depth priors need
     ``disparity_px`` (H x W px of the left frame, NaN where there is none; a map without any
-    disparity leaves the image part's mask as it is); the others ignore it. ``outside`` (H x W
-    bool, the black beyond a field stop, :func:`~endostereo.instruments.view.outside_view`) is
-    never masked, and its edge is border to the region priors.
+    disparity leaves the image part's mask as it is); the others ignore it. The outside of a
+    field ``stop`` (:func:`~endostereo.instruments.view.field_stop`) is never masked, and its edge is
+    border to the region priors.
 
     Raises:
         ValueError: an unknown prior, or a depth prior without a disparity of the frame's size.
     """
     check_prior(prior)
     if prior == "none":
-        mask = probability > threshold
-        return mask & ~outside if outside is not None else mask
+        return image_prior(prior, probability, None, threshold, PriorParameters(), stop)
     params = default_parameters(prior) if params is None else params
     if prior in DEPTH_PRIORS:
         check_disparity(prior, disparity_px, probability.shape)
     sat = saturation(image_rgb)
-    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params, outside)
+    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params, stop)
     if prior not in DEPTH_PRIORS:
         return mask
     relative = relative_disparity(disparity_px, params.tissue_window, params.tissue_percentile)
-    return depth_step(mask, relative, sat, params, outside)
+    return depth_step(mask, relative, sat, params, stop)

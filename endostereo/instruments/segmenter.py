@@ -17,7 +17,7 @@ from endostereo.errors import InputError
 from endostereo.instruments.network import CHANNELS, InstrumentNet
 from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, PriorParameters, apply_prior,
                                            border_regions, default_parameters)
-from endostereo.instruments.view import outside_view
+from endostereo.instruments.view import field_stop
 
 log = logging.getLogger(__name__)
 
@@ -145,7 +145,8 @@ class InstrumentSegmenter:
         if self.needs_disparity and disparity_px is None:
             raise ValueError(f"the segmenter's prior {self.prior!r} needs the frame's disparity: "
                              "call segment(rgb, disparity_px=...)")
-        outside = outside_view(image_rgb) if self.field_stop else None
+        rgb = image_rgb if image_rgb.dtype == np.uint8 else np.clip(image_rgb, 0, 255).astype(np.uint8)
+        stop = field_stop(rgb) if self.field_stop else None
         mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters,
-                           disparity_px=disparity_px, outside=outside)
-        return border_regions(mask, outside=outside) if self.border_only else mask
+                           disparity_px=disparity_px, stop=stop)
+        return border_regions(mask, stop=stop) if self.border_only else mask
