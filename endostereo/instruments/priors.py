@@ -3,8 +3,9 @@
 Shafts, wrists and jaws of real instruments are black, grey or metal: far less saturated than
 tissue, which is red, pink or yellow. Where the network's probability is below its threshold but
 not negligible, a low saturation tips the pixel to instrument (``saturation``); a low-saturation
-region that reaches the border (the frame's, or a field stop's edge: :mod:`endostereo.instruments.view`),
-as a shaft through a trocar does, and that the mask already touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
+region that reaches the border (the frame's, or a field stop's edge:
+:mod:`endostereo.instruments.view`), as a shaft through a trocar does, and that the mask already
+touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
 a wrist joined to the border through its shaft is kept. Both then drop every masked region whose
 median saturation is tissue's (``tissue_saturation_min``): a network that learned that real
 instruments are smooth can take smooth tissue for one, but not make it grey.

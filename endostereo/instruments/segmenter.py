@@ -60,7 +60,8 @@ class InstrumentSegmenter:
             disparity (:meth:`segment`).
         prior_parameters: its thresholds (None: the prior's defaults,
             :func:`~endostereo.instruments.priors.default_parameters`).
-        field_stop: where the frame's corners are black (a laparoscope's circular field stop), that
+        field_stop: where two or more of the frame's corners are black (a laparoscope's circular
+            field stop, :func:`~endostereo.instruments.view.field_stop`), that
             black is the view's outside: never masked, its edge the border of the border rule
             (:mod:`~endostereo.instruments.view`); False: the frame's border alone.
     """
