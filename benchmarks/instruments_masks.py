@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from endostereo.errors import InputError
+from endostereo.instruments.masks import instrument_pixels
 from endostereo.instruments.priors import DEFAULT_PRIOR
 from endostereo.instruments.segmenter import InstrumentSegmenter
 from endostereo.instruments.view import field_stop
@@ -61,12 +62,11 @@ def _images(folder: Path) -> dict[int, Path]:
 
 
 def instrument_truth(mask: np.ndarray, values: tuple[int, ...] | None) -> np.ndarray:
-    """H x W bool instrument pixels of a mask image (H x W or H x W x C): non-zero in any channel, or
-    with ``values`` one of them in the first channel."""
-    first = mask if mask.ndim == 2 else mask[..., 0]
+    """H x W bool instrument pixels of a mask image (H x W or H x W x C): as ``--instrument-masks DIR``
+    reads them (non-zero in any colour channel), or with ``values`` one of them in the first channel."""
     if values:
-        return np.isin(first, values)
-    return mask.astype(bool) if mask.ndim == 2 else mask.any(axis=2)
+        return np.isin(mask if mask.ndim == 2 else mask[..., 0], values)
+    return instrument_pixels(mask)
 
 
 def read_set(frames_dir: Path, masks_dir: Path, values: tuple[int, ...] | None) -> list[tuple[str, np.ndarray, np.ndarray]]:

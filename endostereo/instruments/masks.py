@@ -22,6 +22,15 @@ MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
 _NUMBER = re.compile(r"(\d+)$")
 
 
+def instrument_pixels(mask: np.ndarray) -> np.ndarray:
+    """H x W bool: where a mask image (H x W, or H x W x C as OpenCV reads it) is non-zero in any
+    colour channel; a fourth (alpha) channel says nothing about instruments and is ignored."""
+    channels = mask.reshape(mask.shape[0], mask.shape[1], -1)
+    if channels.shape[2] == 4:
+        channels = channels[:, :, :3]
+    return (channels != 0).any(axis=2)
+
+
 class MaskFolder:
     """The masks of a folder, by frame index.
 
@@ -68,10 +77,7 @@ class MaskFolder:
         if mask.shape[1] != image_size[0] or mask.shape[0] != image_size[1]:
             raise InputError(f"{path} is {mask.shape[1]}x{mask.shape[0]} px but the raw frames are "
                              f"{image_size[0]}x{image_size[1]} px; masks must match the raw left frames")
-        channels = mask.reshape(mask.shape[0], mask.shape[1], -1)
-        if channels.shape[2] == 4:  # BGRA: the alpha channel says nothing about instruments
-            channels = channels[:, :, :3]
-        return (channels != 0).any(axis=2)
+        return instrument_pixels(mask)
 
     def read_rectified(self, index: int, rect: Rectification) -> np.ndarray:
         """The mask of frame ``index`` rectified with the left frame (nearest neighbour)."""

@@ -36,6 +36,11 @@ def network_size(image_size: tuple[int, int]) -> tuple[int, int]:
     return NETWORK_WIDTH_PX, max(1, int(round(h * NETWORK_WIDTH_PX / w)))
 
 
+def _as_uint8(image_rgb: np.ndarray) -> np.ndarray:
+    """The frame as uint8 (values clipped to 0 - 255), itself when it already is."""
+    return image_rgb if image_rgb.dtype == np.uint8 else np.clip(image_rgb, 0, 255).astype(np.uint8)
+
+
 def save_segmenter(net: InstrumentNet, path: str | Path, meta: dict | None = None) -> Path:
     """Write ``net`` as a segmenter checkpoint (weights, channels, how it was trained)."""
     path = Path(path)
@@ -117,7 +122,7 @@ class InstrumentSegmenter:
         if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
             raise ValueError(f"expected an H x W x 3 RGB image, got shape {image_rgb.shape}")
         h, w = image_rgb.shape[:2]
-        small = image_rgb if image_rgb.dtype == np.uint8 else np.clip(image_rgb, 0, 255).astype(np.uint8)
+        small = _as_uint8(image_rgb)
         size = network_size((w, h))
         if size != (w, h):
             small = cv2.resize(small, size, interpolation=cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR)
@@ -146,8 +151,8 @@ class InstrumentSegmenter:
         if self.needs_disparity and disparity_px is None:
             raise ValueError(f"the segmenter's prior {self.prior!r} needs the frame's disparity: "
                              "call segment(rgb, disparity_px=...)")
-        rgb = image_rgb if image_rgb.dtype == np.uint8 else np.clip(image_rgb, 0, 255).astype(np.uint8)
+        rgb = _as_uint8(image_rgb)
         stop = field_stop(rgb) if self.field_stop else None
-        mask = apply_prior(self.prior, self.probability(image_rgb), image_rgb, self.threshold, self.prior_parameters,
+        mask = apply_prior(self.prior, self.probability(rgb), rgb, self.threshold, self.prior_parameters,
                            disparity_px=disparity_px, stop=stop)
         return border_regions(mask, stop=stop) if self.border_only else mask
