@@ -73,6 +73,47 @@ def test_sgbm_search_range_covers_the_disparity_range():
     assert narrow.num_disparities <= 80
 
 
+def test_sgbm_matches_a_wide_pair_at_a_whole_fraction_of_its_size():
+    # The square scene at twice its size: every disparity doubles, and at half size SGBM sees
+    # the scene above, whose disparities it finds to a quarter of a px.
+    left, right, truth, occluded = square_scene()
+    grow = lambda image: cv2.resize(image, (2 * W, 2 * H), interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    left2, right2 = grow(left), grow(right)
+    truth2 = 2 * cv2.resize(truth, (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST)
+    visible2 = cv2.resize((~occluded).astype(np.uint8), (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST) > 0
+    matcher = SgbmMatcher(min_disparity_px=0, num_disparities=64, block_size=5, max_width_px=W)
+    assert matcher.scale_factor(2 * W) == 2 and matcher.scale_factor(W) == 1
+    result = matcher.match(left2, right2)
+    assert result.downscale == 2
+    for name in ("disparity_px", "occlusion_prob", "confidence"):
+        arr = getattr(result, name)
+        assert arr.shape == (2 * H, 2 * W) and arr.dtype == np.float32
+    assert set(np.unique(result.occlusion_prob)) <= {0.0, 1.0}
+    kept = (result.occlusion_prob <= 0.5) & np.isfinite(result.disparity_px)
+    # Away from the square's edges (where the bilinear growth blends the two depths).
+    inner = visible2 & (cv2.erode(truth2, np.ones((7, 7))) == cv2.dilate(truth2, np.ones((7, 7))))
+    assert kept[inner].mean() >= 0.9
+    err = np.abs(result.disparity_px - truth2)[inner & kept]
+    assert np.median(err) < 0.5 and np.mean(err > 2.0) < 0.02
+    # The same pair at its own size, matched whole: the same answer in the same px, within
+    # SGBM's sub-pixel steps at the two sizes.
+    full = SgbmMatcher(min_disparity_px=0, num_disparities=64, block_size=5).match(left2, right2)
+    both = inner & kept & (full.occlusion_prob <= 0.5) & np.isfinite(full.disparity_px)
+    assert np.median(np.abs(full.disparity_px - result.disparity_px)[both]) < 0.5
+    # A window in the pair's px is searched at half of it: from 24 px up the wall's 12 px are
+    # out of reach, the square's 32 px found.
+    front = matcher.within(24, 40)
+    assert front.max_width_px == W and front.describe()["max_width_px"] == W
+    square = front.match(left2, right2)
+    found = np.isfinite(square.disparity_px) & (square.occlusion_prob <= 0.5)
+    assert np.all(square.disparity_px[found] >= 24 - 1)
+    on_square = inner & (truth2 == 32)
+    assert found[on_square].mean() >= 0.9
+    assert np.median(np.abs(square.disparity_px - 32)[on_square & found]) < 0.5
+    with pytest.raises(ValueError, match="max_width_px"):
+        SgbmMatcher(max_width_px=-1)
+
+
 def test_sgbm_on_middlebury_motorcycle(shared):
     folder = shared("data", "middlebury2014_motorcycle_quarter")
     left, right = read_rgb(folder / "im0.png"), read_rgb(folder / "im1.png")

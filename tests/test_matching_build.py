@@ -29,7 +29,10 @@ def _pair(w: int = 256, h: int = 192):
 
 def _by_hand(network, settings: MatchingSettings, image_width: int):
     """The parts the docs name, put together here without build_matcher."""
-    sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width, block_size=settings.sgbm_block_size)
+    # The documented SGBM width: STTR's 1024 px beside STTR, full size alone.
+    width = settings.sgbm_max_width if settings.sgbm_max_width is not None else {"sttr+sgbm": 1024}.get(settings.matcher, 0)
+    sgbm = SgbmMatcher.for_disparity_range(*WINDOW_PX, image_width=image_width, block_size=settings.sgbm_block_size,
+                                           max_width_px=width)
     # The documented defaults: one round beside SGBM, three for STTR alone.
     rounds = RefineConfig(iterations=settings.sttr_refine if settings.sttr_refine is not None
                           else {"sttr+sgbm": 1}.get(settings.matcher, 3))
@@ -60,7 +63,7 @@ def _assert_same(a, b) -> None:
     MatchingSettings(),  # the default: the consensus, three sizes, refined
     MatchingSettings(matcher="sttr"),
     MatchingSettings(matcher="sgbm"),
-    MatchingSettings(sttr_max_width=200, sttr_refine=1, agreement_px=1.0),  # half size: one size left, k = 2
+    MatchingSettings(sttr_max_width=200, sgbm_max_width=200, sttr_refine=1, agreement_px=1.0),  # both at half size
     MatchingSettings(matcher="sttr", sttr_scales=(1.0,), sttr_refine=0),  # the network alone
     MatchingSettings(sgbm_block_size=9),
 ], ids=["default", "sttr", "sgbm", "half-size", "network-alone", "sgbm-block-9"])
@@ -75,7 +78,7 @@ def test_built_matcher_is_the_parts_wired_by_hand_bit_for_bit(settings):
     got, expected = built.match(left, right), hand.match(left, right)
     _assert_same(got, expected)
     if settings.sttr_max_width == 200:
-        assert built.sttr.match(left, right).downscale == 2
+        assert built.sttr.match(left, right).downscale == 2 == built.sgbm.match(left, right).downscale
 
 
 def test_the_default_matcher_describes_each_part():

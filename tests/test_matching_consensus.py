@@ -13,7 +13,7 @@ from endostereo.matching import (
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
 from endostereo.matching.consensus import (
-    RULES, TRUSTED_RULES, local_sttr_weight, rule_shares, sttr_offset_px, sttr_window_px,
+    RULES, TRUSTED_RULES, agreement_limit_px, local_sttr_weight, rule_shares, sttr_offset_px, sttr_window_px,
 )
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
@@ -423,6 +423,63 @@ def test_agreeing_disparities_are_weighted_by_how_coarse_sttr_ran():
     half = mean.combine(_result(sttr_d, downscale=2), _result(sgbm_d)).disparity_px
     np.testing.assert_allclose(full, 10.5, atol=1e-6)  # equal weights
     np.testing.assert_allclose(half, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # inverse variances 1 : 4
+
+
+def test_sgbm_at_a_working_size_weighs_as_much_as_sttr_at_the_same_size():
+    sttr_d = np.full((8, 8), 10.0, np.float32)
+    sgbm_d = np.full((8, 8), 11.0, np.float32)
+    for agreed in ("mean", "local"):
+        both_half = ConsensusMatcher(None, None, agreed=agreed, sttr_offset="none").combine(
+            _result(sttr_d, downscale=2), _result(sgbm_d, downscale=2)).disparity_px
+        np.testing.assert_allclose(both_half, 10.5, atol=1e-6)  # equal noise floors: the plain mean
+    quarter = ConsensusMatcher(None, None, agreed="mean", sttr_offset="none").combine(
+        _result(sttr_d, downscale=4), _result(sgbm_d, downscale=2)).disparity_px
+    np.testing.assert_allclose(quarter, 10.0 * 0.2 + 11.0 * 0.8, atol=1e-6)  # 4 : 16 = 1 : 4
+    flat = np.zeros((8, 8), np.float32)
+    np.testing.assert_allclose(local_sttr_weight(flat, flat, 3, 3), 0.5, atol=1e-6)
+    np.testing.assert_allclose(local_sttr_weight(flat, flat + np.float32(np.nan), 2, 1), 0.2, atol=1e-6)
+
+
+def test_the_agreement_limit_grows_with_the_noise_sgbms_working_size_adds():
+    # sqrt((k^2 + j^2) / (k^2 + 1)): unchanged wherever SGBM matches at the pair's size.
+    for k in (1, 2, 3, 4):
+        assert agreement_limit_px(2.0, k) == pytest.approx(2.0)
+    assert agreement_limit_px(2.0, 2, 2) == pytest.approx(2.0 * np.sqrt(8 / 5))
+    assert agreement_limit_px(2.0, 1, 2) == pytest.approx(2.0 * np.sqrt(5 / 2))
+    assert agreement_limit_px(3.0, 4, 2) == pytest.approx(3.0 * np.sqrt(20 / 17))
+    # 2.4 px apart: a conflict where SGBM matched at the pair's size, an agreement where both
+    # matched at half of it (limit 2.53 px); the same shift in the offset's measure.
+    sttr_d = np.full((10, 10), 40.0, np.float32)
+    sgbm_d = sttr_d + np.float32(2.4)
+    consensus = ConsensusMatcher(None, None, sttr_offset="none")
+    full = consensus.combine(_result(sttr_d, downscale=2), _result(sgbm_d))
+    half = consensus.combine(_result(sttr_d, downscale=2), _result(sgbm_d, downscale=2))
+    assert (full.rule == RULES.index("conflict")).all() and (half.rule == RULES.index("agree")).all()
+    shifted = ConsensusMatcher(None, None).combine(_result(sttr_d, downscale=2), _result(sgbm_d, downscale=2))
+    assert shifted.sttr_offset_px == pytest.approx(2.4, abs=1e-5)
+    assert ConsensusMatcher(None, None).combine(_result(sttr_d, downscale=2), _result(sgbm_d)).sttr_offset_px == 0.0
+
+
+def test_sgbm_matches_at_sttrs_working_size_in_the_consensus_and_at_full_size_alone(tmp_path):
+    assert MatchingSettings().sgbm_width_px == 1024 == MatchingSettings().sttr_max_width
+    assert MatchingSettings(matcher="sgbm").sgbm_width_px == 0
+    assert MatchingSettings(matcher="sgbm", sgbm_max_width=640).sgbm_width_px == 640
+    assert MatchingSettings().relevant()["sgbm_max_width"] == 1024
+    assert MatchingSettings(sgbm_max_width=1024).relevant() == MatchingSettings().relevant()
+    assert "sgbm_max_width" not in MatchingSettings(matcher="sgbm").relevant()  # full size, as runs before it
+    assert "sgbm_max_width" not in MatchingSettings(sgbm_max_width=0).relevant()
+    assert "sgbm_max_width" not in MatchingSettings(matcher="sttr").relevant()
+    assert MatchingSettings(matcher="sttr", sgbm_max_width=640).unused() == ["--sgbm-max-width"]
+    assert MatchingSettings(sgbm_max_width=0).unused() == MatchingSettings(matcher="sgbm", sgbm_max_width=0).unused() == []
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="--sgbm-max-width"):
+            MatchingSettings(sgbm_max_width=bad).validate()
+    from endostereo.matching import build_matcher
+    alone = build_matcher(MatchingSettings(matcher="sgbm"), (0, 255), image_width=1280)
+    assert alone.max_width_px == 0
+    consensus = build_matcher(MatchingSettings(), (0, 255), image_width=1280, network=sttr_tiny())
+    assert consensus.sgbm.max_width_px == 1024 and consensus.sgbm.scale_factor(1280) == 2
+    assert consensus.sgbm.within(40, 90).max_width_px == 1024
 
 
 def test_local_weight_is_the_inverse_variance_share_from_each_matchers_plane_fit():

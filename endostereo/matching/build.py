@@ -3,7 +3,8 @@ evaluate, adaptation and the benchmarks all call it).
 
 The parts, each a matcher of its own:
 
-* ``sgbm``: :class:`SgbmMatcher` over the disparity window it is given;
+* ``sgbm``: :class:`SgbmMatcher` over the disparity window it is given, pairs wider than
+  ``sgbm_width_px`` matched at 1/k of their size (by default beside STTR only, at its working size);
 * ``sttr``: ``EdgeRefinedMatcher(MultiScaleMatcher(SttrMatcher(network), sttr_scales,
   sttr_max_width), RefineConfig(iterations=sttr_refine))``: the network at each size, their
   per-pixel median, its depth edges refined;
@@ -48,7 +49,8 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
 
     def sgbm() -> Matcher:
         return wrap(SgbmMatcher.for_disparity_range(*sgbm_disparities_px, image_width=image_width,
-                                                    block_size=settings.sgbm_block_size))
+                                                    block_size=settings.sgbm_block_size,
+                                                    max_width_px=settings.sgbm_width_px))
 
     if settings.matcher == "sgbm":
         return sgbm()

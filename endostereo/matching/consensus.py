@@ -5,10 +5,11 @@ where it answers and silent on much of the tissue (docs/benchmarks.md, "Matchers
 that work so differently rarely make the same mistake, and STTR's wrong matches gather where its
 disparity is rough (depth edges, islands, noise), so per pixel:
 
-* both answer and agree within ``agreement_px``: their mean, each weighted by the inverse of its
-  local variance (:func:`local_sttr_weight`: how far each one's disparity around the pixel lies
-  off a plane, and STTR's working size), so the smoother of the two counts more where it is the
-  smoother (their sub-pixel errors are largely independent);
+* both answer and agree within ``agreement_px`` (more where SGBM too matched downscaled:
+  :func:`agreement_limit_px`): their mean, each weighted by the inverse of its local variance
+  (:func:`local_sttr_weight`: how far each one's disparity around the pixel lies off a plane, and
+  each one's working size), so the smoother of the two counts more where it is the smoother
+  (their sub-pixel errors are largely independent);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
   untrusted, except near tissue: once the working size stepped down (``sttr_coarser``), STTR's
@@ -119,16 +120,18 @@ TRUSTED_RULES = tuple(r for r in RULES if r not in UNTRUSTED_RULES and r != "non
 _NOISE_FLOOR_PX = 0.1
 
 
-def local_sttr_weight(sttr_residual_px: np.ndarray, sgbm_residual_px: np.ndarray, downscale: int) -> np.ndarray:
+def local_sttr_weight(sttr_residual_px: np.ndarray, sgbm_residual_px: np.ndarray, downscale: int,
+                      sgbm_downscale: int = 1) -> np.ndarray:
     """STTR's weight in the inverse-variance mean of the two disparities, per pixel.
 
     Each matcher's variance at a pixel is the square of its plane-fit residual there
     (:func:`plane_fit_residual_px` of its disparity: on a smooth surface both see the same shape,
-    so what lies off the plane is mostly the matcher's own noise) plus the square of a floor;
-    STTR's floor is ``downscale`` times SGBM's, as its errors are at 1/k of the pair's size. The
-    weight is ``var_sgbm / (var_sttr + var_sgbm)``: on a patch where both are planar,
-    1 / (1 + k^2) as with ``agreed="mean"``. Where a residual is undefined (NaN: fewer than 6
-    answers around) the weight is that prior one too. What this cannot see is an error both share
+    so what lies off the plane is mostly the matcher's own noise) plus the square of a floor,
+    0.1 px times the factor its working size lies below the pair's (its errors are at that
+    size). The weight is ``var_sgbm / (var_sttr + var_sgbm)``: on a patch where both are planar,
+    j^2 / (j^2 + k^2) for STTR at 1/k and SGBM at 1/j (1 / (1 + k^2) with SGBM at the pair's
+    size), as with ``agreed="mean"``. Where a residual is undefined (NaN: fewer than 6 answers
+    around) the weight is that prior one too. What this cannot see is an error both share
     or one that is smooth (a bias over the patch): the offset rule (:func:`sttr_offset_px`) is
     there for STTR's.
 
@@ -136,15 +139,26 @@ def local_sttr_weight(sttr_residual_px: np.ndarray, sgbm_residual_px: np.ndarray
         sttr_residual_px, sgbm_residual_px: H x W plane-fit residuals of each one's disparity, px
             (NaN where undefined).
         downscale: k, the factor STTR's working size lies below the pair's.
+        sgbm_downscale: the same factor for SGBM's (:class:`SgbmMatcher` ``max_width_px``).
     Returns:
         H x W float32 in (0, 1): STTR's weight (SGBM's is 1 minus it).
     """
-    floor_sgbm, floor_sttr = _NOISE_FLOOR_PX ** 2, (_NOISE_FLOOR_PX * downscale) ** 2
+    floor_sgbm, floor_sttr = (_NOISE_FLOOR_PX * sgbm_downscale) ** 2, (_NOISE_FLOOR_PX * downscale) ** 2
     var_sttr = np.square(sttr_residual_px, dtype=np.float64) + floor_sttr
     var_sgbm = np.square(sgbm_residual_px, dtype=np.float64) + floor_sgbm
     weight = var_sgbm / (var_sttr + var_sgbm)
-    prior = 1.0 / (1.0 + downscale * downscale)
+    prior = sgbm_downscale ** 2 / (sgbm_downscale ** 2 + downscale ** 2)
     return np.where(np.isfinite(weight), weight, prior).astype(np.float32)
+
+
+def agreement_limit_px(agreement_px: float, downscale: int, sgbm_downscale: int = 1) -> float:
+    """The largest difference at which STTR's and SGBM's disparities agree, px of the pair:
+    ``agreement_px`` times sqrt((k^2 + j^2) / (k^2 + 1)) for STTR at 1/k and SGBM at 1/j of the
+    pair's size. Each one's errors grow with its working size's factor, so the limit grows with
+    the noise of their difference that SGBM's working size adds; with SGBM at the pair's size
+    (j = 1) it is ``agreement_px`` at every k (docs/reconstruct.md, "Decisions")."""
+    k, j = float(downscale), float(sgbm_downscale)
+    return float(agreement_px * np.sqrt((k * k + j * j) / (k * k + 1.0)))
 
 
 def sttr_window_px(sttr: MatchResult) -> tuple[float, float] | None:
@@ -204,7 +218,7 @@ class ConsensusMatcher:
             disparities at which it still counts as smooth, px at STTR's working size.
         agreed: the disparity kept where the two agree: "local" (their mean weighted by the
             inverse of each one's local variance, :func:`local_sttr_weight`), "mean" (weighted by
-            the working size alone, 1 : k^2) or "sgbm" (SGBM's sub-pixel value, STTR only
+            the working sizes alone, j^2 : k^2 for STTR at 1/k and SGBM at 1/j) or "sgbm" (SGBM's sub-pixel value, STTR only
             vouching for it).
         sgbm_window: where SGBM searches: "sttr", the disparities STTR found in the same pair
             (:func:`sttr_window_px`, within SGBM's own window: ``sgbm.within``), so no range is
@@ -293,10 +307,11 @@ class ConsensusMatcher:
         """The consensus of two results for the same pair (what :meth:`match` returns), H x W
         maps at the pair's size (its spread, candidates and downscale are the defaults).
 
-        ``sttr.downscale`` k: STTR worked at 1/k of the pair's size, so its disparity errors are
-        k times as large; where the two agree they are weighted by their inverse variances
-        (``agreed="mean"``: 1 : k^2, the plain mean at k = 1; ``"local"``: each one's local
-        variance, with k in STTR's floor). ``sttr.spread_px``: how far apart STTR's answers at
+        ``sttr.downscale`` k and ``sgbm.downscale`` j: each worked at 1/k (1/j) of the pair's
+        size, so its disparity errors are k (j) times as large; where the two agree they are
+        weighted by their inverse variances (``agreed="mean"``: j^2 : k^2, the plain mean at
+        k = j; ``"local"``: each one's local variance, with k and j in the floors), and the
+        agreement limit is :func:`agreement_limit_px`. ``sttr.spread_px``: how far apart STTR's answers at
         its several sizes lie, px of the pair (None: one size, no spread rule);
         ``max_spread_px`` applies to it at STTR's working size (spread / k). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
@@ -307,14 +322,15 @@ class ConsensusMatcher:
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
+        agreement = agreement_limit_px(self.agreement_px, k, sgbm.downscale)
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
             sgbm_kept = np.where(sgbm_answers, d_sgbm, np.nan)  # its answers alone, NaN elsewhere
             offset = None
             if self.sttr_offset == "sgbm":
-                offset = sttr_offset_px(d_sttr, sgbm_kept, self.agreement_px)
+                offset = sttr_offset_px(d_sttr, sgbm_kept, agreement)
                 d_sttr = d_sttr + np.float32(offset)
-            agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= self.agreement_px)
+            agree = sgbm_answers & (np.abs(d_sttr - d_sgbm) <= agreement)
             sttr_residual = plane_fit_residual_px(d_sttr, self.roughness_window)
             smooth = sttr_residual <= self.max_roughness_px
             if sttr.spread_px is not None:
@@ -323,10 +339,11 @@ class ConsensusMatcher:
         # SGBM's value wherever it answers, else STTR's; then, with "mean", the mean where the two agree.
         disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)
         if self.agreed == "mean":
-            w_sttr = np.float32(1.0 / (1.0 + k * k))
+            w_sttr = np.float32(sgbm.downscale ** 2 / (sgbm.downscale ** 2 + k * k))
             disparity[agree] = w_sttr * d_sttr[agree] + (1 - w_sttr) * d_sgbm[agree]
         elif self.agreed == "local":
-            w_sttr = local_sttr_weight(sttr_residual, plane_fit_residual_px(sgbm_kept, self.roughness_window), k)
+            w_sttr = local_sttr_weight(sttr_residual, plane_fit_residual_px(sgbm_kept, self.roughness_window), k,
+                                       sgbm.downscale)
             disparity[agree] = w_sttr[agree] * d_sttr[agree] + (1 - w_sttr[agree]) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
         if conflict_roughness_px > 0:

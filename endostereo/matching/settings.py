@@ -20,6 +20,11 @@ MATCHERS = ("sttr+sgbm", "sttr", "sgbm")
 #: up to 512 px wide, lose most of a 1280 x 1024 recording at full size (docs/reconstruct.md,
 #: "Decisions").
 DEFAULT_STTR_MAX_WIDTH_PX = 1024
+#: SGBM matches pairs wider than this at 1/k of their size, per matcher (0: always at full size).
+#: In the consensus it works at STTR's working size: at 1280 x 1024 SGBM finds more of the tissue at
+#: half size and checks STTR in more places; alone it keeps OpenCV's full-size matching, the
+#: plain pipeline every comparison is made against (docs/reconstruct.md, "Decisions").
+DEFAULT_SGBM_MAX_WIDTH_PX = {"sttr+sgbm": DEFAULT_STTR_MAX_WIDTH_PX, "sgbm": 0}
 
 
 def _scales_arg(text: str) -> tuple[float, ...]:
@@ -46,7 +51,7 @@ CONSENSUS_REFINE_ROUNDS = 1
 
 #: The fields of each part (:func:`endostereo.matching.build_matcher`).
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
-_SGBM_FIELDS = ("sgbm_block_size",)
+_SGBM_FIELDS = ("sgbm_block_size", "sgbm_max_width")
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
                      "near_conflict_roughness_px", "sgbm_window")
 
@@ -90,14 +95,22 @@ class MatchingSettings:
         5, "--sgbm-block-size", type=int, metavar="PX",
         help="SGBM's matching window, px (odd): larger is smoother and fattens depth edges more, smaller "
              "follows fine structure and is noisier")
+    sgbm_max_width: int | None = option(
+        None, "--sgbm-max-width", type=int, metavar="PX", show_default=False,
+        help="match wider pairs with SGBM at 1/k of their size (the smallest whole k that brings them within PX), "
+             "its outputs resized back; 0: always at full size (default "
+             f"{DEFAULT_SGBM_MAX_WIDTH_PX['sttr+sgbm']} with sttr+sgbm, where SGBM then finds more of a 1280 x 1024 "
+             "frame and checks STTR in more places; 0 with --matcher sgbm, OpenCV's plain full-size SGBM)")
     agreement_px: float = option(
         DEFAULT_AGREEMENT_PX, "--agreement", type=float, metavar="PX",
-        help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX")
+        help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX, where SGBM matches "
+             "at the pair's size; where it matches at 1/j and STTR at 1/k, PX times sqrt((k^2 + j^2) / (k^2 + 1)), "
+             "the noise SGBM's working size adds (2.5 px at 1280 x 1024 by default)")
     agreed: str = option(
         DEFAULT_AGREED, "--agreed", choices=AGREED_VALUES,
         help="sttr+sgbm: the disparity kept where the two agree: local (their mean, each weighted by the inverse "
-             "of its local noise: how far its disparity around the pixel lies off a plane), mean (weighted by STTR's "
-             "working size alone, 1 : k^2 at 1/k of the size) or sgbm (SGBM's sub-pixel value)")
+             "of its local noise: how far its disparity around the pixel lies off a plane), mean (weighted by the "
+             "working sizes alone, 1 : k^2 with STTR at 1/k of the size and SGBM at full size) or sgbm (SGBM's sub-pixel value)")
     sttr_offset: str = option(
         DEFAULT_STTR_OFFSET, "--sttr-offset", choices=STTR_OFFSETS,
         help="sttr+sgbm: sgbm shifts STTR's disparity, per frame, by its median offset to SGBM where the two "
@@ -145,6 +158,14 @@ class MatchingSettings:
         return CONSENSUS_REFINE_ROUNDS if self.matcher == "sttr+sgbm" else DEFAULT_REFINE_ITERATIONS
 
     @property
+    def sgbm_width_px(self) -> int:
+        """The width above which SGBM matches at 1/k of the pair's size: ``sgbm_max_width``, or the
+        matcher's default (:data:`DEFAULT_SGBM_MAX_WIDTH_PX`; 0: always at full size)."""
+        if self.sgbm_max_width is not None:
+            return self.sgbm_max_width
+        return DEFAULT_SGBM_MAX_WIDTH_PX.get(self.matcher, 0)
+
+    @property
     def uses_sttr(self) -> bool:
         """Whether the matcher runs the STTR network (weights, stride, mode, adaptation)."""
         return "sttr" in self.matcher.split("+")
@@ -168,22 +189,29 @@ class MatchingSettings:
                                                  "does nothing")
         return why
 
+    def _used(self) -> list[str]:
+        """The fields this matcher reads: each part's where that part runs, less the consensus's
+        :meth:`inert` ones."""
+        used = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
+        if self.matcher == "sttr+sgbm":
+            inert = self.inert()
+            used += [k for k in _CONSENSUS_FIELDS if k not in inert]
+        return used
+
     def relevant(self) -> dict:
-        """The fields that decide this matcher's results (what a run's fingerprint keeps): each
-        part's fields where that part runs, less the consensus's :meth:`inert` ones."""
+        """The fields that decide this matcher's results (what a run's fingerprint keeps): those
+        it reads, with the defaults each resolves to; SGBM's width only where it downscales, so
+        runs made at full size before the setting existed keep their fingerprint."""
         values = dataclasses.asdict(self)
         values["sttr_scales"] = list(self.sttr_scales)
         values["sttr_refine"] = self.refine_rounds  # the default and the same rounds given are one run
-        keep = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
-        if self.matcher == "sttr+sgbm":
-            inert = self.inert()
-            keep += [k for k in _CONSENSUS_FIELDS if k not in inert]
-        return {k: values[k] for k in keep}
+        values["sgbm_max_width"] = self.sgbm_width_px  # likewise the default width and the same given
+        return {k: values[k] for k in self._used() if k != "sgbm_max_width" or values[k]}
 
     def unused(self) -> list[str]:
         """The flags set away from their defaults that this matcher does not use (for a warning);
         the consensus's :meth:`inert` ones have warnings of their own."""
-        used = set(self.relevant())
+        used = set(self._used())
         inert = self.inert() if self.matcher == "sttr+sgbm" else {}
         return [flag_of(self, k) for k in (*_STTR_FIELDS, *_SGBM_FIELDS, *_CONSENSUS_FIELDS)
                 if k not in used and k not in inert and getattr(self, k) != getattr(MatchingSettings, k)]
@@ -204,6 +232,11 @@ class MatchingSettings:
                 f"{flag('sttr_refine')} must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
         require(self.sgbm_block_size >= 1 and self.sgbm_block_size % 2 == 1,
                 f"{flag('sgbm_block_size')} must be an odd number of px, got {self.sgbm_block_size}")
+        require(self.sgbm_max_width is None
+                or isinstance(self.sgbm_max_width, int) and not isinstance(self.sgbm_max_width, bool)
+                and self.sgbm_max_width >= 0,
+                f"{flag('sgbm_max_width')} must be a whole number of px >= 0 (0: always at full size), "
+                f"got {self.sgbm_max_width!r}")
         require(self.sgbm_window in SGBM_WINDOWS,
                 f"{flag('sgbm_window')} must be one of {', '.join(SGBM_WINDOWS)}, got {self.sgbm_window!r}")
         require(self.agreed in AGREED_VALUES, f"{flag('agreed')} must be one of {', '.join(AGREED_VALUES)}, got {self.agreed!r}")

@@ -77,13 +77,19 @@ class SgbmMatcher:
         confidence_window: ZNCC window (odd), px.
         edge_band_px: width of the occlusion band at depth edges, px (None: block_size // 2).
         edge_jump_px: disparity rise between neighbouring pixels that counts as a depth edge, px.
+        max_width_px: pairs wider than this are matched at 1/k of their size (k the smallest whole
+            number that brings them within it; INTER_AREA), the window at 1/k too, and the maps
+            brought back to the pair's size (disparity times k, bilinear where all four
+            neighbours have one; occlusion nearest): the result's
+            :attr:`~MatchResult.downscale` is k. 0: always at the pair's size. Every parameter
+            above, block and checks included, is then in px of that working size.
     """
 
     name = "sgbm"
 
     def __init__(self, min_disparity_px: int = 0, num_disparities: int = 128, block_size: int = 5,
                  lr_tolerance_px: float = 1.0, confidence_window: int = 7, edge_band_px: int | None = None,
-                 edge_jump_px: float = 2.0) -> None:
+                 edge_jump_px: float = 2.0, max_width_px: int = 0) -> None:
         if block_size < 1 or block_size % 2 == 0:
             raise ValueError(f"block_size must be odd and positive, got {block_size}")
         num_disparities = max(16, int(np.ceil(num_disparities / 16.0)) * 16)
@@ -93,6 +99,9 @@ class SgbmMatcher:
         self.confidence_window = int(confidence_window)
         self.edge_band_px = block_size // 2 if edge_band_px is None else int(edge_band_px)
         self.edge_jump_px = float(edge_jump_px)
+        if max_width_px < 0:
+            raise ValueError(f"max_width_px must be >= 0 (0: always at the pair's size), got {max_width_px}")
+        self.max_width_px = int(max_width_px)
         self._options = dict(block_size=block_size, lr_tolerance_px=lr_tolerance_px, confidence_window=confidence_window,
                              edge_band_px=edge_band_px, edge_jump_px=edge_jump_px)
         channels = 3
@@ -135,15 +144,47 @@ class SgbmMatcher:
                              f"{self.min_disparity_px}..{self.largest_px} px")
         if high - low + 1 >= self.num_disparities:  # no narrower than its own window
             return self
-        return SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, **self._options)
+        return SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, max_width_px=self.max_width_px,
+                           **self._options)
 
     def describe(self) -> dict:
         return {"name": self.name, "min_disparity_px": self.min_disparity_px,
                 "num_disparities": self.num_disparities, "block_size": self._params["blockSize"],
                 "lr_tolerance_px": self.lr_tolerance_px, "confidence_window": self.confidence_window,
-                "edge_band_px": self.edge_band_px, "edge_jump_px": self.edge_jump_px}
+                "edge_band_px": self.edge_band_px, "edge_jump_px": self.edge_jump_px,
+                **({"max_width_px": self.max_width_px} if self.max_width_px else {})}
+
+    def scale_factor(self, width_px: int) -> int:
+        """k: a pair ``width_px`` wide is matched at 1/k of its size."""
+        if not self.max_width_px or width_px <= self.max_width_px:
+            return 1
+        return -(-width_px // self.max_width_px)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
+        h, w = left_rect.shape[:2]
+        k = self.scale_factor(w)
+        if k > 1:
+            return self._match_downscaled(left_rect, right_rect, k)
+        return self._match(left_rect, right_rect)
+
+    def _match_downscaled(self, left_rect: np.ndarray, right_rect: np.ndarray, k: int) -> MatchResult:
+        """The pair matched at 1/k of its size, the maps brought back to it (disparity in its px)."""
+        h, w = left_rect.shape[:2]
+        size = (max(1, round(w / k)), max(1, round(h / k)))
+        low = self.min_disparity_px // k
+        high = -(-self.largest_px // k)
+        small = SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, **self._options)
+        pair = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left_rect, right_rect)]
+        answer = small._match(*pair)
+        scale = np.float32(w / size[0])
+        # Bilinear where all four neighbours answer (a NaN neighbour makes the value NaN), so no
+        # disparity is blended across a hole or made up inside one.
+        disparity = cv2.resize(answer.disparity_px, (w, h), interpolation=cv2.INTER_LINEAR) * scale
+        occlusion = cv2.resize(answer.occlusion_prob, (w, h), interpolation=cv2.INTER_NEAREST)
+        confidence = cv2.resize(answer.confidence, (w, h), interpolation=cv2.INTER_LINEAR)
+        return MatchResult(disparity_px=disparity, occlusion_prob=occlusion, confidence=confidence, downscale=k)
+
+    def _match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]
         # Matchers are not thread-safe; build per call (cheap next to the matching itself).
         sgbm = cv2.StereoSGBM_create(**self._params)
