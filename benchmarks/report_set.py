@@ -17,9 +17,9 @@ What it runs, each writing its own result (benchmarks/results/report_*.json):
   ``--adapt 5`` (STTR adapted to each recording for 5 minutes first, :data:`ADAPT_MINUTES`: 40
   minutes for the 8 recordings), with the count of recordings where each beats SGBM
   (``report_heldout``), and the same at 1280 x 1024 on half as many recordings, without
-  adaptation (``report_heldout_1280``);
+  adaptation and with the default beside SGBM at full size too (``report_heldout_1280``);
 * near tissue: the held-out seeds whose tissue is nearest (:data:`NEAR_SEEDS`) at 1280 x 1024, the
-  default beside its fixed working size, its conflicts never trusted, and SGBM (``report_near_1280``);
+  default, the same beside SGBM at full size, and SGBM (``report_near_1280``);
 * with ``--opencv-samples DIR``, real pairs: Middlebury 2006 Aloe from opencv-python's sources
   and, with ``--kitti DIR``, KITTI 2015 training pairs (the published STTR repository ships one)
   and, with ``--middlebury-2003 DIR``, Middlebury's Tsukuba, Teddy and Cones,
@@ -74,9 +74,13 @@ def shared_samples(shared: Path) -> None:
 
 def heldout(out: Path, cases: int, frames: int, size: str, name: str, adapt_minutes: float | None = None) -> None:
     adapted = ["--variant", f"sttr+sgbm:adapt={adapt_minutes:g}"] if adapt_minutes else []
+    # Frames wider than --sttr-max-width: the default beside SGBM at full size, as it was before
+    # SGBM matched at STTR's working size.
+    wide = ["--variant", "sttr+sgbm:sgbm_max_width=0"] if int(size.split("x")[0]) > 1024 else []
     subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout", "--cases", str(cases),
                     "--size", size, "--frames", str(frames), "--instruments", "1", "--out", str(out / size),
-                    "--reuse-matches", "--summary", "--variant", "sttr+sgbm", *adapted, "--variant", "sttr+sgbm:agreed=mean",
+                    "--reuse-matches", "--summary", "--variant", "sttr+sgbm", *adapted, *wide,
+                    "--variant", "sttr+sgbm:agreed=mean",
                     "--variant", "sttr+sgbm:agreed=sgbm",
                     "--variant", "sttr+sgbm:sttr_offset=none", "--variant", "sttr",
                     "--variant", "sgbm", "--results-name", name], check=True)
@@ -86,8 +90,7 @@ def near(out: Path, frames: int, name: str) -> None:
     subprocess.run([sys.executable, str(REPO / "benchmarks" / "matchers.py"), "--family", "heldout",
                     "--seeds", ",".join(map(str, NEAR_SEEDS)), "--size", "1280x1024", "--frames", str(frames),
                     "--out", str(out / "near_1280x1024"), "--reuse-matches", "--summary", "--variant", "sttr+sgbm",
-                    "--variant", "sttr+sgbm:agreed=mean", "--variant", "sttr+sgbm:sttr_working_size=fixed",
-                    "--variant", "sttr+sgbm:near_conflict_roughness_px=0", "--variant", "sgbm", "--results-name", name],
+                    "--variant", "sttr+sgbm:sgbm_max_width=0", "--variant", "sgbm", "--results-name", name],
                    check=True)
 
 

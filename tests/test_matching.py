@@ -74,44 +74,71 @@ def test_sgbm_search_range_covers_the_disparity_range():
 
 
 def test_sgbm_matches_a_wide_pair_at_a_whole_fraction_of_its_size():
-    # The square scene at twice its size: every disparity doubles, and at half size SGBM sees
-    # the scene above, whose disparities it finds to a quarter of a px.
+    # The square scene at four times its size: every disparity is four times as large (24 and
+    # 64 px), and at half size SGBM sees the scene at twice its size.
     left, right, truth, occluded = square_scene()
-    grow = lambda image: cv2.resize(image, (2 * W, 2 * H), interpolation=cv2.INTER_LINEAR)  # noqa: E731
-    left2, right2 = grow(left), grow(right)
-    truth2 = 2 * cv2.resize(truth, (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST)
-    visible2 = cv2.resize((~occluded).astype(np.uint8), (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST) > 0
-    matcher = SgbmMatcher(min_disparity_px=0, num_disparities=64, block_size=5, max_width_px=W)
-    assert matcher.scale_factor(2 * W) == 2 and matcher.scale_factor(W) == 1
-    result = matcher.match(left2, right2)
+    size = (4 * W, 4 * H)
+    grow = lambda image: cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)  # noqa: E731
+    left4, right4 = grow(left), grow(right)
+    truth4 = 4 * cv2.resize(truth, size, interpolation=cv2.INTER_NEAREST)
+    visible4 = cv2.resize((~occluded).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    matcher = SgbmMatcher(min_disparity_px=0, num_disparities=128, block_size=5, max_width_px=2 * W)
+    assert matcher.scale_factor(4 * W, 4 * H) == 2 and matcher.scale_factor(2 * W, 2 * H) == 1
+    assert matcher.scale_factor(4 * W, 200) == 1  # never below 128 px a side
+    result = matcher.match(left4, right4)
     assert result.downscale == 2
     for name in ("disparity_px", "occlusion_prob", "confidence"):
         arr = getattr(result, name)
-        assert arr.shape == (2 * H, 2 * W) and arr.dtype == np.float32
+        assert arr.shape == (4 * H, 4 * W) and arr.dtype == np.float32
     assert set(np.unique(result.occlusion_prob)) <= {0.0, 1.0}
     kept = (result.occlusion_prob <= 0.5) & np.isfinite(result.disparity_px)
     # Away from the square's edges (where the bilinear growth blends the two depths).
-    inner = visible2 & (cv2.erode(truth2, np.ones((7, 7))) == cv2.dilate(truth2, np.ones((7, 7))))
+    inner = visible4 & (cv2.erode(truth4, np.ones((9, 9))) == cv2.dilate(truth4, np.ones((9, 9))))
     assert kept[inner].mean() >= 0.9
-    err = np.abs(result.disparity_px - truth2)[inner & kept]
+    err = np.abs(result.disparity_px - truth4)[inner & kept]
     assert np.median(err) < 0.5 and np.mean(err > 2.0) < 0.02
-    # The same pair at its own size, matched whole: the same answer in the same px, within
-    # SGBM's sub-pixel steps at the two sizes.
-    full = SgbmMatcher(min_disparity_px=0, num_disparities=64, block_size=5).match(left2, right2)
-    both = inner & kept & (full.occlusion_prob <= 0.5) & np.isfinite(full.disparity_px)
-    assert np.median(np.abs(full.disparity_px - result.disparity_px)[both]) < 0.5
-    # A window in the pair's px is searched at half of it: from 24 px up the wall's 12 px are
-    # out of reach, the square's 32 px found.
-    front = matcher.within(24, 40)
-    assert front.max_width_px == W and front.describe()["max_width_px"] == W
-    square = front.match(left2, right2)
+    # A window in the pair's px is searched at half of it: from 48 px up the wall's 24 px are
+    # out of reach, the square's 64 px found.
+    front = matcher.within(48, 80)
+    assert front.max_width_px == 2 * W and front.describe()["max_width_px"] == 2 * W
+    square = front.match(left4, right4)
     found = np.isfinite(square.disparity_px) & (square.occlusion_prob <= 0.5)
-    assert np.all(square.disparity_px[found] >= 24 - 1)
-    on_square = inner & (truth2 == 32)
+    assert np.all(square.disparity_px[found] >= 48 - 1)
+    on_square = inner & (truth4 == 64)
     assert found[on_square].mean() >= 0.9
-    assert np.median(np.abs(square.disparity_px - 32)[on_square & found]) < 0.5
+    assert np.median(np.abs(square.disparity_px - 64)[on_square & found]) < 0.5
     with pytest.raises(ValueError, match="max_width_px"):
         SgbmMatcher(max_width_px=-1)
+
+
+def test_a_result_grown_back_to_the_pairs_size_is_exact_on_a_plane_and_keeps_its_holes():
+    from endostereo.matching.sgbm import grow_result
+    # A sloped plane at 40 x 30 px with a hole; grown to 80 x 60. cv2.resize maps output pixel x
+    # to input (x + 0.5) / 2 - 0.5, and bilinear interpolation of a plane is the plane itself.
+    ys, xs = np.mgrid[0:30, 0:40].astype(np.float64)
+    plane = lambda x, y: 10.0 + 0.3 * x - 0.2 * y  # noqa: E731
+    disparity = plane(xs, ys).astype(np.float32)
+    disparity[10:14, 20:25] = np.nan
+    occlusion = np.zeros((30, 40), np.float32)
+    occlusion[:, 30:] = 1.0
+    small = MatchResult(disparity, occlusion, np.full((30, 40), 0.5, np.float32))
+    grown = grow_result(small, (80, 60))
+    assert grown.disparity_px.shape == (60, 80) and grown.downscale == 1
+    gy, gx = np.mgrid[0:60, 0:80].astype(np.float64)
+    expected = 2 * plane(np.clip((gx + 0.5) / 2 - 0.5, 0, 39), np.clip((gy + 0.5) / 2 - 0.5, 0, 29))
+    # Every output pixel whose four input neighbours all have a value is on the plane (in the
+    # pair's px: twice the small one's), to float32 rounding.
+    sx, sy = (gx + 0.5) / 2 - 0.5, (gy + 0.5) / 2 - 0.5
+    x0, y0 = np.clip(np.floor(sx), 0, 39).astype(int), np.clip(np.floor(sy), 0, 29).astype(int)
+    x1, y1 = np.clip(x0 + 1, 0, 39), np.clip(y0 + 1, 0, 29)
+    whole = np.isfinite(disparity[y0, x0] + disparity[y0, x1] + disparity[y1, x0] + disparity[y1, x1])
+    np.testing.assert_allclose(grown.disparity_px[whole], expected[whole], atol=1e-4)
+    # Wherever a neighbour lies in the hole the grown value is NaN: nothing made up in it.
+    assert np.isnan(grown.disparity_px[~whole]).all() and (~whole).sum() >= 4 * 20
+    # Occlusion stays 0 or 1, the nearest pixel's: the boundary at column 30 lands at 60.
+    assert set(np.unique(grown.occlusion_prob)) == {0.0, 1.0}
+    assert (grown.occlusion_prob[:, 60:] == 1).all() and (grown.occlusion_prob[:, :60] == 0).all()
+    np.testing.assert_allclose(grown.confidence, 0.5)
 
 
 def test_sgbm_on_middlebury_motorcycle(shared):

@@ -464,6 +464,12 @@ def test_sgbm_matches_at_sttrs_working_size_in_the_consensus_and_at_full_size_al
     assert MatchingSettings().sgbm_width_px == 1024 == MatchingSettings().sttr_max_width
     assert MatchingSettings(matcher="sgbm").sgbm_width_px == 0
     assert MatchingSettings(matcher="sgbm", sgbm_max_width=640).sgbm_width_px == 640
+    # Beside STTR it follows STTR's width: at its working size, or at full size with it.
+    assert MatchingSettings(sttr_max_width=640).sgbm_width_px == 640
+    assert MatchingSettings(sttr_max_width=0).sgbm_width_px == 0
+    assert MatchingSettings(sttr_max_width=640, sgbm_max_width=0).sgbm_width_px == 0
+    assert ReconstructSettings().to_dict()["matching"]["sgbm_width_px"] == 1024  # what report.json records
+    assert ReconstructSettings.from_values(matcher="sgbm").to_dict()["matching"]["sgbm_width_px"] == 0
     assert MatchingSettings().relevant()["sgbm_max_width"] == 1024
     assert MatchingSettings(sgbm_max_width=1024).relevant() == MatchingSettings().relevant()
     assert "sgbm_max_width" not in MatchingSettings(matcher="sgbm").relevant()  # full size, as runs before it

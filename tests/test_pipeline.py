@@ -140,6 +140,22 @@ def test_previous_run_needs_resume_or_overwrite(synth_case, reference, capsys):
         reconstruct(synth_case, reference, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 
+def test_a_consensus_run_from_before_sgbms_working_size_is_refused_with_the_way_out(synth_case, reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "earlier"
+    shutil.copytree(reference, out)
+    report = json.loads((out / "report.json").read_text())
+    # The fingerprint a default consensus run had before SGBM's width was a setting.
+    before = ReconstructSettings.from_values(matcher="sttr+sgbm", sgbm_max_width=0).fingerprint()
+    assert "sgbm_max_width" not in before["matching"]
+    report["settings_fingerprint"] = before
+    (out / "report.json").write_text(json.dumps(report))
+    with pytest.raises(InputError, match=r"--sgbm-max-width: '-' -> 1024\); use the same settings \(a run made "
+                                         r"before SGBM matched at STTR's working size resumes with --sgbm-max-width 0\)"):
+        reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr+sgbm"))
+
+
 def test_a_run_of_another_report_format_is_refused_with_the_way_out(synth_case, reference, tmp_path, capsys):
     import shutil
 

@@ -210,7 +210,8 @@ class ConsensusMatcher:
             :attr:`~MatchResult.spread_px` weigh and check it (:meth:`combine`).
         sgbm: the SGBM matcher (where its occlusion probability exceeds 0.5 it has no trustworthy
             answer).
-        agreement_px: largest difference of two disparities that agree, px.
+        agreement_px: largest difference of two disparities that agree, px, where SGBM matched at
+            the pair's size (:func:`agreement_limit_px` widens it where SGBM matched downscaled).
         max_roughness_px: STTR's disparity is smooth around a pixel when its plane-fit residual
             is at most this, px.
         roughness_window: side of that plane fit's neighbourhood, px (odd).

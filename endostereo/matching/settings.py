@@ -20,11 +20,6 @@ MATCHERS = ("sttr+sgbm", "sttr", "sgbm")
 #: up to 512 px wide, lose most of a 1280 x 1024 recording at full size (docs/reconstruct.md,
 #: "Decisions").
 DEFAULT_STTR_MAX_WIDTH_PX = 1024
-#: SGBM matches pairs wider than this at 1/k of their size, per matcher (0: always at full size).
-#: In the consensus it works at STTR's working size: at 1280 x 1024 SGBM finds more of the tissue at
-#: half size and checks STTR in more places; alone it keeps OpenCV's full-size matching, the
-#: plain pipeline every comparison is made against (docs/reconstruct.md, "Decisions").
-DEFAULT_SGBM_MAX_WIDTH_PX = {"sttr+sgbm": DEFAULT_STTR_MAX_WIDTH_PX, "sgbm": 0}
 
 
 def _scales_arg(text: str) -> tuple[float, ...]:
@@ -98,19 +93,19 @@ class MatchingSettings:
     sgbm_max_width: int | None = option(
         None, "--sgbm-max-width", type=int, metavar="PX", show_default=False,
         help="match wider pairs with SGBM at 1/k of their size (the smallest whole k that brings them within PX), "
-             "its outputs resized back; 0: always at full size (default "
-             f"{DEFAULT_SGBM_MAX_WIDTH_PX['sttr+sgbm']} with sttr+sgbm, where SGBM then finds more of a 1280 x 1024 "
-             "frame and checks STTR in more places; 0 with --matcher sgbm, OpenCV's plain full-size SGBM)")
+             "its outputs resized back; 0: always at full size (default: with sttr+sgbm --sttr-max-width's, so SGBM "
+             "matches at STTR's working size and finds more of a 1280 x 1024 frame; with --matcher sgbm 0, "
+             "OpenCV's plain full-size SGBM)")
     agreement_px: float = option(
         DEFAULT_AGREEMENT_PX, "--agreement", type=float, metavar="PX",
         help="sttr+sgbm: the two agree at a pixel when their disparities differ by at most PX, where SGBM matches "
              "at the pair's size; where it matches at 1/j and STTR at 1/k, PX times sqrt((k^2 + j^2) / (k^2 + 1)), "
-             "the noise SGBM's working size adds (2.5 px at 1280 x 1024 by default)")
+             "the noise SGBM's working size adds (2.5 px at 1280 x 1024 with both at half size, the default)")
     agreed: str = option(
         DEFAULT_AGREED, "--agreed", choices=AGREED_VALUES,
         help="sttr+sgbm: the disparity kept where the two agree: local (their mean, each weighted by the inverse "
              "of its local noise: how far its disparity around the pixel lies off a plane), mean (weighted by the "
-             "working sizes alone, 1 : k^2 with STTR at 1/k of the size and SGBM at full size) or sgbm (SGBM's sub-pixel value)")
+             "working sizes alone, j^2 : k^2 with STTR at 1/k and SGBM at 1/j of the size) or sgbm (SGBM's sub-pixel value)")
     sttr_offset: str = option(
         DEFAULT_STTR_OFFSET, "--sttr-offset", choices=STTR_OFFSETS,
         help="sttr+sgbm: sgbm shifts STTR's disparity, per frame, by its median offset to SGBM where the two "
@@ -159,11 +154,14 @@ class MatchingSettings:
 
     @property
     def sgbm_width_px(self) -> int:
-        """The width above which SGBM matches at 1/k of the pair's size: ``sgbm_max_width``, or the
-        matcher's default (:data:`DEFAULT_SGBM_MAX_WIDTH_PX`; 0: always at full size)."""
+        """The width above which SGBM matches at 1/k of the pair's size (0: always at full size):
+        ``sgbm_max_width``, or by default ``sttr_max_width`` beside STTR (SGBM at STTR's working
+        size: at 1280 x 1024 it finds more of the tissue at half size and checks STTR in more
+        places) and 0 alone (OpenCV's full-size SGBM, the plain pipeline every comparison is made
+        against; docs/reconstruct.md, "Decisions")."""
         if self.sgbm_max_width is not None:
             return self.sgbm_max_width
-        return DEFAULT_SGBM_MAX_WIDTH_PX.get(self.matcher, 0)
+        return self.sttr_max_width if self.matcher == "sttr+sgbm" else 0
 
     @property
     def uses_sttr(self) -> bool:
@@ -200,8 +198,9 @@ class MatchingSettings:
 
     def relevant(self) -> dict:
         """The fields that decide this matcher's results (what a run's fingerprint keeps): those
-        it reads, with the defaults each resolves to; SGBM's width only where it downscales, so
-        runs made at full size before the setting existed keep their fingerprint."""
+        it reads, with the defaults each resolves to; SGBM's width only where it is not 0, so a
+        run of SGBM at full size (``--matcher sgbm``, or ``--sgbm-max-width 0``) keeps the
+        fingerprint it had before the setting existed."""
         values = dataclasses.asdict(self)
         values["sttr_scales"] = list(self.sttr_scales)
         values["sttr_refine"] = self.refine_rounds  # the default and the same rounds given are one run

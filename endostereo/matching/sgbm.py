@@ -1,9 +1,12 @@
 """Semi-global block matching (OpenCV) with a left-right check for occlusion and a ZNCC confidence."""
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 
+from endostereo.matching.multiscale import MIN_SIDE_PX
 from endostereo.matching.result import MatchResult
 
 
@@ -31,6 +34,20 @@ def _local_zncc(a: np.ndarray, b: np.ndarray, window: int, eps: float) -> np.nda
     var_b = cv2.blur(b * b, box) - mean_b * mean_b
     cov = cv2.blur(a * b, box) - mean_a * mean_b
     return cov / np.sqrt((np.maximum(var_a, 0) + eps) * (np.maximum(var_b, 0) + eps))
+
+
+def grow_result(result: MatchResult, size: tuple[int, int]) -> MatchResult:
+    """``result``, matched on a smaller copy of a pair, brought back to the pair's ``size``
+    (width, height) px: disparity bilinear (pixel centres aligned, as ``cv2.resize`` maps them)
+    times width / the result's width, in the pair's px; NaN wherever one of the four neighbours
+    is NaN, so no disparity is blended across a hole or made up inside one; occlusion the nearest
+    pixel's (stays 0 or 1); confidence bilinear."""
+    w, h = size
+    scale = np.float32(w / result.disparity_px.shape[1])
+    disparity = cv2.resize(result.disparity_px, (w, h), interpolation=cv2.INTER_LINEAR) * scale
+    occlusion = cv2.resize(result.occlusion_prob, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+    confidence = cv2.resize(result.confidence, (w, h), interpolation=cv2.INTER_LINEAR)
+    return MatchResult(disparity_px=disparity, occlusion_prob=occlusion, confidence=confidence)
 
 
 def _occlusion_band(disparity_px: np.ndarray, width_px: int, jump_px: float) -> np.ndarray:
@@ -78,11 +95,10 @@ class SgbmMatcher:
         edge_band_px: width of the occlusion band at depth edges, px (None: block_size // 2).
         edge_jump_px: disparity rise between neighbouring pixels that counts as a depth edge, px.
         max_width_px: pairs wider than this are matched at 1/k of their size (k the smallest whole
-            number that brings them within it; INTER_AREA), the window at 1/k too, and the maps
-            brought back to the pair's size (disparity times k, bilinear where all four
-            neighbours have one; occlusion nearest): the result's
-            :attr:`~MatchResult.downscale` is k. 0: always at the pair's size. Every parameter
-            above, block and checks included, is then in px of that working size.
+            number that brings them within it, never below 128 px a side; INTER_AREA), the window
+            at 1/k too, and the maps brought back to the pair's size (:func:`grow_result`): the
+            result's :attr:`~MatchResult.downscale` is k. 0: always at the pair's size. Every
+            parameter above, block and checks included, is then in px of that working size.
     """
 
     name = "sgbm"
@@ -152,17 +168,20 @@ class SgbmMatcher:
                 "num_disparities": self.num_disparities, "block_size": self._params["blockSize"],
                 "lr_tolerance_px": self.lr_tolerance_px, "confidence_window": self.confidence_window,
                 "edge_band_px": self.edge_band_px, "edge_jump_px": self.edge_jump_px,
+                # Only where set: a full-size matcher describes itself (and keys saved answers) as before.
                 **({"max_width_px": self.max_width_px} if self.max_width_px else {})}
 
-    def scale_factor(self, width_px: int) -> int:
-        """k: a pair ``width_px`` wide is matched at 1/k of its size."""
+    def scale_factor(self, width_px: int, height_px: int | None = None) -> int:
+        """k: a pair ``width_px`` x ``height_px`` is matched at 1/k of its size (never below
+        :data:`MIN_SIDE_PX` a side, as STTR's working size)."""
         if not self.max_width_px or width_px <= self.max_width_px:
             return 1
-        return -(-width_px // self.max_width_px)
+        k = -(-width_px // self.max_width_px)
+        return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]
-        k = self.scale_factor(w)
+        k = self.scale_factor(w, h)
         if k > 1:
             return self._match_downscaled(left_rect, right_rect, k)
         return self._match(left_rect, right_rect)
@@ -175,14 +194,7 @@ class SgbmMatcher:
         high = -(-self.largest_px // k)
         small = SgbmMatcher(min_disparity_px=low, num_disparities=high - low + 1, **self._options)
         pair = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left_rect, right_rect)]
-        answer = small._match(*pair)
-        scale = np.float32(w / size[0])
-        # Bilinear where all four neighbours answer (a NaN neighbour makes the value NaN), so no
-        # disparity is blended across a hole or made up inside one.
-        disparity = cv2.resize(answer.disparity_px, (w, h), interpolation=cv2.INTER_LINEAR) * scale
-        occlusion = cv2.resize(answer.occlusion_prob, (w, h), interpolation=cv2.INTER_NEAREST)
-        confidence = cv2.resize(answer.confidence, (w, h), interpolation=cv2.INTER_LINEAR)
-        return MatchResult(disparity_px=disparity, occlusion_prob=occlusion, confidence=confidence, downscale=k)
+        return dataclasses.replace(grow_result(small._match(*pair), (w, h)), downscale=k)
 
     def _match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]

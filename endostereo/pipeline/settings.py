@@ -210,14 +210,15 @@ class ReconstructSettings:
         return self.filtering.confidence_threshold(self.matching.matcher)
 
     def to_dict(self) -> dict:
-        """Every setting, by group (what report.json records), plus the confidence threshold and the
-        refinement rounds in force."""
+        """Every setting, by group (what report.json records), plus the confidence threshold, the
+        refinement rounds and SGBM's width in force."""
         data = {name: dataclasses.asdict(getattr(self, name)) for name in GROUPS}
         data["matching"]["sttr_scales"] = list(self.matching.sttr_scales)
         if self.filtering.depth_range_mm is not None:
             data["filtering"]["depth_range_mm"] = list(self.filtering.depth_range_mm)
         data["filtering"]["confidence_threshold"] = self.confidence_threshold  # what ran, whoever chose it
         data["matching"]["refine_rounds"] = self.matching.refine_rounds
+        data["matching"]["sgbm_width_px"] = self.matching.sgbm_width_px
         return data
 
     def fingerprint(self) -> dict:
