@@ -474,6 +474,10 @@ def test_sgbm_matches_at_sttrs_working_size_in_the_consensus_and_at_full_size_al
     assert MatchingSettings(sgbm_max_width=1024).relevant() == MatchingSettings().relevant()
     assert "sgbm_max_width" not in MatchingSettings(matcher="sgbm").relevant()  # full size, as runs before it
     assert "sgbm_max_width" not in MatchingSettings(sgbm_max_width=0).relevant()
+    from endostereo.pipeline.settings import changed_settings
+    # A fingerprint without the width held 0: full size, whichever side leaves it out.
+    assert changed_settings({"matching": {}}, {"matching": {"sgbm_max_width": 0}}) == []
+    assert changed_settings({"matching": {}}, {"matching": {"sgbm_max_width": 1024}}) == ["--sgbm-max-width: 0 -> 1024"]
     assert "sgbm_max_width" not in MatchingSettings(matcher="sttr").relevant()
     assert MatchingSettings(matcher="sttr", sgbm_max_width=640).unused() == ["--sgbm-max-width"]
     assert MatchingSettings(sgbm_max_width=0).unused() == MatchingSettings(matcher="sgbm", sgbm_max_width=0).unused() == []

@@ -147,12 +147,12 @@ def test_a_consensus_run_from_before_sgbms_working_size_is_refused_with_the_way_
     shutil.copytree(reference, out)
     report = json.loads((out / "report.json").read_text())
     # The fingerprint a default consensus run had before SGBM's width was a setting.
-    before = ReconstructSettings.from_values(matcher="sttr+sgbm", sgbm_max_width=0).fingerprint()
-    assert "sgbm_max_width" not in before["matching"]
-    report["settings_fingerprint"] = before
+    before = settings(synth_case, matcher="sttr+sgbm", sgbm_max_width=0).fingerprint()["matching"]
+    assert "sgbm_max_width" not in before
+    report["settings_fingerprint"]["matching"] = before
     (out / "report.json").write_text(json.dumps(report))
-    with pytest.raises(InputError, match=r"--sgbm-max-width: '-' -> 1024\); use the same settings \(a run made "
-                                         r"before SGBM matched at STTR's working size resumes with --sgbm-max-width 0\)"):
+    # The run had SGBM at full size: the way out is the old value, named with its flag.
+    with pytest.raises(InputError, match=r"; --sgbm-max-width: 0 -> 1024\); use the same settings, or --overwrite"):
         reconstruct(synth_case, out, settings(synth_case, resume=True, matcher="sttr+sgbm"))
 
 

@@ -24,6 +24,16 @@ MIN_SIDE_PX = 128
 DEFAULT_SCALES = (1.0, 0.75, 0.5)
 
 
+def working_factor(width_px: int, height_px: int | None, max_width_px: int, coarser_by: int = 0) -> int:
+    """k: a pair ``width_px`` x ``height_px`` wider than ``max_width_px`` is matched at 1/k of its
+    size, k the smallest whole number that brings it within the width, plus ``coarser_by``; never
+    a side below :data:`MIN_SIDE_PX`. 1 for narrower pairs, or where ``max_width_px`` is 0."""
+    if not max_width_px or width_px <= max_width_px:
+        return 1
+    k = -(-width_px // max_width_px) + coarser_by
+    return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
+
+
 def check_scales(scales) -> tuple[float, ...]:
     """The scales as a tuple of floats in (0, 1], largest first, without repeats (so equal sets
     compare equal). ``scales``: numbers, one number, or text such as ``"1,0.75,0.5"`` (a flag's or
@@ -117,10 +127,7 @@ class MultiScaleMatcher:
     def scale_factor(self, width_px: int, height_px: int | None = None) -> int:
         """k: a pair ``width_px`` x ``height_px`` is matched at 1/k of its size (never below
         :data:`MIN_SIDE_PX` a side)."""
-        if not self.max_width_px or width_px <= self.max_width_px:
-            return 1
-        k = -(-width_px // self.max_width_px) + self.coarser_by
-        return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
+        return working_factor(width_px, height_px, self.max_width_px, self.coarser_by)
 
     def sizes(self, width_px: int, height_px: int) -> list[tuple[int, int]]:
         """(width, height) px of each size a ``width_px`` x ``height_px`` pair is matched at,

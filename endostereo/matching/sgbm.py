@@ -6,7 +6,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from endostereo.matching.multiscale import MIN_SIDE_PX
+from endostereo.matching.multiscale import working_factor
 from endostereo.matching.result import MatchResult
 
 
@@ -172,12 +172,9 @@ class SgbmMatcher:
                 **({"max_width_px": self.max_width_px} if self.max_width_px else {})}
 
     def scale_factor(self, width_px: int, height_px: int | None = None) -> int:
-        """k: a pair ``width_px`` x ``height_px`` is matched at 1/k of its size (never below
-        :data:`MIN_SIDE_PX` a side, as STTR's working size)."""
-        if not self.max_width_px or width_px <= self.max_width_px:
-            return 1
-        k = -(-width_px // self.max_width_px)
-        return max(1, min(k, width_px // MIN_SIDE_PX, (height_px or width_px) // MIN_SIDE_PX))
+        """k: a pair ``width_px`` x ``height_px`` is matched at 1/k of its size (the rule of STTR's
+        working size, :func:`~endostereo.matching.multiscale.working_factor`)."""
+        return working_factor(width_px, height_px, self.max_width_px)
 
     def match(self, left_rect: np.ndarray, right_rect: np.ndarray) -> MatchResult:
         h, w = left_rect.shape[:2]

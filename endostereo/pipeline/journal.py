@@ -136,13 +136,8 @@ def previous_run(out: Path, settings: ReconstructSettings, rect: Rectification) 
         before = report.get("settings_fingerprint") or {}
         changed = changed_settings(before, settings.fingerprint())
         if changed:
-            # Runs made before SGBM matched at STTR's working size beside it ran it at full size.
-            older = any(line.startswith("--sgbm-max-width: '-'") for line in changed) and \
-                not any(line.startswith("--matcher:") for line in changed)
-            hint = " (a run made before SGBM matched at STTR's working size resumes with --sgbm-max-width 0)" \
-                if older else ""
             raise InputError(f"cannot resume {out}: settings differ from the previous run ({'; '.join(changed)}); "
-                             f"use the same settings{hint}, or --overwrite")
+                             "use the same settings, or --overwrite")
     saved = out / RECTIFICATION_NAME
     if saved.is_file():
         old = yaml.safe_load(saved.read_text(encoding="utf-8")) or {}

@@ -231,18 +231,25 @@ class ReconstructSettings:
                 "outputs": self.outputs.relevant()}))
 
 
+#: Fingerprint fields left out where they hold this value (``MatchingSettings.relevant``): SGBM's
+#: width where it is 0, full size, as every run made before the setting existed ran SGBM.
+_LEFT_OUT = {"sgbm_max_width": 0}
+
+
 def changed_settings(before: dict, now: dict) -> list[str]:
     """``"--flag: old -> new"`` for every setting that differs between two fingerprints (a
-    setting one side leaves out did not matter there and is shown as "-")."""
+    setting one side leaves out did not matter there and is shown as "-", or holds the value
+    :data:`_LEFT_OUT` gives it)."""
     changed = []
     for group in sorted(set(before) | set(now)):
         old, new = before.get(group, {}), now.get(group, {})
         cls = GROUPS.get(group)
         for key in sorted(set(old) | set(new)):
-            if old.get(key, "-") != new.get(key, "-"):
+            was, now_value = old.get(key, _LEFT_OUT.get(key, "-")), new.get(key, _LEFT_OUT.get(key, "-"))
+            if was != now_value:
                 name = flag_of(cls, key) if cls is not None and key in GROUP_OF else \
                     "--min-confidence (in force)" if key == "confidence_threshold" else key
-                changed.append(f"{name}: {old.get(key, '-')!r} -> {new.get(key, '-')!r}")
+                changed.append(f"{name}: {was!r} -> {now_value!r}")
     return changed
 
 
