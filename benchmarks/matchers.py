@@ -13,6 +13,10 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 * occ drop / vis drop: share of truly occluded (or out-of-view) pixels dropped, and of visible
   ones dropped;
 * depth err: median |depth - true depth| of the kept pixels, mm;
+* slow err: the median of the same error averaged over a window around each kept pixel (15 px at
+  640 px wide, ``endostereo.mesh_eval.slow_depth_error_mm``), mm: the part that fusion does not
+  average away; on the report set it ordered the default's and SGBM's meshes where the depth
+  error did not (docs/reconstruct.md, "Where SGBM's mesh is still the better one");
 * fps: frames per second of the whole pipeline, and of the matcher alone.
 
 With an ``sgbm`` row, the recordings where each other row's mesh beats SGBM's on each measure,
@@ -49,7 +53,7 @@ from endostereo.errors import InputError
 from endostereo.io.exr import read_exr
 from endostereo.io.ply import read_mesh_ply
 from endostereo.matching import Matcher, MatchResult
-from endostereo.mesh_eval import surface_metrics, synthetic_reference_points
+from endostereo.mesh_eval import slow_depth_error_mm, surface_metrics, synthetic_reference_points
 from endostereo.pipeline import MATCHERS, ReconstructSettings, reconstruct
 from endostereo.sttr.checkpoint import DEFAULT_WEIGHTS
 from endostereo.synth.recording import SynthConfig, write_recording
@@ -59,7 +63,7 @@ from endostereo.synth.sensor import Effects
 
 def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
     """Dropped shares and depth error of a run against the case's ground truth."""
-    occluded, visible, errors = [], [], []
+    occluded, visible, errors, slow = [], [], [], []
     for i in frames:
         depth = read_exr(out / "depth" / f"{i:06d}.exr")
         truth = read_exr(case / "ground_truth" / "depth" / f"{i:06d}.exr")
@@ -68,9 +72,11 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
         occluded.append(dropped[occ != 0])
         visible.append(dropped[occ == 0])
         errors.append(np.abs(depth - truth)[~dropped & np.isfinite(truth)])
-    occluded, visible, errors = (np.concatenate(x) for x in (occluded, visible, errors))
+        slow.append(slow_depth_error_mm(depth, truth))
+    occluded, visible, errors, slow = (np.concatenate(x) for x in (occluded, visible, errors, slow))
+    median = lambda values: float(np.median(values)) if values.size else float("nan")  # noqa: E731
     return {"occ_drop": float(occluded.mean()) if occluded.size else float("nan"),
-            "vis_drop": float(visible.mean()), "depth_err_mm": float(np.median(errors)) if errors.size else float("nan")}
+            "vis_drop": float(visible.mean()), "depth_err_mm": median(errors), "slow_err_mm": median(slow)}
 
 
 def beats_sgbm(pairs: list[tuple[dict, dict]]) -> tuple[int, int, int, int]:
@@ -215,8 +221,10 @@ def main() -> None:
         sgbm = {case: r for case, m, r in rows if m == "sgbm"}
         wins = {label: beats_sgbm([(r, sgbm[case]) for case, m, r in rows if m == label and case in sgbm])
                 for label, _ in variants if sgbm and label != "sgbm"}
-        scored = ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm")
-        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm")
+        scored = ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm",
+                  "slow_err_mm")
+        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm",
+                  "slow err mm")
         if args.summary:
             header += ((f"beats sgbm of {len(sgbm)}: med / p90 / compl / all",) if wins else ())
         else:
@@ -224,8 +232,8 @@ def main() -> None:
         print(" | ".join(f"{c:>12}" for c in header))
         for case, matcher, r in ([] if args.summary else rows):
             values = (case, matcher, f"{r['accuracy_median_mm']:.2f}", f"{r['accuracy_p90_mm']:.2f}", f"{r['completeness']:.3f}",
-                      f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['fps']:.2f}",
-                      f"{r['matcher_fps']:.2f}")
+                      f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['slow_err_mm']:.3f}",
+                      f"{r['fps']:.2f}", f"{r['matcher_fps']:.2f}")
             print(" | ".join(f"{v:>12}" for v in values))
         for label, _ in variants:
             mine = [r for _, m, r in rows if m == label]

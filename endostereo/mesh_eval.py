@@ -5,6 +5,9 @@ measures, as in the Middlebury and DTU benchmarks), in mm.
   built is); reported as mean, median and 90th percentile.
 * completeness: share of reference points of the true surface (points the cameras could see)
   that lie within ``threshold_mm`` of the reconstruction (how much of it was built).
+
+Per depth map, :func:`slow_depth_error_mm` measures the part of a matcher's error that fusion
+cannot average away: its error averaged over a window around each pixel.
 """
 from __future__ import annotations
 
@@ -97,3 +100,44 @@ def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: in
         world_from_rect = poses.pose(i, 0.0, 1e9) @ raw_from_rect
         points.append(cam @ world_from_rect[:3, :3].T + world_from_rect[:3, 3])
     return np.concatenate(points)[::step].astype(np.float32) if points else np.zeros((0, 3), np.float32)
+
+
+#: :func:`slow_depth_error_mm`'s window is this share of the frame's width (15 px at 640 px).
+SLOW_WINDOW_SHARE = 15 / 640
+#: ... and averages only where at least this share of the window has a depth to average.
+_SLOW_MIN_SHARE = 0.5
+
+
+def slow_window_px(width_px: int) -> int:
+    """The odd side of :func:`slow_depth_error_mm`'s window for frames ``width_px`` wide (at least 3)."""
+    return max(3, int(round(width_px * SLOW_WINDOW_SHARE)) // 2 * 2 + 1)
+
+
+def slow_depth_error_mm(depth_mm: np.ndarray, true_depth_mm: np.ndarray, window_px: int | None = None) -> np.ndarray:
+    """|mean signed depth error| over the ``window_px`` square around each pixel, mm.
+
+    Fusion averages each surface patch over its pixels (and frames), so error that changes sign
+    from pixel to pixel (noise) mostly cancels in the mesh, while error shared by neighbours (a
+    bias over the patch) survives: a matcher with the smaller per-pixel error can still fuse the
+    less accurate mesh. This is that surviving part, per pixel: the signed errors ``depth -
+    truth`` of the pixels with both a depth and a true depth, averaged over the window.
+
+    Args:
+        depth_mm, true_depth_mm: H x W depth maps, mm, NaN where there is none.
+        window_px: odd side of the window, px (None: :func:`slow_window_px` of the width).
+    Returns:
+        1-D float32 array, one value per pixel with both depths whose window has them at half of
+        its pixels or more (fewer say too little about the patch), mm.
+    """
+    if depth_mm.shape != true_depth_mm.shape or depth_mm.ndim != 2:
+        raise ValueError(f"depth maps must be H x W of one shape, got {depth_mm.shape} and {true_depth_mm.shape}")
+    window = slow_window_px(depth_mm.shape[1]) if window_px is None else int(window_px)
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be an odd number of px, got {window_px}")
+    both = np.isfinite(depth_mm) & np.isfinite(true_depth_mm)
+    error = np.where(both, depth_mm.astype(np.float64) - true_depth_mm, 0.0)
+    box = dict(ksize=(window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    total = cv2.boxFilter(error, cv2.CV_64F, **box)
+    count = cv2.boxFilter(both.astype(np.float64), cv2.CV_64F, **box)
+    use = both & (count >= _SLOW_MIN_SHARE * window * window)
+    return np.abs(total[use] / count[use]).astype(np.float32)
