@@ -13,10 +13,12 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 * occ drop / vis drop: share of truly occluded (or out-of-view) pixels dropped, and of visible
   ones dropped;
 * depth err: median |depth - true depth| of the kept pixels, mm;
-* slow err: the median of the same error averaged over a window around each kept pixel (15 px at
-  640 px wide, ``endostereo.mesh_eval.slow_depth_error_mm``), mm: the part that fusion does not
-  average away; on the report set it ordered the default's and SGBM's meshes where the depth
-  error did not (docs/reconstruct.md, "Where SGBM's mesh is still the better one");
+* slow err: the median over the kept pixels of |mean of depth - true depth over the window around
+  the pixel|, mm (signed errors, so noise cancels; 15 px at 640 px wide,
+  ``endostereo.mesh_eval.slow_depth_error_mm``): the part that fusion does not average away. On
+  the report set it was larger for the default than for SGBM on each recording where SGBM's mesh
+  beat the default's on some measure (docs/reconstruct.md, "Where SGBM's mesh is still the
+  better one");
 * fps: frames per second of the whole pipeline, and of the matcher alone.
 
 With an ``sgbm`` row, the recordings where each other row's mesh beats SGBM's on each measure,
@@ -62,7 +64,7 @@ from endostereo.synth.sensor import Effects
 
 
 def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
-    """Dropped shares and depth error of a run against the case's ground truth."""
+    """Dropped shares, depth error and slow depth error of a run against the case's ground truth."""
     occluded, visible, errors, slow = [], [], [], []
     for i in frames:
         depth = read_exr(out / "depth" / f"{i:06d}.exr")
@@ -74,9 +76,12 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
         errors.append(np.abs(depth - truth)[~dropped & np.isfinite(truth)])
         slow.append(slow_depth_error_mm(depth, truth))
     occluded, visible, errors, slow = (np.concatenate(x) for x in (occluded, visible, errors, slow))
-    median = lambda values: float(np.median(values)) if values.size else float("nan")  # noqa: E731
     return {"occ_drop": float(occluded.mean()) if occluded.size else float("nan"),
-            "vis_drop": float(visible.mean()), "depth_err_mm": median(errors), "slow_err_mm": median(slow)}
+            "vis_drop": float(visible.mean()), "depth_err_mm": _median(errors), "slow_err_mm": _median(slow)}
+
+
+def _median(values: np.ndarray) -> float:
+    return float(np.median(values)) if values.size else float("nan")
 
 
 def beats_sgbm(pairs: list[tuple[dict, dict]]) -> tuple[int, int, int, int]:

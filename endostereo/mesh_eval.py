@@ -7,7 +7,7 @@ measures, as in the Middlebury and DTU benchmarks), in mm.
   that lie within ``threshold_mm`` of the reconstruction (how much of it was built).
 
 Per depth map, :func:`slow_depth_error_mm` measures the part of a matcher's error that fusion
-cannot average away: its error averaged over a window around each pixel.
+cannot average away: the magnitude of its signed error averaged over a window around each pixel.
 """
 from __future__ import annotations
 
@@ -104,12 +104,14 @@ def synthetic_reference_points(case_dir: str | Path, frames: list[int], step: in
 
 #: :func:`slow_depth_error_mm`'s window is this share of the frame's width (15 px at 640 px).
 SLOW_WINDOW_SHARE = 15 / 640
-#: ... and averages only where at least this share of the window has a depth to average.
+#: ... and averages only where at least this share of the window's pixels have both depths (pixels
+#: beyond the frame's edge count as missing).
 _SLOW_MIN_SHARE = 0.5
 
 
 def slow_window_px(width_px: int) -> int:
-    """The odd side of :func:`slow_depth_error_mm`'s window for frames ``width_px`` wide (at least 3)."""
+    """The side of :func:`slow_depth_error_mm`'s window for frames ``width_px`` wide: the share
+    :data:`SLOW_WINDOW_SHARE` of it, rounded, then made odd by adding 1 where it is even; at least 3."""
     return max(3, int(round(width_px * SLOW_WINDOW_SHARE)) // 2 * 2 + 1)
 
 
@@ -120,23 +122,31 @@ def slow_depth_error_mm(depth_mm: np.ndarray, true_depth_mm: np.ndarray, window_
     from pixel to pixel (noise) mostly cancels in the mesh, while error shared by neighbours (a
     bias over the patch) survives: a matcher with the smaller per-pixel error can still fuse the
     less accurate mesh. This is that surviving part, per pixel: the signed errors ``depth -
-    truth`` of the pixels with both a depth and a true depth, averaged over the window.
+    truth`` of the pixels with both a finite depth and a finite true depth, averaged over the
+    window, then taken in magnitude. Error that changes from frame to frame is not seen here.
 
     Args:
-        depth_mm, true_depth_mm: H x W depth maps, mm, NaN where there is none.
-        window_px: odd side of the window, px (None: :func:`slow_window_px` of the width).
+        depth_mm, true_depth_mm: H x W depth maps, mm, NaN (or inf) where there is none.
+        window_px: odd side of the window, px (None: :func:`slow_window_px` of the width, W).
     Returns:
-        1-D float32 array, one value per pixel with both depths whose window has them at half of
-        its pixels or more (fewer say too little about the patch), mm.
+        1-D float32 array, mm, in row-major order of the pixels it covers: those with both depths
+        whose window (pixels beyond the frame's edge counting as missing) has both depths at half
+        of its pixels or more, so fewer values than such pixels near holes and the frame's corners.
+    Raises:
+        ValueError: maps of different shapes or not H x W, or a window that is not an odd whole
+            number of px.
     """
     if depth_mm.shape != true_depth_mm.shape or depth_mm.ndim != 2:
         raise ValueError(f"depth maps must be H x W of one shape, got {depth_mm.shape} and {true_depth_mm.shape}")
-    window = slow_window_px(depth_mm.shape[1]) if window_px is None else int(window_px)
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"window must be an odd number of px, got {window_px}")
+    window = slow_window_px(depth_mm.shape[1]) if window_px is None else window_px
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be an odd whole number of px, got {window_px!r}")
+    if depth_mm.size == 0:
+        return np.zeros(0, np.float32)
     both = np.isfinite(depth_mm) & np.isfinite(true_depth_mm)
-    error = np.where(both, depth_mm.astype(np.float64) - true_depth_mm, 0.0)
-    box = dict(ksize=(window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    error = np.zeros(depth_mm.shape, np.float64)
+    error[both] = depth_mm[both].astype(np.float64) - true_depth_mm[both]
+    box = dict(ksize=(int(window), int(window)), normalize=False, borderType=cv2.BORDER_CONSTANT)
     total = cv2.boxFilter(error, cv2.CV_64F, **box)
     count = cv2.boxFilter(both.astype(np.float64), cv2.CV_64F, **box)
     use = both & (count >= _SLOW_MIN_SHARE * window * window)

@@ -15,16 +15,21 @@ def test_a_bias_survives_and_noise_averages_away():
     rng = np.random.default_rng(0)
     truth = 60.0 + 20.0 * rng.random((64, 96))  # any surface: only the error matters
     bias = slow_depth_error_mm(truth + 0.4, truth, window_px=15)
-    assert bias.size > 0.9 * truth.size  # all but the corners, whose windows lie mostly outside
-    np.testing.assert_allclose(bias, 0.4, atol=1e-6)
+    # All but the corners: pixel (r, c) of a corner has (8 + r)(8 + c) of its 225 window pixels
+    # in the frame, at most 112 (under half) for 23 of them.
+    assert bias.size == 64 * 96 - 4 * 23
+    assert bias.dtype == np.float32
+    np.testing.assert_allclose(bias, 0.4, atol=1e-5)
     # +-1 mm alternating from pixel to pixel: a window of 225 px sums to +-1 (or, where the
     # constant border cuts it, to at most 1 over the 113 - 224 px it holds).
     checker = np.where(np.indices(truth.shape).sum(0) % 2 == 0, 1.0, -1.0)
     noise = slow_depth_error_mm(truth + checker, truth, window_px=15)
     assert noise.max() <= 1.0 / 113 + 1e-6
-    # Independent noise of 1 mm: its window means have a spread of 1 / 15 mm.
+    # Independent noise of 1 mm: a full window's mean has a standard deviation of 1 / 15 mm, so
+    # the median of its magnitude is 0.674 / 15 = 0.045 mm (the windows overlap, so the sample
+    # median scatters: 0.037 - 0.064 mm over many seeds).
     white = slow_depth_error_mm(truth + rng.normal(0.0, 1.0, truth.shape), truth, window_px=15)
-    assert 0.02 < np.median(white) < 0.08
+    assert 0.03 < np.median(white) < 0.07
 
 
 def _reference(depth: np.ndarray, truth: np.ndarray, window: int) -> list[float]:
@@ -58,8 +63,18 @@ def test_matches_a_loop_over_the_pixels_with_holes_and_borders():
     assert slow_depth_error_mm(np.full(truth.shape, np.nan), truth, window_px=7).size == 0
 
 
+def test_the_default_window_follows_the_width_of_a_float32_map():
+    rng = np.random.default_rng(2)
+    truth = (60.0 + 20.0 * rng.random((48, 320))).astype(np.float32)  # wide: width and height differ
+    depth = (truth + rng.normal(0.2, 0.5, truth.shape)).astype(np.float32)
+    default = slow_depth_error_mm(depth, truth)
+    np.testing.assert_array_equal(default, slow_depth_error_mm(depth, truth, window_px=slow_window_px(320)))
+    assert not np.array_equal(default, slow_depth_error_mm(depth, truth, window_px=slow_window_px(48)))
+
+
 def test_refuses_maps_of_other_shapes_and_even_windows():
     with pytest.raises(ValueError, match="shape"):
         slow_depth_error_mm(np.zeros((4, 5)), np.zeros((5, 4)))
-    with pytest.raises(ValueError, match="odd"):
-        slow_depth_error_mm(np.zeros((9, 9)), np.zeros((9, 9)), window_px=4)
+    for window in (4, 3.5, True):
+        with pytest.raises(ValueError, match="odd"):
+            slow_depth_error_mm(np.zeros((9, 9)), np.zeros((9, 9)), window_px=window)
