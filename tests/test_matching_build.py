@@ -47,7 +47,8 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, agreed=settings.agreed,
         sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
-        near_conflict_roughness_px=settings.near_conflict_roughness_px)}[settings.matcher]
+        near_conflict_roughness_px=settings.near_conflict_roughness_px, near_disparity_share=settings.near_disparity_share,
+        near_disparity_roughness_px=settings.near_disparity_roughness_px)}[settings.matcher]
 
 
 def _assert_same(a, b) -> None:
@@ -135,6 +136,15 @@ def test_the_near_conflict_limit_reaches_the_consensus():
     built = build_matcher(MatchingSettings(near_conflict_roughness_px=0.05), WINDOW_PX, network=sttr_tiny())
     assert built.near_conflict_roughness_px == 0.05 and built.describe()["near_conflict_roughness_px"] == 0.05
     assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).near_conflict_roughness_px == 0.015
+
+
+def test_the_near_disparity_rule_reaches_the_consensus():
+    built = build_matcher(MatchingSettings(near_disparity_share=0.1, near_disparity_roughness_px=0.02), WINDOW_PX,
+                          network=sttr_tiny())
+    assert (built.near_disparity_share, built.near_disparity_roughness_px) == (0.1, 0.02)
+    assert built.describe()["near_disparity_share"] == 0.1 and built.describe()["near_disparity_roughness_px"] == 0.02
+    default = build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny())
+    assert (default.near_disparity_share, default.near_disparity_roughness_px) == (0.065, 0.05)
 
 
 def test_settings_no_run_can_use_fail_before_any_weights_load():

@@ -13,7 +13,8 @@ from endostereo.matching import (
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
 from endostereo.matching.consensus import (
-    RULES, TRUSTED_RULES, agreement_limit_px, local_sttr_weight, rule_shares, sttr_offset_px, sttr_window_px,
+    RULES, TRUSTED_RULES, agreement_limit_px, local_sttr_weight, near_tissue_disparity_px, rule_shares, sttr_offset_px,
+    sttr_window_px,
 )
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
@@ -159,8 +160,8 @@ def test_rule_shares_count_each_rules_pixels():
     assert list(shares) == list(RULES)
     assert shares["agree"] == 0.25 and shares["sttr_rough"] == 0.1 and shares["none"] == 0.65
     assert sum(shares.values()) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="indices up to 6"):
-        rule_shares(np.full((2, 2), 7, np.uint8))
+    with pytest.raises(ValueError, match=f"indices up to {len(RULES) - 1}"):
+        rule_shares(np.full((2, 2), len(RULES), np.uint8))
 
 
 def test_consensus_takes_sgbm_where_sttr_has_no_disparity():
@@ -310,7 +311,9 @@ def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     sgbm = SgbmMatcher(num_disparities=32, block_size=5)
 
     d = np.where(truth > 10, truth + 5.0, truth).astype(np.float32)
-    consensus = ConsensusMatcher(Given(MatchResult(d, occluded.astype(np.float32), np.ones_like(d)), "other"), sgbm)
+    # No near-disparity rule: at this width the square's 21 px (the second matcher's) would be near tissue.
+    consensus = ConsensusMatcher(Given(MatchResult(d, occluded.astype(np.float32), np.ones_like(d)), "other"), sgbm,
+                                 near_disparity_share=0)
     assert isinstance(consensus, Matcher)
     out = consensus.match(left, right)
     alone = sgbm.match(left, right)
@@ -396,6 +399,15 @@ def test_only_consensus_runs_fingerprint_its_settings():
     assert fixed.unused() == []  # its own warning, below
     with pytest.raises(InputError, match="--near-conflict-roughness"):
         MatchingSettings(near_conflict_roughness_px=-0.01).validate()
+    assert MatchingSettings().relevant()["near_disparity_share"] == 0.065
+    assert MatchingSettings().relevant()["near_disparity_roughness_px"] == 0.05
+    never = MatchingSettings(near_disparity_share=0, near_disparity_roughness_px=0.1)
+    assert "near_disparity_roughness_px" not in never.relevant() and never.unused() == []  # its own warning
+    for bad in (-0.1, 1.0):
+        with pytest.raises(InputError, match="--near-disparity-share"):
+            MatchingSettings(near_disparity_share=bad).validate()
+    with pytest.raises(InputError, match="--near-disparity-roughness"):
+        MatchingSettings(near_disparity_roughness_px=-0.01).validate()
     assert "max_spread_px" not in MatchingSettings(matcher="sttr").relevant()
 
 
@@ -741,7 +753,7 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
                                downscale=2))
         coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
         matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
-                                   near_conflict_roughness_px=near_px)
+                                   near_conflict_roughness_px=near_px, near_disparity_share=0)
         for _ in range(2):
             frame = matcher.match(pair, pair)
             assert matcher.chose_coarser is steps_down
@@ -760,6 +772,140 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
                 assert (rule[quarter] == "conflict").all()
 
 
+def test_the_near_tissue_disparity_is_a_share_of_the_width():
+    assert near_tissue_disparity_px(1280) == pytest.approx(83.2)
+    assert near_tissue_disparity_px(640) == pytest.approx(41.6)
+    assert near_tissue_disparity_px(640, 0.1) == pytest.approx(64.0)
+    assert near_tissue_disparity_px(640, 0.0) == float("inf")
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="share"):
+            near_tissue_disparity_px(640, bad)
+    with pytest.raises(ValueError, match="near_disparity_share"):
+        ConsensusMatcher(None, None, near_disparity_share=1.0)
+    with pytest.raises(ValueError, match="near_disparity_roughness_px"):
+        ConsensusMatcher(None, None, near_disparity_roughness_px=-0.01)
+
+
+def test_rule_indices_are_stable():
+    # Saved rule maps hold indices: a new rule is appended, never inserted.
+    assert RULES[:7] == ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough")
+    assert RULES.index("sttr_near_conflict") == 7
+
+
+def _near_conflict_scene(width: int = 100):
+    """STTR a plane rising from 2 to 11.9 px across a frame ``width`` px wide, rippled by +-0.1 px
+    (residual about 0.1 px: smooth for 0.2, not planar for 0.05) on rows 8 and below; SGBM 5 px
+    off everywhere, so every pixel is a conflict."""
+    ys, xs = np.mgrid[0:16, 0:width].astype(np.float32)
+    sttr_d = (2.0 + 0.1 * xs).astype(np.float32)
+    ripple = np.where((xs + ys) % 2 == 0, 0.1, -0.1).astype(np.float32)
+    sttr_d[8:] += ripple[8:]
+    return xs, ys, sttr_d, (sttr_d + 5.0).astype(np.float32)
+
+
+def test_conflicts_at_near_pixels_are_trusted_where_sttr_is_planar():
+    xs, ys, sttr_d, sgbm_d = _near_conflict_scene()
+    residual = plane_fit_residual_px(sttr_d)
+    planar = residual <= 0.05
+    assert planar[:6].all() and not planar[10:].any()  # what each part is (rows 6 - 9 see both)
+    sttr_conf = np.full(sttr_d.shape, 0.6, np.float32)
+    spread = np.zeros(sttr_d.shape, np.float32)
+    spread[:2] = 10.0  # rows 0 - 1: STTR's sizes disagree there, so it is rough
+    consensus = ConsensusMatcher(None, None, sttr_offset="none", near_disparity_share=0.065)
+    near = consensus.combine(_result(sttr_d, confidence=sttr_conf, spread_px=spread), _result(sgbm_d),
+                             near_disparity=True)
+    rough = ys < 2
+    wins = planar & (sttr_d >= 6.5) & ~rough  # 6.5 % of 100 px
+    assert wins[2:6, 45:].all() and not wins[:, :45].any()
+    rule = np.array(RULES, dtype=object)[near.rule]
+    assert (rule[rough] == "sgbm").all()  # rough STTR gives way to SGBM, near or not
+    assert (rule[wins] == "sttr_near_conflict").all() and (rule[~wins & ~rough] == "conflict").all()
+    np.testing.assert_array_equal(near.disparity_px[wins], sttr_d[wins])
+    np.testing.assert_array_equal(near.confidence[wins], sttr_conf[wins])
+    np.testing.assert_array_equal(near.disparity_px[~wins], sgbm_d[~wins])
+    assert (near.confidence[~wins & ~rough] == 0).all() and (near.confidence[rough] == 0.6).all()
+    assert "sttr_near_conflict" in TRUSTED_RULES
+    # Asked without the rule (as the working sizes are compared), or with a share of 0: untrusted.
+    for out in (consensus.combine(_result(sttr_d), _result(sgbm_d)),
+                ConsensusMatcher(None, None, sttr_offset="none", near_disparity_share=0).combine(
+                    _result(sttr_d), _result(sgbm_d), near_disparity=True)):
+        assert (out.rule == RULES.index("conflict")).all() and (out.confidence == 0).all()
+    # The share is of the frame's width: on a frame twice as wide, 13 px and beyond are near.
+    xs2, _, sttr2, sgbm2 = _near_conflict_scene(200)
+    wide = consensus.combine(_result(sttr2), _result(sgbm2), near_disparity=True)
+    won = wide.rule == RULES.index("sttr_near_conflict")
+    assert won[:6, 110:].all() and not won[:, :110].any()
+    # With the planar-conflict limit as well, that rule takes the planar pixels first.
+    both = consensus.combine(_result(sttr_d), _result(sgbm_d), conflict_roughness_px=0.015, near_disparity=True)
+    assert (both.rule[:6] == RULES.index("sttr_planar_conflict")).all()
+    assert (both.rule[10:, 45:] == RULES.index("conflict")).all()
+
+
+def _planar_rippled(width: int = 100, amplitude: float = 0.03):
+    """STTR a plane from 2 to 11.9 px across ``width`` px, rippled by +-``amplitude`` px."""
+    ys, xs = np.mgrid[0:16, 0:width].astype(np.float32)
+    return xs, (2.0 + 0.1 * xs + np.where((xs + ys) % 2 == 0, amplitude, -amplitude)).astype(np.float32)
+
+
+def test_near_conflicts_are_trusted_by_match_until_the_working_size_steps_down():
+    # STTR rippled by +-0.03 px (planar for 0.05, not for 0.015); SGBM silent left of column 75,
+    # 5 px off right of it, where STTR's disparity is beyond 6.5 % of the width: near.
+    xs, sttr_d = _planar_rippled()
+    residual = plane_fit_residual_px(sttr_d)
+    assert 0.015 < residual.min() and residual.max() <= 0.05
+    sgbm_d = np.where(xs >= 75, sttr_d + np.float32(5.0), np.nan).astype(np.float32)
+    quarter = xs >= 75
+    assert (sttr_d[quarter] >= near_tissue_disparity_px(100)).all()
+    pair = np.zeros((16, 100, 3), np.uint8)
+    agreeing = np.zeros(sttr_d.shape, np.float32)
+    # No smaller size, or one that gains nothing (the size stays): every pair's near conflicts
+    # are STTR's, trusted, the first pair's too.
+    for coarser in (None, Counted(_result(sttr_d, spread_px=agreeing, downscale=3))):
+        still = ConsensusMatcher(Given(_result(sttr_d, spread_px=agreeing, downscale=2)), Given(_result(sgbm_d)),
+                                 sttr_offset="none", sttr_coarser=coarser)
+        for _ in range(2):
+            frame = still.match(pair, pair)
+            rule = np.array(RULES, dtype=object)[frame.rule]
+            assert (rule[quarter] == "sttr_near_conflict").all() and (rule[~quarter] == "sttr").all()
+            assert (frame.confidence > 0).all()
+            np.testing.assert_array_equal(frame.disparity_px, sttr_d)
+        assert still.chose_coarser is (None if coarser is None else False)
+    # Sizes that disagree at the first size (a spread of 10 px: rough) and agree one step smaller:
+    # the size steps down, and then the planar-conflict limit (0.015 px) alone decides the
+    # conflicts of every pair, which this ripple exceeds: untrusted, SGBM's value.
+    stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 10.0, np.float32), downscale=2)),
+                               Given(_result(sgbm_d)), sttr_offset="none",
+                               sttr_coarser=Given(_result(sttr_d, spread_px=agreeing, downscale=3)))
+    for _ in range(2):
+        frame = stepped.match(pair, pair)
+        assert stepped.chose_coarser is True
+        rule = np.array(RULES, dtype=object)[frame.rule]
+        assert (rule[quarter] == "conflict").all() and (rule[~quarter] == "sttr").all()
+        np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
+        assert (frame.confidence[quarter] == 0).all()
+
+
+def test_working_sizes_are_compared_without_the_near_conflict_rule():
+    # SGBM silent on columns 0 - 59, 5 px off on 60 - 99 (near). The first size is planar there
+    # and rough on 40 - 59; the smaller one is smooth on 40 - 59 and rippled by +-0.1 px on the
+    # near part (smooth, not planar for 0.05). Without the near rule the smaller size trusts 60 %
+    # against 40 % and is kept; counting it, the first size would trust 80 % and stay.
+    xs, plane = _planar_rippled(amplitude=0.0)
+    _, rippled = _planar_rippled(amplitude=0.1)
+    near = xs >= 60
+    sgbm_d = np.where(near, plane + np.float32(5.0), np.nan).astype(np.float32)
+    first_spread = np.where((xs >= 40) & ~near, 10.0, 0.0).astype(np.float32)
+    first = Given(_result(plane, spread_px=first_spread, downscale=2))
+    smaller = Given(_result(np.where(near, rippled, plane).astype(np.float32), spread_px=np.zeros_like(plane),
+                            downscale=3))
+    matcher = ConsensusMatcher(first, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=smaller)
+    pair = np.zeros((16, 100, 3), np.uint8)
+    frame = matcher.match(pair, pair)
+    assert matcher.chose_coarser is True
+    rule = np.array(RULES, dtype=object)[frame.rule]
+    assert (rule[:, 64:] == "conflict").all() and (rule[:, :56] == "sttr").all()
+
+
 def test_working_sizes_are_compared_with_conflicts_untrusted():
     # Both sizes planar; SGBM silent on a quarter, 5 px off on the rest. Each size trusts the silent
     # quarter alone; counting the conflicts the smaller size would win once chosen, it would seem
@@ -769,7 +915,9 @@ def test_working_sizes_are_compared_with_conflicts_untrusted():
     sgbm_d = np.where(xs >= 6, plane + np.float32(5.0), np.nan).astype(np.float32)
     base = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=2))
     coarser = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=3))
-    matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser)
+    # No near-disparity rule: 30 - 42 px on a frame 24 px wide would all count as near.
+    matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
+                               near_disparity_share=0)
     pair = np.zeros((16, 24, 3), np.uint8)
     out = matcher.match(pair, pair)
     assert matcher.chose_coarser is False and coarser.calls == 1

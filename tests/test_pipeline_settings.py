@@ -180,6 +180,17 @@ def test_a_near_conflict_limit_that_can_never_act_is_warned_about(caplog):
     assert len(warned) == 1 and "--near-conflict-roughness" in warned[0] and "--sttr-working-size fixed" in warned[0]
 
 
+def test_a_near_disparity_roughness_with_no_near_pixels_is_warned_about(caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings.from_values(near_disparity_share=0, near_disparity_roughness_px=0.1).validate()
+        ReconstructSettings.from_values(near_disparity_roughness_px=0.1).validate()  # the default share: it acts
+        ReconstructSettings.from_values(near_disparity_share=0).validate()  # the default limit: nothing said
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "--near-disparity-roughness" in warned[0] and "--near-disparity-share" in warned[0]
+
+
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):
     import json
 

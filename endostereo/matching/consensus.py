@@ -13,7 +13,11 @@ disparity is rough (depth edges, islands, noise), so per pixel:
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
   untrusted, except near tissue: once the working size stepped down (``sttr_coarser``), STTR's
-  value, trusted, where its disparity lies within ``near_conflict_roughness_px`` of a plane;
+  value, trusted, where its disparity lies within ``near_conflict_roughness_px`` of a plane; at the
+  first size, STTR's value, trusted, where its disparity is at least ``near_disparity_share`` of the
+  frame's width (near tissue, pixel by pixel: :func:`near_tissue_disparity_px`) and lies within
+  ``near_disparity_roughness_px`` of a plane (a looser limit: the stepped-down size's answers are
+  coarser, and there the looser one cost the tuning set's p90);
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
@@ -35,7 +39,7 @@ the two conflict and STTR is smooth, SGBM was wrong less often than STTR when th
 hence SGBM's value there; with STTR shifted onto SGBM, STTR's is the closer one there, but
 trusting it everywhere cost the meshes accuracy: it is trusted only near tissue, and only where
 STTR is far flatter than ``max_roughness_px`` asks (docs/reconstruct.md, "Conflicts stay untrusted,
-except near tissue where STTR is planar").
+except near tissue where STTR is planar" and "Conflicts at near pixels").
 
 The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
 everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
@@ -53,13 +57,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from endostereo.matching.agreement import (  # noqa: F401 (the consensus's terms, named here too)
+    DEFAULT_AGREEMENT_PX, DEFAULT_NEAR_DISPARITY_SHARE, agreement_limit_px, local_sttr_weight,
+    near_tissue_disparity_px, sttr_offset_px, sttr_window_px,
+)
 from endostereo.matching.result import Matcher, MatchResult, WindowedMatcher
 from endostereo.matching.roughness import DEFAULT_ROUGHNESS_WINDOW, plane_fit_residual_px
 
 log = logging.getLogger(__name__)
 
-#: Two disparities agree when they differ by at most this, px.
-DEFAULT_AGREEMENT_PX = 2.0
 #: STTR's disparity is smooth around a pixel when its neighbourhood lies within this RMS distance
 #: of a plane, px: smooth pixels fill SGBM's holes, rough ones give way to SGBM where the two
 #: disagree (chosen on synthetic recordings, docs/reconstruct.md).
@@ -73,6 +79,11 @@ DEFAULT_MAX_SPREAD_PX = 2.0
 #: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
 #: docs/reconstruct.md, "Decisions"); 0: conflicts are never trusted.
 DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX = 0.015
+#: At the first working size, where the two disagree at a near pixel (STTR's disparity at least
+#: ``near_disparity_share`` of the frame's width, :func:`near_tissue_disparity_px`), STTR's value is
+#: trusted where it lies within this of a plane around the pixel (RMS, px at the pair's size;
+#: :class:`ConsensusMatcher` ``near_disparity_roughness_px``; docs/reconstruct.md, "Decisions").
+DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX = 0.05
 #: What the consensus keeps where STTR and SGBM agree (:class:`ConsensusMatcher` ``agreed``).
 AGREED_VALUES = ("local", "mean", "sgbm")
 DEFAULT_AGREED = "local"
@@ -85,8 +96,6 @@ DEFAULT_SGBM_WINDOW = "sttr"
 #: "none", not at all.
 STTR_OFFSETS = ("sgbm", "none")
 DEFAULT_STTR_OFFSET = "sgbm"
-#: The offset is measured only when at least this share of the pixels agree (fewer say too little).
-_MIN_OFFSET_SHARE = 0.01
 #: How STTR's working size is chosen (:class:`ConsensusMatcher` ``sttr_coarser``): "auto", on the
 #: first downscaled pair, sizes up to :data:`COARSER_STEPS` steps smaller are tried too
 #: (:attr:`ConsensusMatcher.size_margin`); "fixed", the size ``--sttr-max-width`` gives.
@@ -98,107 +107,20 @@ DEFAULT_SIZE_MARGIN = 0.05
 #: Working sizes tried below the first ("auto"), one step (k + 1) at a time while each gains the
 #: margin (docs/reconstruct.md, "Decisions").
 COARSER_STEPS = 2
-#: STTR's disparities that set SGBM's window: these percentiles of its finite ones, ...
-_WINDOW_PERCENTILES = (0.5, 99.5)
-#: ... widened by this share of the largest and this many px on each side.
-_WINDOW_MARGIN = (0.25, 8.0)
 #: What decided each pixel (:attr:`MatchResult.rule` of the consensus, an index into this):
 #: "agree", both answer within ``agreement_px`` (the value ``agreed`` names, trusted); "sgbm",
 #: SGBM's value where the two disagree and STTR is rough there or has no answer (trusted);
 #: "conflict", SGBM's value where they disagree and STTR is smooth (untrusted);
-#: "sttr_planar_conflict", STTR's value there, trusted by the near-tissue rule; "sttr", STTR's
-#: where SGBM has no answer and STTR is smooth (trusted); "sttr_rough", STTR's there where it is
-#: rough (untrusted); "none", neither answers (no disparity).
-RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough")
+#: "sttr_planar_conflict", STTR's value there, trusted by the near-tissue rule once the working size
+#: stepped down; "sttr", STTR's where SGBM has no answer and STTR is smooth (trusted); "sttr_rough",
+#: STTR's there where it is rough (untrusted); "none", neither answers (no disparity);
+#: "sttr_near_conflict", STTR's value in a conflict at a near pixel (:func:`near_tissue_disparity_px`),
+#: trusted. Indices are stable: a new rule is appended.
+RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough", "sttr_near_conflict")
 #: The rules whose pixels the consensus does not trust: their confidence is 0.
 UNTRUSTED_RULES = ("conflict", "sttr_rough")
 #: The rules whose pixels it trusts ("none" has no disparity to trust).
 TRUSTED_RULES = tuple(r for r in RULES if r not in UNTRUSTED_RULES and r != "none")
-#: The smallest noise either matcher is credited with, px at its working size (a plane fit's
-#: residual can be 0 on a perfectly flat patch). 0.03 - 0.4 px all lower the tuning set's median
-#: mesh error; 0.1 the most (docs/reconstruct.md, "Decisions").
-_NOISE_FLOOR_PX = 0.1
-
-
-def local_sttr_weight(sttr_residual_px: np.ndarray, sgbm_residual_px: np.ndarray, downscale: int,
-                      sgbm_downscale: int = 1) -> np.ndarray:
-    """STTR's weight in the inverse-variance mean of the two disparities, per pixel.
-
-    Each matcher's variance at a pixel is the square of its plane-fit residual there
-    (:func:`plane_fit_residual_px` of its disparity: on a smooth surface both see the same shape,
-    so what lies off the plane is mostly the matcher's own noise) plus the square of a floor,
-    0.1 px times the factor its working size lies below the pair's (its errors are at that
-    size). The weight is ``var_sgbm / (var_sttr + var_sgbm)``: on a patch where both are planar,
-    j^2 / (j^2 + k^2) for STTR at 1/k and SGBM at 1/j (1 / (1 + k^2) with SGBM at the pair's
-    size), as with ``agreed="mean"``. Where a residual is undefined (NaN: fewer than 6 answers
-    around) the weight is that prior one too. What this cannot see is an error both share
-    or one that is smooth (a bias over the patch): the offset rule (:func:`sttr_offset_px`) is
-    there for STTR's.
-
-    Args:
-        sttr_residual_px, sgbm_residual_px: H x W plane-fit residuals of each one's disparity, px
-            (NaN where undefined).
-        downscale: k, the factor STTR's working size lies below the pair's.
-        sgbm_downscale: the same factor for SGBM's (:class:`SgbmMatcher` ``max_width_px``).
-    Returns:
-        H x W float32 in (0, 1): STTR's weight (SGBM's is 1 minus it).
-    """
-    floor_sgbm, floor_sttr = (_NOISE_FLOOR_PX * sgbm_downscale) ** 2, (_NOISE_FLOOR_PX * downscale) ** 2
-    var_sttr = np.square(sttr_residual_px, dtype=np.float64) + floor_sttr
-    var_sgbm = np.square(sgbm_residual_px, dtype=np.float64) + floor_sgbm
-    weight = var_sgbm / (var_sttr + var_sgbm)
-    prior = sgbm_downscale ** 2 / (sgbm_downscale ** 2 + downscale ** 2)
-    return np.where(np.isfinite(weight), weight, prior).astype(np.float32)
-
-
-def agreement_limit_px(agreement_px: float, downscale: int, sgbm_downscale: int = 1) -> float:
-    """The largest difference at which STTR's and SGBM's disparities agree, px of the pair:
-    ``agreement_px`` times sqrt((k^2 + j^2) / (k^2 + 1)) for STTR at 1/k and SGBM at 1/j of the
-    pair's size. Each one's errors grow with its working size's factor, so the limit grows with
-    the noise of their difference that SGBM's working size adds; with SGBM at the pair's size
-    (j = 1) it is ``agreement_px`` at every k (docs/reconstruct.md, "Decisions")."""
-    k, j = float(downscale), float(sgbm_downscale)
-    return float(agreement_px * np.sqrt((k * k + j * j) / (k * k + 1.0)))
-
-
-def sttr_window_px(sttr: MatchResult) -> tuple[float, float] | None:
-    """(smallest, largest) disparity, px, that SGBM searches for a pair STTR answered with
-    ``sttr``: the 0.5 and 99.5 percentiles of its finite disparities, widened by a quarter of the
-    largest and 8 px on each side (STTR has no fixed range; a wrong island of STTR's beyond them
-    is left to SGBM's silence, which the consensus does not trust). None when STTR has no finite
-    disparity."""
-    finite = sttr.disparity_px[np.isfinite(sttr.disparity_px)]
-    if finite.size == 0:
-        return None
-    low, high = np.percentile(finite, _WINDOW_PERCENTILES)
-    share, px = _WINDOW_MARGIN
-    margin = share * max(float(high), 0.0) + px
-    return max(0.0, float(low) - margin), float(high) + margin
-
-
-def sttr_offset_px(sttr_px: np.ndarray, sgbm_px: np.ndarray, agreement_px: float = DEFAULT_AGREEMENT_PX) -> float:
-    """The shift that brings STTR's disparity onto SGBM's, px: the median of ``sgbm - sttr`` over
-    the pixels where the two differ by at most ``agreement_px``, taken twice, the second time over
-    the pixels within ``agreement_px`` of the first median (a bias near the agreement limit would
-    otherwise be cut off on one side and underestimated). 0 when fewer than 1 % of the pixels agree.
-
-    Args:
-        sttr_px, sgbm_px: H x W float disparities of the same pair, px; NaN where a matcher has no
-            (trustworthy) answer.
-        agreement_px: the agreement limit, px.
-    Returns:
-        The offset, px, at most ``2 * agreement_px`` in magnitude.
-    """
-    with np.errstate(invalid="ignore"):
-        difference = (sgbm_px - sttr_px).ravel()
-        difference = difference[np.isfinite(difference)]
-    offset, needed = 0.0, _MIN_OFFSET_SHARE * sttr_px.size
-    for _ in range(2):
-        near = difference[np.abs(difference - offset) <= agreement_px]
-        if near.size < needed:
-            break
-        offset = float(np.median(near))
-    return offset
 
 
 class ConsensusMatcher:
@@ -239,6 +161,11 @@ class ConsensusMatcher:
             answer, they disagree, STTR smooth) STTR's value is trusted where its plane-fit
             residual is at most this, px (:meth:`combine`'s ``conflict_roughness_px``; 0: never).
             Near tissue SGBM's answers at 100 - 400 px of disparity are mostly the wrong ones.
+        near_disparity_share: while the working size has not stepped down, a conflict whose STTR
+            disparity is at least this share of the frame's width is near tissue
+            (:func:`near_tissue_disparity_px`; 0: none is).
+        near_disparity_roughness_px: there STTR's value is trusted where its plane-fit residual is
+            at most this, px.
     """
 
     name = "sttr+sgbm"
@@ -250,7 +177,9 @@ class ConsensusMatcher:
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
                  sttr_coarser: Matcher | Sequence[Matcher] | None = None,
                  size_margin: float = DEFAULT_SIZE_MARGIN,
-                 near_conflict_roughness_px: float = DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX) -> None:
+                 near_conflict_roughness_px: float = DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX,
+                 near_disparity_share: float = DEFAULT_NEAR_DISPARITY_SHARE,
+                 near_disparity_roughness_px: float = DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX) -> None:
         if sttr_offset not in STTR_OFFSETS:
             raise ValueError(f"sttr_offset must be one of {', '.join(STTR_OFFSETS)}, got {sttr_offset!r}")
         if sgbm_window not in SGBM_WINDOWS:
@@ -267,12 +196,19 @@ class ConsensusMatcher:
             raise ValueError(f"max_spread_px must be >= 0, got {max_spread_px}")
         if not near_conflict_roughness_px >= 0:
             raise ValueError(f"near_conflict_roughness_px must be >= 0, got {near_conflict_roughness_px}")
+        if not 0 <= near_disparity_share < 1:
+            raise ValueError(f"near_disparity_share must be in [0, 1), a share of the frame's width, "
+                             f"got {near_disparity_share}")
+        if not near_disparity_roughness_px >= 0:
+            raise ValueError(f"near_disparity_roughness_px must be >= 0, got {near_disparity_roughness_px}")
         self.sttr, self.sgbm = sttr, sgbm
         self.agreement_px = float(agreement_px)
         self.max_roughness_px = float(max_roughness_px)
         self.roughness_window = int(roughness_window)
         self.max_spread_px = float(max_spread_px)
         self.near_conflict_roughness_px = float(near_conflict_roughness_px)
+        self.near_disparity_share = float(near_disparity_share)
+        self.near_disparity_roughness_px = float(near_disparity_roughness_px)
         self.agreed = agreed
         self.sgbm_window = sgbm_window
         self.sttr_offset = sttr_offset
@@ -298,14 +234,18 @@ class ConsensusMatcher:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
                 "near_conflict_roughness_px": self.near_conflict_roughness_px,
+                "near_disparity_share": self.near_disparity_share,
+                "near_disparity_roughness_px": self.near_disparity_roughness_px,
                 "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset,
                 "sttr_working_size": "auto" if self.sttr_coarser else "fixed",
                 **({"size_margin": self.size_margin, "chose_coarser": self.chose_coarser,
                     "coarser_steps": self.coarser_steps} if self.sttr_coarser else {}),
                 "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult, conflict_roughness_px: float = 0.0) -> MatchResult:
-        """The consensus of two results for the same pair (what :meth:`match` returns), H x W
+    def combine(self, sttr: MatchResult, sgbm: MatchResult, conflict_roughness_px: float = 0.0,
+                near_disparity: bool = False) -> MatchResult:
+        """The consensus of two results for the same pair (what :meth:`match` returns, with the
+        conflict rules it asks for), H x W
         maps at the pair's size (its spread, candidates and downscale are the defaults).
 
         ``sttr.downscale`` k and ``sgbm.downscale`` j: each worked at 1/k (1/j) of the pair's
@@ -319,7 +259,12 @@ class ConsensusMatcher:
         every rule (and the value kept) sees the shifted disparity; the result's
         ``sttr_offset_px`` is that shift (None with ``"none"``). ``conflict_roughness_px`` > 0:
         where the two disagree and STTR's plane-fit residual is at most this, px, STTR's value,
-        trusted (what :meth:`match` asks near tissue, ``near_conflict_roughness_px``)."""
+        trusted (what :meth:`match` asks near tissue, ``near_conflict_roughness_px``).
+        ``near_disparity``: where they disagree at a pixel whose STTR disparity is at least
+        :func:`near_tissue_disparity_px` and STTR's residual is at most ``near_disparity_roughness_px``,
+        STTR's value, trusted ("sttr_near_conflict"; :meth:`match` asks it unless the working size
+        stepped down, where ``conflict_roughness_px`` alone decides every conflict, and the working
+        sizes are compared without it)."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
@@ -354,11 +299,18 @@ class ConsensusMatcher:
             conflict &= ~sttr_wins
         else:
             sttr_wins = np.zeros_like(conflict)
+        near_wins = np.zeros_like(conflict)
+        if near_disparity and self.near_disparity_share > 0:
+            with np.errstate(invalid="ignore"):
+                near_wins = conflict & (sttr_residual <= self.near_disparity_roughness_px) & (
+                    d_sttr >= near_tissue_disparity_px(d_sttr.shape[1], self.near_disparity_share))
+            disparity[near_wins] = d_sttr[near_wins]
+            conflict &= ~near_wins
         sttr_alone = ~sgbm_answers & sttr_answers
         rule = np.zeros(disparity.shape, np.uint8)  # "none"
         for name, where in (("sttr", sttr_alone & smooth), ("sttr_rough", sttr_alone & ~smooth),
                             ("sgbm", sgbm_answers & ~agree), ("conflict", conflict),
-                            ("sttr_planar_conflict", sttr_wins), ("agree", agree)):
+                            ("sttr_planar_conflict", sttr_wins), ("sttr_near_conflict", near_wins), ("agree", agree)):
             rule[where] = RULES.index(name)  # later entries are subsets of "sgbm" or disjoint
         untrusted = np.isin(rule, [RULES.index(name) for name in UNTRUSTED_RULES])
         confidence = np.where(untrusted, np.float32(0.0), sttr.confidence).astype(np.float32)
@@ -377,8 +329,8 @@ class ConsensusMatcher:
         sgbm_result = sgbm.match(left_rect, right_rect)
         self.last_parts = (sttr, sgbm_result)
         if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
-            return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result, self.combine(sttr, sgbm_result))
-        return self.combine(sttr, sgbm_result, self._conflict_roughness_px())
+            return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result)
+        return self.combine(sttr, sgbm_result, self._conflict_roughness_px(), near_disparity=not self.chose_coarser)
 
     def _conflict_roughness_px(self) -> float:
         """The conflict rule :meth:`combine` applies: ``near_conflict_roughness_px`` once the
@@ -386,11 +338,12 @@ class ConsensusMatcher:
         return self.near_conflict_roughness_px if self.chose_coarser else 0.0
 
     def _choose_working_size(self, left_rect: np.ndarray, right_rect: np.ndarray, sttr: MatchResult,
-                             sgbm_result: MatchResult, result: MatchResult) -> MatchResult:
+                             sgbm_result: MatchResult) -> MatchResult:
         """The first downscaled pair's consensus at the smallest size of :attr:`sttr_coarser`
         reached while each step gains ``size_margin`` of the frame trusted; that size matches
-        every later pair."""
-        first_share = share = trusted_share(result)
+        every later pair. The sizes are compared with every conflict untrusted: the conflict
+        rules are the consequence of the choice, not a part of it."""
+        first_share = share = trusted_share(self.combine(sttr, sgbm_result))
         downscale, steps, chosen = sttr.downscale, 0, sttr
         for step, candidate in enumerate(self.sttr_coarser, 1):
             coarse = candidate.match(left_rect, right_rect)
@@ -400,15 +353,14 @@ class ConsensusMatcher:
             other_share = trusted_share(other)
             if other_share < share + self.size_margin:
                 break
-            result, share, downscale, steps, chosen = other, other_share, coarse.downscale, step, coarse
+            share, downscale, steps, chosen = other_share, coarse.downscale, step, coarse
         self.coarser_steps = steps
         self.last_parts = (chosen, sgbm_result)
         if steps:
             self._working = self.sttr_coarser[steps - 1]
-            result = self.combine(chosen, sgbm_result, self._conflict_roughness_px())
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
                      "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
-        return result
+        return self.combine(chosen, sgbm_result, self._conflict_roughness_px(), near_disparity=not steps)
 
 
 def rule_shares(rule: np.ndarray) -> dict[str, float]:

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
+    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_SHARE,
+    DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
     SGBM_WINDOWS, STTR_OFFSETS, STTR_WORKING_SIZES,
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
@@ -48,7 +49,8 @@ CONSENSUS_REFINE_ROUNDS = 1
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size", "sgbm_max_width")
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
-                     "near_conflict_roughness_px", "sgbm_window")
+                     "near_conflict_roughness_px", "near_disparity_share", "near_disparity_roughness_px",
+                     "sgbm_window")
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,16 @@ class MatchingSettings:
              "two disagree, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) of a plane, far "
              "smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the wrong ones); "
              "0: a disagreement is never trusted")
+    near_disparity_share: float = option(
+        DEFAULT_NEAR_DISPARITY_SHARE, "--near-disparity-share", type=float, metavar="SHARE",
+        help="sttr+sgbm, unless the working size stepped down (then --near-conflict-roughness decides): where the "
+             "two disagree and STTR's disparity is at least SHARE of the frame's width (near tissue: the baseline "
+             "is that share of what the view spans there), STTR's disparity is trusted where it lies within "
+             "--near-disparity-roughness of a plane; 0: never")
+    near_disparity_roughness_px: float = option(
+        DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, "--near-disparity-roughness", type=float, metavar="PX",
+        help="sttr+sgbm: how close to a plane (RMS over the 5x5 around it, px) STTR's disparity must lie where "
+             "--near-disparity-share trusts it")
     sgbm_window: str = option(
         DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
         help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
@@ -176,7 +188,8 @@ class MatchingSettings:
     def inert(self) -> dict[str, str]:
         """The consensus's fields that the other settings leave nothing to act on, each with why:
         the spread rule compares STTR's sizes (none to compare with one), the near-tissue conflict
-        rule acts once the working size steps down (never with a fixed one)."""
+        rule acts once the working size steps down (never with a fixed one), the near-disparity rule's
+        roughness where its share is 0."""
         why = {}
         if len(self.sttr_scales) == 1:
             why["max_spread_px"] = (f"--max-spread compares STTR's sizes; with --sttr-scales {self.sttr_scales[0]:g} "
@@ -185,6 +198,9 @@ class MatchingSettings:
             why["near_conflict_roughness_px"] = ("--near-conflict-roughness acts once the working size steps down for "
                                                  "near tissue; with --sttr-working-size fixed it never does, so it "
                                                  "does nothing")
+        if self.near_disparity_share == 0:
+            why["near_disparity_roughness_px"] = ("--near-disparity-roughness applies where --near-disparity-share "
+                                                  "marks a pixel near; with 0 none is, so it does nothing")
         return why
 
     def _used(self) -> list[str]:
@@ -248,3 +264,8 @@ class MatchingSettings:
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
         require(self.near_conflict_roughness_px >= 0,
                 f"{flag('near_conflict_roughness_px')} must be >= 0 px, got {self.near_conflict_roughness_px}")
+        require(0 <= self.near_disparity_share < 1,
+                f"{flag('near_disparity_share')} is a share of the frame's width, in [0, 1); got "
+                f"{self.near_disparity_share}")
+        require(self.near_disparity_roughness_px >= 0,
+                f"{flag('near_disparity_roughness_px')} must be >= 0 px, got {self.near_disparity_roughness_px}")
