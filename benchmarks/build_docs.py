@@ -55,10 +55,9 @@ measured side by side (interleaved) compare.
 
 ## Running the benchmarks
 
-Each script prints its tables and writes `benchmarks/results/NAME.json` (NAME: the script's, or `--results-name`);
-`python3 benchmarks/build_docs.py` then regenerates this page. Each result ends with the command that produced it, run
-with the defaults of its date (`PUBLISHED_CHECKOUT`: a checkout of mli0603/stereo-transformer; `DIR`: a scratch
-folder). Results only a decision cites (earlier defaults, settings not taken) are kept, not shown, in `benchmarks/results/archive/`.
+Each script prints its tables and writes `benchmarks/results/NAME.json` (NAME: the script's, or `--results-name`); `python3 benchmarks/build_docs.py` then regenerates this page.
+Each result ends with the command that produced it, run with the defaults of its date (`PUBLISHED_CHECKOUT`: a checkout
+of mli0603/stereo-transformer; `DIR`: a scratch folder). Results only a decision cites (earlier defaults, settings not taken) are kept, not shown, in `benchmarks/results/archive/`.
 Tuning and report: defaults are chosen on `endostereo synth`'s default family and the shared samples; "Report set"
 holds data no default was chosen on (`synth --family heldout`; real pairs: Middlebury 2006 Aloe from opencv-python's
 sources, a KITTI 2015 driving pair the published STTR repository ships, Middlebury's Tsukuba, Teddy and Cones:
