@@ -45,7 +45,8 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
     coarser = (sttr_at(1), sttr_at(2)) if settings.sttr_working_size == "auto" else None
     return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
-        max_spread_px=settings.max_spread_px, agreed=settings.agreed,
+        max_spread_px=settings.max_spread_px, max_spread_downscaled_px=settings.max_spread_downscaled_px,
+        agreed=settings.agreed,
         sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
         near_conflict_roughness_px=settings.near_conflict_roughness_px, near_disparity_share=settings.near_disparity_share,
         near_disparity_roughness_px=settings.near_disparity_roughness_px)}[settings.matcher]
@@ -145,6 +146,13 @@ def test_the_near_disparity_rule_reaches_the_consensus():
     assert built.describe()["near_disparity_share"] == 0.1 and built.describe()["near_disparity_roughness_px"] == 0.02
     default = build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny())
     assert (default.near_disparity_share, default.near_disparity_roughness_px) == (0.065, 0.05)
+
+
+def test_the_downscaled_spread_limit_reaches_the_consensus():
+    built = build_matcher(MatchingSettings(max_spread_downscaled_px=3.5), WINDOW_PX, network=sttr_tiny())
+    assert built.max_spread_downscaled_px == 3.5 and built.describe()["max_spread_downscaled_px"] == 3.5
+    assert built.max_spread_px == 2.0
+    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).max_spread_downscaled_px == 6.0
 
 
 def test_settings_no_run_can_use_fail_before_any_weights_load():

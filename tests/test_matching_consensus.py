@@ -206,6 +206,26 @@ def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
         ConsensusMatcher(None, None, max_spread_px=-1)
 
 
+def test_the_spread_limit_of_a_downscaled_sttr_is_its_own():
+    """Sizes 8 px of the pair apart on a flat map that SGBM leaves to STTR: at the pair's size (k = 1)
+    that is beyond max_spread_px (2), so STTR is untrusted; at half size (k = 2) it is 4 px at STTR's
+    working size, within max_spread_downscaled_px (6) but not within 3."""
+    flat = np.full((8, 8), 10.0, np.float32)
+    silent = _result(np.full((8, 8), np.nan, np.float32))
+    spread = np.full((8, 8), 8.0, np.float32)
+    consensus = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=6.0)
+    full = consensus.combine(_result(flat, spread_px=spread), silent)
+    half = consensus.combine(_result(flat, spread_px=spread, downscale=2), silent)
+    tighter = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=3.0).combine(
+        _result(flat, spread_px=spread, downscale=2), silent)
+    rule = np.array(RULES, dtype=object)
+    assert (rule[full.rule] == "sttr_rough").all() and (full.confidence == 0).all()
+    assert (rule[half.rule] == "sttr").all() and (half.confidence == np.float32(0.7)).all()
+    assert (rule[tighter.rule] == "sttr_rough").all()
+    with pytest.raises(ValueError, match="max_spread_downscaled_px"):
+        ConsensusMatcher(None, None, max_spread_downscaled_px=-1)
+
+
 def test_consensus_reads_the_working_size_and_the_spread_from_sttrs_result():
     """What STTR's result says of itself decides: its downscale weighs the agreement, its spread
     marks it rough, with nothing passed beside the two results."""
@@ -392,6 +412,9 @@ def test_only_consensus_runs_fingerprint_its_settings():
     with pytest.raises(InputError, match="--max-spread"):
         MatchingSettings(max_spread_px=-0.5).validate()
     assert MatchingSettings().relevant()["max_spread_px"] == 2.0
+    assert MatchingSettings().relevant()["max_spread_downscaled_px"] == 6.0
+    with pytest.raises(InputError, match="--max-spread-downscaled"):
+        MatchingSettings(max_spread_downscaled_px=-1).validate()
     assert MatchingSettings().relevant()["near_conflict_roughness_px"] == 0.015
     assert "near_conflict_roughness_px" not in MatchingSettings(matcher="sttr").relevant()
     fixed = MatchingSettings(sttr_working_size="fixed", near_conflict_roughness_px=0.05)
@@ -692,9 +715,10 @@ def _choice(base_spread: float, base_downscale: int = 2):
 
 
 def test_the_consensus_keeps_the_smaller_working_size_where_it_trusts_more_of_the_frame():
-    # At 1/2 the sizes spread 10 px (beyond 2 px x 2): nothing SGBM leaves is trusted. At 1/3 they
-    # agree and the plane is smooth: the whole frame is trusted, so 1/3 is kept for every frame.
-    matcher, base, coarser, plane = _choice(base_spread=10.0)
+    # At 1/2 the sizes spread 20 px (beyond the downscaled limit, 6 px x 2): nothing SGBM leaves is
+    # trusted. At 1/3 they agree and the plane is smooth: the whole frame is trusted, so 1/3 is kept
+    # for every frame.
+    matcher, base, coarser, plane = _choice(base_spread=20.0)
     pair = np.zeros((16, 24, 3), np.uint8)
     first = matcher.match(pair, pair)
     assert matcher.chose_coarser is True and (first.confidence > 0).all()
@@ -716,16 +740,16 @@ def test_the_consensus_keeps_its_working_size_unless_the_smaller_one_gains_the_m
 
 
 def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
-    # 1/2: nothing trusted (sizes 10 px apart); 1/3: the left half trusted; 1/4: all of it. Each
+    # 1/2: nothing trusted (sizes 40 px apart); 1/3: the left half trusted; 1/4: all of it. Each
     # step gains more than 5 % of the frame, so 1/4 is kept; with 1/3 already trusted everywhere,
     # 1/4 gains nothing and 1/3 stays.
     xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
     plane = 30.0 + 0.5 * xs
-    half = np.where(xs < 12, 0.0, 10.0).astype(np.float32)
+    half = np.where(xs < 12, 0.0, 40.0).astype(np.float32)
     silent = Given(_result(np.full(plane.shape, np.nan, np.float32)))
     pair = np.zeros((16, 24, 3), np.uint8)
     for step1_spread, kept_steps in ((half, 2), (np.zeros_like(plane), 1)):
-        base = Counted(_result(plane, spread_px=np.full(plane.shape, 10.0, np.float32), downscale=2))
+        base = Counted(_result(plane, spread_px=np.full(plane.shape, 40.0, np.float32), downscale=2))
         step1 = Counted(_result(plane + np.float32(0.25), spread_px=step1_spread, downscale=3))
         step2 = Counted(_result(plane + np.float32(0.5), spread_px=np.zeros_like(plane), downscale=4))
         matcher = ConsensusMatcher(base, silent, sttr_coarser=(step1, step2))
@@ -741,7 +765,7 @@ def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
 
 def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepped_down():
     # SGBM is silent on three quarters of the frame and 5 px off the plane on the last quarter. At
-    # 1/2 STTR's sizes spread 10 px (rough): only SGBM's quarter is trusted; at 1/3 they agree, the
+    # 1/2 STTR's sizes spread 40 px (rough): only SGBM's quarter is trusted; at 1/3 they agree, the
     # silent part is trusted and the size steps down. Then the planar STTR wins the conflicts.
     xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
     plane = 30.0 + 0.5 * xs
@@ -749,7 +773,7 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
     pair = np.zeros((16, 24, 3), np.uint8)
     quarter = xs >= 18
     for near_px, steps_down in ((0.015, True), (0.0, True), (0.015, False)):
-        base = Counted(_result(plane, spread_px=np.full(plane.shape, 10.0 if steps_down else 0.0, np.float32),
+        base = Counted(_result(plane, spread_px=np.full(plane.shape, 40.0 if steps_down else 0.0, np.float32),
                                downscale=2))
         coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
         matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
@@ -870,10 +894,10 @@ def test_near_conflicts_are_trusted_by_match_until_the_working_size_steps_down()
             assert (frame.confidence > 0).all()
             np.testing.assert_array_equal(frame.disparity_px, sttr_d)
         assert still.chose_coarser is (None if coarser is None else False)
-    # Sizes that disagree at the first size (a spread of 10 px: rough) and agree one step smaller:
+    # Sizes that disagree at the first size (a spread of 40 px: rough) and agree one step smaller:
     # the size steps down, and then the planar-conflict limit (0.015 px) alone decides the
     # conflicts of every pair, which this ripple exceeds: untrusted, SGBM's value.
-    stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 10.0, np.float32), downscale=2)),
+    stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 40.0, np.float32), downscale=2)),
                                Given(_result(sgbm_d)), sttr_offset="none",
                                sttr_coarser=Given(_result(sttr_d, spread_px=agreeing, downscale=3)))
     for _ in range(2):
@@ -894,7 +918,7 @@ def test_working_sizes_are_compared_without_the_near_conflict_rule():
     _, rippled = _planar_rippled(amplitude=0.1)
     near = xs >= 60
     sgbm_d = np.where(near, plane + np.float32(5.0), np.nan).astype(np.float32)
-    first_spread = np.where((xs >= 40) & ~near, 10.0, 0.0).astype(np.float32)
+    first_spread = np.where((xs >= 40) & ~near, 40.0, 0.0).astype(np.float32)
     first = Given(_result(plane, spread_px=first_spread, downscale=2))
     smaller = Given(_result(np.where(near, rippled, plane).astype(np.float32), spread_px=np.zeros_like(plane),
                             downscale=3))

@@ -83,7 +83,8 @@ def test_the_manifest_fills_the_groups_and_names_a_wrong_key(tmp_path):
 
 @pytest.mark.parametrize("values, flag", [
     ({"agreement_px": 0}, "--agreement"), ({"max_roughness_px": -1}, "--max-roughness"),
-    ({"max_spread_px": -0.5}, "--max-spread"), ({"sttr_refine": -1}, "--sttr-refine"),
+    ({"max_spread_px": -0.5}, "--max-spread"), ({"max_spread_downscaled_px": -1}, "--max-spread-downscaled"),
+    ({"sttr_refine": -1}, "--sttr-refine"),
     ({"sttr_refine": 1.5}, "--sttr-refine"), ({"sttr_scales": "2"}, "--sttr-scales"),
     ({"matcher": "raft"}, "--matcher"), ({"stride": 0}, "--stride"), ({"min_confidence": 2.0}, "--min-confidence"),
     ({"depth_range_mm": (50, 20)}, "--depth-range"), ({"speckle_size": -1}, "--speckle-size"),
@@ -106,7 +107,8 @@ def test_the_fingerprint_keeps_what_decides_results_by_group():
     assert ReconstructSettings.from_values(matcher="sgbm").fingerprint()["matching"] == {"matcher": "sgbm", "sgbm_block_size": 5}
     sttr = ReconstructSettings.from_values(matcher="sttr", agreement_px=5.0).fingerprint()["matching"]
     assert "agreement_px" not in sttr and sttr["sttr_max_width"] == 1024
-    assert "max_spread_px" not in ReconstructSettings.from_values(sttr_scales=1).fingerprint()["matching"]
+    one_size = ReconstructSettings.from_values(sttr_scales=1).fingerprint()["matching"]
+    assert "max_spread_px" not in one_size and "max_spread_downscaled_px" not in one_size
     assert ReconstructSettings.from_values(sttr_scales="0.5,1,1").fingerprint() == \
         ReconstructSettings.from_values(sttr_scales=[1, 0.5]).fingerprint()
     off = ReconstructSettings.from_values(instrument_masks="off").fingerprint()["instruments"]
@@ -189,6 +191,17 @@ def test_a_near_disparity_roughness_with_no_near_pixels_is_warned_about(caplog):
         ReconstructSettings.from_values(near_disparity_share=0).validate()  # the default limit: nothing said
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warned) == 1 and "--near-disparity-roughness" in warned[0] and "--near-disparity-share" in warned[0]
+
+
+def test_a_spread_limit_with_one_sttr_size_is_warned_about(caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings.from_values(sttr_scales=1, max_spread_downscaled_px=3.0).validate()
+        ReconstructSettings.from_values(max_spread_downscaled_px=3.0).validate()  # three sizes: it acts
+        ReconstructSettings.from_values(sttr_scales=1).validate()  # the default limits: nothing said
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "--max-spread-downscaled" in warned[0] and "--sttr-scales 1" in warned[0]
 
 
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):

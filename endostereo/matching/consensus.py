@@ -26,7 +26,8 @@ Smooth means that the disparity in the ``roughness_window`` around the pixel lie
 ``max_roughness_px`` (RMS) of a plane (:func:`plane_fit_residual_px`) and, where STTR's result is
 the median of several sizes (:attr:`MatchResult.spread_px`, set by
 :class:`~endostereo.matching.multiscale.MultiScaleMatcher`), that the sizes' answers there lie
-within ``max_spread_px`` of each other: the sizes disagree where the network guesses (untextured
+within ``max_spread_px`` of each other (``max_spread_downscaled_px`` where STTR matched the pair
+downscaled, both at STTR's working size): the sizes disagree where the network guesses (untextured
 areas, depth edges), and there its median can be smooth and wrong. The disparity compared with
 SGBM's is STTR's result as given (by default the median refined near its depth edges,
 :class:`~endostereo.matching.refine.EdgeRefinedMatcher`, which keeps the spread and the working
@@ -74,6 +75,10 @@ DEFAULT_MAX_ROUGHNESS_PX = 0.2
 #: px: where they spread further it counts as rough (docs/reconstruct.md, "Decisions"). With one
 #: size the rule has nothing to compare.
 DEFAULT_MAX_SPREAD_PX = 2.0
+#: The same limit where STTR matched the pair downscaled (k > 1: frames wider than
+#: ``--sttr-max-width``), px at STTR's working size: there the sizes spread further on surfaces they
+#: match well, and the tighter limit dropped them (docs/reconstruct.md, "Decisions").
+DEFAULT_MAX_SPREAD_DOWNSCALED_PX = 6.0
 #: Near tissue (the working size stepped down, :attr:`ConsensusMatcher.coarser_steps` > 0), where the
 #: two disagree and STTR's disparity lies within this of a plane around the pixel (RMS, px at the
 #: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
@@ -139,6 +144,8 @@ class ConsensusMatcher:
         roughness_window: side of that plane fit's neighbourhood, px (odd).
         max_spread_px: where STTR matched at several sizes, the largest spread of their
             disparities at which it still counts as smooth, px at STTR's working size.
+        max_spread_downscaled_px: that limit where STTR matched the pair downscaled
+            (``downscale`` k > 1), px at STTR's working size.
         agreed: the disparity kept where the two agree: "local" (their mean weighted by the
             inverse of each one's local variance, :func:`local_sttr_weight`), "mean" (weighted by
             the working sizes alone, j^2 : k^2 for STTR at 1/k and SGBM at 1/j) or "sgbm" (SGBM's sub-pixel value, STTR only
@@ -173,7 +180,8 @@ class ConsensusMatcher:
     def __init__(self, sttr: Matcher, sgbm: WindowedMatcher, agreement_px: float = DEFAULT_AGREEMENT_PX,
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
-                 max_spread_px: float = DEFAULT_MAX_SPREAD_PX, agreed: str = DEFAULT_AGREED,
+                 max_spread_px: float = DEFAULT_MAX_SPREAD_PX,
+                 max_spread_downscaled_px: float = DEFAULT_MAX_SPREAD_DOWNSCALED_PX, agreed: str = DEFAULT_AGREED,
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
                  sttr_coarser: Matcher | Sequence[Matcher] | None = None,
                  size_margin: float = DEFAULT_SIZE_MARGIN,
@@ -194,6 +202,8 @@ class ConsensusMatcher:
             raise ValueError(f"roughness_window must be odd and at least 3, got {roughness_window}")
         if not max_spread_px >= 0:
             raise ValueError(f"max_spread_px must be >= 0, got {max_spread_px}")
+        if not max_spread_downscaled_px >= 0:
+            raise ValueError(f"max_spread_downscaled_px must be >= 0, got {max_spread_downscaled_px}")
         if not near_conflict_roughness_px >= 0:
             raise ValueError(f"near_conflict_roughness_px must be >= 0, got {near_conflict_roughness_px}")
         if not 0 <= near_disparity_share < 1:
@@ -206,6 +216,7 @@ class ConsensusMatcher:
         self.max_roughness_px = float(max_roughness_px)
         self.roughness_window = int(roughness_window)
         self.max_spread_px = float(max_spread_px)
+        self.max_spread_downscaled_px = float(max_spread_downscaled_px)
         self.near_conflict_roughness_px = float(near_conflict_roughness_px)
         self.near_disparity_share = float(near_disparity_share)
         self.near_disparity_roughness_px = float(near_disparity_roughness_px)
@@ -233,6 +244,7 @@ class ConsensusMatcher:
     def describe(self) -> dict:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
+                "max_spread_downscaled_px": self.max_spread_downscaled_px,
                 "near_conflict_roughness_px": self.near_conflict_roughness_px,
                 "near_disparity_share": self.near_disparity_share,
                 "near_disparity_roughness_px": self.near_disparity_roughness_px,
@@ -254,7 +266,8 @@ class ConsensusMatcher:
         k = j; ``"local"``: each one's local variance, with k and j in the floors), and the
         agreement limit is :func:`agreement_limit_px`. ``sttr.spread_px``: how far apart STTR's answers at
         its several sizes lie, px of the pair (None: one size, no spread rule);
-        ``max_spread_px`` applies to it at STTR's working size (spread / k). With
+        ``max_spread_px`` applies to it at STTR's working size (spread / k; ``max_spread_downscaled_px``
+        at k > 1). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
         every rule (and the value kept) sees the shifted disparity; the result's
         ``sttr_offset_px`` is that shift (None with ``"none"``). ``conflict_roughness_px`` > 0:
@@ -280,7 +293,8 @@ class ConsensusMatcher:
             sttr_residual = plane_fit_residual_px(d_sttr, self.roughness_window)
             smooth = sttr_residual <= self.max_roughness_px
             if sttr.spread_px is not None:
-                smooth &= sttr.spread_px <= self.max_spread_px * k
+                max_spread_px = self.max_spread_px if k == 1 else self.max_spread_downscaled_px
+                smooth &= sttr.spread_px <= max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
         # SGBM's value wherever it answers, else STTR's; then, with "mean", the mean where the two agree.
         disparity = np.where(sgbm_answers, d_sgbm, d_sttr).astype(np.float32)

@@ -6,8 +6,9 @@ import dataclasses
 from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
-    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_PX,
-    DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_SHARE,
+    AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_DOWNSCALED_PX,
+    DEFAULT_MAX_SPREAD_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX,
+    DEFAULT_NEAR_DISPARITY_SHARE,
     DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
     SGBM_WINDOWS, STTR_OFFSETS, STTR_WORKING_SIZES,
 )
@@ -49,6 +50,7 @@ CONSENSUS_REFINE_ROUNDS = 1
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size", "sgbm_max_width")
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
+                     "max_spread_downscaled_px",
                      "near_conflict_roughness_px", "near_disparity_share", "near_disparity_roughness_px",
                      "sgbm_window")
 
@@ -126,7 +128,12 @@ class MatchingSettings:
     max_spread_px: float = option(
         DEFAULT_MAX_SPREAD_PX, "--max-spread", type=float, metavar="PX",
         help="sttr+sgbm: STTR counts as smooth only where its answers at its sizes (--sttr-scales) lie within PX "
-             "of each other")
+             "of each other, px at STTR's working size, where it matches the pair at full size (see "
+             "--max-spread-downscaled)")
+    max_spread_downscaled_px: float = option(
+        DEFAULT_MAX_SPREAD_DOWNSCALED_PX, "--max-spread-downscaled", type=float, metavar="PX",
+        help="sttr+sgbm: that limit where STTR matches the pair downscaled (pairs wider than --sttr-max-width), "
+             "px at STTR's working size; its sizes spread further there on surfaces they match well")
     near_conflict_roughness_px: float = option(
         DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, "--near-conflict-roughness", type=float, metavar="PX",
         help="sttr+sgbm, once the working size stepped down for near tissue (--sttr-working-size auto): where the "
@@ -194,6 +201,8 @@ class MatchingSettings:
         if len(self.sttr_scales) == 1:
             why["max_spread_px"] = (f"--max-spread compares STTR's sizes; with --sttr-scales {self.sttr_scales[0]:g} "
                                     "there is one, so it does nothing")
+            why["max_spread_downscaled_px"] = (f"--max-spread-downscaled compares STTR's sizes; with --sttr-scales "
+                                               f"{self.sttr_scales[0]:g} there is one, so it does nothing")
         if self.sttr_working_size == "fixed":
             why["near_conflict_roughness_px"] = ("--near-conflict-roughness acts once the working size steps down for "
                                                  "near tissue; with --sttr-working-size fixed it never does, so it "
@@ -262,6 +271,8 @@ class MatchingSettings:
         require(self.agreement_px > 0, f"{flag('agreement_px')} must be a positive number of px, got {self.agreement_px}")
         require(self.max_roughness_px >= 0, f"{flag('max_roughness_px')} must be >= 0 px, got {self.max_roughness_px}")
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
+        require(self.max_spread_downscaled_px >= 0,
+                f"{flag('max_spread_downscaled_px')} must be >= 0 px, got {self.max_spread_downscaled_px}")
         require(self.near_conflict_roughness_px >= 0,
                 f"{flag('near_conflict_roughness_px')} must be >= 0 px, got {self.near_conflict_roughness_px}")
         require(0 <= self.near_disparity_share < 1,
