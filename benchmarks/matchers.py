@@ -1,17 +1,19 @@
 """The matchers (STTR checked by SGBM, STTR, SGBM) through the same pipeline and fusion, on synthetic recordings with ground truth.
 
     python3 benchmarks/matchers.py [--cases 3] [--size 320x256] [--frames 6] [--model default|FILE]
-                                   [--ideal] [--motion handheld] [--instruments 0] [--out DIR]
+                                   [--ideal] [--motion handheld] [--instruments 0|N|seed] [--out DIR]
                                    [--variant MATCHER[:KEY=VALUE,...] ...]
 
-For every case (``endostereo synth``, seeds 0..N-1, no instruments so the true mesh is the whole
-scene; camera poses from the ground truth so both matchers get the same fusion) and every matcher,
+For every case (``endostereo synth``, seeds 0..N-1, by default no instruments so the true mesh is
+the whole scene, with them the tissue's surface is scored; camera poses from the ground truth so
+both matchers get the same fusion) and every matcher,
 runs ``endostereo.pipeline.reconstruct`` and prints one table:
 
 * acc med / acc p90: distance of the mesh's vertices to the true surface, mm (lower is better);
 * compl: share of the truly visible surface within --threshold mm of the mesh (higher is better);
 * occ drop / vis drop: share of truly occluded (or out-of-view) pixels dropped, and of visible
-  ones dropped;
+  ones dropped; tissue kept: share of the visible tissue pixels kept (instruments' pixels left
+  out: the masks are meant to drop them);
 * depth err: median |depth - true depth| of the kept pixels, mm;
 * slow err: the median over the kept pixels of |mean of depth - true depth over the window around
   the pixel|, mm (signed errors, so noise cancels; 15 px at 640 px wide,
@@ -65,19 +67,29 @@ from endostereo.synth.sensor import Effects
 
 def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
     """Dropped shares, depth error and slow depth error of a run against the case's ground truth."""
-    occluded, visible, errors, slow = [], [], [], []
+    occluded, visible, tissue, errors, slow = [], [], [], [], []
     for i in frames:
         depth = read_exr(out / "depth" / f"{i:06d}.exr")
         truth = read_exr(case / "ground_truth" / "depth" / f"{i:06d}.exr")
         occ = cv2.imread(str(case / "ground_truth" / "occlusion" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        instrument = case / "ground_truth" / "instrument" / f"{i:06d}.png"
+        on_tool = (cv2.imread(str(instrument), cv2.IMREAD_GRAYSCALE) != 0) if instrument.is_file() else \
+            np.zeros(occ.shape, bool)
         dropped = ~np.isfinite(depth)
         occluded.append(dropped[occ != 0])
         visible.append(dropped[occ == 0])
+        tissue.append(dropped[(occ == 0) & ~on_tool])
         errors.append(np.abs(depth - truth)[~dropped & np.isfinite(truth)])
         slow.append(slow_depth_error_mm(depth, truth))
-    occluded, visible, errors, slow = (np.concatenate(x) for x in (occluded, visible, errors, slow))
+    occluded, visible, tissue, errors, slow = (np.concatenate(x) for x in (occluded, visible, tissue, errors, slow))
     return {"occ_drop": float(occluded.mean()) if occluded.size else float("nan"),
-            "vis_drop": float(visible.mean()), "depth_err_mm": _median(errors), "slow_err_mm": _median(slow)}
+            "vis_drop": float(visible.mean()), "tissue_kept": 1.0 - float(tissue.mean()),
+            "depth_err_mm": _median(errors), "slow_err_mm": _median(slow)}
+
+
+def _instrument_count(text: str) -> int | None:
+    """``--instruments``: a count, or "seed" (None: drawn from the seed)."""
+    return None if text == "seed" else int(text)
 
 
 def _median(values: np.ndarray) -> float:
@@ -190,7 +202,9 @@ def main() -> None:
     parser.add_argument("--ideal", action="store_true", help="no photometric differences between the views")
     parser.add_argument("--model", default="default", help="STTR weights: default or a checkpoint file")
     parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
-    parser.add_argument("--instruments", type=int, default=0, help="instruments in each case (their pixels are no tissue)")
+    parser.add_argument("--instruments", type=_instrument_count, default=0,
+                        help="instruments in each case (their pixels are no tissue); seed: 1 - 2 from each case's "
+                             "seed, as endostereo synth draws them")
     parser.add_argument("--variant", action="append", type=_variant, default=None,
                         help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: every matcher)")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
@@ -222,14 +236,14 @@ def main() -> None:
 
         w, h = args.size
         print(f"\nMatchers through the same fusion; synthetic cases of the {args.family} family, {w}x{h} (seeds {', '.join(map(str, seeds))}), {args.frames} frames, "
-              f"motion {args.motion}, {args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
+              f"motion {args.motion}, {'1 - 2 (from the seed)' if args.instruments is None else args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
         sgbm = {case: r for case, m, r in rows if m == "sgbm"}
         wins = {label: beats_sgbm([(r, sgbm[case]) for case, m, r in rows if m == label and case in sgbm])
                 for label, _ in variants if sgbm and label != "sgbm"}
-        scored = ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "depth_err_mm",
-                  "slow_err_mm")
-        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "depth err mm",
-                  "slow err mm")
+        scored = ("accuracy_median_mm", "accuracy_p90_mm", "completeness", "occ_drop", "vis_drop", "tissue_kept",
+                  "depth_err_mm", "slow_err_mm")
+        header = ("case", "matcher", "acc med mm", "acc p90 mm", "compl", "occ drop", "vis drop", "tissue kept",
+                  "depth err mm", "slow err mm")
         if args.summary:
             header += ((f"beats sgbm of {len(sgbm)}: med / p90 / compl / all",) if wins else ())
         else:
@@ -237,7 +251,8 @@ def main() -> None:
         print(" | ".join(f"{c:>12}" for c in header))
         for case, matcher, r in ([] if args.summary else rows):
             values = (case, matcher, f"{r['accuracy_median_mm']:.2f}", f"{r['accuracy_p90_mm']:.2f}", f"{r['completeness']:.3f}",
-                      f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['depth_err_mm']:.2f}", f"{r['slow_err_mm']:.3f}",
+                      f"{r['occ_drop']:.3f}", f"{r['vis_drop']:.3f}", f"{r['tissue_kept']:.3f}",
+                      f"{r['depth_err_mm']:.2f}", f"{r['slow_err_mm']:.3f}",
                       f"{r['fps']:.2f}", f"{r['matcher_fps']:.2f}")
             print(" | ".join(f"{v:>12}" for v in values))
         for label, _ in variants:
