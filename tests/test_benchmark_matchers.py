@@ -2,25 +2,16 @@
 a synthetic case, with an instrument's pixels left out of the tissue's share."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import cv2
 import numpy as np
 import pytest
 
 from endostereo.io.exr import write_exr
-from tests.conftest import REPO
+from tests.conftest import benchmark_script
 
 
 def _bench():
-    name = "matchers_bench"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "matchers.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return benchmark_script("matchers")
 
 
 def _case(tmp_path, with_instrument: bool):

@@ -3,26 +3,16 @@ laid out so that ``endostereo evaluate --dataset generic`` reads their dispariti
 synthetic files in the archives' names only; the real pairs are never needed."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import cv2
 import numpy as np
 import pytest
 
 from endostereo.train.datasets import FolderStereoDataset
-from tests.conftest import REPO
+from tests.conftest import benchmark_script
 
 
 def _bench():
-    name = "packaged_pair_bench"
-    if name not in sys.modules:
-        sys.path.insert(0, str(REPO / "benchmarks"))  # it imports report_set beside it
-        spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "packaged_pair.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return benchmark_script("packaged_pair")
 
 
 def _views(folder, left, right, seed):

@@ -3,25 +3,16 @@ their names, class ids or non-zero pixels are instrument, and a missing or mis-s
 Small synthetic images only; the data sets are never needed."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import cv2
 import numpy as np
 import pytest
 
 from endostereo.errors import InputError
-from tests.conftest import REPO
+from tests.conftest import benchmark_script
 
 
 def _bench():
-    name = "instruments_masks_bench"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "instruments_masks.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return benchmark_script("instruments_masks")
 
 
 def _write(folder, name, image):

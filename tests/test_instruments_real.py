@@ -3,26 +3,18 @@ against them pixel by pixel, the saturation priors keep what they should, and la
 from the folder are named. Small synthetic images only; the real frames are never needed."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
 from endostereo.errors import InputError
-from tests.conftest import REPO
+from tests.conftest import benchmark_script
 
 
 def _bench():
-    name = "instruments_real_bench"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "instruments_real.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses look their module up by name
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+    return benchmark_script("instruments_real")
 
 
 def test_a_rectangle_covers_its_outline_and_inside():
