@@ -88,7 +88,7 @@ def pixel_scores(case: Path, out: Path, frames: list[int]) -> dict:
 
 
 def _instrument_count(text: str) -> int | None:
-    """``--instruments``: a count, or "seed" (None: drawn from the seed)."""
+    """``--instruments``: a count, or "seed" (None: drawn from each case's seed)."""
     return None if text == "seed" else int(text)
 
 
@@ -203,8 +203,8 @@ def main() -> None:
     parser.add_argument("--model", default="default", help="STTR weights: default or a checkpoint file")
     parser.add_argument("--threshold", type=float, default=2.0, help="completeness distance, mm")
     parser.add_argument("--instruments", type=_instrument_count, default=0,
-                        help="instruments in each case (their pixels are no tissue); seed: 1 - 2 from each case's "
-                             "seed, as endostereo synth draws them")
+                        help="instruments in each case (their pixels are no tissue); seed: as endostereo synth "
+                             "draws them from each case's seed (1 - 2, none for one seed in ten)")
     parser.add_argument("--variant", action="append", type=_variant, default=None,
                         help="MATCHER[:KEY=VALUE,...]: a row of its own (repeatable; default: every matcher)")
     parser.add_argument("--out", default=None, help="keep the cases and runs here (default: a temporary folder)")
@@ -236,7 +236,7 @@ def main() -> None:
 
         w, h = args.size
         print(f"\nMatchers through the same fusion; synthetic cases of the {args.family} family, {w}x{h} (seeds {', '.join(map(str, seeds))}), {args.frames} frames, "
-              f"motion {args.motion}, {'1 - 2 (from the seed)' if args.instruments is None else args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
+              f"motion {args.motion}, {'seed-drawn' if args.instruments is None else args.instruments} instruments{', ideal' if args.ideal else ''}; completeness within {args.threshold:g} mm")
         sgbm = {case: r for case, m, r in rows if m == "sgbm"}
         wins = {label: beats_sgbm([(r, sgbm[case]) for case, m, r in rows if m == label and case in sgbm])
                 for label, _ in variants if sgbm and label != "sgbm"}

@@ -702,16 +702,17 @@ class Counted(Given):
         return super().match(left_rect, right_rect)
 
 
-def _choice(base_spread: float, base_downscale: int = 2):
+def _choice(base_spread: float, base_downscale: int = 2, **settings):
     """A consensus whose SGBM is silent everywhere, with STTR at 1/base_downscale (its sizes
-    ``base_spread`` px apart) and at one size smaller (sizes in agreement), on a slanted plane."""
+    ``base_spread`` px apart) and at one size smaller (sizes in agreement), on a slanted plane;
+    ``settings``: the consensus's."""
     xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
     plane = 30.0 + 0.5 * xs
     base = Counted(_result(plane, spread_px=np.full(plane.shape, base_spread, np.float32), downscale=base_downscale))
     coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32),
                               downscale=base_downscale + 1))
     silent = Given(_result(np.full(plane.shape, np.nan, np.float32)))
-    return ConsensusMatcher(base, silent, sttr_coarser=coarser), base, coarser, plane
+    return ConsensusMatcher(base, silent, sttr_coarser=coarser, **settings), base, coarser, plane
 
 
 def test_the_consensus_keeps_the_smaller_working_size_where_it_trusts_more_of_the_frame():
@@ -946,6 +947,18 @@ def test_working_sizes_are_compared_with_conflicts_untrusted():
     out = matcher.match(pair, pair)
     assert matcher.chose_coarser is False and coarser.calls == 1
     np.testing.assert_array_equal(out.confidence > 0, xs < 6)
+
+
+def test_the_downscaled_spread_limit_decides_whether_the_working_size_steps_down():
+    # At 1/2 the sizes spread 8 px of the pair, 4 px at STTR's working size: within the downscaled
+    # limit (6 px) the first size is trusted everywhere and stays; with a 2 px limit it is rough
+    # everywhere and 1/3, whose sizes agree, is kept.
+    pair = np.zeros((16, 24, 3), np.uint8)
+    stays, _, _, _ = _choice(base_spread=8.0)
+    stays.match(pair, pair)
+    steps, _, _, _ = _choice(base_spread=8.0, max_spread_downscaled_px=2.0)
+    steps.match(pair, pair)
+    assert stays.chose_coarser is False and steps.chose_coarser is True
 
 
 def test_a_pair_matched_at_its_own_size_never_tries_a_smaller_one():

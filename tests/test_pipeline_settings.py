@@ -204,6 +204,17 @@ def test_a_spread_limit_with_one_sttr_size_is_warned_about(caplog):
     assert len(warned) == 1 and "--max-spread-downscaled" in warned[0] and "--sttr-scales 1" in warned[0]
 
 
+def test_a_downscaled_spread_limit_where_nothing_is_downscaled_is_warned_about(caplog):
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
+        ReconstructSettings.from_values(sttr_max_width=0, max_spread_downscaled_px=3.0).validate()
+        ReconstructSettings.from_values(sttr_max_width=0).validate()  # the default limit: nothing said
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "--max-spread-downscaled" in warned[0] and "--sttr-max-width 0" in warned[0]
+    assert "max_spread_downscaled_px" not in ReconstructSettings.from_values(sttr_max_width=0).fingerprint()["matching"]
+
+
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):
     import json
 

@@ -77,7 +77,7 @@ DEFAULT_MAX_ROUGHNESS_PX = 0.2
 DEFAULT_MAX_SPREAD_PX = 2.0
 #: The same limit where STTR matched the pair downscaled (k > 1: frames wider than
 #: ``--sttr-max-width``), px at STTR's working size: there the sizes spread further on surfaces they
-#: match well, and the tighter limit dropped them (docs/reconstruct.md, "Decisions").
+#: match well, which the tighter limit would leave untrusted (docs/reconstruct.md, "Decisions").
 DEFAULT_MAX_SPREAD_DOWNSCALED_PX = 6.0
 #: Near tissue (the working size stepped down, :attr:`ConsensusMatcher.coarser_steps` > 0), where the
 #: two disagree and STTR's disparity lies within this of a plane around the pixel (RMS, px at the

@@ -194,7 +194,8 @@ class MatchingSettings:
 
     def inert(self) -> dict[str, str]:
         """The consensus's fields that the other settings leave nothing to act on, each with why:
-        the spread rule compares STTR's sizes (none to compare with one), the near-tissue conflict
+        the spread rule compares STTR's sizes (none to compare with one; its downscaled limit acts only
+        where STTR matches downscaled, never with ``sttr_max_width`` 0), the near-tissue conflict
         rule acts once the working size steps down (never with a fixed one), the near-disparity rule's
         roughness where its share is 0."""
         why = {}
@@ -203,6 +204,9 @@ class MatchingSettings:
                                     "there is one, so it does nothing")
             why["max_spread_downscaled_px"] = (f"--max-spread-downscaled compares STTR's sizes; with --sttr-scales "
                                                f"{self.sttr_scales[0]:g} there is one, so it does nothing")
+        elif self.sttr_max_width == 0:
+            why["max_spread_downscaled_px"] = ("--max-spread-downscaled applies where STTR matches a pair downscaled; "
+                                               "with --sttr-max-width 0 it never does, so it does nothing")
         if self.sttr_working_size == "fixed":
             why["near_conflict_roughness_px"] = ("--near-conflict-roughness acts once the working size steps down for "
                                                  "near tissue; with --sttr-working-size fixed it never does, so it "
