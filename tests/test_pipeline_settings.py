@@ -171,48 +171,34 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
     assert warned == ["--matcher sttr ignores --sgbm-block-size, --agreed", "--matcher sgbm ignores --sttr-refine"]
 
 
-def test_a_near_conflict_limit_that_can_never_act_is_warned_about(caplog):
+@pytest.mark.parametrize("inert, quiet, words", [
+    # a consensus setting where the others leave it nothing to act on; the same setting where it
+    # acts, and the others alone at its default: nothing said
+    ({"sttr_working_size": "fixed", "near_conflict_roughness_px": 0.05},
+     [{"near_conflict_roughness_px": 0.05}, {"sttr_working_size": "fixed"}],
+     ("--near-conflict-roughness", "--sttr-working-size fixed")),
+    ({"near_disparity_share": 0, "near_disparity_roughness_px": 0.1},
+     [{"near_disparity_roughness_px": 0.1}, {"near_disparity_share": 0}],
+     ("--near-disparity-roughness", "--near-disparity-share")),
+    ({"sttr_scales": 1, "max_spread_downscaled_px": 3.0},
+     [{"max_spread_downscaled_px": 3.0}, {"sttr_scales": 1}], ("--max-spread-downscaled", "--sttr-scales 1")),
+    ({"sttr_max_width": 0, "max_spread_downscaled_px": 3.0}, [{"sttr_max_width": 0}],
+     ("--max-spread-downscaled", "--sttr-max-width 0")),
+], ids=["near-conflict-fixed-size", "near-disparity-share-0", "spread-one-size", "spread-never-downscaled"])
+def test_a_consensus_setting_that_can_never_act_is_warned_about(caplog, inert, quiet, words):
     import logging
 
     with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings.from_values(sttr_working_size="fixed", near_conflict_roughness_px=0.05).validate()
-        ReconstructSettings.from_values(near_conflict_roughness_px=0.05).validate()  # auto: it may act
-        ReconstructSettings.from_values(sttr_working_size="fixed").validate()  # the default limit: nothing said
+        ReconstructSettings.from_values(**inert).validate()
+        for values in quiet:
+            ReconstructSettings.from_values(**values).validate()
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warned) == 1 and "--near-conflict-roughness" in warned[0] and "--sttr-working-size fixed" in warned[0]
+    assert len(warned) == 1 and all(word in warned[0] for word in words)
 
 
-def test_a_near_disparity_roughness_with_no_near_pixels_is_warned_about(caplog):
-    import logging
-
-    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings.from_values(near_disparity_share=0, near_disparity_roughness_px=0.1).validate()
-        ReconstructSettings.from_values(near_disparity_roughness_px=0.1).validate()  # the default share: it acts
-        ReconstructSettings.from_values(near_disparity_share=0).validate()  # the default limit: nothing said
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warned) == 1 and "--near-disparity-roughness" in warned[0] and "--near-disparity-share" in warned[0]
-
-
-def test_a_spread_limit_with_one_sttr_size_is_warned_about(caplog):
-    import logging
-
-    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings.from_values(sttr_scales=1, max_spread_downscaled_px=3.0).validate()
-        ReconstructSettings.from_values(max_spread_downscaled_px=3.0).validate()  # three sizes: it acts
-        ReconstructSettings.from_values(sttr_scales=1).validate()  # the default limits: nothing said
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warned) == 1 and "--max-spread-downscaled" in warned[0] and "--sttr-scales 1" in warned[0]
-
-
-def test_a_downscaled_spread_limit_where_nothing_is_downscaled_is_warned_about(caplog):
-    import logging
-
-    with caplog.at_level(logging.WARNING, logger="endostereo.pipeline"):
-        ReconstructSettings.from_values(sttr_max_width=0, max_spread_downscaled_px=3.0).validate()
-        ReconstructSettings.from_values(sttr_max_width=0).validate()  # the default limit: nothing said
-    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warned) == 1 and "--max-spread-downscaled" in warned[0] and "--sttr-max-width 0" in warned[0]
+def test_a_downscaled_spread_limit_where_nothing_is_downscaled_leaves_the_fingerprint():
     assert "max_spread_downscaled_px" not in ReconstructSettings.from_values(sttr_max_width=0).fingerprint()["matching"]
+    assert "max_spread_downscaled_px" in ReconstructSettings().fingerprint()["matching"]
 
 
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):

@@ -69,9 +69,4 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
         for _ in range(COARSER_STEPS):
             smaller = smaller.coarser()
             coarser.append(EdgeRefinedMatcher(wrap(smaller), RefineConfig(iterations=settings.refine_rounds)))
-    return ConsensusMatcher(stm, sgbm(), agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
-                            max_spread_px=settings.max_spread_px, max_spread_downscaled_px=settings.max_spread_downscaled_px,
-                            agreed=settings.agreed, sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
-                            near_conflict_roughness_px=settings.near_conflict_roughness_px,
-                            near_disparity_share=settings.near_disparity_share,
-                            near_disparity_roughness_px=settings.near_disparity_roughness_px)
+    return ConsensusMatcher(stm, sgbm(), sttr_coarser=coarser, **settings.consensus_parameters())

@@ -216,6 +216,12 @@ class MatchingSettings:
                                                   "marks a pixel near; with 0 none is, so it does nothing")
         return why
 
+    def consensus_parameters(self) -> dict:
+        """:class:`~endostereo.matching.consensus.ConsensusMatcher`'s keyword arguments: every
+        consensus field but the working size, which :func:`~endostereo.matching.build_matcher`
+        turns into the smaller sizes the consensus may step down to."""
+        return {k: getattr(self, k) for k in _CONSENSUS_FIELDS if k != "sttr_working_size"}
+
     def _used(self) -> list[str]:
         """The fields this matcher reads: each part's where that part runs, less the consensus's
         :meth:`inert` ones."""
