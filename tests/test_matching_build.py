@@ -46,7 +46,7 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
     return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, max_spread_downscaled_px=settings.max_spread_downscaled_px,
-        agreed=settings.agreed,
+        max_spread_near_px=settings.max_spread_near_px, agreed=settings.agreed,
         sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
         near_conflict_roughness_px=settings.near_conflict_roughness_px, near_disparity_share=settings.near_disparity_share,
         near_disparity_roughness_px=settings.near_disparity_roughness_px)}[settings.matcher]
@@ -153,6 +153,12 @@ def test_the_downscaled_spread_limit_reaches_the_consensus():
     assert built.max_spread_downscaled_px == 3.5 and built.describe()["max_spread_downscaled_px"] == 3.5
     assert built.max_spread_px == 2.0
     assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).max_spread_downscaled_px == 6.0
+
+
+def test_the_near_spread_limit_reaches_the_consensus():
+    built = build_matcher(MatchingSettings(max_spread_near_px=4.5), WINDOW_PX, network=sttr_tiny())
+    assert built.max_spread_near_px == 4.5 and built.describe()["max_spread_near_px"] == 4.5
+    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).max_spread_near_px == 6.0
 
 
 def test_settings_no_run_can_use_fail_before_any_weights_load():

@@ -185,7 +185,8 @@ def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
     sgbm_d[:, :4] = np.nan  # ... where it answers (columns 4-7)
     spread = np.zeros((8, 8), np.float32)
     spread[:4, :] = 1.5  # rows 0-3: the sizes disagree
-    consensus = ConsensusMatcher(None, None, max_spread_px=1.0)
+    # On a frame 8 px wide every disparity would be near (and there the sizes may spread 6 px).
+    consensus = ConsensusMatcher(None, None, max_spread_px=1.0, near_disparity_share=0)
     out = consensus.combine(_result(sttr_d, spread_px=spread), _result(sgbm_d))
     conf = out.confidence
     np.testing.assert_array_equal(out.disparity_px[:, 4:], 13.0)
@@ -209,14 +210,16 @@ def test_consensus_counts_sttr_as_rough_where_its_sizes_disagree():
 def test_the_spread_limit_of_a_downscaled_sttr_is_its_own():
     """Sizes 8 px of the pair apart on a flat map that SGBM leaves to STTR: at the pair's size (k = 1)
     that is beyond max_spread_px (2), so STTR is untrusted; at half size (k = 2) it is 4 px at STTR's
-    working size, within max_spread_downscaled_px (6) but not within 3."""
+    working size, within max_spread_downscaled_px (6) but not within 3. (No pixel is near: on a
+    frame 8 px wide every one would be.)"""
     flat = np.full((8, 8), 10.0, np.float32)
     silent = _result(np.full((8, 8), np.nan, np.float32))
     spread = np.full((8, 8), 8.0, np.float32)
-    consensus = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=6.0)
+    consensus = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=6.0, near_disparity_share=0)
     full = consensus.combine(_result(flat, spread_px=spread), silent)
     half = consensus.combine(_result(flat, spread_px=spread, downscale=2), silent)
-    tighter = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=3.0).combine(
+    tighter = ConsensusMatcher(None, None, max_spread_px=2.0, max_spread_downscaled_px=3.0,
+                               near_disparity_share=0).combine(
         _result(flat, spread_px=spread, downscale=2), silent)
     rule = np.array(RULES, dtype=object)
     assert (rule[full.rule] == "sttr_rough").all() and (full.confidence == 0).all()
@@ -224,6 +227,33 @@ def test_the_spread_limit_of_a_downscaled_sttr_is_its_own():
     assert (rule[tighter.rule] == "sttr_rough").all()
     with pytest.raises(ValueError, match="max_spread_downscaled_px"):
         ConsensusMatcher(None, None, max_spread_downscaled_px=-1)
+
+
+def test_near_pixels_have_a_spread_limit_of_their_own_at_every_size():
+    """A plane from 2 to 11.9 px across a frame 100 px wide, SGBM silent, the sizes 4 px apart: at
+    the pair's size the pixels from 6.5 px (6.5 % of the width: near) on are within the near limit
+    (6 px), the others beyond max_spread_px (2); a near limit of 3 px, or no near pixels (share 0),
+    leaves every pixel rough; at half size 4 px of the pair are 2 px at STTR's working size, within
+    every limit."""
+    xs = np.mgrid[0:16, 0:100][1].astype(np.float32)
+    plane = (2.0 + 0.1 * xs).astype(np.float32)
+    silent = _result(np.full(plane.shape, np.nan, np.float32))
+    spread = np.full(plane.shape, 4.0, np.float32)
+    near = plane >= near_tissue_disparity_px(100)
+    assert near[:, 45:].all() and not near[:, :45].any()
+
+    def trusted(k: int = 1, **settings) -> np.ndarray:
+        consensus = ConsensusMatcher(None, None, sttr_offset="none", **settings)
+        return consensus.combine(_result(plane, spread_px=spread, downscale=k), silent).confidence > 0
+
+    np.testing.assert_array_equal(trusted(), near)
+    assert not trusted(max_spread_near_px=3.0).any() and not trusted(near_disparity_share=0).any()
+    assert trusted(k=2, max_spread_near_px=3.0).all()
+    # Near pixels keep the larger limit: the near one never tightens the downscaled one.
+    assert trusted(k=2, max_spread_downscaled_px=1.0, max_spread_near_px=0.5).sum() == 0
+    assert trusted(k=2, max_spread_downscaled_px=1.0).sum() == near.sum()
+    with pytest.raises(ValueError, match="max_spread_near_px"):
+        ConsensusMatcher(None, None, max_spread_near_px=-1)
 
 
 def test_consensus_reads_the_working_size_and_the_spread_from_sttrs_result():
@@ -237,7 +267,8 @@ def test_consensus_reads_the_working_size_and_the_spread_from_sttrs_result():
     left = right = np.zeros((8, 8, 3), np.uint8)
     for k in (1, 2):
         sttr = _result(sttr_d, spread_px=spread, downscale=k)
-        out = ConsensusMatcher(Given(sttr), Given(_result(sgbm_d)), sttr_offset="none").match(left, right)
+        out = ConsensusMatcher(Given(sttr), Given(_result(sgbm_d)), sttr_offset="none",
+                               near_disparity_share=0).match(left, right)  # 8 px wide: every pixel near
         w = 1.0 / (1.0 + k * k)
         np.testing.assert_allclose(out.disparity_px[:, 4:], w * 10.0 + (1 - w) * 11.0, atol=1e-6)
         np.testing.assert_array_equal(out.disparity_px[:, :4], 10.0)
@@ -956,7 +987,8 @@ def test_the_downscaled_spread_limit_decides_whether_the_working_size_steps_down
     pair = np.zeros((16, 24, 3), np.uint8)
     stays, _, _, _ = _choice(base_spread=8.0)
     stays.match(pair, pair)
-    steps, _, _, _ = _choice(base_spread=8.0, max_spread_downscaled_px=2.0)
+    # (No pixel near: on a frame 24 px wide each would be, and there the sizes may spread 6 px.)
+    steps, _, _, _ = _choice(base_spread=8.0, max_spread_downscaled_px=2.0, near_disparity_share=0)
     steps.match(pair, pair)
     assert stays.chose_coarser is False and steps.chose_coarser is True
 

@@ -84,6 +84,7 @@ def test_the_manifest_fills_the_groups_and_names_a_wrong_key(tmp_path):
 @pytest.mark.parametrize("values, flag", [
     ({"agreement_px": 0}, "--agreement"), ({"max_roughness_px": -1}, "--max-roughness"),
     ({"max_spread_px": -0.5}, "--max-spread"), ({"max_spread_downscaled_px": -1}, "--max-spread-downscaled"),
+    ({"max_spread_near_px": -1}, "--max-spread-near"),
     ({"sttr_refine": -1}, "--sttr-refine"),
     ({"sttr_refine": 1.5}, "--sttr-refine"), ({"sttr_scales": "2"}, "--sttr-scales"),
     ({"matcher": "raft"}, "--matcher"), ({"stride": 0}, "--stride"), ({"min_confidence": 2.0}, "--min-confidence"),
@@ -184,7 +185,11 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
      [{"max_spread_downscaled_px": 3.0}, {"sttr_scales": 1}], ("--max-spread-downscaled", "--sttr-scales 1")),
     ({"sttr_max_width": 0, "max_spread_downscaled_px": 3.0}, [{"sttr_max_width": 0}],
      ("--max-spread-downscaled", "--sttr-max-width 0")),
-], ids=["near-conflict-fixed-size", "near-disparity-share-0", "spread-one-size", "spread-never-downscaled"])
+    ({"sttr_scales": 1, "max_spread_near_px": 3.0}, [{"max_spread_near_px": 3.0}], ("--max-spread-near", "--sttr-scales 1")),
+    ({"near_disparity_share": 0, "max_spread_near_px": 3.0}, [{"near_disparity_share": 0}],
+     ("--max-spread-near", "--near-disparity-share")),
+], ids=["near-conflict-fixed-size", "near-disparity-share-0", "spread-one-size", "spread-never-downscaled",
+        "near-spread-one-size", "near-spread-share-0"])
 def test_a_consensus_setting_that_can_never_act_is_warned_about(caplog, inert, quiet, words):
     import logging
 
@@ -199,6 +204,8 @@ def test_a_consensus_setting_that_can_never_act_is_warned_about(caplog, inert, q
 def test_a_downscaled_spread_limit_where_nothing_is_downscaled_leaves_the_fingerprint():
     assert "max_spread_downscaled_px" not in ReconstructSettings.from_values(sttr_max_width=0).fingerprint()["matching"]
     assert "max_spread_downscaled_px" in ReconstructSettings().fingerprint()["matching"]
+    assert "max_spread_near_px" not in ReconstructSettings.from_values(near_disparity_share=0).fingerprint()["matching"]
+    assert "max_spread_near_px" in ReconstructSettings().fingerprint()["matching"]
 
 
 def test_a_finished_run_is_taken_only_with_this_format_these_settings_and_frames(tmp_path):

@@ -27,8 +27,9 @@ Smooth means that the disparity in the ``roughness_window`` around the pixel lie
 the median of several sizes (:attr:`MatchResult.spread_px`, set by
 :class:`~endostereo.matching.multiscale.MultiScaleMatcher`), that the sizes' answers there lie
 within ``max_spread_px`` of each other (``max_spread_downscaled_px`` where STTR matched the pair
-downscaled, both at STTR's working size): the sizes disagree where the network guesses (untextured
-areas, depth edges), and there its median can be smooth and wrong. The disparity compared with
+downscaled, at least ``max_spread_near_px`` at near pixels, :func:`near_tissue_disparity_px`; all
+at STTR's working size): the sizes disagree where the network guesses (untextured areas, depth
+edges), and there its median can be smooth and wrong. The disparity compared with
 SGBM's is STTR's result as given (by default the median refined near its depth edges,
 :class:`~endostereo.matching.refine.EdgeRefinedMatcher`, which keeps the spread and the working
 size). The occlusion probability is STTR's (its occlusion output is the better one), and so is the
@@ -79,6 +80,11 @@ DEFAULT_MAX_SPREAD_PX = 2.0
 #: ``--sttr-max-width``), px at STTR's working size: there the sizes spread further on surfaces they
 #: match well, which the tighter limit would leave untrusted (docs/reconstruct.md, "Decisions").
 DEFAULT_MAX_SPREAD_DOWNSCALED_PX = 6.0
+#: At near pixels (STTR's disparity at least ``near_disparity_share`` of the frame's width,
+#: :func:`near_tissue_disparity_px`) the limit is at least this, px at STTR's working size, at
+#: every working size: near tissue's large disparities spread the sizes' answers further on
+#: surfaces they match well (docs/reconstruct.md, "Decisions").
+DEFAULT_MAX_SPREAD_NEAR_PX = 6.0
 #: Near tissue (the working size stepped down, :attr:`ConsensusMatcher.coarser_steps` > 0), where the
 #: two disagree and STTR's disparity lies within this of a plane around the pixel (RMS, px at the
 #: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
@@ -146,6 +152,9 @@ class ConsensusMatcher:
             disparities at which it still counts as smooth, px at STTR's working size.
         max_spread_downscaled_px: that limit where STTR matched the pair downscaled
             (``downscale`` k > 1), px at STTR's working size.
+        max_spread_near_px: at near pixels (STTR's disparity at least
+            :func:`near_tissue_disparity_px` of ``near_disparity_share``) the limit is at least
+            this, px at STTR's working size, at every working size.
         agreed: the disparity kept where the two agree: "local" (their mean weighted by the
             inverse of each one's local variance, :func:`local_sttr_weight`), "mean" (weighted by
             the working sizes alone, j^2 : k^2 for STTR at 1/k and SGBM at 1/j) or "sgbm" (SGBM's sub-pixel value, STTR only
@@ -181,7 +190,8 @@ class ConsensusMatcher:
                  max_roughness_px: float = DEFAULT_MAX_ROUGHNESS_PX,
                  roughness_window: int = DEFAULT_ROUGHNESS_WINDOW,
                  max_spread_px: float = DEFAULT_MAX_SPREAD_PX,
-                 max_spread_downscaled_px: float = DEFAULT_MAX_SPREAD_DOWNSCALED_PX, agreed: str = DEFAULT_AGREED,
+                 max_spread_downscaled_px: float = DEFAULT_MAX_SPREAD_DOWNSCALED_PX,
+                 max_spread_near_px: float = DEFAULT_MAX_SPREAD_NEAR_PX, agreed: str = DEFAULT_AGREED,
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
                  sttr_coarser: Matcher | Sequence[Matcher] | None = None,
                  size_margin: float = DEFAULT_SIZE_MARGIN,
@@ -204,6 +214,8 @@ class ConsensusMatcher:
             raise ValueError(f"max_spread_px must be >= 0, got {max_spread_px}")
         if not max_spread_downscaled_px >= 0:
             raise ValueError(f"max_spread_downscaled_px must be >= 0, got {max_spread_downscaled_px}")
+        if not max_spread_near_px >= 0:
+            raise ValueError(f"max_spread_near_px must be >= 0, got {max_spread_near_px}")
         if not near_conflict_roughness_px >= 0:
             raise ValueError(f"near_conflict_roughness_px must be >= 0, got {near_conflict_roughness_px}")
         if not 0 <= near_disparity_share < 1:
@@ -217,6 +229,7 @@ class ConsensusMatcher:
         self.roughness_window = int(roughness_window)
         self.max_spread_px = float(max_spread_px)
         self.max_spread_downscaled_px = float(max_spread_downscaled_px)
+        self.max_spread_near_px = float(max_spread_near_px)
         self.near_conflict_roughness_px = float(near_conflict_roughness_px)
         self.near_disparity_share = float(near_disparity_share)
         self.near_disparity_roughness_px = float(near_disparity_roughness_px)
@@ -245,6 +258,7 @@ class ConsensusMatcher:
         return {"name": self.name, "agreement_px": self.agreement_px, "max_roughness_px": self.max_roughness_px,
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
                 "max_spread_downscaled_px": self.max_spread_downscaled_px,
+                "max_spread_near_px": self.max_spread_near_px,
                 "near_conflict_roughness_px": self.near_conflict_roughness_px,
                 "near_disparity_share": self.near_disparity_share,
                 "near_disparity_roughness_px": self.near_disparity_roughness_px,
@@ -267,7 +281,8 @@ class ConsensusMatcher:
         agreement limit is :func:`agreement_limit_px`. ``sttr.spread_px``: how far apart STTR's answers at
         its several sizes lie, px of the pair (None: one size, no spread rule);
         ``max_spread_px`` applies to it at STTR's working size (spread / k; ``max_spread_downscaled_px``
-        at k > 1). With
+        at k > 1; at least ``max_spread_near_px`` where STTR's disparity is at least
+        :func:`near_tissue_disparity_px`, whatever ``near_disparity`` says). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
         every rule (and the value kept) sees the shifted disparity; the result's
         ``sttr_offset_px`` is that shift (None with ``"none"``). ``conflict_roughness_px`` > 0:
@@ -294,6 +309,10 @@ class ConsensusMatcher:
             smooth = sttr_residual <= self.max_roughness_px
             if sttr.spread_px is not None:
                 max_spread_px = self.max_spread_px if k == 1 else self.max_spread_downscaled_px
+                if self.max_spread_near_px > max_spread_px:
+                    near = d_sttr >= near_tissue_disparity_px(d_sttr.shape[1], self.near_disparity_share)
+                    max_spread_px = np.where(near, np.float32(self.max_spread_near_px),
+                                             np.float32(max_spread_px))
                 smooth &= sttr.spread_px <= max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
         # SGBM's value wherever it answers, else STTR's; then, with "mean", the mean where the two agree.

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_DOWNSCALED_PX,
-    DEFAULT_MAX_SPREAD_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX,
-    DEFAULT_NEAR_DISPARITY_SHARE,
+    DEFAULT_MAX_SPREAD_NEAR_PX, DEFAULT_MAX_SPREAD_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX,
+    DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_SHARE,
     DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
     SGBM_WINDOWS, STTR_OFFSETS, STTR_WORKING_SIZES,
 )
@@ -50,7 +50,7 @@ CONSENSUS_REFINE_ROUNDS = 1
 _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "sttr_refine")
 _SGBM_FIELDS = ("sgbm_block_size", "sgbm_max_width")
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
-                     "max_spread_downscaled_px",
+                     "max_spread_downscaled_px", "max_spread_near_px",
                      "near_conflict_roughness_px", "near_disparity_share", "near_disparity_roughness_px",
                      "sgbm_window")
 
@@ -134,6 +134,11 @@ class MatchingSettings:
         DEFAULT_MAX_SPREAD_DOWNSCALED_PX, "--max-spread-downscaled", type=float, metavar="PX",
         help="sttr+sgbm: that limit where STTR matches the pair downscaled (pairs wider than --sttr-max-width), "
              "px at STTR's working size; its sizes spread further there on surfaces they match well")
+    max_spread_near_px: float = option(
+        DEFAULT_MAX_SPREAD_NEAR_PX, "--max-spread-near", type=float, metavar="PX",
+        help="sttr+sgbm: at near pixels (STTR's disparity at least --near-disparity-share of the frame's width) that "
+             "limit is at least PX, px at STTR's working size, at every size: near tissue's large disparities spread "
+             "the sizes further on surfaces they match well")
     near_conflict_roughness_px: float = option(
         DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, "--near-conflict-roughness", type=float, metavar="PX",
         help="sttr+sgbm, once the working size stepped down for near tissue (--sttr-working-size auto): where the "
@@ -195,15 +200,18 @@ class MatchingSettings:
     def inert(self) -> dict[str, str]:
         """The consensus's fields that the other settings leave nothing to act on, each with why:
         the spread rule compares STTR's sizes (none to compare with one; its downscaled limit acts only
-        where STTR matches downscaled, never with ``sttr_max_width`` 0), the near-tissue conflict
-        rule acts once the working size steps down (never with a fixed one), the near-disparity rule's
-        roughness where its share is 0."""
+        where STTR matches downscaled, never with ``sttr_max_width`` 0; its near limit only at near
+        pixels, none with a near-disparity share of 0), the near-tissue conflict rule acts once the
+        working size steps down (never with a fixed one), the near-disparity rule's roughness where
+        its share is 0."""
         why = {}
         if len(self.sttr_scales) == 1:
             why["max_spread_px"] = (f"--max-spread compares STTR's sizes; with --sttr-scales {self.sttr_scales[0]:g} "
                                     "there is one, so it does nothing")
             why["max_spread_downscaled_px"] = (f"--max-spread-downscaled compares STTR's sizes; with --sttr-scales "
                                                f"{self.sttr_scales[0]:g} there is one, so it does nothing")
+            why["max_spread_near_px"] = (f"--max-spread-near compares STTR's sizes; with --sttr-scales "
+                                         f"{self.sttr_scales[0]:g} there is one, so it does nothing")
         elif self.sttr_max_width == 0:
             why["max_spread_downscaled_px"] = ("--max-spread-downscaled applies where STTR matches a pair downscaled; "
                                                "with --sttr-max-width 0 it never does, so it does nothing")
@@ -214,6 +222,9 @@ class MatchingSettings:
         if self.near_disparity_share == 0:
             why["near_disparity_roughness_px"] = ("--near-disparity-roughness applies where --near-disparity-share "
                                                   "marks a pixel near; with 0 none is, so it does nothing")
+            if len(self.sttr_scales) > 1:
+                why["max_spread_near_px"] = ("--max-spread-near applies where --near-disparity-share marks a pixel "
+                                             "near; with 0 none is, so it does nothing")
         return why
 
     def consensus_parameters(self) -> dict:
@@ -283,6 +294,8 @@ class MatchingSettings:
         require(self.max_spread_px >= 0, f"{flag('max_spread_px')} must be >= 0 px, got {self.max_spread_px}")
         require(self.max_spread_downscaled_px >= 0,
                 f"{flag('max_spread_downscaled_px')} must be >= 0 px, got {self.max_spread_downscaled_px}")
+        require(self.max_spread_near_px >= 0,
+                f"{flag('max_spread_near_px')} must be >= 0 px, got {self.max_spread_near_px}")
         require(self.near_conflict_roughness_px >= 0,
                 f"{flag('near_conflict_roughness_px')} must be >= 0 px, got {self.near_conflict_roughness_px}")
         require(0 <= self.near_disparity_share < 1,
