@@ -249,9 +249,10 @@ def test_near_pixels_have_a_spread_limit_of_their_own_at_every_size():
     np.testing.assert_array_equal(trusted(), near)
     assert not trusted(max_spread_near_px=3.0).any() and not trusted(near_disparity_share=0).any()
     assert trusted(k=2, max_spread_near_px=3.0).all()
-    # Near pixels keep the larger limit: the near one never tightens the downscaled one.
-    assert trusted(k=2, max_spread_downscaled_px=1.0, max_spread_near_px=0.5).sum() == 0
-    assert trusted(k=2, max_spread_downscaled_px=1.0).sum() == near.sum()
+    # The near limit is a least limit: below the size's own (6 px downscaled, 5 px given at full
+    # size) it leaves every pixel trusted; above it, it trusts the near pixels alone.
+    assert trusted(k=2, max_spread_near_px=0.5).all() and trusted(max_spread_px=5.0, max_spread_near_px=3.0).all()
+    np.testing.assert_array_equal(trusted(k=2, max_spread_downscaled_px=1.0), near)
     with pytest.raises(ValueError, match="max_spread_near_px"):
         ConsensusMatcher(None, None, max_spread_near_px=-1)
 
