@@ -297,6 +297,7 @@ class ConsensusMatcher:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
         agreement = agreement_limit_px(self.agreement_px, k, sgbm.downscale)
+        near_px = near_tissue_disparity_px(d_sttr.shape[1], self.near_disparity_share)  # inf: no pixel is near
         with np.errstate(invalid="ignore"):
             sgbm_answers = np.isfinite(d_sgbm) & ~(sgbm.occlusion_prob > 0.5)
             sgbm_kept = np.where(sgbm_answers, d_sgbm, np.nan)  # its answers alone, NaN elsewhere
@@ -310,8 +311,7 @@ class ConsensusMatcher:
             if sttr.spread_px is not None:
                 max_spread_px = self.max_spread_px if k == 1 else self.max_spread_downscaled_px
                 if self.max_spread_near_px > max_spread_px:
-                    near = d_sttr >= near_tissue_disparity_px(d_sttr.shape[1], self.near_disparity_share)
-                    max_spread_px = np.where(near, np.float32(self.max_spread_near_px),
+                    max_spread_px = np.where(d_sttr >= near_px, np.float32(self.max_spread_near_px),
                                              np.float32(max_spread_px))
                 smooth &= sttr.spread_px <= max_spread_px * k
         sttr_answers = np.isfinite(d_sttr)
@@ -335,8 +335,7 @@ class ConsensusMatcher:
         near_wins = np.zeros_like(conflict)
         if near_disparity and self.near_disparity_share > 0:
             with np.errstate(invalid="ignore"):
-                near_wins = conflict & (sttr_residual <= self.near_disparity_roughness_px) & (
-                    d_sttr >= near_tissue_disparity_px(d_sttr.shape[1], self.near_disparity_share))
+                near_wins = conflict & (sttr_residual <= self.near_disparity_roughness_px) & (d_sttr >= near_px)
             disparity[near_wins] = d_sttr[near_wins]
             conflict &= ~near_wins
         sttr_alone = ~sgbm_answers & sttr_answers
