@@ -1,7 +1,7 @@
 """The instrument segmenter on real frames that come with a data set's own instrument masks.
 
     python3 benchmarks/instruments_masks.py --set NAME FRAMES_DIR MASKS_DIR VALUES [--set ...]
-        [--segmenter default|FILE] [--results-name instruments_masks]
+        [--segmenter default|FILE] [--segmenter-prior PRIOR ...] [--results-name instruments_masks]
 
 Each ``--set`` is one folder of frames and one of their masks, paired by the last number in each file
 name (``frame_561_endo.png`` and ``frame_561_endo_watershed_mask.png``; ``video01_000012_frame.png``
@@ -12,7 +12,7 @@ mask, or a mask of another size, is refused, naming the file.
 
 Every frame is segmented whole, as ``reconstruct`` hands the segmenter a left frame, with the
 segmenter's default prior (and with it taking the frame's border alone as the border, not a field
-stop's edge) and with none; pooled over each set's pixels: IoU, recall and tissue wrong, the share
+stop's edge) and with none (``--segmenter-prior``: rows for other priors too); pooled over each set's pixels: IoU, recall and tissue wrong, the share
 of the view's other pixels masked (the black beyond a field stop is left out of that share, and a
 mask pixel there counts as wrong). The frames used for docs/instruments.md are public samples of
 cholecystectomy data sets that their repositories ship (docs/instruments.md, "Laparoscopic frames
@@ -29,7 +29,7 @@ import numpy as np
 
 from endostereo.errors import InputError
 from endostereo.instruments.masks import instrument_pixels
-from endostereo.instruments.priors import DEFAULT_PRIOR
+from endostereo.instruments.priors import DEFAULT_PRIOR, PRIORS
 from endostereo.instruments.segmenter import InstrumentSegmenter
 from endostereo.instruments.view import field_stop
 from endostereo.io.images import read_rgb
@@ -38,6 +38,11 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: The rows of each set: label, the segmenter's prior, whether the field stop's edge is its border.
 ROWS = ((DEFAULT_PRIOR, DEFAULT_PRIOR, True), (f"{DEFAULT_PRIOR}, the frame's border alone", DEFAULT_PRIOR, False),
         ("none", "none", True))
+
+
+def rows(priors: list[str]) -> list[tuple[str, str, bool]]:
+    """:data:`ROWS`, then a row (the field stop's edge as border) for each of ``priors`` not in them."""
+    return list(ROWS) + [(p, p, True) for p in priors if p not in {row[1] for row in ROWS}]
 
 
 def _number(path: Path) -> int | None:
@@ -122,12 +127,14 @@ def main() -> None:
                         metavar=("NAME", "FRAMES_DIR", "MASKS_DIR", "VALUES"),
                         help="a set of frames and their masks; VALUES: nonzero, or the instrument class ids (repeatable)")
     parser.add_argument("--segmenter", default="default", metavar="default|FILE")
+    parser.add_argument("--segmenter-prior", nargs="+", default=[], choices=PRIORS, metavar="PRIOR",
+                        help=f"more priors to score, a row each ({', '.join(PRIORS)})")
     args = parser.parse_args()
     print("\nThe instrument segmenter on real frames with their data sets' masks (report set)")
     print(" | ".join(f"{c:>18}" for c in ("set", "frames", "prior", "IoU", "recall", "tissue wrong")))
     for name, frames_dir, masks_dir, values in args.set:
         pairs = read_set(Path(frames_dir), Path(masks_dir), _values(values))
-        for label, prior, field_stop in ROWS:
+        for label, prior, field_stop in rows(args.segmenter_prior):
             s = scores(InstrumentSegmenter.load(args.segmenter, prior=prior, field_stop=field_stop), pairs)
             print(" | ".join(f"{c:>18}" for c in (name, len(pairs), label,
                                                   *(f"{s[k]:.4f}" for k in ("IoU", "recall", "tissue wrong")))))

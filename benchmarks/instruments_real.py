@@ -28,8 +28,9 @@ of the per-frame table and of ``--picture`` (a row per PICTURE_FRAMES frame: the
 the labelled outline in green, the mask over the frame in blue).
 
 The segmenter's own priors for its unsure pixels (:mod:`endostereo.instruments.priors`), their
-parameters chosen on the tuning half over PRIOR_GRID (the best pooled IoU, and the best among those
-masking at most MAX_TISSUE_WRONG of its tissue), and the defaults, are scored on the tuning half, the
+parameters chosen on the tuning half over PRIOR_GRID (the colour prior over COLOUR_GRID; the best
+pooled IoU, and the best among those masking at most MAX_TISSUE_WRONG of its tissue), and the
+defaults, are scored on the tuning half, the
 held-out half (the honest figure) and all frames. ``--segmenter-prior`` sets the prior of the
 per-frame table (default: the segmenter's, DEFAULT_PRIOR).
 
@@ -56,9 +57,9 @@ import numpy as np
 
 from endostereo.errors import InputError
 from endostereo.instruments.depth_prior import relative_disparity
-from endostereo.instruments.priors import (ALL_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, IMAGE_PART, PRIORS, PriorParameters,
-                                           apply_prior, border_regions, default_parameters, depth_step, image_prior,
-                                           saturation)
+from endostereo.instruments.priors import (ALL_PRIORS, COLOUR_PRIORS, DEFAULT_PRIOR, DEPTH_PRIORS, IMAGE_PART, PRIORS,
+                                           PriorParameters, apply_prior, border_regions, default_parameters, depth_step,
+                                           image_prior, saturation)
 from endostereo.instruments.real_labels import (DEFAULT_LABELS, find_frames, load_labels, rasterise,  # noqa: F401
                                                 tuning_half)
 from endostereo.instruments.view import field_stop
@@ -187,8 +188,9 @@ def tune_segmenter_priors(frames: list[dict], max_tissue_wrong: float | None = N
     best: dict[str, PriorParameters] = {"none": PriorParameters()}
     for prior in PRIORS[1:]:
         keys = parameter_keys(prior)
+        grid = COLOUR_GRID if prior in COLOUR_PRIORS else PRIOR_GRID
         scored = []
-        for values in itertools.product(*(PRIOR_GRID[k] for k in keys)):
+        for values in itertools.product(*(grid[k] for k in keys)):
             params = PriorParameters(**dict(zip(keys, values)))
             total = sum((score(segmenter_mask(f, prior, params), f["truth"], f["ignore"]) for f in frames), Counts())
             scored.append((total, params))
@@ -203,6 +205,12 @@ def _best(scored: list[tuple[Counts, PriorParameters]], max_tissue_wrong: float 
     return max(allowed, key=lambda item: item[0].iou or 0.0)[1]
 
 
+#: The colour prior's own parameters (PriorParameters fields).
+COLOUR_KEYS = ("colour_seed_saturation_max", "colour_tissue_saturation_min")
+#: The grid the colour prior is tuned over: its saturation part on fewer values than PRIOR_GRID
+#: (each is tried with every colour setting: GrabCut takes about 0.1 s a frame), its own in full.
+COLOUR_GRID = {"unsure_probability": (0.05, 0.3), "saturation_max": (64, 128), "region_saturation_max": (32, 48),
+               "colour_seed_saturation_max": (32, 40, 48, 56), "colour_tissue_saturation_min": (64, 80, 96)}
 #: The depth priors' own parameters (PriorParameters fields).
 DEPTH_KEYS = ("near_disparity_px", "near_saturation_max", "tissue_window", "tissue_percentile")
 #: The grid the depth priors are tuned over: the saturation part of ``saturation+regions+depth`` on
@@ -216,7 +224,11 @@ def parameter_keys(prior: str) -> tuple[str, ...]:
     """The PriorParameters fields ``prior`` uses."""
     image = {"none": (), "saturation": ("unsure_probability", "saturation_max"),
              "saturation+regions": ("unsure_probability", "saturation_max", "region_saturation_max")}
-    return image[prior] if prior in image else image[IMAGE_PART[prior]] + DEPTH_KEYS
+    if prior in image:
+        return image[prior]
+    if prior in COLOUR_PRIORS:
+        return image[COLOUR_PRIORS[prior]] + COLOUR_KEYS
+    return image[IMAGE_PART[prior]] + DEPTH_KEYS
 
 
 def _relative(frame: dict, params: PriorParameters) -> np.ndarray:
@@ -348,15 +360,16 @@ def prior_choices(tuning: list[dict], with_depth: bool) -> list[tuple[str, str, 
 
 def result_figures(frames: dict[str, dict], label: str, total: Counts, per_frame: list[dict], held_rows: list[dict],
                    prior_rows: list[dict], with_depth: bool) -> dict:
-    """The figures the result keeps. Without depth: the per-frame mask pooled and per frame, the
-    held-out table and every prior's choice. With depth only what depth adds (the rest repeats the
-    result without it): the default prior's row beside the depth priors' rows, and each frame's IoU
+    """The figures the result keeps. Without depth: the per-frame mask's IoU per frame and its
+    figures pooled over all frames (one line), the held-out table and every prior's choice. With
+    depth only what depth adds (the rest repeats the result without it): the default prior's row beside the depth priors' rows, and each frame's IoU
     with ``saturation+regions+depth`` at its defaults."""
     if not with_depth:
         ious = ", ".join(f"{r['frame'].split('.')[0]} {r['IoU']:.2f}" if r["IoU"] is not None else f"{r['frame']} -"
                          for r in per_frame)
-        return {"all frames, pooled": [{"mask": label, **total.figures()}], "held-out half": held_rows,
-                "the segmenter's priors, by half": prior_rows, f"{label}, IoU per frame": ious}
+        pooled = ", ".join(f"{k} {_fmt(v, percent=k == 'tissue wrong')}" for k, v in total.figures().items())
+        return {"held-out half": held_rows, "the segmenter's priors, by half": prior_rows,
+                f"{label}, IoU per frame": f"{ious}; all frames pooled: {pooled}"}
     prior = "saturation+regions+depth"
     rows = [r for r in prior_rows if r["prior"] in DEPTH_PRIORS
             or (r["prior"] == DEFAULT_PRIOR and "the defaults" in r["chosen by"])]

@@ -171,6 +171,58 @@ def test_the_regions_prior_adds_grey_border_regions_the_mask_touches():
     assert mask[9, 9] and mask.sum() == 30 + 1  # the inside grey square is not a border region
 
 
+def _shaft_over_pink_tissue():
+    """A 120 x 160 frame of noisy pink tissue (HSV saturation about 107: under the saturation prior's
+    128, over the tissue rule's 76) with a grey shaft from the left border (rows 50-69, columns
+    0-99, saturation about 23). Returns (rgb, shaft)."""
+    rng = np.random.default_rng(0)
+    rgb = np.empty((120, 160, 3), np.float32)
+    rgb[:] = (215, 135, 125)
+    shaft = np.zeros((120, 160), bool)
+    shaft[50:70, 0:100] = True
+    rgb[shaft] = (70, 72, 76)
+    return np.clip(rgb + rng.normal(0, 3, rgb.shape), 0, 255).astype(np.uint8), shaft
+
+
+def test_the_colour_prior_keeps_the_shaft_and_drops_the_unsure_tissue_around_it():
+    from endostereo.instruments.priors import apply_prior, default_parameters
+
+    rgb, shaft = _shaft_over_pink_tissue()
+    prob = np.zeros((120, 160), np.float32)
+    prob[40:80, 60:100] = 0.4  # unsure over the shaft's end and the tissue beside it
+    prob[55:65, 80:100] = 0.9  # sure on the end's core
+    params = default_parameters("saturation+regions+colour")
+    regions = apply_prior("saturation+regions", prob, rgb, 0.5, params)
+    # The saturation prior takes the unsure pink tissue (saturation under 128) with the shaft.
+    assert regions[40:50, 60:100].all() and regions[70:80, 60:100].all()
+    colour = apply_prior("saturation+regions+colour", prob, rgb, 0.5, params)
+    # Its colours are the rest of the tissue's: the colour model gives it back, and keeps the whole shaft.
+    assert np.array_equal(colour, shaft)
+    assert np.array_equal(apply_prior("saturation+regions+colour", prob, rgb, 0.5, params), colour)  # repeatable
+
+
+def test_the_colour_prior_finds_a_grey_shaft_from_the_border_the_network_missed():
+    from endostereo.instruments.priors import apply_prior, default_parameters
+    from endostereo.instruments.view import FieldStop
+
+    rgb, shaft = _shaft_over_pink_tissue()
+    nothing = np.zeros((120, 160), np.float32)
+    params = default_parameters("saturation+regions+colour")
+    assert not apply_prior("saturation+regions", nothing, rgb, 0.5, params).any()
+    assert np.array_equal(apply_prior("saturation+regions+colour", nothing, rgb, 0.5, params), shaft)
+    # A field stop's outside is never masked, and its edge is the border the shaft must reach.
+    outside = np.zeros((120, 160), bool)
+    outside[:, :10] = True
+    edge = np.zeros((120, 160), bool)
+    edge[:, 10] = True
+    rgb[outside] = 0
+    mask = apply_prior("saturation+regions+colour", nothing, rgb, 0.5, params, stop=FieldStop(outside, edge))
+    assert np.array_equal(mask, shaft & ~outside)
+    # Without any unsaturated region from the border the mask stays empty.
+    assert not apply_prior("saturation+regions+colour", nothing, np.full_like(rgb, (215, 135, 125)), 0.5,
+                           params).any()
+
+
 def test_a_wrist_joined_to_the_border_through_an_unsure_grey_shaft_is_kept(monkeypatch):
     image = np.full((48, 64, 3), (190, 70, 60), np.uint8)
     image[20:26, 0:40] = 90  # the grey shaft from the left border
@@ -193,6 +245,7 @@ def test_the_prior_setting_names_its_flag_and_keeps_old_fingerprints():
     assert InstrumentSettings().relevant()["instrument_prior"] == "saturation+regions"
     assert "instrument_prior" not in InstrumentSettings(instrument_prior="none").relevant()
     assert InstrumentSettings(instrument_prior="saturation").relevant()["instrument_prior"] == "saturation"
+    InstrumentSettings(instrument_prior="saturation+regions+colour").validate()  # offered: needs the frame alone
     assert "instrument_prior" not in InstrumentSettings(instrument_masks="off", instrument_prior="saturation").relevant()
     with pytest.raises(InputError, match="--instrument-prior must be one of none, saturation"):
         InstrumentSettings(instrument_prior="colour").validate()
@@ -289,13 +342,17 @@ def test_prior_parameters_name_what_is_wrong():
                                   ("tissue_window", 1.5, r"tissue_window must be a fraction .* \(0, 1\], got 1.5"),
                                   ("tissue_percentile", -1, r"tissue_percentile must be a number in \[0.0, 100.0\]"),
                                   ("unsure_probability", 2, "unsure_probability"),
-                                  ("near_saturation_max", "64", "near_saturation_max .* got '64'")):
+                                  ("near_saturation_max", "64", "near_saturation_max .* got '64'"),
+                                  ("colour_seed_saturation_max", 300, r"colour_seed_saturation_max must be a number "
+                                                                      r"in \[0, 256\], got 300"),
+                                  ("colour_tissue_saturation_min", -1, "colour_tissue_saturation_min")):
         with pytest.raises(ValueError, match=message):
             PriorParameters(**{field: value})
     # each depth prior has its own defaults; the image priors share PriorParameters'
     assert default_parameters("saturation+regions") == PriorParameters()
     assert default_parameters("saturation+regions+depth").region_saturation_max == 48
     assert default_parameters("depth").near_disparity_px == 15
+    assert default_parameters("saturation+regions+colour") == PriorParameters(region_saturation_max=48)
 
 
 def test_surgical_augmentation_adds_glints_and_red_but_keeps_the_size():

@@ -65,3 +65,10 @@ def test_scores_leave_the_black_beyond_a_field_stop_out_of_the_tissue():
     s = _bench().scores(Fixed(mask), [("f", rgb, truth)])
     assert s["recall"] == 1.0 and s["IoU"] == round(20 / 31, 4)
     assert s["tissue wrong"] == round(11 / (10 * 15 - 20), 4)  # the view's 150 pixels less the instrument
+
+
+def test_more_priors_add_a_row_each_after_the_default_ones():
+    bench = _bench()
+    assert bench.rows([]) == list(bench.ROWS)
+    extra = bench.rows(["saturation+regions+colour", "none", bench.DEFAULT_PRIOR])
+    assert extra == list(bench.ROWS) + [("saturation+regions+colour", "saturation+regions+colour", True)]

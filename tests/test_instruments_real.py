@@ -171,7 +171,7 @@ def test_the_segmenters_priors_are_tuned_to_join_an_unsure_grey_shaft():
     probability[10:14, 0:20] = 0.15  # unsure on the shaft: alone the segmenter misses it
     frame = {"rgb": rgb, "probability": probability, "truth": truth, "ignore": np.zeros_like(truth)}
     params = bench.tune_segmenter_priors([frame])
-    assert set(params) == {"none", "saturation", "saturation+regions"}
+    assert set(params) == {"none", "saturation", "saturation+regions", "saturation+regions+colour"}
     assert params["saturation"].unsure_probability <= 0.1  # 0.2 and 0.3 leave the shaft out
     whole = bench.score(bench.segmenter_mask(frame, "saturation", params["saturation"]), truth)
     assert whole.iou == 1.0

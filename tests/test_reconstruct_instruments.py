@@ -119,6 +119,19 @@ def test_auto_masks_find_the_instruments_and_reach_rerun(case):
     assert "SegmentationImage" in archetypes and "AnnotationContext" in archetypes
 
 
+def test_the_colour_prior_runs_through_reconstruct_and_is_recorded(case):
+    out = _run(case, "run-colour", instrument_prior="saturation+regions+colour")
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["instruments"]["instrument_prior"] == "saturation+regions+colour"
+    scores = []
+    for i in range(FRAMES):
+        mask = cv2.imread(str(out / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        truth = cv2.imread(str(case / "ground_truth" / "instrument" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        scores.append(np.logical_and(mask, truth).sum() / np.logical_or(mask, truth).sum())
+        assert not np.isfinite(read_exr(out / "depth" / f"{i:06d}.exr")[mask]).any()
+    assert np.mean(scores) > 0.6, scores  # the bar of the default prior's run above
+
+
 def test_resume_reads_the_masks_back(case, box_masks):
     out = case / "run-resume"
     settings = dict(instrument_masks=str(box_masks), rerun="save")

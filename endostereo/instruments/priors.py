@@ -10,6 +10,13 @@ a wrist joined to the border through its shaft is kept. Both then drop every mas
 median saturation is tissue's (``tissue_saturation_min``): a network that learned that real
 instruments are smooth can take smooth tissue for one, but not make it grey.
 
+Within one frame the instruments also look alike, and unlike its tissue: ``saturation+regions+colour``
+fits a colour model of each (:func:`colour_step`, OpenCV's GrabCut: Gaussian mixtures of the two
+and a graph cut that follows the frame's edges) to the mask of ``saturation+regions`` and to every
+unsaturated region from the border, and keeps what the model calls instrument, less the regions of
+tissue's saturation. An instrument the network misses is often such a region; the tissue the
+saturation prior took beside one leaves when its colours are the rest of the tissue's.
+
 Instruments are also the nearest surfaces. The depth priors (:data:`DEPTH_PRIORS`) need the frame's
 disparity and measure how much nearer than the tissue around it each pixel is
 (:mod:`endostereo.instruments.depth_prior`): after the image part (the network's mask for ``depth``,
@@ -32,12 +39,14 @@ from endostereo.instruments.depth_prior import relative_disparity
 from endostereo.instruments.view import FieldStop
 
 #: The priors that need the frame alone ("none": the network's mask alone); ``reconstruct`` offers these.
-PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions")
+PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions", "saturation+regions+colour")
 #: The priors that also need the frame's disparity (``InstrumentSegmenter.segment(rgb, disparity_px)``).
 DEPTH_PRIORS: tuple[str, ...] = ("depth", "saturation+regions+depth")
 ALL_PRIORS: tuple[str, ...] = PRIORS + DEPTH_PRIORS
 #: The image prior each depth prior starts from.
 IMAGE_PART = {"depth": "none", "saturation+regions+depth": "saturation+regions"}
+#: The prior the colour step (:func:`colour_step`) starts from.
+COLOUR_PRIORS = {"saturation+regions+colour": "saturation+regions"}
 #: The prior a segmenter uses unless told otherwise (docs/instruments.md, "Priors").
 DEFAULT_PRIOR = "saturation+regions"
 
@@ -65,6 +74,10 @@ class PriorParameters:
             least this is tissue and leaves the mask (image priors other than ``none``); 256:
             never. Between the labelled instruments' median saturations on the tuning half
             (at most 60) and its frames' tissue (at least 92): their midpoint.
+        colour_seed_saturation_max: HSV saturation below which the regions that reach the border
+            are taken as probable instrument by the colour step (``saturation+regions+colour``).
+        colour_tissue_saturation_min: HSV saturation from which a pixel outside the mask is
+            certain tissue to the colour step; the other pixels outside it are probable tissue.
     """
 
     unsure_probability: float = 0.3
@@ -75,11 +88,14 @@ class PriorParameters:
     tissue_window: float = 0.25
     tissue_percentile: float = 10.0
     tissue_saturation_min: int = 76
+    colour_seed_saturation_max: int = 32
+    colour_tissue_saturation_min: int = 96
 
     def __post_init__(self) -> None:
         for name, low, high in (("unsure_probability", 0.0, 1.0), ("saturation_max", 0, 256),
                                 ("region_saturation_max", 0, 256), ("near_saturation_max", 0, 256),
-                                ("tissue_saturation_min", 0, 256),
+                                ("tissue_saturation_min", 0, 256), ("colour_seed_saturation_max", 0, 256),
+                                ("colour_tissue_saturation_min", 0, 256),
                                 ("tissue_percentile", 0.0, 100.0)):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and low <= value <= high):
@@ -93,14 +109,16 @@ class PriorParameters:
                              f"got {self.tissue_window!r}")
 
 
-#: Per prior, its defaults where they are not :class:`PriorParameters`' own: the depth prior
-#: lets the saturation part take more pale pixels, as it removes those at tissue depth.
+#: Per prior, its defaults where they are not :class:`PriorParameters`' own: the depth and colour
+#: priors let the saturation part take more pale pixels, as they remove those at tissue depth or
+#: of tissue's colours.
 _DEFAULTS = {
     "depth": PriorParameters(near_disparity_px=15.0, near_saturation_max=64, tissue_window=0.25,
                              tissue_percentile=10.0),
     "saturation+regions+depth": PriorParameters(unsure_probability=0.02, saturation_max=64, region_saturation_max=48,
                                                 near_disparity_px=20.0, near_saturation_max=64, tissue_window=0.25,
                                                 tissue_percentile=10.0),
+    "saturation+regions+colour": PriorParameters(region_saturation_max=48),
 }
 
 
@@ -174,6 +192,61 @@ def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray | None, thr
     return mask if prior == "none" else drop_saturated_regions(mask, sat, params.tissue_saturation_min)
 
 
+#: The colour step works on the frame resized to this width (aspect kept), the width the network
+#: sees (:data:`~endostereo.instruments.segmenter.NETWORK_WIDTH_PX`): the masks hold no finer
+#: detail, and GrabCut's time grows with the pixels.
+COLOUR_WIDTH_PX = 320
+#: GrabCut's iterations (each refits both colour models and cuts again).
+COLOUR_ITERATIONS = 3
+
+
+def colour_step(mask: np.ndarray, probability: np.ndarray, image_rgb: np.ndarray, sat: np.ndarray,
+                threshold: float, params: PriorParameters, stop: FieldStop | None = None) -> np.ndarray:
+    """H x W bool ``mask`` decided again by a colour model of this frame's instruments and tissue.
+
+    GrabCut (:func:`cv2.grabCut`, initialised with a mask) fits a Gaussian mixture to each side and
+    cuts the frame between them along its edges. Its sides, on the frame at
+    :data:`COLOUR_WIDTH_PX` wide: certain instrument, the masked pixels the network itself calls
+    instrument (``probability`` above ``threshold``); probable instrument, the rest of ``mask``
+    and the regions of saturation under ``params.colour_seed_saturation_max`` that reach the
+    border (``stop``'s edge too); certain tissue, the other pixels of saturation at least
+    ``params.colour_tissue_saturation_min``; probable tissue, the rest. The result is what GrabCut
+    calls instrument, brought back to H x W (nearest neighbour), without ``stop``'s outside. The
+    same inputs give the same mask: OpenCV's random generator is seeded first.
+
+    Args:
+        mask: H x W bool mask of the image part (``saturation+regions``).
+        probability: H x W float network probability.
+        image_rgb: H x W x 3 uint8 RGB frame.
+        sat: H x W uint8 HSV saturation of it.
+    """
+    h, w = mask.shape
+    seeds = mask | border_regions(sat < params.colour_seed_saturation_max, stop=stop)
+    if not seeds.any():
+        return mask
+    size = (min(COLOUR_WIDTH_PX, w), max(1, round(h * min(COLOUR_WIDTH_PX, w) / w)))
+    small = cv2.resize(image_rgb, size, interpolation=cv2.INTER_AREA)
+
+    def shrink(a: np.ndarray) -> np.ndarray:
+        return cv2.resize(a.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+
+    sure_instrument = shrink(mask & (probability > threshold))
+    seeds_small, tissue = shrink(seeds), shrink(sat >= params.colour_tissue_saturation_min)
+    labels = np.full(seeds_small.shape, cv2.GC_PR_BGD, np.uint8)
+    labels[tissue] = cv2.GC_BGD
+    labels[seeds_small] = cv2.GC_PR_FGD
+    labels[sure_instrument] = cv2.GC_FGD
+    instrument_side = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    if instrument_side.all() or not instrument_side.any():  # one side without samples: no model to fit
+        return mask
+    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's generator (this thread's)
+    cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), labels, None, np.zeros((1, 65)), np.zeros((1, 65)),
+                COLOUR_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+    kept = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    out = cv2.resize(kept.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+    return out & ~stop.outside if stop is not None else out
+
+
 def depth_step(mask: np.ndarray, relative_px: np.ndarray, sat: np.ndarray, params: PriorParameters,
                stop: FieldStop | None = None) -> np.ndarray:
     """H x W bool ``mask`` decided again by depth: the unsaturated border regions nearer than the
@@ -224,7 +297,11 @@ def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, thre
     if prior in DEPTH_PRIORS:
         check_disparity(prior, disparity_px, probability.shape)
     sat = saturation(image_rgb)
-    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params, stop)
+    mask = image_prior(IMAGE_PART.get(prior, COLOUR_PRIORS.get(prior, prior)), probability, sat, threshold, params,
+                       stop)
+    if prior in COLOUR_PRIORS:
+        mask = colour_step(mask, probability, image_rgb, sat, threshold, params, stop)
+        return drop_saturated_regions(mask, sat, params.tissue_saturation_min)
     if prior not in DEPTH_PRIORS:
         return mask
     relative = relative_disparity(disparity_px, params.tissue_window, params.tissue_percentile)

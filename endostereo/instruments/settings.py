@@ -27,8 +27,10 @@ class InstrumentSettings:
         DEFAULT_PRIOR, "--instrument-prior", metavar="|".join(PRIORS),
         help="for --instrument-masks auto, what decides the pixels the segmenter is unsure of: none (its mask "
              "alone), saturation (unsure and unsaturated pixels are instrument), saturation+regions (also "
-             "unsaturated regions from the border that the mask touches; the default); both drop masked regions of "
-             "tissue's saturation; docs/instruments.md")
+             "unsaturated regions from the border that the mask touches; the default), saturation+regions+colour "
+             "(then a colour model of the frame's instruments and tissue decides, which also finds grey shafts from "
+             "the border that the segmenter missed: more of a real robotic recording's instruments, and of pale "
+             "tissue); all three drop masked regions of tissue's saturation; docs/instruments.md")
     instrument_margin_px: int = option(
         DEFAULT_INSTRUMENT_MARGIN_PX, "--instrument-margin", type=int, metavar="PX",
         help="also drop PX pixels around each instrument, where depth edges bleed")
