@@ -185,13 +185,16 @@ def _shaft_over_pink_tissue():
 
 
 def test_the_colour_prior_keeps_the_shaft_and_drops_the_unsure_tissue_around_it():
+    from dataclasses import replace
+
     from endostereo.instruments.priors import apply_prior, default_parameters
 
     rgb, shaft = _shaft_over_pink_tissue()
     prob = np.zeros((120, 160), np.float32)
     prob[40:80, 60:100] = 0.4  # unsure over the shaft's end and the tissue beside it
     prob[55:65, 80:100] = 0.9  # sure on the end's core
-    params = default_parameters("saturation+regions+colour")
+    # Without the spot rule, which also drops that tissue: the colour step's own part.
+    params = replace(default_parameters("saturation+regions+colour"), tissue_spot_share=1.0)
     regions = apply_prior("saturation+regions", prob, rgb, 0.5, params)
     # The saturation prior takes the unsure pink tissue (saturation under 128) with the shaft.
     assert regions[40:50, 60:100].all() and regions[70:80, 60:100].all()
@@ -226,6 +229,7 @@ def test_the_colour_prior_finds_a_grey_shaft_from_the_border_the_network_missed(
 def test_a_wrist_joined_to_the_border_through_an_unsure_grey_shaft_is_kept(monkeypatch):
     image = np.full((48, 64, 3), (190, 70, 60), np.uint8)
     image[20:26, 0:40] = 90  # the grey shaft from the left border
+    image[18:28, 36:46] = 130  # its metal wrist
     prob = np.zeros((48, 64), np.float32)
     prob[20:26, 0:40] = 0.3  # unsure on the shaft
     prob[18:28, 36:46] = 0.95  # sure on the wrist
@@ -345,7 +349,8 @@ def test_prior_parameters_name_what_is_wrong():
                                   ("near_saturation_max", "64", "near_saturation_max .* got '64'"),
                                   ("colour_seed_saturation_max", 300, r"colour_seed_saturation_max must be a number "
                                                                       r"in \[0, 256\], got 300"),
-                                  ("colour_tissue_saturation_min", -1, "colour_tissue_saturation_min")):
+                                  ("colour_tissue_saturation_min", -1, "colour_tissue_saturation_min"),
+                                  ("tissue_spot_share", 1.5, r"tissue_spot_share must be a number in \[0.0, 1.0\]")):
         with pytest.raises(ValueError, match=message):
             PriorParameters(**{field: value})
     # each depth prior has its own defaults; the image priors share PriorParameters'
@@ -488,6 +493,44 @@ def test_a_masked_region_of_tissues_saturation_leaves_whole_and_a_grey_one_with_
     assert kept[:, 0:4].all() and not kept[:, 7:12].any()
     assert np.array_equal(drop_saturated_regions(mask, sat, 121), mask)  # 120 < 121: tissue's median not reached
     assert np.array_equal(drop_saturated_regions(mask, sat, 256), mask)
+
+
+def test_a_spot_of_tissues_saturation_leaves_the_shafts_mask_and_a_glint_stays():
+    from dataclasses import replace
+
+    from endostereo.instruments.priors import PriorParameters, apply_prior, default_parameters, drop_saturated_spots
+
+    # A grey shaft from the left border and, joined to it, a strip of dark shadowed tissue the network
+    # took for the shaft: one region, whose median is the shaft's, so the region rule keeps it whole.
+    rgb = np.full((120, 160, 3), (200, 70, 60), np.uint8)
+    rgb[40:70, 0:120] = (90, 92, 95)  # the shaft: saturation about 13
+    rgb[70:85, 0:120] = (60, 22, 18)  # the dark strip: saturation 178, 1800 px (9.4 % of the frame)
+    rgb[50:53, 60:63] = (220, 80, 70)  # a red glint on the shaft: 9 px (0.05 %)
+    prob = np.zeros((120, 160), np.float32)
+    prob[40:85, 0:120] = 0.9
+    shaft = np.zeros((120, 160), bool)
+    shaft[40:70, 0:120] = True
+    mask = apply_prior("saturation+regions", prob, rgb, 0.5, PriorParameters())
+    assert np.array_equal(mask, shaft)  # the strip leaves, the glint stays
+    kept = apply_prior("saturation+regions", prob, rgb, 0.5, PriorParameters(tissue_spot_share=1.0))
+    assert kept[70:85, 0:120].all() and np.array_equal(kept & ~shaft, np.pad(np.ones((15, 120), bool), ((70, 35), (0, 40))))
+    # The share is of the frame's pixels: the glint's 9 px leave once spots of 9 / 19200 of the frame do.
+    sat = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[..., 1]
+    assert not drop_saturated_spots(shaft, sat, 76, 9 / shaft.size)[50:53, 60:63].any()
+    assert drop_saturated_spots(shaft, sat, 76, 10 / shaft.size)[50:53, 60:63].all()
+    assert np.array_equal(drop_saturated_spots(shaft, sat, 256, 0.0), shaft)
+    assert np.array_equal(apply_prior("none", prob, rgb, 0.5, PriorParameters()), prob > 0.5)  # no tissue rule
+    # The colour prior's image part drops the strip too, and its colour model does not take it back; without
+    # the rule the network's sure strip stays, as the colour model keeps what the network is sure of.
+    colour = default_parameters("saturation+regions+colour")
+    assert not apply_prior("saturation+regions+colour", prob, rgb, 0.5, colour)[70:85].any()
+    assert apply_prior("saturation+regions+colour", prob, rgb, 0.5, replace(colour, tissue_spot_share=1.0))[70:85, 0:120].all()
+    # Spots are 8-connected: a diagonal line of 20 saturated pixels is one spot of 20 px.
+    line = np.zeros((40, 40), bool)
+    line[np.arange(20), np.arange(20)] = True
+    hot = np.where(line, np.uint8(200), np.uint8(0))
+    assert not drop_saturated_spots(line, hot, 76, 20 / line.size).any()
+    assert np.array_equal(drop_saturated_spots(line, hot, 76, 21 / line.size), line)
 
 
 def _disc_frame(size=(96, 160), radius=60, tissue=(190, 70, 60)):

@@ -8,7 +8,9 @@ region that reaches the border (the frame's, or a field stop's edge:
 touches joins it whole (``saturation+regions``). Both act before the segmenter's border rule, so
 a wrist joined to the border through its shaft is kept. Both then drop every masked region whose
 median saturation is tissue's (``tissue_saturation_min``): a network that learned that real
-instruments are smooth can take smooth tissue for one, but not make it grey.
+instruments are smooth can take smooth tissue for one, but not make it grey. Within what stays,
+spots of tissue's saturation that cover ``tissue_spot_share`` of the frame leave as well: dark or
+shadowed tissue the network masks with a black shaft, in one region whose median is the shaft's.
 
 Within one frame the instruments also look alike, and unlike its tissue: ``saturation+regions+colour``
 fits a colour model of each (:func:`colour_step`, OpenCV's GrabCut: Gaussian mixtures of the two
@@ -74,6 +76,10 @@ class PriorParameters:
             least this is tissue and leaves the mask (image priors other than ``none``); 256:
             never. Between the labelled instruments' median saturations on the tuning half
             (at most 60) and its frames' tissue (at least 92): their midpoint.
+        tissue_spot_share: within the mask, a spot (8-connected) of pixels whose saturation is at
+            least ``tissue_saturation_min`` leaves it too when it covers at least this share of
+            the frame's pixels; 1: none leaves. Smaller spots (glints of tissue on metal, blood on
+            a jaw) stay.
         colour_seed_saturation_max: HSV saturation below which the regions that reach the border
             are taken as probable instrument by the colour step (``saturation+regions+colour``).
         colour_tissue_saturation_min: HSV saturation from which a pixel outside the mask is
@@ -88,6 +94,7 @@ class PriorParameters:
     tissue_window: float = 0.25
     tissue_percentile: float = 10.0
     tissue_saturation_min: int = 76
+    tissue_spot_share: float = 0.001
     colour_seed_saturation_max: int = 32
     colour_tissue_saturation_min: int = 96
 
@@ -96,7 +103,7 @@ class PriorParameters:
                                 ("region_saturation_max", 0, 256), ("near_saturation_max", 0, 256),
                                 ("tissue_saturation_min", 0, 256), ("colour_seed_saturation_max", 0, 256),
                                 ("colour_tissue_saturation_min", 0, 256),
-                                ("tissue_percentile", 0.0, 100.0)):
+                                ("tissue_percentile", 0.0, 100.0), ("tissue_spot_share", 0.0, 1.0)):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and low <= value <= high):
                 raise ValueError(f"PriorParameters.{name} must be a number in [{low}, {high}], got {value!r}")
@@ -174,6 +181,30 @@ def drop_saturated_regions(mask: np.ndarray, sat: np.ndarray, saturation_min: in
     return mask & ~np.isin(labels, tissue) if tissue.size else mask
 
 
+def drop_saturated_spots(mask: np.ndarray, sat: np.ndarray, saturation_min: int, min_share: float) -> np.ndarray:
+    """H x W bool ``mask`` without its spots of tissue's saturation: the 8-connected sets of masked
+    pixels whose H x W uint8 ``sat`` is at least ``saturation_min`` and that cover at least
+    ``min_share`` of the frame's pixels. A network that takes dark or shadowed tissue for a black
+    shaft masks it with the shaft, in one region whose median is the shaft's; its pixels keep
+    tissue's saturation."""
+    if saturation_min > 255 or min_share >= 1 or not mask.any():
+        return mask
+    hot = (mask & (sat >= saturation_min)).astype(np.uint8)
+    if not hot.any():
+        return mask
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(hot, connectivity=8)
+    spots = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= min_share * mask.size)[0] + 1
+    return mask & ~np.isin(labels, spots) if spots.size else mask
+
+
+def drop_tissue(mask: np.ndarray, sat: np.ndarray, params: PriorParameters) -> np.ndarray:
+    """The tissue rules of the image priors: ``mask`` without its regions of tissue's median
+    saturation (:func:`drop_saturated_regions`), then without its spots of tissue's saturation
+    (:func:`drop_saturated_spots`)."""
+    mask = drop_saturated_regions(mask, sat, params.tissue_saturation_min)
+    return drop_saturated_spots(mask, sat, params.tissue_saturation_min, params.tissue_spot_share)
+
+
 def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray | None, threshold: float,
                 params: PriorParameters, stop: FieldStop | None = None) -> np.ndarray:
     """H x W bool mask of an image prior (one of :data:`PRIORS`) from H x W float ``probability``
@@ -189,7 +220,7 @@ def image_prior(prior: str, probability: np.ndarray, sat: np.ndarray | None, thr
         # Black is unsaturated, so the outside passes every saturation test; it also leaves before
         # the tissue rule takes its regions' medians.
         mask &= ~stop.outside
-    return mask if prior == "none" else drop_saturated_regions(mask, sat, params.tissue_saturation_min)
+    return mask if prior == "none" else drop_tissue(mask, sat, params)
 
 
 #: The colour step works on the frame resized to this width (aspect kept), the width the network
@@ -300,8 +331,7 @@ def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, thre
     mask = image_prior(IMAGE_PART.get(prior, COLOUR_PRIORS.get(prior, prior)), probability, sat, threshold, params,
                        stop)
     if prior in COLOUR_PRIORS:
-        mask = colour_step(mask, probability, image_rgb, sat, threshold, params, stop)
-        return drop_saturated_regions(mask, sat, params.tissue_saturation_min)
+        return drop_tissue(colour_step(mask, probability, image_rgb, sat, threshold, params, stop), sat, params)
     if prior not in DEPTH_PRIORS:
         return mask
     relative = relative_disparity(disparity_px, params.tissue_window, params.tissue_percentile)

@@ -30,7 +30,8 @@ class InstrumentSettings:
              "unsaturated regions from the border that the mask touches; the default), saturation+regions+colour "
              "(then a colour model of the frame's instruments and tissue decides, which also finds grey shafts from "
              "the border that the segmenter missed: more of a real robotic recording's instruments, and of pale "
-             "tissue); all three drop masked regions of tissue's saturation; docs/instruments.md")
+             "tissue); all three drop masked regions, and large masked spots, of tissue's saturation; "
+             "docs/instruments.md")
     instrument_margin_px: int = option(
         DEFAULT_INSTRUMENT_MARGIN_PX, "--instrument-margin", type=int, metavar="PX",
         help="also drop PX pixels around each instrument, where depth edges bleed")
