@@ -78,8 +78,8 @@ class PriorParameters:
             (at most 60) and its frames' tissue (at least 92): their midpoint.
         tissue_spot_share: within the mask, a spot (8-connected) of pixels whose saturation is at
             least ``tissue_saturation_min`` leaves it too when it covers at least this share of
-            the frame's pixels; 1: none leaves. Smaller spots (glints of tissue on metal, blood on
-            a jaw) stay.
+            the frame's pixels; 1: none leaves; 0: every masked pixel of that saturation leaves.
+            Smaller spots (glints of tissue on metal, blood on a jaw) stay.
         colour_seed_saturation_max: HSV saturation below which the regions that reach the border
             are taken as probable instrument by the colour step (``saturation+regions+colour``).
         colour_tissue_saturation_min: HSV saturation from which a pixel outside the mask is
