@@ -328,8 +328,8 @@ def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, thre
     if prior in DEPTH_PRIORS:
         check_disparity(prior, disparity_px, probability.shape)
     sat = saturation(image_rgb)
-    mask = image_prior(IMAGE_PART.get(prior, COLOUR_PRIORS.get(prior, prior)), probability, sat, threshold, params,
-                       stop)
+    image_part = IMAGE_PART.get(prior) or COLOUR_PRIORS.get(prior) or prior  # the image prior it starts from
+    mask = image_prior(image_part, probability, sat, threshold, params, stop)
     if prior in COLOUR_PRIORS:
         return drop_tissue(colour_step(mask, probability, image_rgb, sat, threshold, params, stop), sat, params)
     if prior not in DEPTH_PRIORS:
