@@ -829,6 +829,41 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
                 assert (rule[quarter] == "conflict").all()
 
 
+def test_the_working_size_choice_counts_the_near_conflicts_each_size_trusts():
+    # Every pixel is near (30 - 41.5 px of a frame 24 px wide). SGBM is silent on the left half and
+    # 5 px off on the right half. At 1/2 STTR's sizes spread 40 px: rough, so SGBM's half is
+    # trusted ("sgbm") and STTR's half is not. At 1/3 the sizes agree and STTR is rippled by
+    # +-0.03 px: smooth, but not planar to the stepped size's 0.015 px, so the right half is a
+    # conflict. Only the near-pixel rule (0.05 px) trusts it: with it the smaller size gains half the
+    # frame and is kept, and its conflicts stay trusted; without it (share 0) the sizes tie.
+    ys, xs = np.mgrid[0:16, 0:24].astype(np.float32)
+    plane = 30.0 + 0.5 * xs
+    ripple = np.where((xs + ys) % 2 == 0, 0.03, -0.03).astype(np.float32)
+    residual = plane_fit_residual_px(plane + ripple)
+    assert ((residual > 0.015) & (residual <= 0.05)).all()  # what the ripple is for
+    right = xs >= 12
+    sgbm_d = np.where(right, plane + np.float32(5.0), np.nan).astype(np.float32)
+    pair = np.zeros((16, 24, 3), np.uint8)
+    for share, steps_down in ((0.065, True), (0.0, False)):
+        base = Counted(_result(plane, spread_px=np.full(plane.shape, 40.0, np.float32), downscale=2))
+        coarser = Counted(_result(plane + ripple, spread_px=np.zeros(plane.shape, np.float32), downscale=3))
+        matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
+                                   near_disparity_share=share)
+        for _ in range(2):
+            frame = matcher.match(pair, pair)
+            assert matcher.chose_coarser is steps_down
+            rule = np.array(RULES, dtype=object)[frame.rule]
+            trusted = frame.confidence > 0
+            if steps_down:
+                assert (rule[right] == "sttr_near_conflict").all() and (rule[~right] == "sttr").all()
+                assert trusted.all()
+                np.testing.assert_allclose(frame.disparity_px, plane + ripple, atol=1e-6)
+            else:
+                assert (rule[right] == "sgbm").all() and (rule[~right] == "sttr_rough").all()
+                assert trusted[right].all() and not trusted[~right].any()
+                np.testing.assert_array_equal(frame.disparity_px[right], sgbm_d[right])
+
+
 def test_the_near_tissue_disparity_is_a_share_of_the_width():
     assert near_tissue_disparity_px(1280) == pytest.approx(83.2)
     assert near_tissue_disparity_px(640) == pytest.approx(41.6)
@@ -904,7 +939,7 @@ def _planar_rippled(width: int = 100, amplitude: float = 0.03):
     return xs, (2.0 + 0.1 * xs + np.where((xs + ys) % 2 == 0, amplitude, -amplitude)).astype(np.float32)
 
 
-def test_near_conflicts_are_trusted_by_match_until_the_working_size_steps_down():
+def test_near_conflicts_are_trusted_by_match_at_every_working_size():
     # STTR rippled by +-0.03 px (planar for 0.05, not for 0.015); SGBM silent left of column 75,
     # 5 px off right of it, where STTR's disparity is beyond 6.5 % of the width: near.
     xs, sttr_d = _planar_rippled()
@@ -928,25 +963,29 @@ def test_near_conflicts_are_trusted_by_match_until_the_working_size_steps_down()
             np.testing.assert_array_equal(frame.disparity_px, sttr_d)
         assert still.chose_coarser is (None if coarser is None else False)
     # Sizes that disagree at the first size (a spread of 40 px: rough) and agree one step smaller:
-    # the size steps down, and then the planar-conflict limit (0.015 px) alone decides the
-    # conflicts of every pair, which this ripple exceeds: untrusted, SGBM's value.
-    stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 40.0, np.float32), downscale=2)),
-                               Given(_result(sgbm_d)), sttr_offset="none",
-                               sttr_coarser=Given(_result(sttr_d, spread_px=agreeing, downscale=3)))
-    for _ in range(2):
-        frame = stepped.match(pair, pair)
-        assert stepped.chose_coarser is True
-        rule = np.array(RULES, dtype=object)[frame.rule]
-        assert (rule[quarter] == "conflict").all() and (rule[~quarter] == "sttr").all()
-        np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
-        assert (frame.confidence[quarter] == 0).all()
+    # the size steps down. The ripple exceeds the stepped size's planar-conflict limit (0.015 px),
+    # but the near-pixel rule still holds there: STTR's value, trusted. With a share of 0 no pixel
+    # is near and the conflicts stay SGBM's, untrusted.
+    for share, near_wins in ((0.065, True), (0.0, False)):
+        stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 40.0, np.float32), downscale=2)),
+                                   Given(_result(sgbm_d)), sttr_offset="none", near_disparity_share=share,
+                                   sttr_coarser=Given(_result(sttr_d, spread_px=agreeing, downscale=3)))
+        for _ in range(2):
+            frame = stepped.match(pair, pair)
+            assert stepped.chose_coarser is True
+            rule = np.array(RULES, dtype=object)[frame.rule]
+            assert (rule[quarter] == ("sttr_near_conflict" if near_wins else "conflict")).all()
+            assert (rule[~quarter] == "sttr").all()
+            np.testing.assert_array_equal(frame.disparity_px[quarter], (sttr_d if near_wins else sgbm_d)[quarter])
+            assert ((frame.confidence[quarter] > 0) == near_wins).all()
 
 
-def test_working_sizes_are_compared_without_the_near_conflict_rule():
+def test_working_sizes_are_compared_with_the_near_conflict_rule():
     # SGBM silent on columns 0 - 59, 5 px off on 60 - 99 (near). The first size is planar there
     # and rough on 40 - 59; the smaller one is smooth on 40 - 59 and rippled by +-0.1 px on the
-    # near part (smooth, not planar for 0.05). Without the near rule the smaller size trusts 60 %
-    # against 40 % and is kept; counting it, the first size would trust 80 % and stay.
+    # near part (smooth, not planar for 0.05). Counting the near rule, which every size gets, the
+    # first size trusts 80 % against the smaller one's 60 % and stays; without it the smaller size
+    # would seem to gain (60 % against 40 %).
     xs, plane = _planar_rippled(amplitude=0.0)
     _, rippled = _planar_rippled(amplitude=0.1)
     near = xs >= 60
@@ -958,15 +997,18 @@ def test_working_sizes_are_compared_without_the_near_conflict_rule():
     matcher = ConsensusMatcher(first, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=smaller)
     pair = np.zeros((16, 100, 3), np.uint8)
     frame = matcher.match(pair, pair)
-    assert matcher.chose_coarser is True
+    assert matcher.chose_coarser is False
     rule = np.array(RULES, dtype=object)[frame.rule]
-    assert (rule[:, 64:] == "conflict").all() and (rule[:, :56] == "sttr").all()
+    assert (rule[:, 64:] == "sttr_near_conflict").all() and (rule[:, :36] == "sttr").all()
+    assert (rule[:, 44:56] == "sttr_rough").all()
+    np.testing.assert_array_equal(frame.confidence[:, 64:] > 0, True)
 
 
-def test_working_sizes_are_compared_with_conflicts_untrusted():
+def test_working_sizes_are_compared_without_the_planar_conflict_rule():
     # Both sizes planar; SGBM silent on a quarter, 5 px off on the rest. Each size trusts the silent
-    # quarter alone; counting the conflicts the smaller size would win once chosen, it would seem
-    # to gain three quarters of the frame. It gains nothing, so the first size stays.
+    # quarter alone; counting the conflicts the planar-conflict rule would trust once the smaller
+    # size is chosen, it would seem to gain three quarters of the frame. It gains nothing, so the
+    # first size stays.
     xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
     plane = 30.0 + 0.5 * xs
     sgbm_d = np.where(xs >= 6, plane + np.float32(5.0), np.nan).astype(np.float32)

@@ -12,12 +12,11 @@ disparity is rough (depth edges, islands, noise), so per pixel:
   (their sub-pixel errors are largely independent);
 * both answer and disagree: SGBM's disparity where STTR's is rough around the pixel (or STTR has
   none); where STTR is smooth (two matchers, each confident, in conflict) SGBM's as well, but
-  untrusted, except near tissue: once the working size stepped down (``sttr_coarser``), STTR's
-  value, trusted, where its disparity lies within ``near_conflict_roughness_px`` of a plane; at the
-  first size, STTR's value, trusted, where its disparity is at least ``near_disparity_share`` of the
-  frame's width (near tissue, pixel by pixel: :func:`near_tissue_disparity_px`) and lies within
-  ``near_disparity_roughness_px`` of a plane (a looser limit: the stepped-down size's answers are
-  coarser, and there the looser one cost the tuning set's p90);
+  untrusted, except near tissue: at every working size, STTR's value, trusted, where its disparity
+  is at least ``near_disparity_share`` of the frame's width (near tissue, pixel by pixel:
+  :func:`near_tissue_disparity_px`) and lies within ``near_disparity_roughness_px`` of a plane;
+  once the working size stepped down (``sttr_coarser``), also at any disparity where it lies within
+  the stricter ``near_conflict_roughness_px`` of a plane;
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
@@ -90,7 +89,7 @@ DEFAULT_MAX_SPREAD_NEAR_PX = 6.0
 #: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
 #: docs/reconstruct.md, "Decisions"); 0: conflicts are never trusted.
 DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX = 0.015
-#: At the first working size, where the two disagree at a near pixel (STTR's disparity at least
+#: At every working size, where the two disagree at a near pixel (STTR's disparity at least
 #: ``near_disparity_share`` of the frame's width, :func:`near_tissue_disparity_px`), STTR's value is
 #: trusted where it lies within this of a plane around the pixel (RMS, px at the pair's size;
 #: :class:`ConsensusMatcher` ``near_disparity_roughness_px``; docs/reconstruct.md, "Decisions").
@@ -177,7 +176,7 @@ class ConsensusMatcher:
             answer, they disagree, STTR smooth) STTR's value is trusted where its plane-fit
             residual is at most this, px (:meth:`combine`'s ``conflict_roughness_px``; 0: never).
             Near tissue SGBM's answers at 100 - 400 px of disparity are mostly the wrong ones.
-        near_disparity_share: while the working size has not stepped down, a conflict whose STTR
+        near_disparity_share: at every working size, a conflict whose STTR
             disparity is at least this share of the frame's width is near tissue
             (:func:`near_tissue_disparity_px`; 0: none is).
         near_disparity_roughness_px: there STTR's value is trusted where its plane-fit residual is
@@ -290,9 +289,9 @@ class ConsensusMatcher:
         trusted (what :meth:`match` asks near tissue, ``near_conflict_roughness_px``).
         ``near_disparity``: where they disagree at a pixel whose STTR disparity is at least
         :func:`near_tissue_disparity_px` and STTR's residual is at most ``near_disparity_roughness_px``,
-        STTR's value, trusted ("sttr_near_conflict"; :meth:`match` asks it unless the working size
-        stepped down, where ``conflict_roughness_px`` alone decides every conflict, and the working
-        sizes are compared without it)."""
+        STTR's value, trusted ("sttr_near_conflict"; :meth:`match` asks it at every working size,
+        and the working sizes are compared with it; where ``conflict_roughness_px`` trusts a pixel too,
+        the rule is "sttr_planar_conflict")."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
@@ -362,7 +361,7 @@ class ConsensusMatcher:
         self.last_parts = (sttr, sgbm_result)
         if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
             return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result)
-        return self.combine(sttr, sgbm_result, self._conflict_roughness_px(), near_disparity=not self.chose_coarser)
+        return self.combine(sttr, sgbm_result, self._conflict_roughness_px(), near_disparity=True)
 
     def _conflict_roughness_px(self) -> float:
         """The conflict rule :meth:`combine` applies: ``near_conflict_roughness_px`` once the
@@ -373,15 +372,16 @@ class ConsensusMatcher:
                              sgbm_result: MatchResult) -> MatchResult:
         """The first downscaled pair's consensus at the smallest size of :attr:`sttr_coarser`
         reached while each step gains ``size_margin`` of the frame trusted; that size matches
-        every later pair. The sizes are compared with every conflict untrusted: the conflict
-        rules are the consequence of the choice, not a part of it."""
-        first_share = share = trusted_share(self.combine(sttr, sgbm_result))
+        every later pair. The sizes are compared with the near-pixel rule, which every size gets,
+        and without the planar-conflict rule (``near_conflict_roughness_px``), which is the
+        consequence of the choice, not a part of it."""
+        first_share = share = trusted_share(self.combine(sttr, sgbm_result, near_disparity=True))
         downscale, steps, chosen = sttr.downscale, 0, sttr
         for step, candidate in enumerate(self.sttr_coarser, 1):
             coarse = candidate.match(left_rect, right_rect)
             if coarse.downscale <= downscale:  # no smaller size for this pair
                 break
-            other = self.combine(coarse, sgbm_result)  # sizes compared by the same rules, conflicts untrusted
+            other = self.combine(coarse, sgbm_result, near_disparity=True)  # sizes compared by the same rules
             other_share = trusted_share(other)
             if other_share < share + self.size_margin:
                 break
@@ -392,7 +392,7 @@ class ConsensusMatcher:
             self._working = self.sttr_coarser[steps - 1]
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
                      "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
-        return self.combine(chosen, sgbm_result, self._conflict_roughness_px(), near_disparity=not steps)
+        return self.combine(chosen, sgbm_result, self._conflict_roughness_px(), near_disparity=True)
 
 
 def rule_shares(rule: np.ndarray) -> dict[str, float]:

@@ -142,14 +142,13 @@ class MatchingSettings:
     near_conflict_roughness_px: float = option(
         DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, "--near-conflict-roughness", type=float, metavar="PX",
         help="sttr+sgbm, once the working size stepped down for near tissue (--sttr-working-size auto): where the "
-             "two disagree, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) of a plane, far "
-             "smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the wrong ones); "
-             "0: a disagreement is never trusted")
+             "two disagree, at any disparity, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) "
+             "of a plane, far smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the "
+             "wrong ones; near pixels are also trusted by --near-disparity-share); 0: a disagreement is never trusted")
     near_disparity_share: float = option(
         DEFAULT_NEAR_DISPARITY_SHARE, "--near-disparity-share", type=float, metavar="SHARE",
-        help="sttr+sgbm, unless the working size stepped down (then --near-conflict-roughness decides): where the "
-             "two disagree and STTR's disparity is at least SHARE of the frame's width (near tissue: the baseline "
-             "is that share of what the view spans there), STTR's disparity is trusted where it lies within "
+        help="sttr+sgbm, at every working size: where the two disagree and STTR's disparity is at least SHARE of "
+             "the frame's width (near tissue: the baseline is that share of what the view spans there), STTR's disparity is trusted where it lies within "
              "--near-disparity-roughness of a plane; 0: never")
     near_disparity_roughness_px: float = option(
         DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, "--near-disparity-roughness", type=float, metavar="PX",
