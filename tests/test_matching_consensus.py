@@ -917,7 +917,7 @@ def test_conflicts_at_near_pixels_are_trusted_where_sttr_is_planar():
     np.testing.assert_array_equal(near.disparity_px[~wins], sgbm_d[~wins])
     assert (near.confidence[~wins & ~rough] == 0).all() and (near.confidence[rough] == 0.6).all()
     assert "sttr_near_conflict" in TRUSTED_RULES
-    # Asked without the rule (as the working sizes are compared), or with a share of 0: untrusted.
+    # Asked without the rule (combine's diagnostic default), or with a share of 0: untrusted.
     for out in (consensus.combine(_result(sttr_d), _result(sgbm_d)),
                 ConsensusMatcher(None, None, sttr_offset="none", near_disparity_share=0).combine(
                     _result(sttr_d), _result(sgbm_d), near_disparity=True)):
@@ -981,7 +981,8 @@ def test_near_conflicts_are_trusted_by_match_at_every_working_size():
 
 
 def test_working_sizes_are_compared_with_the_near_conflict_rule():
-    # SGBM silent on columns 0 - 59, 5 px off on 60 - 99 (near). The first size is planar there
+    # SGBM silent on columns 0 - 59, 5 px off on 60 - 99 (near, as is every column from 45 on:
+    # 6.5 % of 100 px; SGBM's silence decides 45 - 59). The first size is planar there
     # and rough on 40 - 59; the smaller one is smooth on 40 - 59 and rippled by +-0.1 px on the
     # near part (smooth, not planar for 0.05). Counting the near rule, which every size gets, the
     # first size trusts 80 % against the smaller one's 60 % and stays; without it the smaller size

@@ -125,7 +125,8 @@ COARSER_STEPS = 2
 #: stepped down; "sttr", STTR's where SGBM has no answer and STTR is smooth (trusted); "sttr_rough",
 #: STTR's there where it is rough (untrusted); "none", neither answers (no disparity);
 #: "sttr_near_conflict", STTR's value in a conflict at a near pixel (:func:`near_tissue_disparity_px`),
-#: trusted. Indices are stable: a new rule is appended.
+#: trusted, at every working size ("sttr_planar_conflict" where that rule holds as well). Indices
+#: are stable: a new rule is appended.
 RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough", "sttr_near_conflict")
 #: The rules whose pixels the consensus does not trust: their confidence is 0.
 UNTRUSTED_RULES = ("conflict", "sttr_rough")
@@ -176,9 +177,9 @@ class ConsensusMatcher:
             answer, they disagree, STTR smooth) STTR's value is trusted where its plane-fit
             residual is at most this, px (:meth:`combine`'s ``conflict_roughness_px``; 0: never).
             Near tissue SGBM's answers at 100 - 400 px of disparity are mostly the wrong ones.
-        near_disparity_share: at every working size, a conflict whose STTR
-            disparity is at least this share of the frame's width is near tissue
-            (:func:`near_tissue_disparity_px`; 0: none is).
+        near_disparity_share: at every working size, a conflict whose STTR disparity is at least
+            this share of the frame's width is near tissue (:func:`near_tissue_disparity_px`; 0:
+            none is).
         near_disparity_roughness_px: there STTR's value is trusted where its plane-fit residual is
             at most this, px.
     """
@@ -291,7 +292,8 @@ class ConsensusMatcher:
         :func:`near_tissue_disparity_px` and STTR's residual is at most ``near_disparity_roughness_px``,
         STTR's value, trusted ("sttr_near_conflict"; :meth:`match` asks it at every working size,
         and the working sizes are compared with it; where ``conflict_roughness_px`` trusts a pixel too,
-        the rule is "sttr_planar_conflict")."""
+        the rule is "sttr_planar_conflict"). False leaves the rule out, for diagnostics: the
+        consensus as :meth:`match` gives it asks it."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale

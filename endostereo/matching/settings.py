@@ -148,8 +148,8 @@ class MatchingSettings:
     near_disparity_share: float = option(
         DEFAULT_NEAR_DISPARITY_SHARE, "--near-disparity-share", type=float, metavar="SHARE",
         help="sttr+sgbm, at every working size: where the two disagree and STTR's disparity is at least SHARE of "
-             "the frame's width (near tissue: the baseline is that share of what the view spans there), STTR's disparity is trusted where it lies within "
-             "--near-disparity-roughness of a plane; 0: never")
+             "the frame's width (near tissue: the baseline is that share of what the view spans there), STTR's "
+             "disparity is trusted where it lies within --near-disparity-roughness of a plane; 0: never")
     near_disparity_roughness_px: float = option(
         DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, "--near-disparity-roughness", type=float, metavar="PX",
         help="sttr+sgbm: how close to a plane (RMS over the 5x5 around it, px) STTR's disparity must lie where "
