@@ -227,7 +227,7 @@ def parameter_keys(prior: str) -> tuple[str, ...]:
     if prior in image:
         return image[prior]
     if prior in COLOUR_PRIORS:
-        return image[COLOUR_PRIORS[prior]] + COLOUR_KEYS
+        return image[IMAGE_PART[prior]] + COLOUR_KEYS
     return image[IMAGE_PART[prior]] + DEPTH_KEYS
 
 

@@ -45,10 +45,11 @@ PRIORS: tuple[str, ...] = ("none", "saturation", "saturation+regions", "saturati
 #: The priors that also need the frame's disparity (``InstrumentSegmenter.segment(rgb, disparity_px)``).
 DEPTH_PRIORS: tuple[str, ...] = ("depth", "saturation+regions+depth")
 ALL_PRIORS: tuple[str, ...] = PRIORS + DEPTH_PRIORS
-#: The image prior each depth prior starts from.
-IMAGE_PART = {"depth": "none", "saturation+regions+depth": "saturation+regions"}
-#: The prior the colour step (:func:`colour_step`) starts from.
-COLOUR_PRIORS = {"saturation+regions+colour": "saturation+regions"}
+#: The priors that end with the colour step (:func:`colour_step`).
+COLOUR_PRIORS: tuple[str, ...] = ("saturation+regions+colour",)
+#: The image prior each depth or colour prior starts from.
+IMAGE_PART = {"depth": "none", "saturation+regions+depth": "saturation+regions",
+              "saturation+regions+colour": "saturation+regions"}
 #: The prior a segmenter uses unless told otherwise (docs/instruments.md, "Priors").
 DEFAULT_PRIOR = "saturation+regions"
 
@@ -192,7 +193,7 @@ def drop_saturated_spots(mask: np.ndarray, sat: np.ndarray, saturation_min: int,
     hot = (mask & (sat >= saturation_min)).astype(np.uint8)
     if not hot.any():
         return mask
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(hot, connectivity=8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(hot, connectivity=8)
     spots = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= min_share * mask.size)[0] + 1
     return mask & ~np.isin(labels, spots) if spots.size else mask
 
@@ -328,8 +329,7 @@ def apply_prior(prior: str, probability: np.ndarray, image_rgb: np.ndarray, thre
     if prior in DEPTH_PRIORS:
         check_disparity(prior, disparity_px, probability.shape)
     sat = saturation(image_rgb)
-    image_part = IMAGE_PART.get(prior) or COLOUR_PRIORS.get(prior) or prior  # the image prior it starts from
-    mask = image_prior(image_part, probability, sat, threshold, params, stop)
+    mask = image_prior(IMAGE_PART.get(prior, prior), probability, sat, threshold, params, stop)
     if prior in COLOUR_PRIORS:
         return drop_tissue(colour_step(mask, probability, image_rgb, sat, threshold, params, stop), sat, params)
     if prior not in DEPTH_PRIORS:
