@@ -48,7 +48,7 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
         max_spread_px=settings.max_spread_px, max_spread_downscaled_px=settings.max_spread_downscaled_px,
         max_spread_near_px=settings.max_spread_near_px, agreed=settings.agreed,
         sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
-        near_conflict_roughness_px=settings.near_conflict_roughness_px, near_disparity_share=settings.near_disparity_share,
+        near_disparity_share=settings.near_disparity_share,
         near_disparity_roughness_px=settings.near_disparity_roughness_px)}[settings.matcher]
 
 
@@ -131,12 +131,6 @@ def test_sgbm_searches_the_window_it_is_given_at_most_half_the_width():
         assert built.describe() == SgbmMatcher(num_disparities=count, block_size=5).describe()
     capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 300), image_width=160)
     assert capped.min_disparity_px == 0 and capped.num_disparities == 80
-
-
-def test_the_near_conflict_limit_reaches_the_consensus():
-    built = build_matcher(MatchingSettings(near_conflict_roughness_px=0.05), WINDOW_PX, network=sttr_tiny())
-    assert built.near_conflict_roughness_px == 0.05 and built.describe()["near_conflict_roughness_px"] == 0.05
-    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).near_conflict_roughness_px == 0.015
 
 
 def test_the_near_disparity_rule_reaches_the_consensus():

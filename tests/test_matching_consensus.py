@@ -148,7 +148,7 @@ def test_consensus_rules_pixel_by_pixel():
     assert (rule[0:11, 0:3] == "sttr").all() and (rule[8:10, 8:10] == "sttr").all()
     assert (rule[2, 10:14] == "sttr_rough").all() and (rule[11:, 0:3] == "sttr_rough").all()
     assert (rule[rough][up] == "agree").all() and (rule[rough][~up] == "sgbm").all()
-    assert "none" not in rule and "sttr_planar_conflict" not in rule
+    assert "none" not in rule and "sttr_near_conflict" not in rule  # asked without the near-pixel rule
     np.testing.assert_array_equal(np.isin(rule, TRUSTED_RULES), ~untrusted)
 
 
@@ -328,32 +328,6 @@ def test_consensus_thresholds_are_what_decides():
         ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d), _result(sgbm_d[:4]))
 
 
-def test_a_conflict_is_trusted_to_sttr_only_where_it_lies_on_a_plane_within_the_conflict_roughness():
-    h, w = 12, 20
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    sttr_d = 30.0 + 0.4 * xs - 0.2 * ys  # a plane: residual 0
-    ripple = np.where((xs + ys) % 2 == 0, 0.1, -0.1).astype(np.float32)
-    sttr_d[:, 10:] += ripple[:, 10:]  # right half: +-0.1 px off the plane, smooth for 0.2 px, not for 0.05
-    sgbm_d = sttr_d + 5.0  # SGBM disagrees everywhere by 5 px
-    residual = plane_fit_residual_px(sttr_d)
-    assert residual[:, :8].max() < 1e-3 and residual[:, 12:].min() > 0.05  # what each half is
-    sttr_conf = np.full((h, w), 0.6, np.float32)
-    never = ConsensusMatcher(None, None, sttr_offset="none").combine(_result(sttr_d, confidence=sttr_conf), _result(sgbm_d))
-    planar = ConsensusMatcher(None, None, sttr_offset="none").combine(
-        _result(sttr_d, confidence=sttr_conf), _result(sgbm_d), conflict_roughness_px=0.05)
-    # The default: every conflict is SGBM's value, untrusted.
-    np.testing.assert_array_equal(never.disparity_px, sgbm_d)
-    assert (never.confidence == 0).all()
-    # Within 0.05 px of a plane: STTR's value with STTR's confidence; elsewhere as before.
-    wins = residual <= 0.05
-    np.testing.assert_array_equal(planar.disparity_px[wins], sttr_d[wins])
-    np.testing.assert_array_equal(planar.confidence[wins], sttr_conf[wins])
-    np.testing.assert_array_equal(planar.disparity_px[~wins], sgbm_d[~wins])
-    assert (planar.confidence[~wins] == 0).all() and wins[:, :8].all() and not wins[:, 12:].any()
-    with pytest.raises(ValueError, match="near_conflict_roughness_px"):
-        ConsensusMatcher(None, None, near_conflict_roughness_px=-1)
-
-
 def test_consensus_of_sgbm_and_a_second_matcher_on_a_real_pair():
     """Real SGBM on the square scene, against a second matcher that is right on the wall and wrong
     on the square (smooth, 5 px off): the consensus keeps the wall, trusts nothing inside the square
@@ -447,13 +421,7 @@ def test_only_consensus_runs_fingerprint_its_settings():
     assert MatchingSettings().relevant()["max_spread_downscaled_px"] == 6.0
     with pytest.raises(InputError, match="--max-spread-downscaled"):
         MatchingSettings(max_spread_downscaled_px=-1).validate()
-    assert MatchingSettings().relevant()["near_conflict_roughness_px"] == 0.015
-    assert "near_conflict_roughness_px" not in MatchingSettings(matcher="sttr").relevant()
-    fixed = MatchingSettings(sttr_working_size="fixed", near_conflict_roughness_px=0.05)
-    assert "near_conflict_roughness_px" not in fixed.relevant()  # no step, so the rule never acts
-    assert fixed.unused() == []  # its own warning, below
-    with pytest.raises(InputError, match="--near-conflict-roughness"):
-        MatchingSettings(near_conflict_roughness_px=-0.01).validate()
+    assert "near_disparity_share" not in MatchingSettings(matcher="sttr").relevant()
     assert MatchingSettings().relevant()["near_disparity_share"] == 0.065
     assert MatchingSettings().relevant()["near_disparity_roughness_px"] == 0.05
     never = MatchingSettings(near_disparity_share=0, near_disparity_roughness_px=0.1)
@@ -796,21 +764,22 @@ def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
         assert (base.calls, step1.calls, step2.calls) == ((1, 1, 2) if kept_steps == 2 else (1, 2, 1))
 
 
-def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepped_down():
+def test_a_stepped_working_size_leaves_conflicts_at_far_pixels_untrusted():
     # SGBM is silent on three quarters of the frame and 5 px off the plane on the last quarter. At
     # 1/2 STTR's sizes spread 40 px (rough): only SGBM's quarter is trusted; at 1/3 they agree, the
-    # silent part is trusted and the size steps down. Then the planar STTR wins the conflicts.
+    # silent part is trusted and the size steps down. With no pixel near, the planar STTR's
+    # conflicts stay SGBM's, untrusted, whether the size stepped down or not.
     xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
     plane = 30.0 + 0.5 * xs
     sgbm_d = np.where(xs >= 18, plane + np.float32(0.25 + 5.0), np.nan).astype(np.float32)
     pair = np.zeros((16, 24, 3), np.uint8)
     quarter = xs >= 18
-    for near_px, steps_down in ((0.015, True), (0.0, True), (0.015, False)):
+    for steps_down in (True, False):
         base = Counted(_result(plane, spread_px=np.full(plane.shape, 40.0 if steps_down else 0.0, np.float32),
                                downscale=2))
         coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
         matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
-                                   near_conflict_roughness_px=near_px, near_disparity_share=0)
+                                   near_disparity_share=0)
         for _ in range(2):
             frame = matcher.match(pair, pair)
             assert matcher.chose_coarser is steps_down
@@ -820,27 +789,23 @@ def test_conflicts_are_trusted_to_a_planar_sttr_only_once_the_working_size_stepp
             assert matcher.last_parts[1].disparity_px is sgbm_d
             rule = np.array(RULES, dtype=object)[frame.rule]
             assert (rule[~quarter] == "sttr").all()
-            if steps_down and near_px > 0:  # the first frame too, after its size was chosen
-                np.testing.assert_allclose(frame.disparity_px, plane + 0.25, atol=1e-6)
-                assert trusted.all() and (rule[quarter] == "sttr_planar_conflict").all()
-            else:
-                assert not trusted[quarter].any() and trusted[~quarter].all()
-                np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
-                assert (rule[quarter] == "conflict").all()
+            assert not trusted[quarter].any() and trusted[~quarter].all()
+            np.testing.assert_array_equal(frame.disparity_px[quarter], sgbm_d[quarter])
+            assert (rule[quarter] == "conflict").all()
 
 
 def test_the_working_size_choice_counts_the_near_conflicts_each_size_trusts():
     # Every pixel is near (30 - 41.5 px of a frame 24 px wide). SGBM is silent on the left half and
     # 5 px off on the right half. At 1/2 STTR's sizes spread 40 px: rough, so SGBM's half is
     # trusted ("sgbm") and STTR's half is not. At 1/3 the sizes agree and STTR is rippled by
-    # +-0.03 px: smooth, but not planar to the stepped size's 0.015 px, so the right half is a
-    # conflict. Only the near-pixel rule (0.05 px) trusts it: with it the smaller size gains half the
+    # +-0.03 px: smooth, so the right half is a conflict, and planar within the near-pixel
+    # rule's 0.05 px, which alone trusts it: with it the smaller size gains half the
     # frame and is kept, and its conflicts stay trusted; without it (share 0) the sizes tie.
     ys, xs = np.mgrid[0:16, 0:24].astype(np.float32)
     plane = 30.0 + 0.5 * xs
     ripple = np.where((xs + ys) % 2 == 0, 0.03, -0.03).astype(np.float32)
     residual = plane_fit_residual_px(plane + ripple)
-    assert ((residual > 0.015) & (residual <= 0.05)).all()  # what the ripple is for
+    assert ((residual > 0.01) & (residual <= 0.05)).all()  # what the ripple is for
     right = xs >= 12
     sgbm_d = np.where(right, plane + np.float32(5.0), np.nan).astype(np.float32)
     pair = np.zeros((16, 24, 3), np.uint8)
@@ -876,12 +841,6 @@ def test_the_near_tissue_disparity_is_a_share_of_the_width():
         ConsensusMatcher(None, None, near_disparity_share=1.0)
     with pytest.raises(ValueError, match="near_disparity_roughness_px"):
         ConsensusMatcher(None, None, near_disparity_roughness_px=-0.01)
-
-
-def test_rule_indices_are_stable():
-    # Saved rule maps hold indices: a new rule is appended, never inserted.
-    assert RULES[:7] == ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough")
-    assert RULES.index("sttr_near_conflict") == 7
 
 
 def _near_conflict_scene(width: int = 100):
@@ -927,10 +886,6 @@ def test_conflicts_at_near_pixels_are_trusted_where_sttr_is_planar():
     wide = consensus.combine(_result(sttr2), _result(sgbm2), near_disparity=True)
     won = wide.rule == RULES.index("sttr_near_conflict")
     assert won[:6, 110:].all() and not won[:, :110].any()
-    # With the planar-conflict limit as well, that rule takes the planar pixels first.
-    both = consensus.combine(_result(sttr_d), _result(sgbm_d), conflict_roughness_px=0.015, near_disparity=True)
-    assert (both.rule[:6] == RULES.index("sttr_planar_conflict")).all()
-    assert (both.rule[10:, 45:] == RULES.index("conflict")).all()
 
 
 def _planar_rippled(width: int = 100, amplitude: float = 0.03):
@@ -940,11 +895,11 @@ def _planar_rippled(width: int = 100, amplitude: float = 0.03):
 
 
 def test_near_conflicts_are_trusted_by_match_at_every_working_size():
-    # STTR rippled by +-0.03 px (planar for 0.05, not for 0.015); SGBM silent left of column 75,
+    # STTR rippled by +-0.03 px (planar within 0.05 px); SGBM silent left of column 75,
     # 5 px off right of it, where STTR's disparity is beyond 6.5 % of the width: near.
     xs, sttr_d = _planar_rippled()
     residual = plane_fit_residual_px(sttr_d)
-    assert 0.015 < residual.min() and residual.max() <= 0.05
+    assert 0.01 < residual.min() and residual.max() <= 0.05
     sgbm_d = np.where(xs >= 75, sttr_d + np.float32(5.0), np.nan).astype(np.float32)
     quarter = xs >= 75
     assert (sttr_d[quarter] >= near_tissue_disparity_px(100)).all()
@@ -963,9 +918,8 @@ def test_near_conflicts_are_trusted_by_match_at_every_working_size():
             np.testing.assert_array_equal(frame.disparity_px, sttr_d)
         assert still.chose_coarser is (None if coarser is None else False)
     # Sizes that disagree at the first size (a spread of 40 px: rough) and agree one step smaller:
-    # the size steps down. The ripple exceeds the stepped size's planar-conflict limit (0.015 px),
-    # but the near-pixel rule still holds there: STTR's value, trusted. With a share of 0 no pixel
-    # is near and the conflicts stay SGBM's, untrusted.
+    # the size steps down. The near-pixel rule still holds there: STTR's value, trusted. With a
+    # share of 0 no pixel is near and the conflicts stay SGBM's, untrusted.
     for share, near_wins in ((0.065, True), (0.0, False)):
         stepped = ConsensusMatcher(Given(_result(sttr_d, spread_px=np.full(sttr_d.shape, 40.0, np.float32), downscale=2)),
                                    Given(_result(sgbm_d)), sttr_offset="none", near_disparity_share=share,
@@ -1003,25 +957,6 @@ def test_working_sizes_are_compared_with_the_near_conflict_rule():
     assert (rule[:, 64:] == "sttr_near_conflict").all() and (rule[:, :36] == "sttr").all()
     assert (rule[:, 44:56] == "sttr_rough").all()
     np.testing.assert_array_equal(frame.confidence[:, 64:] > 0, True)
-
-
-def test_working_sizes_are_compared_without_the_planar_conflict_rule():
-    # Both sizes planar; SGBM silent on a quarter, 5 px off on the rest. Each size trusts the silent
-    # quarter alone; counting the conflicts the planar-conflict rule would trust once the smaller
-    # size is chosen, it would seem to gain three quarters of the frame. It gains nothing, so the
-    # first size stays.
-    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
-    plane = 30.0 + 0.5 * xs
-    sgbm_d = np.where(xs >= 6, plane + np.float32(5.0), np.nan).astype(np.float32)
-    base = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=2))
-    coarser = Counted(_result(plane, spread_px=np.zeros(plane.shape, np.float32), downscale=3))
-    # No near-disparity rule: 30 - 42 px on a frame 24 px wide would all count as near.
-    matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
-                               near_disparity_share=0)
-    pair = np.zeros((16, 24, 3), np.uint8)
-    out = matcher.match(pair, pair)
-    assert matcher.chose_coarser is False and coarser.calls == 1
-    np.testing.assert_array_equal(out.confidence > 0, xs < 6)
 
 
 def test_the_downscaled_spread_limit_decides_whether_the_working_size_steps_down():

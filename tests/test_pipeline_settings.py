@@ -175,9 +175,6 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
 @pytest.mark.parametrize("inert, quiet, words", [
     # a consensus setting where the others leave it nothing to act on; the same setting where it
     # acts, and the others alone at its default: nothing said
-    ({"sttr_working_size": "fixed", "near_conflict_roughness_px": 0.05},
-     [{"near_conflict_roughness_px": 0.05}, {"sttr_working_size": "fixed"}],
-     ("--near-conflict-roughness", "--sttr-working-size fixed")),
     ({"near_disparity_share": 0, "near_disparity_roughness_px": 0.1},
      [{"near_disparity_roughness_px": 0.1}, {"near_disparity_share": 0}],
      ("--near-disparity-roughness", "--near-disparity-share")),
@@ -188,7 +185,7 @@ def test_matching_flags_the_matcher_ignores_are_warned_about(caplog):
     ({"sttr_scales": 1, "max_spread_near_px": 3.0}, [{"max_spread_near_px": 3.0}], ("--max-spread-near", "--sttr-scales 1")),
     ({"near_disparity_share": 0, "max_spread_near_px": 3.0}, [{"near_disparity_share": 0}],
      ("--max-spread-near", "--near-disparity-share")),
-], ids=["near-conflict-fixed-size", "near-disparity-share-0", "spread-one-size", "spread-never-downscaled",
+], ids=["near-disparity-share-0", "spread-one-size", "spread-never-downscaled",
         "near-spread-one-size", "near-spread-share-0"])
 def test_a_consensus_setting_that_can_never_act_is_warned_about(caplog, inert, quiet, words):
     import logging

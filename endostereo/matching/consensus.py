@@ -15,8 +15,6 @@ disparity is rough (depth edges, islands, noise), so per pixel:
   untrusted, except near tissue: at every working size, STTR's value, trusted, where its disparity
   is at least ``near_disparity_share`` of the frame's width (near tissue, pixel by pixel:
   :func:`near_tissue_disparity_px`) and lies within ``near_disparity_roughness_px`` of a plane;
-  once the working size stepped down (``sttr_coarser``), also at any disparity where it lies within
-  the stricter ``near_conflict_roughness_px`` of a plane;
 * SGBM has no answer (no unique match, its left-right check fails, or the pixel lies in the band
   beside a depth edge where block matching fattens the foreground, see :class:`SgbmMatcher`):
   STTR's disparity, trusted where it is smooth, untrusted where it is rough.
@@ -38,9 +36,9 @@ it scores STTR's), while the depth filter of ``reconstruct`` drops the untrusted
 positive ``--min-confidence``, so its depth maps and mesh are those of the trusted pixels. Where
 the two conflict and STTR is smooth, SGBM was wrong less often than STTR when this was measured,
 hence SGBM's value there; with STTR shifted onto SGBM, STTR's is the closer one there, but
-trusting it everywhere cost the meshes accuracy: it is trusted only near tissue, and only where
+trusting it everywhere cost the meshes accuracy: it is trusted only at near pixels, and only where
 STTR is far flatter than ``max_roughness_px`` asks (docs/reconstruct.md, "Conflicts stay untrusted,
-except near tissue where STTR is planar" and "Conflicts at near pixels").
+except at near pixels where STTR is planar").
 
 The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
 everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
@@ -84,11 +82,6 @@ DEFAULT_MAX_SPREAD_DOWNSCALED_PX = 6.0
 #: every working size: near tissue's large disparities spread the sizes' answers further on
 #: surfaces they match well (docs/reconstruct.md, "Decisions").
 DEFAULT_MAX_SPREAD_NEAR_PX = 6.0
-#: Near tissue (the working size stepped down, :attr:`ConsensusMatcher.coarser_steps` > 0), where the
-#: two disagree and STTR's disparity lies within this of a plane around the pixel (RMS, px at the
-#: pair's size), STTR's value is trusted (:class:`ConsensusMatcher` ``near_conflict_roughness_px``;
-#: docs/reconstruct.md, "Decisions"); 0: conflicts are never trusted.
-DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX = 0.015
 #: At every working size, where the two disagree at a near pixel (STTR's disparity at least
 #: ``near_disparity_share`` of the frame's width, :func:`near_tissue_disparity_px`), STTR's value is
 #: trusted where it lies within this of a plane around the pixel (RMS, px at the pair's size;
@@ -120,14 +113,13 @@ COARSER_STEPS = 2
 #: What decided each pixel (:attr:`MatchResult.rule` of the consensus, an index into this):
 #: "agree", both answer within ``agreement_px`` (the value ``agreed`` names, trusted); "sgbm",
 #: SGBM's value where the two disagree and STTR is rough there or has no answer (trusted);
-#: "conflict", SGBM's value where they disagree and STTR is smooth (untrusted);
-#: "sttr_planar_conflict", STTR's value there, trusted by the near-tissue rule once the working size
-#: stepped down; "sttr", STTR's where SGBM has no answer and STTR is smooth (trusted); "sttr_rough",
-#: STTR's there where it is rough (untrusted); "none", neither answers (no disparity);
-#: "sttr_near_conflict", STTR's value in a conflict at a near pixel (:func:`near_tissue_disparity_px`),
-#: trusted, at every working size ("sttr_planar_conflict" where that rule holds as well). Indices
-#: are stable: a new rule is appended.
-RULES = ("none", "agree", "sgbm", "conflict", "sttr_planar_conflict", "sttr", "sttr_rough", "sttr_near_conflict")
+#: "conflict", SGBM's value where they disagree and STTR is smooth (untrusted); "sttr", STTR's where
+#: SGBM has no answer and STTR is smooth (trusted); "sttr_rough", STTR's there where it is rough
+#: (untrusted); "none", neither answers (no disparity); "sttr_near_conflict", STTR's value in a
+#: conflict at a near pixel (:func:`near_tissue_disparity_px`) where STTR is planar, trusted, at
+#: every working size. The rule map holds indices; the Rerun recording names them, and
+#: ``frames.jsonl`` gives each rule's share by name.
+RULES = ("none", "agree", "sgbm", "conflict", "sttr", "sttr_rough", "sttr_near_conflict")
 #: The rules whose pixels the consensus does not trust: their confidence is 0.
 UNTRUSTED_RULES = ("conflict", "sttr_rough")
 #: The rules whose pixels it trusts ("none" has no disparity to trust).
@@ -173,13 +165,10 @@ class ConsensusMatcher:
             near tissue puts disparities beyond what the network matches well at the larger size,
             where its sizes disagree and the consensus trusts little; smaller they agree again.
         size_margin: that margin, a share of the frame's pixels.
-        near_conflict_roughness_px: once a smaller working size was kept, in a conflict (both
-            answer, they disagree, STTR smooth) STTR's value is trusted where its plane-fit
-            residual is at most this, px (:meth:`combine`'s ``conflict_roughness_px``; 0: never).
-            Near tissue SGBM's answers at 100 - 400 px of disparity are mostly the wrong ones.
-        near_disparity_share: at every working size, a conflict whose STTR disparity is at least
-            this share of the frame's width is near tissue (:func:`near_tissue_disparity_px`; 0:
-            none is).
+        near_disparity_share: at every working size, a conflict (both answer, they disagree, STTR
+            smooth) whose STTR disparity is at least this share of the frame's width is near tissue
+            (:func:`near_tissue_disparity_px`; 0: none is). Near tissue SGBM's answers at 100 - 400 px
+            of disparity are mostly the wrong ones.
         near_disparity_roughness_px: there STTR's value is trusted where its plane-fit residual is
             at most this, px.
     """
@@ -195,7 +184,6 @@ class ConsensusMatcher:
                  sgbm_window: str = DEFAULT_SGBM_WINDOW, sttr_offset: str = DEFAULT_STTR_OFFSET,
                  sttr_coarser: Matcher | Sequence[Matcher] | None = None,
                  size_margin: float = DEFAULT_SIZE_MARGIN,
-                 near_conflict_roughness_px: float = DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX,
                  near_disparity_share: float = DEFAULT_NEAR_DISPARITY_SHARE,
                  near_disparity_roughness_px: float = DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX) -> None:
         if sttr_offset not in STTR_OFFSETS:
@@ -216,8 +204,6 @@ class ConsensusMatcher:
             raise ValueError(f"max_spread_downscaled_px must be >= 0, got {max_spread_downscaled_px}")
         if not max_spread_near_px >= 0:
             raise ValueError(f"max_spread_near_px must be >= 0, got {max_spread_near_px}")
-        if not near_conflict_roughness_px >= 0:
-            raise ValueError(f"near_conflict_roughness_px must be >= 0, got {near_conflict_roughness_px}")
         if not 0 <= near_disparity_share < 1:
             raise ValueError(f"near_disparity_share must be in [0, 1), a share of the frame's width, "
                              f"got {near_disparity_share}")
@@ -230,7 +216,6 @@ class ConsensusMatcher:
         self.max_spread_px = float(max_spread_px)
         self.max_spread_downscaled_px = float(max_spread_downscaled_px)
         self.max_spread_near_px = float(max_spread_near_px)
-        self.near_conflict_roughness_px = float(near_conflict_roughness_px)
         self.near_disparity_share = float(near_disparity_share)
         self.near_disparity_roughness_px = float(near_disparity_roughness_px)
         self.agreed = agreed
@@ -259,7 +244,6 @@ class ConsensusMatcher:
                 "roughness_window": self.roughness_window, "max_spread_px": self.max_spread_px,
                 "max_spread_downscaled_px": self.max_spread_downscaled_px,
                 "max_spread_near_px": self.max_spread_near_px,
-                "near_conflict_roughness_px": self.near_conflict_roughness_px,
                 "near_disparity_share": self.near_disparity_share,
                 "near_disparity_roughness_px": self.near_disparity_roughness_px,
                 "agreed": self.agreed, "sgbm_window": self.sgbm_window, "sttr_offset": self.sttr_offset,
@@ -268,10 +252,9 @@ class ConsensusMatcher:
                     "coarser_steps": self.coarser_steps} if self.sttr_coarser else {}),
                 "sttr": self.sttr.describe(), "sgbm": self.sgbm.describe()}
 
-    def combine(self, sttr: MatchResult, sgbm: MatchResult, conflict_roughness_px: float = 0.0,
-                near_disparity: bool = False) -> MatchResult:
+    def combine(self, sttr: MatchResult, sgbm: MatchResult, near_disparity: bool = False) -> MatchResult:
         """The consensus of two results for the same pair (what :meth:`match` returns, with the
-        conflict rules it asks for), H x W
+        near-pixel rule it asks for), H x W
         maps at the pair's size (its spread, candidates and downscale are the defaults).
 
         ``sttr.downscale`` k and ``sgbm.downscale`` j: each worked at 1/k (1/j) of the pair's
@@ -285,15 +268,12 @@ class ConsensusMatcher:
         :func:`near_tissue_disparity_px`, whatever ``near_disparity`` says). With
         ``sttr_offset="sgbm"`` STTR's disparity is shifted by :func:`sttr_offset_px` first, and
         every rule (and the value kept) sees the shifted disparity; the result's
-        ``sttr_offset_px`` is that shift (None with ``"none"``). ``conflict_roughness_px`` > 0:
-        where the two disagree and STTR's plane-fit residual is at most this, px, STTR's value,
-        trusted (what :meth:`match` asks near tissue, ``near_conflict_roughness_px``).
-        ``near_disparity``: where they disagree at a pixel whose STTR disparity is at least
-        :func:`near_tissue_disparity_px` and STTR's residual is at most ``near_disparity_roughness_px``,
-        STTR's value, trusted ("sttr_near_conflict"; :meth:`match` asks it at every working size,
-        and the working sizes are compared with it; where ``conflict_roughness_px`` trusts a pixel too,
-        the rule is "sttr_planar_conflict"). False leaves the rule out, for diagnostics: the
-        consensus as :meth:`match` gives it asks it."""
+        ``sttr_offset_px`` is that shift (None with ``"none"``). ``near_disparity``: where they
+        disagree at a pixel whose STTR disparity is at least :func:`near_tissue_disparity_px` and
+        STTR's residual is at most ``near_disparity_roughness_px``, STTR's value, trusted
+        ("sttr_near_conflict"; :meth:`match` asks it at every working size, and the working sizes
+        are compared with it). False leaves the rule out, for diagnostics: the consensus as
+        :meth:`match` gives it asks it."""
         if sttr.disparity_px.shape != sgbm.disparity_px.shape:
             raise ValueError(f"STTR's maps {sttr.disparity_px.shape} and SGBM's {sgbm.disparity_px.shape} differ in shape")
         d_sttr, d_sgbm, k = sttr.disparity_px, sgbm.disparity_px, sttr.downscale
@@ -326,13 +306,6 @@ class ConsensusMatcher:
                                        sgbm.downscale)
             disparity[agree] = w_sttr[agree] * d_sttr[agree] + (1 - w_sttr[agree]) * d_sgbm[agree]
         conflict = sgbm_answers & ~agree & smooth & sttr_answers
-        if conflict_roughness_px > 0:
-            with np.errstate(invalid="ignore"):
-                sttr_wins = conflict & (sttr_residual <= conflict_roughness_px)
-            disparity[sttr_wins] = d_sttr[sttr_wins]
-            conflict &= ~sttr_wins
-        else:
-            sttr_wins = np.zeros_like(conflict)
         near_wins = np.zeros_like(conflict)
         if near_disparity and self.near_disparity_share > 0:
             with np.errstate(invalid="ignore"):
@@ -343,7 +316,7 @@ class ConsensusMatcher:
         rule = np.zeros(disparity.shape, np.uint8)  # "none"
         for name, where in (("sttr", sttr_alone & smooth), ("sttr_rough", sttr_alone & ~smooth),
                             ("sgbm", sgbm_answers & ~agree), ("conflict", conflict),
-                            ("sttr_planar_conflict", sttr_wins), ("sttr_near_conflict", near_wins), ("agree", agree)):
+                            ("sttr_near_conflict", near_wins), ("agree", agree)):
             rule[where] = RULES.index(name)  # later entries are subsets of "sgbm" or disjoint
         untrusted = np.isin(rule, [RULES.index(name) for name in UNTRUSTED_RULES])
         confidence = np.where(untrusted, np.float32(0.0), sttr.confidence).astype(np.float32)
@@ -363,20 +336,13 @@ class ConsensusMatcher:
         self.last_parts = (sttr, sgbm_result)
         if self.sttr_coarser and self.chose_coarser is None and sttr.downscale > 1:
             return self._choose_working_size(left_rect, right_rect, sttr, sgbm_result)
-        return self.combine(sttr, sgbm_result, self._conflict_roughness_px(), near_disparity=True)
-
-    def _conflict_roughness_px(self) -> float:
-        """The conflict rule :meth:`combine` applies: ``near_conflict_roughness_px`` once the
-        working size stepped down for near tissue, else none (0)."""
-        return self.near_conflict_roughness_px if self.chose_coarser else 0.0
+        return self.combine(sttr, sgbm_result, near_disparity=True)
 
     def _choose_working_size(self, left_rect: np.ndarray, right_rect: np.ndarray, sttr: MatchResult,
                              sgbm_result: MatchResult) -> MatchResult:
         """The first downscaled pair's consensus at the smallest size of :attr:`sttr_coarser`
         reached while each step gains ``size_margin`` of the frame trusted; that size matches
-        every later pair. The sizes are compared with the near-pixel rule, which every size gets,
-        and without the planar-conflict rule (``near_conflict_roughness_px``), which is the
-        consequence of the choice, not a part of it."""
+        every later pair. The sizes are compared with the near-pixel rule, which every size gets."""
         first_share = share = trusted_share(self.combine(sttr, sgbm_result, near_disparity=True))
         downscale, steps, chosen = sttr.downscale, 0, sttr
         for step, candidate in enumerate(self.sttr_coarser, 1):
@@ -394,7 +360,7 @@ class ConsensusMatcher:
             self._working = self.sttr_coarser[steps - 1]
             log.info("STTR matches at 1/%d of the frame's size: at 1/%d it left %.0f %% of the first frame "
                      "trusted, at 1/%d %.0f %%", downscale, sttr.downscale, 100 * first_share, downscale, 100 * share)
-        return self.combine(chosen, sgbm_result, self._conflict_roughness_px(), near_disparity=True)
+        return self.combine(chosen, sgbm_result, near_disparity=True)
 
 
 def rule_shares(rule: np.ndarray) -> dict[str, float]:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from endostereo.matching.consensus import (
     AGREED_VALUES, DEFAULT_AGREED, DEFAULT_AGREEMENT_PX, DEFAULT_MAX_ROUGHNESS_PX, DEFAULT_MAX_SPREAD_DOWNSCALED_PX,
-    DEFAULT_MAX_SPREAD_NEAR_PX, DEFAULT_MAX_SPREAD_PX, DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX,
+    DEFAULT_MAX_SPREAD_NEAR_PX, DEFAULT_MAX_SPREAD_PX,
     DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, DEFAULT_NEAR_DISPARITY_SHARE,
     DEFAULT_SGBM_WINDOW, DEFAULT_STTR_OFFSET, DEFAULT_STTR_WORKING_SIZE,
     SGBM_WINDOWS, STTR_OFFSETS, STTR_WORKING_SIZES,
@@ -51,7 +51,7 @@ _STTR_FIELDS = ("model", "stride", "mode", "sttr_max_width", "sttr_scales", "stt
 _SGBM_FIELDS = ("sgbm_block_size", "sgbm_max_width")
 _CONSENSUS_FIELDS = ("agreement_px", "agreed", "sttr_offset", "sttr_working_size", "max_roughness_px", "max_spread_px",
                      "max_spread_downscaled_px", "max_spread_near_px",
-                     "near_conflict_roughness_px", "near_disparity_share", "near_disparity_roughness_px",
+                     "near_disparity_share", "near_disparity_roughness_px",
                      "sgbm_window")
 
 
@@ -139,12 +139,6 @@ class MatchingSettings:
         help="sttr+sgbm: at near pixels (STTR's disparity at least --near-disparity-share of the frame's width) that "
              "limit is at least PX, px at STTR's working size, at every size: near tissue's large disparities spread "
              "the sizes further on surfaces they match well")
-    near_conflict_roughness_px: float = option(
-        DEFAULT_NEAR_CONFLICT_ROUGHNESS_PX, "--near-conflict-roughness", type=float, metavar="PX",
-        help="sttr+sgbm, once the working size stepped down for near tissue (--sttr-working-size auto): where the "
-             "two disagree, at any disparity, STTR's disparity is trusted where the 5x5 around it lies within PX (RMS) "
-             "of a plane, far smoother than --max-roughness asks (there SGBM's answers at 100 - 400 px are mostly the "
-             "wrong ones; near pixels are also trusted by --near-disparity-share); 0: a disagreement is never trusted")
     near_disparity_share: float = option(
         DEFAULT_NEAR_DISPARITY_SHARE, "--near-disparity-share", type=float, metavar="SHARE",
         help="sttr+sgbm, at every working size: where the two disagree and STTR's disparity is at least SHARE of "
@@ -214,10 +208,6 @@ class MatchingSettings:
         elif self.sttr_max_width == 0:
             why["max_spread_downscaled_px"] = ("--max-spread-downscaled applies where STTR matches a pair downscaled; "
                                                "with --sttr-max-width 0 it never does, so it does nothing")
-        if self.sttr_working_size == "fixed":
-            why["near_conflict_roughness_px"] = ("--near-conflict-roughness acts once the working size steps down for "
-                                                 "near tissue; with --sttr-working-size fixed it never does, so it "
-                                                 "does nothing")
         if self.near_disparity_share == 0:
             why["near_disparity_roughness_px"] = ("--near-disparity-roughness applies where --near-disparity-share "
                                                   "marks a pixel near; with 0 none is, so it does nothing")
@@ -295,8 +285,6 @@ class MatchingSettings:
                 f"{flag('max_spread_downscaled_px')} must be >= 0 px, got {self.max_spread_downscaled_px}")
         require(self.max_spread_near_px >= 0,
                 f"{flag('max_spread_near_px')} must be >= 0 px, got {self.max_spread_near_px}")
-        require(self.near_conflict_roughness_px >= 0,
-                f"{flag('near_conflict_roughness_px')} must be >= 0 px, got {self.near_conflict_roughness_px}")
         require(0 <= self.near_disparity_share < 1,
                 f"{flag('near_disparity_share')} is a share of the frame's width, in [0, 1); got "
                 f"{self.near_disparity_share}")

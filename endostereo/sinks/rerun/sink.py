@@ -33,8 +33,7 @@ _INSTRUMENT_COLOR = (40, 120, 255, 255)
 #: Colours of the consensus's rules (``world/camera/left/rule``): trusted ones in cool and green
 #: hues, the untrusted ones red and magenta, "none" not drawn.
 _RULE_COLORS = {"none": (0, 0, 0, 0), "agree": (60, 200, 90, 255), "sgbm": (240, 200, 40, 255),
-                "conflict": (230, 40, 40, 255), "sttr_planar_conflict": (250, 140, 30, 255),
-                "sttr": (40, 180, 230, 255), "sttr_rough": (200, 60, 200, 255),
+                "conflict": (230, 40, 40, 255), "sttr": (40, 180, 230, 255), "sttr_rough": (200, 60, 200, 255),
                 "sttr_near_conflict": (150, 110, 240, 255)}
 _TRAJECTORY_COLOR = (255, 200, 0)
 _PARTIAL_MESH_COLOR = (120, 170, 255)
