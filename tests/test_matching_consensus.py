@@ -13,8 +13,8 @@ from endostereo.matching import (
     SgbmMatcher, SttrMatcher, plane_fit_residual_px,
 )
 from endostereo.matching.consensus import (
-    RULES, TRUSTED_RULES, agreement_limit_px, local_sttr_weight, near_tissue_disparity_px, rule_shares, sttr_offset_px,
-    sttr_window_px,
+    DEFAULT_NEAR_DISPARITY_SHARE, RULES, TRUSTED_RULES, agreement_limit_px, local_sttr_weight, near_tissue_disparity_px,
+    rule_shares, sttr_offset_px, sttr_window_px,
 )
 from endostereo.matching.refine import RefineConfig
 from endostereo.pipeline import ReconstructSettings
@@ -764,22 +764,26 @@ def test_the_consensus_steps_down_while_each_smaller_size_gains_the_margin():
         assert (base.calls, step1.calls, step2.calls) == ((1, 1, 2) if kept_steps == 2 else (1, 2, 1))
 
 
-def test_a_stepped_working_size_leaves_conflicts_at_far_pixels_untrusted():
+@pytest.mark.parametrize("width, share", [(24, 0.0), (1000, DEFAULT_NEAR_DISPARITY_SHARE)],
+                         ids=["no-pixel-near", "far-at-the-default-share"])
+def test_a_stepped_working_size_leaves_conflicts_at_far_pixels_untrusted(width, share):
     # SGBM is silent on three quarters of the frame and 5 px off the plane on the last quarter. At
     # 1/2 STTR's sizes spread 40 px (rough): only SGBM's quarter is trusted; at 1/3 they agree, the
-    # silent part is trusted and the size steps down. With no pixel near, the planar STTR's
-    # conflicts stay SGBM's, untrusted, whether the size stepped down or not.
-    xs = np.mgrid[0:16, 0:24][1].astype(np.float32)
-    plane = 30.0 + 0.5 * xs
-    sgbm_d = np.where(xs >= 18, plane + np.float32(0.25 + 5.0), np.nan).astype(np.float32)
-    pair = np.zeros((16, 24, 3), np.uint8)
-    quarter = xs >= 18
+    # silent part is trusted and the size steps down. Where no pixel is near (no near rule, or
+    # 30 - 40 px on a frame 1000 px wide, below the default 6.5 %), the planar STTR's conflicts
+    # stay SGBM's, untrusted, whether the size stepped down or not.
+    xs = np.mgrid[0:16, 0:width][1].astype(np.float32)
+    plane = (30.0 + 10.0 * xs / width).astype(np.float32)
+    assert (plane + 0.25 < near_tissue_disparity_px(width, share)).all()
+    quarter = xs >= 0.75 * width
+    sgbm_d = np.where(quarter, plane + np.float32(0.25 + 5.0), np.nan).astype(np.float32)
+    pair = np.zeros((16, width, 3), np.uint8)
     for steps_down in (True, False):
         base = Counted(_result(plane, spread_px=np.full(plane.shape, 40.0 if steps_down else 0.0, np.float32),
                                downscale=2))
         coarser = Counted(_result(plane + np.float32(0.25), spread_px=np.zeros(plane.shape, np.float32), downscale=3))
         matcher = ConsensusMatcher(base, Given(_result(sgbm_d)), sttr_offset="none", sttr_coarser=coarser,
-                                   near_disparity_share=0)
+                                   near_disparity_share=share)
         for _ in range(2):
             frame = matcher.match(pair, pair)
             assert matcher.chose_coarser is steps_down
@@ -805,7 +809,7 @@ def test_the_working_size_choice_counts_the_near_conflicts_each_size_trusts():
     plane = 30.0 + 0.5 * xs
     ripple = np.where((xs + ys) % 2 == 0, 0.03, -0.03).astype(np.float32)
     residual = plane_fit_residual_px(plane + ripple)
-    assert ((residual > 0.01) & (residual <= 0.05)).all()  # what the ripple is for
+    assert (residual <= 0.05).all()  # planar for the near-pixel rule
     right = xs >= 12
     sgbm_d = np.where(right, plane + np.float32(5.0), np.nan).astype(np.float32)
     pair = np.zeros((16, 24, 3), np.uint8)
@@ -899,7 +903,7 @@ def test_near_conflicts_are_trusted_by_match_at_every_working_size():
     # 5 px off right of it, where STTR's disparity is beyond 6.5 % of the width: near.
     xs, sttr_d = _planar_rippled()
     residual = plane_fit_residual_px(sttr_d)
-    assert 0.01 < residual.min() and residual.max() <= 0.05
+    assert residual.max() <= 0.05  # planar for the near-pixel rule
     sgbm_d = np.where(xs >= 75, sttr_d + np.float32(5.0), np.nan).astype(np.float32)
     quarter = xs >= 75
     assert (sttr_d[quarter] >= near_tissue_disparity_px(100)).all()

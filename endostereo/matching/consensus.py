@@ -38,7 +38,7 @@ the two conflict and STTR is smooth, SGBM was wrong less often than STTR when th
 hence SGBM's value there; with STTR shifted onto SGBM, STTR's is the closer one there, but
 trusting it everywhere cost the meshes accuracy: it is trusted only at near pixels, and only where
 STTR is far flatter than ``max_roughness_px`` asks (docs/reconstruct.md, "Conflicts stay untrusted,
-except at near pixels where STTR is planar").
+except at near pixels where STTR is planar" and "Conflicts at near pixels").
 
 The offset: on scenes unlike its training data the network can be off by a fraction of a pixel
 everywhere at once (a bias, not noise), which no per-pixel rule removes and which reaches every
@@ -167,7 +167,7 @@ class ConsensusMatcher:
         size_margin: that margin, a share of the frame's pixels.
         near_disparity_share: at every working size, a conflict (both answer, they disagree, STTR
             smooth) whose STTR disparity is at least this share of the frame's width is near tissue
-            (:func:`near_tissue_disparity_px`; 0: none is). Near tissue SGBM's answers at 100 - 400 px
+            (:func:`near_tissue_disparity_px`; 0: none is). Near tissue, SGBM's answers at 100 - 400 px
             of disparity are mostly the wrong ones.
         near_disparity_roughness_px: there STTR's value is trusted where its plane-fit residual is
             at most this, px.

@@ -194,8 +194,7 @@ class MatchingSettings:
         """The consensus's fields that the other settings leave nothing to act on, each with why:
         the spread rule compares STTR's sizes (none to compare with one; its downscaled limit acts only
         where STTR matches downscaled, never with ``sttr_max_width`` 0; its near limit only at near
-        pixels, none with a near-disparity share of 0), the near-tissue conflict rule acts once the
-        working size steps down (never with a fixed one), the near-disparity rule's roughness where
+        pixels, none with a near-disparity share of 0), the near-disparity rule's roughness where
         its share is 0."""
         why = {}
         if len(self.sttr_scales) == 1:
