@@ -11,7 +11,8 @@ its pixels that the ground truth marks visible (instruments left out) falls unde
 consensus's rules (:data:`endostereo.matching.consensus.RULES`, :attr:`MatchResult.rule`). Per set
 and rule: the share of those pixels, whether the rule trusts them, the depth error (median / p90,
 mm) of STTR's disparity there (shifted onto SGBM, as the rules see it), of SGBM's where SGBM answers,
-and of the value the consensus keeps, and the share of the pixels where STTR is the closer of the
+and of the value the default keeps (the consensus's, after the sub-pixel correction,
+:mod:`endostereo.matching.subpixel`), and the share of the pixels where STTR is the closer of the
 two; the two sets side by side. Depth error: ``|Z_true * d_true / d - Z_true|``, the depth a disparity d gives on the same rig.
 
 This is the evidence a rule rests on (docs/reconstruct.md, "Decisions"): a rule that keeps the
@@ -60,7 +61,7 @@ def recording_errors(case: Path, matches: Path | None) -> dict[str, list[np.ndar
     for item in recording.source.frames():
         left, right = recording.rectification.rectify(item.left, item.right)
         result = matcher.match(left, right)
-        sttr, sgbm = matcher.last_parts
+        sttr, sgbm = getattr(matcher, "inner", matcher).last_parts  # the consensus inside the sub-pixel step
         truth = case / "ground_truth"
         d_true = read_exr(truth / "disparity" / f"{item.index:06d}.exr")
         z_true = read_exr(truth / "depth" / f"{item.index:06d}.exr")

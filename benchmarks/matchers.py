@@ -18,9 +18,10 @@ runs ``endostereo.pipeline.reconstruct`` and prints one table:
 * slow err: the median over the kept pixels of |mean of depth - true depth over the window around
   the pixel|, mm (signed errors, so noise cancels; 15 px at 640 px wide,
   ``endostereo.mesh_eval.slow_depth_error_mm``): the part that fusion does not average away. On
-  the report set it was larger for the default than for SGBM on each recording where SGBM's mesh
-  beat the default's on some measure (docs/reconstruct.md, "Where SGBM's mesh is still the
-  better one");
+  the report set it is larger for the consensus without the sub-pixel correction
+  (``--subpixel-rounds 0``) than for SGBM on each recording where SGBM's mesh beats that
+  consensus's on some measure (docs/reconstruct.md, "Where SGBM's mesh beats the consensus
+  without the sub-pixel correction");
 * fps: frames per second of the whole pipeline, and of the matcher alone.
 
 With an ``sgbm`` row, the recordings where each other row's mesh beats SGBM's on each measure,

@@ -58,7 +58,8 @@ MIDDLEBURY_2003 = (("Tsukuba", "tsukuba", "scene1.row3.col3.ppm", "scene1.row3.c
 KITTI_FOLDERS = ("training/image_2", "training/image_3", "training/disp_occ_0")
 #: The rows: label, then what ``endostereo evaluate`` is given beyond the pair.
 PAIR_ROWS = (("sttr+sgbm (default)", ()), (f"sttr+sgbm --adapt {ADAPT_MINUTES:g}", ("--adapt", f"{ADAPT_MINUTES:g}")),
-             ("sttr", ("--matcher", "sttr")), ("network alone", ("--matcher", "sttr", "--sttr-scales", "1", "--sttr-refine", "0")),
+             ("sttr", ("--matcher", "sttr")), ("network alone", ("--matcher", "sttr", "--sttr-scales", "1", "--sttr-refine", "0",
+                                                     "--subpixel-rounds", "0")),
              ("sgbm", ("--matcher", "sgbm")), ("sgbm, 0 - 255 px", ("--matcher", "sgbm", "--max-disparity", "256")))
 
 

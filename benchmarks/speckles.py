@@ -190,8 +190,10 @@ def main() -> None:
     sizes = [float(v) for v in args.sizes.split(",")]
     confidences = [float(v) for v in args.confidences.split(",")]
     # As reconstruct runs it: pairs wider than its default are matched at a whole fraction of their size.
+    # Without the sub-pixel correction: these figures are measured without it (it would wrap the
+    # matcher, whose two sides scared_rows reads).
     settings = MatchingSettings(model=args.model, stride=3, mode="exact", sttr_max_width=DEFAULT_STTR_MAX_WIDTH_PX,
-                                sttr_scales=args.scales, sttr_refine=args.refine)
+                                sttr_scales=args.scales, sttr_refine=args.refine, subpixel_rounds=0)
     network = load_network(args.model, device=torch_device("auto"))
     wrap = None if args.cache is None else (lambda inner: SavedMatches(inner, args.cache, args.model))
     # STTR alone searches no SGBM window.

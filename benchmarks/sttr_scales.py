@@ -74,7 +74,8 @@ def main() -> None:
     model = sttr.load(args.model)
     # STTR alone searches no SGBM window; the pairs are matched at their own size (no max width).
     one = {f: build_matcher(MatchingSettings(matcher="sttr", model=args.model, sttr_max_width=0, sttr_scales=(f,),
-                                             sttr_refine=0), (0, 0), network=model) for f in sizes}
+                                             sttr_refine=0, subpixel_rounds=0), (0, 0), network=model)
+           for f in sizes}
     seconds = {f: 0.0 for f in sizes}
     refinement = RefineConfig(iterations=args.refine)
     labels = [",".join(f"{f:g}" for f in s) for s in sets]

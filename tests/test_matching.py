@@ -423,7 +423,7 @@ def test_shipped_sttr_at_three_sizes_finds_a_wall_at_its_full_size_disparity():
     wall = cv2.resize(noise, (600, 256), interpolation=cv2.INTER_LINEAR)
     left, right = wall[:, 40:552].copy(), wall[:, 64:576].copy()
     matcher = build_matcher(MatchingSettings(matcher="sttr", sttr_max_width=0), (0, 0), device="cpu")
-    assert matcher.inner.sizes(512, 256) == [(512, 256), (384, 192), (256, 128)]
+    assert matcher.inner.inner.sizes(512, 256) == [(512, 256), (384, 192), (256, 128)]
     out = matcher.match(left, right)
     inner = (slice(None), slice(48, -8))
     visible = out.occlusion_prob[inner] < 0.5

@@ -15,6 +15,7 @@ from endostereo.matching import (
     build_matcher,
 )
 from endostereo.matching.refine import RefineConfig
+from endostereo.matching.subpixel import SubpixelMatcher
 
 from tests.conftest import REPO
 from tests.test_matching import square_scene, sttr_tiny
@@ -43,13 +44,17 @@ def _by_hand(network, settings: MatchingSettings, image_width: int):
                                                     coarser_by=coarser_by), rounds)
 
     coarser = (sttr_at(1), sttr_at(2)) if settings.sttr_working_size == "auto" else None
-    return {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
+    matcher = {"sgbm": sgbm, "sttr": sttr_at(0), "sttr+sgbm": ConsensusMatcher(
         sttr_at(0), sgbm, agreement_px=settings.agreement_px, max_roughness_px=settings.max_roughness_px,
         max_spread_px=settings.max_spread_px, max_spread_downscaled_px=settings.max_spread_downscaled_px,
         max_spread_near_px=settings.max_spread_near_px, agreed=settings.agreed,
         sgbm_window=settings.sgbm_window, sttr_offset=settings.sttr_offset, sttr_coarser=coarser,
         near_disparity_share=settings.near_disparity_share,
         near_disparity_roughness_px=settings.near_disparity_roughness_px)}[settings.matcher]
+    # The documented sub-pixel step: three rounds around STTR and the consensus, none for SGBM alone.
+    steps = settings.subpixel_rounds if settings.subpixel_rounds is not None else \
+        {"sgbm": 0}.get(settings.matcher, 3)
+    return SubpixelMatcher(matcher, steps) if steps else matcher
 
 
 def _assert_same(a, b) -> None:
@@ -66,9 +71,11 @@ def _assert_same(a, b) -> None:
     MatchingSettings(matcher="sttr"),
     MatchingSettings(matcher="sgbm"),
     MatchingSettings(sttr_max_width=200, sgbm_max_width=200, sttr_refine=1, agreement_px=1.0),  # both at half size
-    MatchingSettings(matcher="sttr", sttr_scales=(1.0,), sttr_refine=0),  # the network alone
+    MatchingSettings(matcher="sttr", sttr_scales=(1.0,), sttr_refine=0, subpixel_rounds=0),  # the network alone
     MatchingSettings(sgbm_block_size=9),
-], ids=["default", "sttr", "sgbm", "half-size", "network-alone", "sgbm-block-9"])
+    MatchingSettings(subpixel_rounds=0),  # the consensus without the sub-pixel step
+    MatchingSettings(matcher="sgbm", subpixel_rounds=2),
+], ids=["default", "sttr", "sgbm", "half-size", "network-alone", "sgbm-block-9", "no-subpixel", "sgbm-subpixel"])
 def test_built_matcher_is_the_parts_wired_by_hand_bit_for_bit(settings):
     left, right = _pair(320, 256) if settings.sttr_max_width == 200 else _pair()
     network = sttr_tiny()
@@ -80,17 +87,21 @@ def test_built_matcher_is_the_parts_wired_by_hand_bit_for_bit(settings):
     got, expected = built.match(left, right), hand.match(left, right)
     _assert_same(got, expected)
     if settings.sttr_max_width == 200:
-        assert built.sttr.match(left, right).downscale == 2 == built.sgbm.match(left, right).downscale
+        consensus = built.inner
+        assert consensus.sttr.match(left, right).downscale == 2 == consensus.sgbm.match(left, right).downscale
 
 
 def test_the_default_matcher_describes_each_part():
     network = sttr_tiny()
-    built = build_matcher(MatchingSettings(), WINDOW_PX, image_width=256, network=network)
+    corrected = build_matcher(MatchingSettings(), WINDOW_PX, image_width=256, network=network)
+    assert isinstance(corrected, SubpixelMatcher) and corrected.rounds == 3
+    built = corrected.inner
     assert isinstance(built, ConsensusMatcher)
     assert isinstance(built.sttr, EdgeRefinedMatcher) and isinstance(built.sttr.inner, MultiScaleMatcher)
     assert isinstance(built.sttr.inner.inner, SttrMatcher) and built.sttr.inner.inner.model is network
-    described = built.describe()
+    described = corrected.describe()
     assert described["name"] == "sttr+sgbm" and described["sgbm"]["name"] == "sgbm"
+    assert described["subpixel_rounds"] == 3
     sttr = described["sttr"]
     assert (sttr["name"], sttr["stride"], sttr["mode"], sttr["max_width_px"], sttr["scales"], sttr["refine_iterations"]) \
         == ("sttr", 3, "exact", 1024, [1.0, 0.75, 0.5], 1)
@@ -115,12 +126,12 @@ class Tagged:
 
 def test_wrap_applies_to_sgbm_and_to_the_multi_scale_sttr_before_its_refinement():
     network = sttr_tiny()
-    built = build_matcher(MatchingSettings(), WINDOW_PX, network=network, wrap=Tagged)
+    built = build_matcher(MatchingSettings(), WINDOW_PX, network=network, wrap=Tagged).inner  # the consensus
     assert isinstance(built.sgbm, Tagged) and isinstance(built.sgbm.inner, SgbmMatcher)
     assert isinstance(built.sttr, EdgeRefinedMatcher)  # the refinement runs on the wrapped answers
     assert isinstance(built.sttr.inner, Tagged) and isinstance(built.sttr.inner.inner, MultiScaleMatcher)
     assert isinstance(build_matcher(MatchingSettings(matcher="sgbm"), WINDOW_PX, wrap=Tagged), Tagged)
-    alone = build_matcher(MatchingSettings(matcher="sttr"), WINDOW_PX, network=network, wrap=Tagged)
+    alone = build_matcher(MatchingSettings(matcher="sttr"), WINDOW_PX, network=network, wrap=Tagged).inner
     assert isinstance(alone, EdgeRefinedMatcher) and isinstance(alone.inner, Tagged)
 
 
@@ -135,24 +146,24 @@ def test_sgbm_searches_the_window_it_is_given_at_most_half_the_width():
 
 def test_the_near_disparity_rule_reaches_the_consensus():
     built = build_matcher(MatchingSettings(near_disparity_share=0.1, near_disparity_roughness_px=0.02), WINDOW_PX,
-                          network=sttr_tiny())
+                          network=sttr_tiny()).inner
     assert (built.near_disparity_share, built.near_disparity_roughness_px) == (0.1, 0.02)
     assert built.describe()["near_disparity_share"] == 0.1 and built.describe()["near_disparity_roughness_px"] == 0.02
-    default = build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny())
+    default = build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).inner
     assert (default.near_disparity_share, default.near_disparity_roughness_px) == (0.065, 0.05)
 
 
 def test_the_downscaled_spread_limit_reaches_the_consensus():
-    built = build_matcher(MatchingSettings(max_spread_downscaled_px=3.5), WINDOW_PX, network=sttr_tiny())
+    built = build_matcher(MatchingSettings(max_spread_downscaled_px=3.5), WINDOW_PX, network=sttr_tiny()).inner
     assert built.max_spread_downscaled_px == 3.5 and built.describe()["max_spread_downscaled_px"] == 3.5
     assert built.max_spread_px == 2.0
-    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).max_spread_downscaled_px == 6.0
+    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).inner.max_spread_downscaled_px == 6.0
 
 
 def test_the_near_spread_limit_reaches_the_consensus():
-    built = build_matcher(MatchingSettings(max_spread_near_px=4.5), WINDOW_PX, network=sttr_tiny())
+    built = build_matcher(MatchingSettings(max_spread_near_px=4.5), WINDOW_PX, network=sttr_tiny()).inner
     assert built.max_spread_near_px == 4.5 and built.describe()["max_spread_near_px"] == 4.5
-    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).max_spread_near_px == 6.0
+    assert build_matcher(MatchingSettings(), WINDOW_PX, network=sttr_tiny()).inner.max_spread_near_px == 6.0
 
 
 def test_settings_no_run_can_use_fail_before_any_weights_load():
@@ -188,12 +199,12 @@ def test_sgbm_block_size_reaches_sgbm_and_the_fingerprint_of_the_runs_that_use_i
 
 def test_the_default_parts_get_the_windows_and_sizes_the_settings_name():
     """Independent of the wiring above: the numbers each part must end up with."""
-    built = build_matcher(MatchingSettings(), (10.2, 99.6), image_width=640, network=sttr_tiny())
+    built = build_matcher(MatchingSettings(), (10.2, 99.6), image_width=640, network=sttr_tiny()).inner
     sgbm = built.sgbm
     assert (sgbm.min_disparity_px, sgbm.num_disparities) == (10, 96)  # 10 .. 100 rounded up to 16s
     assert built.sttr.inner.scales == (1.0, 0.75, 0.5) and built.sttr.inner.max_width_px == 1024
     assert built.sttr.config.iterations == 1 and built.sttr.inner.inner.stride == 3  # one round beside SGBM
-    alone = build_matcher(MatchingSettings(matcher="sttr"), (10.2, 99.6), image_width=640, network=sttr_tiny())
+    alone = build_matcher(MatchingSettings(matcher="sttr"), (10.2, 99.6), image_width=640, network=sttr_tiny()).inner
     assert alone.config.iterations == 3
     assert (built.agreement_px, built.agreed, built.sgbm_window) == (2.0, "local", "sttr")
     capped = build_matcher(MatchingSettings(matcher="sgbm"), (0, 999), image_width=640)

@@ -522,7 +522,7 @@ def test_sgbm_matches_at_sttrs_working_size_in_the_consensus_and_at_full_size_al
     from endostereo.matching import build_matcher
     alone = build_matcher(MatchingSettings(matcher="sgbm"), (0, 255), image_width=1280)
     assert alone.max_width_px == 0
-    consensus = build_matcher(MatchingSettings(), (0, 255), image_width=1280, network=sttr_tiny())
+    consensus = build_matcher(MatchingSettings(), (0, 255), image_width=1280, network=sttr_tiny()).inner
     assert consensus.sgbm.max_width_px == 1024 and consensus.sgbm.scale_factor(1280) == 2
     assert consensus.sgbm.within(40, 90).max_width_px == 1024
 

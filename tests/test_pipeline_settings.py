@@ -140,7 +140,8 @@ def test_every_matching_field_belongs_to_exactly_one_part():
     """So a new matching option enters the fingerprint of the runs whose part uses it."""
     from endostereo.matching import settings as matching
 
-    parts = ("matcher",) + matching._STTR_FIELDS + matching._SGBM_FIELDS + matching._CONSENSUS_FIELDS
+    # The sub-pixel step wraps whichever matcher runs: it is a field of every one.
+    parts = ("matcher", "subpixel_rounds") + matching._STTR_FIELDS + matching._SGBM_FIELDS + matching._CONSENSUS_FIELDS
     assert sorted(parts) == sorted(f.name for f in dataclasses.fields(MatchingSettings))
 
 

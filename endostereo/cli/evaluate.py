@@ -12,8 +12,8 @@ from endostereo.matching.settings import MatchingSettings
 
 #: Where evaluate's matching defaults differ from reconstruct's: every pair at full size. The
 #: matcher is reconstruct's, STTR checked by SGBM, scored dense (its untrusted pixels too, as
-#: STTR's unconfident ones are); ``--matcher sttr --sttr-scales 1 --sttr-refine 0`` scores the
-#: network alone (docs/model-card.md).
+#: STTR's unconfident ones are); ``--matcher sttr --sttr-scales 1 --sttr-refine 0
+#: --subpixel-rounds 0`` scores the network alone (docs/model-card.md).
 EVALUATE_DEFAULTS = {"sttr_max_width": 0}
 #: SGBM's search range with ``--matcher sgbm`` when ``--max-disparity`` is not given, px.
 SGBM_MAX_DISPARITY = 128
@@ -29,7 +29,8 @@ examples:
   endostereo evaluate ../shared/data/middlebury2014_motorcycle_quarter --dataset middlebury --adapt 5
 
 The default matcher is reconstruct's, STTR checked by SGBM; '--matcher sttr' scores STTR with its
-three sizes and refinement, '--matcher sttr --sttr-scales 1 --sttr-refine 0' the network alone.
+three sizes, refinement and sub-pixel correction, '--matcher sttr --sttr-scales 1 --sttr-refine 0
+--subpixel-rounds 0' the network alone.
 
 --adapt MINUTES first adapts STTR to the dataset's own image pairs (test-time adaptation; the
 ground truth is not used, see 'endostereo adapt --help'), then scores: 'total' is after

@@ -10,6 +10,10 @@ The parts, each a matcher of its own:
   per-pixel median, its depth edges refined;
 * ``sttr+sgbm``: ``ConsensusMatcher(sttr, sgbm)`` of the two above, with ``sttr`` one and two
   (``COARSER_STEPS``) working sizes smaller beside it where ``sttr_working_size`` is "auto".
+
+Around whichever of the three is built, ``SubpixelMatcher(matcher, subpixel_rounds)`` where the
+rounds are more than 0 (by default 3 around ``sttr`` and ``sttr+sgbm``, none around ``sgbm``):
+the disparity's slowly varying error corrected from the images.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ from endostereo.matching.result import Matcher
 from endostereo.matching.settings import MatchingSettings
 from endostereo.matching.sgbm import SgbmMatcher
 from endostereo.matching.sttr import SttrMatcher, torch_device
+from endostereo.matching.subpixel import SubpixelMatcher
 
 
 def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, float],
@@ -52,6 +57,13 @@ def build_matcher(settings: MatchingSettings, sgbm_disparities_px: tuple[float, 
                                                     block_size=settings.sgbm_block_size,
                                                     max_width_px=settings.sgbm_width_px))
 
+    matcher = _build(settings, sgbm, wrap, device, network)
+    rounds = settings.subpixel_steps
+    return SubpixelMatcher(matcher, rounds) if rounds else matcher
+
+
+def _build(settings: MatchingSettings, sgbm: Callable[[], Matcher], wrap: Callable[[Matcher], Matcher], device: str,
+           network) -> Matcher:
     if settings.matcher == "sgbm":
         return sgbm()
     if network is None:

@@ -14,6 +14,7 @@ from endostereo.matching.consensus import (
 )
 from endostereo.matching.multiscale import DEFAULT_SCALES, check_scales
 from endostereo.matching.refine import DEFAULT_REFINE_ITERATIONS
+from endostereo.matching.subpixel import DEFAULT_SUBPIXEL_ROUNDS
 from endostereo.options import flag_of, option, require
 
 #: The default first: STTR cross-checked by SGBM (:mod:`endostereo.matching.consensus`), then each alone.
@@ -148,6 +149,14 @@ class MatchingSettings:
         DEFAULT_NEAR_DISPARITY_ROUGHNESS_PX, "--near-disparity-roughness", type=float, metavar="PX",
         help="sttr+sgbm: how close to a plane (RMS over the 5x5 around it, px) STTR's disparity must lie where "
              "--near-disparity-share trusts it")
+    subpixel_rounds: int | None = option(
+        None, "--subpixel-rounds", type=_rounds_arg, metavar="N", show_default=False,
+        help="correct the slowly varying part of the disparity's error from the images, which fusion does not "
+             "average away: N rounds of a Lucas-Kanade fit along the epipolar line over the trusted pixels of "
+             "windows 1/16 of the width wide, each view's patch normalised for gain, the steps averaged over 1/21 of "
+             f"the width and added to the disparity; 0: none (default {DEFAULT_SUBPIXEL_ROUNDS} with sttr+sgbm and "
+             "sttr, 0 with --matcher sgbm, OpenCV's plain SGBM that comparisons are made against; docs/reconstruct.md, "
+             "\"Decisions\")")
     sgbm_window: str = option(
         DEFAULT_SGBM_WINDOW, "--sgbm-window", choices=SGBM_WINDOWS,
         help="sttr+sgbm: where SGBM searches: sttr (the disparities STTR finds in the same frame, widened by a "
@@ -168,6 +177,14 @@ class MatchingSettings:
         if self.sttr_refine is not None:
             return self.sttr_refine
         return CONSENSUS_REFINE_ROUNDS if self.matcher == "sttr+sgbm" else DEFAULT_REFINE_ITERATIONS
+
+    @property
+    def subpixel_steps(self) -> int:
+        """Rounds of the photometric sub-pixel correction this matcher runs: ``subpixel_rounds``,
+        or the matcher's default."""
+        if self.subpixel_rounds is not None:
+            return self.subpixel_rounds
+        return 0 if self.matcher == "sgbm" else DEFAULT_SUBPIXEL_ROUNDS
 
     @property
     def sgbm_width_px(self) -> int:
@@ -224,7 +241,8 @@ class MatchingSettings:
     def _used(self) -> list[str]:
         """The fields this matcher reads: each part's where that part runs, less the consensus's
         :meth:`inert` ones."""
-        used = ["matcher", *(_STTR_FIELDS if self.uses_sttr else ()), *(_SGBM_FIELDS if self.uses_sgbm else ())]
+        used = ["matcher", "subpixel_rounds", *(_STTR_FIELDS if self.uses_sttr else ()),
+                *(_SGBM_FIELDS if self.uses_sgbm else ())]
         if self.matcher == "sttr+sgbm":
             inert = self.inert()
             used += [k for k in _CONSENSUS_FIELDS if k not in inert]
@@ -232,14 +250,16 @@ class MatchingSettings:
 
     def relevant(self) -> dict:
         """The fields that decide this matcher's results (what a run's fingerprint keeps): those
-        it reads, with the defaults each resolves to; SGBM's width only where it is not 0, so a
-        run of SGBM at full size (``--matcher sgbm``, or ``--sgbm-max-width 0``) keeps the
-        fingerprint it had before the setting existed."""
+        it reads, with the defaults each resolves to; SGBM's width and the sub-pixel rounds only
+        where they are not 0, so a run of SGBM at full size (``--matcher sgbm``, or
+        ``--sgbm-max-width 0``) and a run without the correction keep the fingerprints they had
+        before those settings existed."""
         values = dataclasses.asdict(self)
         values["sttr_scales"] = list(self.sttr_scales)
         values["sttr_refine"] = self.refine_rounds  # the default and the same rounds given are one run
         values["sgbm_max_width"] = self.sgbm_width_px  # likewise the default width and the same given
-        return {k: values[k] for k in self._used() if k != "sgbm_max_width" or values[k]}
+        values["subpixel_rounds"] = self.subpixel_steps  # and the correction's rounds
+        return {k: values[k] for k in self._used() if k not in ("sgbm_max_width", "subpixel_rounds") or values[k]}
 
     def unused(self) -> list[str]:
         """The flags set away from their defaults that this matcher does not use (for a warning);
@@ -263,6 +283,11 @@ class MatchingSettings:
         require(self.sttr_refine is None
                 or isinstance(self.sttr_refine, int) and not isinstance(self.sttr_refine, bool) and self.sttr_refine >= 0,
                 f"{flag('sttr_refine')} must be a whole number of rounds >= 0 (0: no refinement), got {self.sttr_refine!r}")
+        require(self.subpixel_rounds is None
+                or isinstance(self.subpixel_rounds, int) and not isinstance(self.subpixel_rounds, bool)
+                and self.subpixel_rounds >= 0,
+                f"{flag('subpixel_rounds')} must be a whole number of rounds >= 0 (0: no correction), "
+                f"got {self.subpixel_rounds!r}")
         require(self.sgbm_block_size >= 1 and self.sgbm_block_size % 2 == 1,
                 f"{flag('sgbm_block_size')} must be an odd number of px, got {self.sgbm_block_size}")
         require(self.sgbm_max_width is None
