@@ -6,7 +6,9 @@ import pytest
 
 from endostereo.errors import InputError
 from endostereo.matching import MatchResult, MatchingSettings, build_matcher
-from endostereo.matching.subpixel import (SubpixelMatcher, correct_result, radii_px, subpixel_correction_px)
+from endostereo.matching.subpixel import SubpixelMatcher, correct_result, radii_px, subpixel_correction_px
+
+from tests.test_matching_consensus import Given
 
 H, W = 96, 320
 D0, SLOPE = 12.0, 0.02  # a slanted wall: 12 - 18.4 px across the frame
@@ -112,19 +114,6 @@ def test_no_valid_pixel_or_no_round_changes_nothing_and_bad_inputs_are_named():
         SubpixelMatcher(None, rounds=-1)
 
 
-class _Given:
-    name = "given"
-
-    def __init__(self, result: MatchResult) -> None:
-        self.result = result
-
-    def describe(self) -> dict:
-        return {"name": self.name}
-
-    def match(self, left_rect, right_rect) -> MatchResult:
-        return self.result
-
-
 def test_the_matcher_corrects_the_trusted_pixels_fit_and_keeps_every_other_field():
     left, right, truth = _wall()
     confidence = np.ones_like(truth)
@@ -135,14 +124,14 @@ def test_the_matcher_corrects_the_trusted_pixels_fit_and_keeps_every_other_field
     spread, candidates = np.zeros_like(truth), (truth + 1.0,)
     result = MatchResult(given, occlusion, confidence, spread_px=spread, candidates_px=candidates, downscale=2,
                          sttr_offset_px=0.25, rule=rule)
-    out = SubpixelMatcher(_Given(result)).match(left, right)
+    out = SubpixelMatcher(Given(result)).match(left, right)
     assert out.occlusion_prob is occlusion and out.confidence is confidence and out.rule is rule
     assert out.sttr_offset_px == 0.25 and out.spread_px is spread and out.candidates_px is candidates
     assert out.downscale == 2
     inner = _interior(sum(radii_px(W)))
     right_half = (inner[0], slice(W // 2 + sum(radii_px(W)), inner[1].stop))
     assert np.median(np.abs(out.disparity_px - truth)[right_half]) < 0.03
-    matcher = SubpixelMatcher(_Given(result), rounds=2)
+    matcher = SubpixelMatcher(Given(result), rounds=2)
     assert matcher.describe() == {"name": "given", "subpixel_rounds": 2} and matcher.name == "given"
 
 

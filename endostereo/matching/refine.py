@@ -95,7 +95,8 @@ class RefineConfig:
             raise ValueError(f"steps_px must be positive distances, got {self.steps_px}")
 
 
-def _box(image: np.ndarray, radius: int) -> np.ndarray:
+def box_mean(image: np.ndarray, radius: int) -> np.ndarray:
+    """The mean over the (2 radius + 1)^2 window around each pixel (edges reflected)."""
     return cv2.boxFilter(image, -1, (2 * radius + 1, 2 * radius + 1), normalize=True, borderType=cv2.BORDER_REFLECT)
 
 
@@ -105,15 +106,15 @@ class _GuidedFilter:
 
     def __init__(self, guide: np.ndarray, radius: int, eps: float) -> None:
         self.guide, self.radius = guide, radius
-        self.mean = _box(guide, radius)
-        self.var = _box(guide * guide, radius) - self.mean * self.mean + np.float32(eps)
+        self.mean = box_mean(guide, radius)
+        self.var = box_mean(guide * guide, radius) - self.mean * self.mean + np.float32(eps)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         r = self.radius
-        mean_p = _box(image, r)
-        a = (_box(self.guide * image, r) - self.mean * mean_p) / self.var
+        mean_p = box_mean(image, r)
+        a = (box_mean(self.guide * image, r) - self.mean * mean_p) / self.var
         b = mean_p - a * self.mean
-        return _box(a, r) * self.guide + _box(b, r)
+        return box_mean(a, r) * self.guide + box_mean(b, r)
 
 
 def _shift_right_view(image: np.ndarray, d: int) -> np.ndarray:

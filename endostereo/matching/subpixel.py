@@ -28,6 +28,7 @@ import dataclasses
 import cv2
 import numpy as np
 
+from endostereo.matching.refine import box_mean
 from endostereo.matching.result import Matcher, MatchResult
 
 #: Rounds of the correction by default (0: none).
@@ -38,10 +39,6 @@ FIT_RADIUS_SHARE = 20 / 640
 SMOOTH_RADIUS_SHARE = 15 / 640
 #: Largest step of one round, px.
 MAX_STEP_PX = 1.0
-
-
-def _box_mean(values: np.ndarray, radius: int) -> np.ndarray:
-    return cv2.boxFilter(values, -1, (2 * radius + 1, 2 * radius + 1), normalize=True, borderType=cv2.BORDER_REFLECT)
 
 
 def _grey(image: np.ndarray, name: str, shape: tuple[int, int]) -> np.ndarray:
@@ -92,10 +89,10 @@ def subpixel_correction_px(left_rgb: np.ndarray, right_rgb: np.ndarray, disparit
     xs = np.broadcast_to(np.arange(w, dtype=np.float32), shape)
     ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], shape)
     weight = valid.astype(np.float32)
-    count = np.maximum(_box_mean(weight, fit_r), np.float32(1e-3))
+    count = np.maximum(box_mean(weight, fit_r), np.float32(1e-3))
 
     def window_mean(values: np.ndarray) -> np.ndarray:
-        return _box_mean(values * weight, fit_r) / count
+        return box_mean(values * weight, fit_r) / count
 
     left_mean = window_mean(left)
     left_std = np.sqrt(np.maximum(window_mean((left - left_mean) ** 2), np.float32(1e-6)))
@@ -114,8 +111,8 @@ def subpixel_correction_px(left_rgb: np.ndarray, right_rgb: np.ndarray, disparit
         num, den = window_mean(g * error), window_mean(g * g)
         step = np.where(den > 1e-4, -num / np.maximum(den, np.float32(1e-4)), 0).astype(np.float32)
         total += np.where(valid, np.clip(step, -MAX_STEP_PX, MAX_STEP_PX), 0).astype(np.float32)
-    support = _box_mean(weight, smooth_r)
-    return np.where(support > 0, _box_mean(total * weight, smooth_r) / np.maximum(support, np.float32(1e-6)),
+    support = box_mean(weight, smooth_r)
+    return np.where(support > 0, box_mean(total * weight, smooth_r) / np.maximum(support, np.float32(1e-6)),
                     0).astype(np.float32)
 
 
